@@ -1,0 +1,1 @@
+"""The operator's side: the ``adpdock`` command, scenarios, and the in-process runner."""

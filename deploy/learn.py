@@ -1,0 +1,134 @@
+"""``adpdock learn``: one learning window in-process, the learner judged against the oracle.
+
+The same cores the bus services run, wired without a bus: the plant (``sim_bridge.plant``) flies the
+exploration policy u = −K0 x + η for the window, the learner (``services.learner.core``) sees only the
+sampled x, u and v, and the oracle (``sim_bridge.oracle``) computes the model-based optimum to compare.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from deploy.scenario import Scenario, ScenarioError
+from numerics.kron import Array
+from numerics.value_iteration import ViCallback, ViResult
+from services.common.exploration import ExplorationSignal
+from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
+from sim_bridge.oracle import Optimum, OracleError, model_based_vi, optimum
+from sim_bridge.plant import Plant
+
+
+def exploration_signal(s: Scenario) -> ExplorationSignal:
+    """The scenario's exploration η, drawn from its seed."""
+    return ExplorationSignal.sum_of_sines(axes=3, tones=s.exploration_tones, band=s.exploration_band,
+                                          peak=s.exploration_amplitude, seed=s.seed)
+
+
+def fly_learning_window(s: Scenario) -> Trajectory:
+    """Exact samples of the plant under u = −K0 x + η, each command held for ``samples_per_command`` samples."""
+    model = s.model()
+    dt = 1.0 / s.sample_rate_hz
+    plant = Plant(model, dt, s.x0, s.v0)
+    eta = exploration_signal(s)
+    steps = s.steps
+    n, m, _, q = model.dims
+    x = np.empty((steps + 1, n))
+    v = np.empty((steps + 1, q))
+    u = np.empty((steps, m))
+    x[0], v[0] = plant.x, plant.v
+    command = np.zeros(m)
+    for k in range(steps):
+        if k % s.samples_per_command == 0:
+            command = -s.initial_gain @ plant.x + eta(plant.t)
+        u[k] = command
+        plant.step(command)
+        x[k + 1], v[k + 1] = plant.x, plant.v
+    return Trajectory(t=np.arange(steps + 1) * dt, x=x, u=u, v=v, hold=s.samples_per_command)
+
+
+def learn_from(s: Scenario, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
+    """The learner on one window, with the scenario's settings (C and F are the operator's, not the plant's)."""
+    model = s.model()
+    return value_iteration_from_data(
+        traj, C=model.C, F=model.F, Q=s.Q, R=s.R, Qbar=s.Qbar, Rbar=s.Rbar, interval_steps=s.interval_steps,
+        P0=s.P0, threshold=s.threshold, step=s.step, reset_bound=s.reset_bound,
+        max_evaluations=s.max_evaluations, algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations,
+        callback=callback)
+
+
+def oracle_for(s: Scenario) -> tuple[Optimum, ViResult]:
+    """The model-based optimum and Algorithm 1 under the same step rule and threshold as the learner."""
+    model = s.model()
+    try:
+        best = optimum(model, s.Q, s.R, s.Qbar, s.Rbar)
+    except OracleError as exc:
+        raise ScenarioError(f"scenario {s.name}: {exc}") from exc
+    vi = model_based_vi(model, s.Q, s.R, s.P0, threshold=s.threshold, step=s.step, reset_bound=s.reset_bound,
+                        max_evaluations=s.max_evaluations)
+    return best, vi
+
+
+def max_abs(a: Array, b: Array) -> float:
+    return float(np.max(np.abs(a - b)))
+
+
+def relative_error(a: Array, b: Array) -> float:
+    """max |a − b| / max |b|: the accuracy measure the targets are stated in."""
+    return max_abs(a, b) / float(np.max(np.abs(b)))
+
+
+@dataclass(frozen=True)
+class LearnOutcome:
+    scenario: Scenario
+    learned: LearnedController
+    best: Optimum
+    model_vi: ViResult
+    elapsed_s: float
+
+    def as_json(self) -> dict[str, Any]:
+        """The ``adpdock learn --json`` object."""
+        lc, best, vi = self.learned, self.best, self.learned.vi
+        return {
+            "scenario": self.scenario.name,
+            "K": lc.K.tolist(),
+            "L": lc.L.tolist(),
+            "P": lc.P.tolist(),
+            "iterations": vi.iterations,
+            "evaluations": vi.evaluations,
+            "resets": vi.resets,
+            "converged": vi.converged,
+            "stop_reason": vi.stop_reason,
+            "residual": vi.residual,
+            "rank": lc.rank,
+            "rank_required": lc.rank_required,
+            "intervals": lc.intervals,
+            "algorithm": self.scenario.algorithm,
+            "pi_iterations": lc.pi_iterations,
+            "step": self.scenario.step,
+            "reference": {
+                "K": best.K.tolist(), "L": best.L.tolist(), "P": best.P.tolist(),
+                "X": best.X.tolist(), "U": best.U.tolist(),
+                "model_based_vi": {"iterations": self.model_vi.iterations, "evaluations": self.model_vi.evaluations,
+                                   "resets": self.model_vi.resets, "converged": self.model_vi.converged},
+            },
+            "errors": {"K": max_abs(lc.K, best.K), "L": max_abs(lc.L, best.L), "P": max_abs(lc.P, best.P)},
+            "relative_errors": {"K": relative_error(lc.K, best.K), "L": relative_error(lc.L, best.L),
+                                "P": relative_error(lc.P, best.P)},
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+def learn(s: Scenario, callback: ViCallback | None = None) -> LearnOutcome:
+    """Fly the window, learn, and compare with the oracle. Raises ScenarioError for anything the user can fix."""
+    start = time.perf_counter()
+    best, model_vi = oracle_for(s)  # first: an unsolvable model is the scenario's fault, said before flying
+    traj = fly_learning_window(s)
+    try:
+        learned = learn_from(s, traj, callback)
+    except LearningError as exc:
+        raise ScenarioError(f"scenario {s.name}: {exc}") from exc
+    return LearnOutcome(s, learned, best, model_vi, time.perf_counter() - start)

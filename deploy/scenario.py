@@ -1,0 +1,373 @@
+"""Scenarios: TOML files that hold every parameter of a run.
+
+A scenario is a built-in name (``deploy/scenarios/<name>.toml``) or a path. A file may begin with
+``extends = "<built-in name>"`` and then names only the keys it changes. The built-in files are the one
+place defaults live; every key is documented in them and in :data:`KEYS`. Errors a user can make end in
+:class:`ScenarioError`, one sentence naming the key and what to change.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from numerics.kron import Array
+from sim_bridge.model import (
+    ModelError,
+    OutputRegulationModel,
+    cw_j2_matrices,
+    exosystem_matrix,
+    paper_disturbance_matrix,
+    paper_tracking_matrix,
+    position_output_matrix,
+)
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run as written; the message names the key and the fix."""
+
+
+# Every key a scenario may hold, with what it means. The built-in files give every required one a value.
+KEYS: dict[str, str] = {
+    "description": "one line saying what the scenario is for",
+    "extends": "a built-in scenario whose keys this file starts from",
+    "orbit.mean_motion": "mean motion n̄ of the chief's reference orbit, 1/s",
+    "orbit.reference_radius_km": "reference orbit radius r_ref, km",
+    "orbit.inclination_deg": "inclination i of the reference orbit, degrees (enters s and c)",
+    "orbit.earth_radius_km": "Earth's radius R_e, km",
+    "orbit.j2": "Earth's J2 coefficient",
+    "exosystem.frequencies": "rad/s; E = bdiag([[0, ω], [−ω, 0]]) with one block per frequency",
+    "exosystem.E": "optional q×q matrix given whole; replaces exosystem.frequencies",
+    "exosystem.initial_state": "v(0), q numbers",
+    "model.D": "\"paper\" (the paper's J2 columns, needs q = 8) or a 6×q matrix",
+    "model.F": "\"paper\" (F = [I3 0]) or a 3×q matrix; the tracking error is e = Cx + Fv",
+    "plant.initial_state": "x(0) = [x, y, z, ẋ, ẏ, ż] in the Hill frame, scenario units",
+    "cost.Q": "state weight: a number (that multiple of I6) or a 6×6 matrix",
+    "cost.R": "input weight: a number (that multiple of I3) or a 3×3 matrix",
+    "cost.Qbar": "Problem 1 weight on X: a number or a 6×6 matrix",
+    "cost.Rbar": "Problem 1 weight on U: a number or a 3×3 matrix",
+    "exploration.amplitude": "peak exploration input per axis (sum of sines), scenario units of acceleration",
+    "exploration.tones": "sinusoids per axis, all frequencies distinct",
+    "exploration.band_rad_s": "[low, high] frequency band of the tones, rad/s",
+    "exploration.initial_gain": "K0 during exploration: 0 or a 3×6 matrix; need not stabilise",
+    "learning.duration_s": "length of the learning window, s",
+    "learning.sample_rate_hz": "state samples per second seen by the learner",
+    "learning.samples_per_command": "samples per held thrust command (2 lets the learner integrate by Simpson)",
+    "learning.interval_steps": "samples per data interval [t_l, t_l+1]; a multiple of samples_per_command",
+    "learning.algorithm": "\"vi\" (Algorithm 2) or \"pi\" (VI, then off-policy policy iteration from its K)",
+    "learning.step": "\"adaptive\" (step control on the Riccati residual) or \"paper\" (ε_k = 1/k)",
+    "learning.threshold": "ε in the stop rule |P_k − P_k−1|/ε_k < ε",
+    "learning.seed": "seed of the exploration signal",
+    "learning.P0": "initial value matrix: a positive number (that multiple of I6) or a 6×6 matrix",
+    "learning.reset_bound": "b in B_r = {P ⪰ 0, |P| ≤ b(r+1)} (the paper: 10)",
+    "learning.max_evaluations": "cap on evaluations of the VI map; reaching it is reported",
+    "learning.pi_max_iterations": "cap on policy-iteration steps for algorithm = \"pi\"",
+}
+OPTIONAL = {"description", "extends", "exosystem.E"}
+N, M, P_OUT = 6, 3, 3  # CW state, thrust axes, position outputs
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: plain values and arrays, ready to build the model and the learner from."""
+
+    name: str
+    description: str
+    mean_motion: float
+    reference_radius_km: float
+    inclination_deg: float
+    earth_radius_km: float
+    j2: float
+    E: Array
+    v0: Array
+    D: Array
+    F: Array
+    x0: Array
+    Q: Array
+    R: Array
+    Qbar: Array
+    Rbar: Array
+    exploration_amplitude: float
+    exploration_tones: int
+    exploration_band: tuple[float, float]
+    initial_gain: Array
+    duration_s: float
+    sample_rate_hz: float
+    samples_per_command: int
+    interval_steps: int
+    algorithm: str
+    step: str
+    threshold: float
+    seed: int
+    P0: Array
+    reset_bound: float
+    max_evaluations: int
+    pi_max_iterations: int
+
+    @property
+    def steps(self) -> int:
+        """Samples in the learning window, rounded down to whole commands."""
+        total = round(self.duration_s * self.sample_rate_hz)
+        return total - total % self.samples_per_command
+
+    def model(self) -> OutputRegulationModel:
+        """The plant of this scenario (the oracle's and the simulator's; never the learner's)."""
+        A, B = cw_j2_matrices(self.mean_motion, self.reference_radius_km, self.inclination_deg,
+                              j2=self.j2, earth_radius=self.earth_radius_km)
+        try:
+            return OutputRegulationModel(A=A, B=B, C=position_output_matrix(), D=self.D, E=self.E, F=self.F)
+        except ModelError as exc:
+            raise ScenarioError(f"the scenario's matrices do not fit together: {exc}") from exc
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped in deploy/scenarios."""
+    folder = resources.files("deploy") / "scenarios"
+    return sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def _read_toml(text: str, origin: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{origin} is not valid TOML ({exc}); fix the syntax at that line") from exc
+
+
+def _builtin_table(name: str) -> dict[str, Any]:
+    if name not in builtin_names():
+        raise ScenarioError(f"no built-in scenario named {name!r}; choose one of {', '.join(builtin_names())} "
+                            "or give a path to a .toml file")
+    text = (resources.files("deploy") / "scenarios" / f"{name}.toml").read_text(encoding="utf-8")
+    return _read_toml(text, f"built-in scenario {name!r}")
+
+
+def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in table.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, dotted + "."))
+        else:
+            flat[dotted] = value
+    return flat
+
+
+def _resolve_extends(flat: dict[str, Any], chain: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Merge ``flat`` over the built-in it extends (which may extend another), keys of ``flat`` winning."""
+    base = flat.get("extends")
+    if base is None:
+        return flat
+    if not isinstance(base, str):
+        raise ScenarioError("extends must be the name of a built-in scenario, in quotes")
+    if base in chain:
+        raise ScenarioError(f"extends forms a cycle: {' -> '.join((*chain, base))}; break it")
+    merged = {**_resolve_extends(_flatten(_builtin_table(base)), (*chain, base)), **flat}
+    merged.pop("extends")
+    return merged
+
+
+def load_scenario(spec: str) -> Scenario:
+    """A built-in name or a path to a TOML file, validated; raises ScenarioError naming what is wrong."""
+    path = Path(spec)
+    if spec.endswith(".toml") or path.exists():
+        if not path.is_file():
+            raise ScenarioError(f"scenario file {spec} does not exist; give a built-in name "
+                                f"({', '.join(builtin_names())}) or an existing .toml path")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError(f"cannot read scenario file {spec} ({exc})") from exc
+        table = _read_toml(text, f"scenario file {spec}")
+        name = path.stem
+    else:
+        table = _builtin_table(spec)
+        name = spec
+    return _validate(name, _resolve_extends(_flatten(table), (name,)))
+
+
+def _unknown_key_message(key: str) -> str:
+    close = difflib.get_close_matches(key, list(KEYS), n=1)
+    hint = f"; did you mean {close[0]}?" if close else "; see the keys documented in deploy/scenarios/paper.toml"
+    return f"unknown scenario key {key}{hint}"
+
+
+def _validate(name: str, flat: dict[str, Any]) -> Scenario:
+    for key in flat:
+        if key not in KEYS:
+            raise ScenarioError(_unknown_key_message(key))
+    for key in KEYS:
+        if key not in flat and key not in OPTIONAL:
+            raise ScenarioError(f"scenario is missing key {key} ({KEYS[key]}); add it or begin the file with "
+                                f"extends = \"{builtin_names()[0]}\"")
+    r = _Reader(flat)
+    if "exosystem.E" in flat:
+        E = r.matrix("exosystem.E")
+        if E.shape[0] != E.shape[1]:
+            raise ScenarioError(f"exosystem.E must be square; got {E.shape[0]}×{E.shape[1]}")
+    else:
+        freqs = r.vector("exosystem.frequencies", minimum=0.0)
+        if freqs.size == 0:
+            raise ScenarioError("exosystem.frequencies is empty; give at least one frequency in rad/s")
+        E = exosystem_matrix(freqs)
+    q = E.shape[0]
+    mean_motion = r.number("orbit.mean_motion", exclusive_minimum=0.0)
+    radius = r.number("orbit.reference_radius_km", exclusive_minimum=0.0)
+    j2 = r.number("orbit.j2", minimum=0.0)
+    earth_radius = r.number("orbit.earth_radius_km", exclusive_minimum=0.0)
+    if flat["model.D"] == "paper":
+        if q != 8:
+            raise ScenarioError(f"model.D = \"paper\" needs the paper's 8 exostates but the exosystem has {q}; "
+                                f"give model.D as a 6×{q} matrix")
+        D = paper_disturbance_matrix(mean_motion, radius, j2=j2, earth_radius=earth_radius)
+    else:
+        D = r.matrix("model.D", shape=(N, q))
+    if flat["model.F"] == "paper":
+        if q < P_OUT:
+            raise ScenarioError(f"model.F = \"paper\" (F = [I3 0]) needs at least 3 exostates; the exosystem has {q}")
+        F = paper_tracking_matrix(q)
+    else:
+        F = r.matrix("model.F", shape=(P_OUT, q))
+    band = r.vector("exploration.band_rad_s", length=2, minimum=0.0)
+    if not 0.0 < band[0] < band[1]:
+        raise ScenarioError(f"exploration.band_rad_s = {band.tolist()} must be [low, high] with 0 < low < high")
+    samples_per_command = r.integer("learning.samples_per_command", minimum=1)
+    interval_steps = r.integer("learning.interval_steps", minimum=1)
+    if interval_steps % samples_per_command:
+        raise ScenarioError(f"learning.interval_steps = {interval_steps} must be a multiple of "
+                            f"learning.samples_per_command = {samples_per_command}")
+    scenario = Scenario(
+        name=name,
+        description=str(flat.get("description", "")),
+        mean_motion=mean_motion,
+        reference_radius_km=radius,
+        inclination_deg=r.number("orbit.inclination_deg", minimum=0.0, maximum=180.0),
+        earth_radius_km=earth_radius,
+        j2=j2,
+        E=E,
+        v0=r.vector("exosystem.initial_state", length=q),
+        D=D,
+        F=F,
+        x0=r.vector("plant.initial_state", length=N),
+        Q=r.weight("cost.Q", N, definite=False),
+        R=r.weight("cost.R", M),
+        Qbar=r.weight("cost.Qbar", N),
+        Rbar=r.weight("cost.Rbar", M),
+        exploration_amplitude=r.number("exploration.amplitude", exclusive_minimum=0.0),
+        exploration_tones=r.integer("exploration.tones", minimum=1),
+        exploration_band=(float(band[0]), float(band[1])),
+        initial_gain=r.gain("exploration.initial_gain"),
+        duration_s=r.number("learning.duration_s", exclusive_minimum=0.0),
+        sample_rate_hz=r.number("learning.sample_rate_hz", exclusive_minimum=0.0),
+        samples_per_command=samples_per_command,
+        interval_steps=interval_steps,
+        algorithm=r.choice("learning.algorithm", ("vi", "pi")),
+        step=r.choice("learning.step", ("adaptive", "paper")),
+        threshold=r.number("learning.threshold", exclusive_minimum=0.0),
+        seed=r.integer("learning.seed", minimum=0),
+        P0=r.weight("learning.P0", N),
+        reset_bound=r.number("learning.reset_bound", exclusive_minimum=0.0),
+        max_evaluations=r.integer("learning.max_evaluations", minimum=1),
+        pi_max_iterations=r.integer("learning.pi_max_iterations", minimum=1),
+    )
+    if scenario.steps < scenario.interval_steps:
+        raise ScenarioError(f"learning.duration_s = {scenario.duration_s:g} s holds fewer samples than one interval "
+                            f"of {interval_steps}; lengthen the window or shorten learning.interval_steps")
+    if float(np.linalg.norm(scenario.P0, 2)) > scenario.reset_bound:
+        raise ScenarioError(f"learning.P0 lies outside B_0 (|P0| > learning.reset_bound = {scenario.reset_bound:g}); "
+                            "shrink P0 or raise the bound")
+    return scenario
+
+
+class _Reader:
+    """Typed access to the flat key table; every failure is a ScenarioError naming the key."""
+
+    def __init__(self, flat: dict[str, Any]) -> None:
+        self.flat = flat
+
+    def _fail(self, key: str, expected: str) -> ScenarioError:
+        return ScenarioError(f"{key} must be {expected}; got {self.flat[key]!r} ({KEYS[key]})")
+
+    @staticmethod
+    def _is_number(x: Any) -> bool:
+        return isinstance(x, int | float) and not isinstance(x, bool)
+
+    def number(self, key: str, *, minimum: float | None = None, maximum: float | None = None,
+               exclusive_minimum: float | None = None) -> float:
+        x = self.flat[key]
+        if not self._is_number(x) or not math.isfinite(x):
+            raise self._fail(key, "a finite number")
+        if minimum is not None and x < minimum:
+            raise self._fail(key, f"at least {minimum:g}")
+        if exclusive_minimum is not None and x <= exclusive_minimum:
+            raise self._fail(key, f"greater than {exclusive_minimum:g}")
+        if maximum is not None and x > maximum:
+            raise self._fail(key, f"at most {maximum:g}")
+        return float(x)
+
+    def integer(self, key: str, *, minimum: int) -> int:
+        x = self.flat[key]
+        if not isinstance(x, int) or isinstance(x, bool) or x < minimum:
+            raise self._fail(key, f"a whole number of at least {minimum}")
+        return x
+
+    def choice(self, key: str, options: tuple[str, ...]) -> str:
+        x = self.flat[key]
+        if x not in options:
+            raise self._fail(key, "one of " + ", ".join(f'"{o}"' for o in options))
+        return str(x)
+
+    def vector(self, key: str, *, length: int | None = None, minimum: float | None = None) -> Array:
+        x = self.flat[key]
+        what = f"a list of {length} finite numbers" if length is not None else "a list of finite numbers"
+        if not isinstance(x, list) or not all(self._is_number(e) and math.isfinite(e) for e in x):
+            raise self._fail(key, what)
+        if length is not None and len(x) != length:
+            raise self._fail(key, what)
+        if minimum is not None and any(e < minimum for e in x):
+            raise self._fail(key, f"{what}, each at least {minimum:g}")
+        return np.array(x, dtype=float)
+
+    def matrix(self, key: str, *, shape: tuple[int, int] | None = None) -> Array:
+        x = self.flat[key]
+        what = f"a {shape[0]}×{shape[1]} matrix (a list of {shape[0]} rows of {shape[1]} finite numbers)" if shape \
+            else "a matrix (a list of equal-length rows of finite numbers)"
+        rows_ok = isinstance(x, list) and len(x) > 0 and all(isinstance(row, list) and row for row in x)
+        if not rows_ok or len({len(row) for row in x}) != 1 or not all(
+                self._is_number(e) and math.isfinite(e) for row in x for e in row):
+            raise self._fail(key, what)
+        A = np.array(x, dtype=float)
+        if shape is not None and A.shape != shape:
+            raise self._fail(key, what)
+        return A
+
+    def weight(self, key: str, size: int, *, definite: bool = True) -> Array:
+        """A number c (meaning c·I) or a size×size symmetric matrix; positive definite unless semidefinite allowed."""
+        x = self.flat[key]
+        kind = "positive definite" if definite else "positive semidefinite"
+        what = f"a positive number or a {size}×{size} symmetric {kind} matrix"
+        if self._is_number(x):
+            if not math.isfinite(x) or x <= 0:
+                raise self._fail(key, what)
+            return float(x) * np.eye(size)
+        if not isinstance(x, list):
+            raise self._fail(key, what)
+        W = self.matrix(key, shape=(size, size))
+        eig = np.linalg.eigvalsh(0.5 * (W + W.T))
+        if not np.allclose(W, W.T) or (eig[0] <= 0 if definite else eig[0] < -1e-12 * max(1.0, eig[-1])):
+            raise self._fail(key, what)
+        return W
+
+    def gain(self, key: str) -> Array:
+        x = self.flat[key]
+        if self._is_number(x) and x == 0:
+            return np.zeros((M, N))
+        if not isinstance(x, list):
+            raise self._fail(key, f"0 or a {M}×{N} matrix")
+        return self.matrix(key, shape=(M, N))

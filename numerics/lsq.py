@@ -1,0 +1,35 @@
+"""Constrained least squares: the solve behind Problem 1 (min Tr(XᵀQ̄X + UᵀR̄U) s.t. the regulator equations)."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+from numerics.kron import Array
+
+
+class InconsistentConstraintsError(ValueError):
+    """M z = b has no solution: for Problem 1, the regulator equations are unsolvable."""
+
+
+def equality_constrained_least_squares(G: Array, g: Array, M: Array, b: Array, *, rtol: float = 1e-8) -> Array:
+    """Solve  min_z |G z − g|²  subject to  M z = b  by the null-space method.
+
+    z = z_p + N w with z_p = M⁺b and the columns of N a basis of ker M; then w = (G N)⁺ (g − G z_p).
+    When ker M = {0} the constraints alone fix z (the regulator equations have a unique solution under
+    the paper's Assumption 4) and G only matters otherwise.
+
+    Args:
+        G: (r, d) cost matrix, g: (r,) cost offset, M: (c, d) constraint matrix, b: (c,) right-hand side.
+    Raises:
+        InconsistentConstraintsError: when |M z_p − b| > rtol·max(1, |b|): no z satisfies the constraints.
+    """
+    z_p, *_ = np.linalg.lstsq(M, b, rcond=None)
+    mismatch = float(np.linalg.norm(M @ z_p - b))
+    if mismatch > rtol * max(1.0, float(np.linalg.norm(b))):
+        raise InconsistentConstraintsError(f"the constraints leave a residual of {mismatch:.3g}: no exact solution")
+    N = scipy.linalg.null_space(M)
+    if N.shape[1] == 0:
+        return z_p
+    w, *_ = np.linalg.lstsq(G @ N, g - G @ z_p, rcond=None)
+    return z_p + N @ w

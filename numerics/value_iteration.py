@@ -1,0 +1,166 @@
+"""The value-iteration loop shared by Algorithm 1 (model-based) and Algorithm 2 (data-driven).
+
+Both algorithms iterate
+
+    P̃_{k+1} = P_k + ε_k G(P_k),     G(P) = H(P) + Q − K(P)ᵀ R K(P),
+
+where H(P) = AᵀP + PA and K(P) = R⁻¹BᵀP come from the model (Algorithm 1) or from a least-squares
+solve on data (Algorithm 2). G is the Riccati residual, so the iteration is an explicit Euler
+integration of the Riccati flow dP/ds = G(P), whose stable fixed point is the ARE solution P*.
+Leaving the reset set B_r = {P ⪰ 0, |P| ≤ b(r+1)} sends P back to P0 (the paper's B_r = 10(r+1)).
+
+Two step rules:
+
+* ``"paper"``: ε_k = 1/(k+1), the paper's ε_k = 1/k counted from k = 1. After k steps the flow has
+  run for only ln k, so on slowly converging weights it cannot meet a tight threshold in any
+  practical number of iterations; the result then says so (``converged = False``).
+* ``"adaptive"``: ε_k is chosen each step so that the residual changes by at most a fixed fraction
+  ``rtol`` of itself along the step, |G(P̃) − G(P)| ≤ 2·rtol·|G(P)|. This is the Euler/Heun
+  difference of an ODE solver, measured relative to the residual instead of P: it keeps every step
+  inside Euler's stability region of the linearised flow (so no scenario needs its own step) and lets
+  the step grow freely while the flow is smooth. It needs no stabilising initial gain, like the
+  paper's rule, since it only follows the same flow faster.
+
+The stop rule is the paper's: |P_k − P_{k−1}|/ε_{k−1} < threshold, i.e. |G(P_{k−1})| < threshold in
+the induced 2-norm. Every evaluation of the map (one least-squares product and update in Algorithm 2)
+is counted, rejected adaptive trials included.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from numerics.kron import Array
+
+# (P) -> (G(P), K(P)): the Riccati residual and the gain K = R⁻¹BᵀP, however they are obtained.
+ViMap = Callable[[Array], tuple[Array, Array]]
+# (evaluations so far, current P, current residual |G(P)|) -> None; for progress and figures.
+ViCallback = Callable[[int, Array, float], None]
+
+STEP_RULES = ("adaptive", "paper")
+
+
+@dataclass(frozen=True)
+class ViResult:
+    """Where value iteration stopped and why."""
+
+    P: Array
+    K: Array
+    iterations: int  # accepted updates P_k -> P_{k+1}, resets included
+    evaluations: int  # calls of the VI map
+    resets: int  # times P left B_r and restarted from P0
+    residual: float  # |G(P)| at the returned P: the paper's |P_k − P_{k−1}|/ε_{k−1}
+    converged: bool
+    stop_reason: str
+    residual_history: Array = field(repr=False)  # |G(P_k)| for every accepted k
+
+
+def spectral_norm(M: Array) -> float:
+    """Induced 2-norm of a symmetric matrix, the paper's |·|: its largest absolute eigenvalue."""
+    if not np.all(np.isfinite(M)):
+        return float("inf")
+    return float(np.max(np.abs(np.linalg.eigvalsh(M))))
+
+
+def reset_set_violation(P: Array, bound: float) -> str | None:
+    """Why P ∉ B_r = {P ⪰ 0, |P| ≤ bound}: ``"bound"``, ``"psd"``, or None when P ∈ B_r."""
+    if not np.all(np.isfinite(P)):
+        return "bound"
+    eig = np.linalg.eigvalsh(P)
+    if eig[-1] > bound or -eig[0] > bound:
+        return "bound"
+    if eig[0] < -1e-12 * max(1.0, eig[-1]):
+        return "psd"
+    return None
+
+
+def value_iteration(
+    vi_map: ViMap,
+    P0: Array,
+    *,
+    threshold: float,
+    step: str = "adaptive",
+    reset_bound: float = 10.0,
+    max_evaluations: int = 100_000,
+    rtol: float = 0.5,
+    callback: ViCallback | None = None,
+) -> ViResult:
+    """Iterate P ← P + ε G(P) from ``P0`` until |G(P)| < ``threshold``.
+
+    Args:
+        vi_map: P (n×n) -> (G(P) n×n, K(P) m×n).
+        P0: symmetric positive definite n×n start, the paper's P0.
+        threshold: the paper's ε in the stop rule |P_k − P_{k−1}|/ε_{k−1} < ε.
+        step: ``"adaptive"`` or ``"paper"`` (ε_k = 1/(k+1)); see the module docstring.
+        reset_bound: b in B_r = {P ⪰ 0, |P| ≤ b(r+1)}; the paper uses b = 10.
+        max_evaluations: cap on map evaluations; reaching it returns ``converged = False``.
+        rtol: fraction of the residual that one adaptive step may change it by (0 < rtol < 1).
+    Returns:
+        A :class:`ViResult`; ``stop_reason`` names the cap and the residual left if it did not converge.
+    """
+    if step not in STEP_RULES:
+        raise ValueError(f"unknown step rule {step!r}; choose one of {', '.join(STEP_RULES)}")
+    if not 0.0 < rtol < 1.0:
+        raise ValueError(f"rtol must lie in (0, 1), got {rtol}")
+    P0 = np.array(P0, dtype=float)
+    G0, K0 = vi_map(P0)
+    evaluations = 1
+    P, G, K = P0, G0, K0
+    res = spectral_norm(G)
+    # The first adaptive step moves P by rtol of its own size: scale-free, no per-scenario tuning.
+    h_start = rtol * spectral_norm(P0) / max(res, np.finfo(float).tiny)
+    h = h_start
+    k = resets = 0
+    history = [res]
+
+    def done(converged: bool, reason: str) -> ViResult:
+        return ViResult(P, K, k, evaluations, resets, res, converged, reason, np.asarray(history))
+
+    while True:
+        if callback is not None:
+            callback(evaluations, P, res)
+        if res < threshold:
+            return done(True, f"|P_k − P_k−1|/ε = {res:.3g} < threshold {threshold:g} after {evaluations} evaluations")
+        if evaluations >= max_evaluations:
+            return done(
+                False,
+                f"stopped at the cap of {max_evaluations} evaluations with |P_k − P_k−1|/ε = {res:.3g}, "
+                f"above the threshold {threshold:g}"
+                + (
+                    "; the paper's ε_k = 1/k runs the Riccati flow for only ln k, use learning.step = \"adaptive\""
+                    if step == "paper"
+                    else "; raise learning.max_evaluations or loosen learning.threshold"
+                ),
+            )
+        eps = 1.0 / (k + 1) if step == "paper" else h
+        P_try = P + eps * G
+        P_try = 0.5 * (P_try + P_try.T)
+        violation = reset_set_violation(P_try, reset_bound * (resets + 1))
+        if violation == "psd" and step == "adaptive":
+            # The exact flow stays in the PSD cone; leaving it only says the step was too long.
+            h *= 0.5
+            continue
+        if violation is not None:
+            # Algorithm 1/2, line "if P̃ ∉ B_r": restart from P0 with a larger set.
+            resets += 1
+            k += 1
+            P, G, K, res = P0, G0, K0, spectral_norm(G0)
+            h = h_start
+            history.append(res)
+            continue
+        G_try, K_try = vi_map(P_try)
+        evaluations += 1
+        if step == "adaptive":
+            change = spectral_norm(G_try - G)
+            allowed = 2.0 * rtol * res
+            if not np.isfinite(change) or change > allowed:
+                h *= max(0.2, 0.9 * allowed / change) if np.isfinite(change) and change > 0 else 0.2
+                continue
+            h *= min(2.0, 0.9 * allowed / change) if change > 0 else 2.0
+        P, G, K = P_try, G_try, K_try
+        res = spectral_norm(G)
+        k += 1
+        history.append(res)

@@ -1,0 +1,42 @@
+"""Exploration input for the learning window: u = −K0 x + η with η a sum of sinusoids (paper, remark on exploration).
+
+Distinct tones per axis make the data persistently exciting (the rank condition). The tones and phases are
+drawn once from a seed, so the same seed gives the same signal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ExplorationSignal:
+    """η(t)_i = Σ_k a_i,k sin(ω_i,k t + φ_i,k); every axis has its own frequencies."""
+
+    amplitudes: Array  # (m, tones) same unit as u
+    frequencies: Array  # (m, tones) rad/s
+    phases: Array  # (m, tones) rad
+
+    @classmethod
+    def sum_of_sines(cls, axes: int, tones: int, band: tuple[float, float], peak: float,
+                     seed: int) -> ExplorationSignal:
+        """``tones`` log-uniform frequencies per axis in ``band`` (rad/s), all distinct, with |η_i| ≤ ``peak``."""
+        lo, hi = band
+        if not (0 < lo < hi) or tones < 1 or axes < 1 or peak < 0:
+            raise ValueError("exploration needs 0 < band low < band high, at least one tone and a peak ≥ 0")
+        rng = np.random.default_rng(seed)
+        # Stratified draw: one frequency per log-spaced slot, so no two tones of any axis coincide.
+        edges = np.geomspace(lo, hi, axes * tones + 1)
+        slots = rng.permutation(axes * tones).reshape(axes, tones)
+        u = rng.uniform(size=(axes, tones))
+        freqs = np.exp(np.log(edges[slots]) + u * (np.log(edges[slots + 1]) - np.log(edges[slots])))
+        phases = rng.uniform(0.0, 2.0 * np.pi, size=(axes, tones))
+        return cls(np.full((axes, tones), peak / tones), freqs, phases)
+
+    def __call__(self, t: float) -> Array:
+        return np.sum(self.amplitudes * np.sin(self.frequencies * t + self.phases), axis=1)

@@ -1,0 +1,365 @@
+"""Data-driven value iteration for optimal output regulation (the paper's Algorithm 2), and off-policy PI.
+
+Pure functions of sampled data: the learner never sees A, B or D. What it knows is what an operator
+specifies — the output map C and F (what "tracking" means), the costs Q, R, Q̄, R̄ — and what it measures:
+state x, held input u and exostate v at the sample times.
+
+For x̄_j = x − X_j v the paper integrates d/dt(x̄ᵀP_k x̄) over intervals [t_l, t_{l+1}] (eq. VI data-driven):
+
+    Θ_j [vecs(H_k); vec(K_{k+1}); vec((D − S(X_j))ᵀP_k)] = δ_{x̄_j} vecs(P_k),
+    Θ_j = [𝕀_{x̄_j}, 2Γ_{x̄_j,u}(I_n⊗R), 2Γ_{x̄_j,v}],
+
+with H_k = AᵀP_k + P_kA, K_{k+1} = R⁻¹BᵀP_k and S(X) = XE − AX. Θ_j is fixed over k (the paper's remark),
+so its least-squares solution is one matrix applied to vecs(P_k) at every iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from numerics.kron import Array, sym_size, unvec, unvecs, upper_rows, vec, vecs
+from numerics.lsq import InconsistentConstraintsError, equality_constrained_least_squares
+from numerics.value_iteration import ViCallback, ViResult, spectral_norm, value_iteration
+
+ALGORITHMS = ("vi", "pi")
+
+# Rank is judged on Θ with unit-norm columns, so that the units of x, u and v do not decide it.
+RANK_RTOL = 1e-9
+
+
+class LearningError(ValueError):
+    """The data cannot give the controller: too few intervals, a failed rank condition, no convergence."""
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Samples of one learning window at uniform times t_0..t_N: x and v at every sample, the input u_k
+    held over [t_k, t_{k+1}). ``hold`` samples share one command: u changes only every ``hold`` steps,
+    as when the sensor runs ``hold`` times faster than the thrusters are commanded.
+    """
+
+    t: Array  # (N+1,) seconds
+    x: Array  # (N+1, n)
+    u: Array  # (N, m)
+    v: Array  # (N+1, q)
+    hold: int = 1
+
+    def __post_init__(self) -> None:
+        N = self.t.shape[0] - 1
+        if N < 1 or self.x.shape[0] != N + 1 or self.v.shape[0] != N + 1 or self.u.shape[0] != N:
+            raise LearningError(f"trajectory shapes disagree: t {self.t.shape}, x {self.x.shape}, "
+                                f"u {self.u.shape}, v {self.v.shape} (u has one sample fewer)")
+        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.u)) and np.all(np.isfinite(self.v))):
+            raise LearningError("the trajectory holds a non-finite sample")
+        dt = np.diff(self.t)
+        if np.any(dt <= 0) or not np.allclose(dt, dt[0], rtol=1e-9, atol=0.0):
+            raise LearningError("sample times must be uniform and increasing")
+        if self.hold < 1 or N % self.hold:
+            raise LearningError(f"the window's {N} steps are not a whole number of holds of {self.hold}")
+        held = self.u.reshape(N // self.hold, self.hold, -1)
+        if np.any(held != held[:, :1]):
+            raise LearningError(f"the input is not constant over each hold of {self.hold} samples")
+
+
+@dataclass(frozen=True)
+class IntervalIntegrals:
+    """Per-interval integrals of the joint signal z = [x; v] (everything Θ_j and δ_j are made of).
+
+    With x̄_j = T_j z, T_j = [I_n, −X_j], each Θ_j is a linear image of these, so the h+2 data
+    matrices of the algorithm cost one pass over the samples.
+    """
+
+    zz: Array  # (ρ, nz, nz): ∫ z zᵀ dτ over each interval
+    zu: Array  # (ρ, nz, m):  ∫ z uᵀ dτ
+    z_start: Array  # (ρ, nz): z(t_l)
+    z_end: Array  # (ρ, nz):   z(t_{l+1})
+    n: int
+
+    @property
+    def intervals(self) -> int:
+        return self.zz.shape[0]
+
+
+def hold_weights(hold: int, dt: float) -> Array:
+    """Quadrature weights over the hold+1 samples of one held segment, where z is smooth.
+
+    Composite Simpson (exact for cubics) when the segment has an even number of steps, the trapezoid
+    otherwise. The input is held, so ∫ z uᵀ over the segment is (Σ w_i z_i)·uᵀ exactly as far as z is
+    integrated exactly: a trapezoid on u itself would treat a held input as a ramp (that biased the
+    data equation by ~0.4 %), and a rule spanning two holds would integrate across the kink in ż.
+    """
+    if hold % 2 == 0:
+        w = np.ones(hold + 1)
+        w[1:-1:2], w[2:-1:2] = 4.0, 2.0
+        return w * dt / 3.0
+    w = np.full(hold + 1, 1.0)
+    w[1:-1] = 2.0
+    return w * dt / 2.0
+
+
+def interval_integrals(traj: Trajectory, interval_steps: int) -> IntervalIntegrals:
+    """Integrate z zᵀ and z uᵀ over consecutive intervals of ``interval_steps`` samples.
+
+    Each interval is a whole number of held segments, each integrated by :func:`hold_weights`.
+    """
+    hold = traj.hold
+    if interval_steps < 1 or interval_steps % hold:
+        raise LearningError(f"learning.interval_steps = {interval_steps} must be a positive multiple of the "
+                            f"{hold} samples per command")
+    n = traj.x.shape[1]
+    z = np.hstack([traj.x, traj.v])
+    dt = float(traj.t[1] - traj.t[0])
+    N = z.shape[0] - 1
+    rho = N // interval_steps
+    if rho < 1:
+        raise LearningError(f"the window holds {N} steps, fewer than one interval of {interval_steps}")
+    segments = interval_steps // hold
+    w_seg = hold_weights(hold, dt)
+    # W[g, i]: weight of the interval's sample i in held segment g.
+    W = np.zeros((segments, interval_steps + 1))
+    for g in range(segments):
+        W[g, g * hold : (g + 1) * hold + 1] = w_seg
+    Z = z[np.arange(rho)[:, None] * interval_steps + np.arange(interval_steps + 1)]  # (ρ, s+1, nz)
+    zz = np.einsum("i,lia,lib->lab", W.sum(axis=0), Z, Z)
+    z_seg = np.einsum("gi,lia->lga", W, Z)  # ∫ z over each held segment
+    u_seg = traj.u[: rho * interval_steps : hold].reshape(rho, segments, -1)
+    zu = np.einsum("lga,lgb->lab", z_seg, u_seg)
+    return IntervalIntegrals(zz=zz, zu=zu, z_start=Z[:, 0], z_end=Z[:, -1], n=n)
+
+
+@dataclass(frozen=True)
+class DataMatrices:
+    """The paper's 𝕀_{x̄}, Γ_{x̄,x̄}, Γ_{x̄,u}, Γ_{x̄,v} and δ_{x̄} for one x̄_j (rows = intervals)."""
+
+    I_xx: Array  # (ρ, n(n+1)/2)  ∫vecv(x̄)
+    G_xx: Array  # (ρ, n²)        ∫x̄⊗x̄ (policy iteration only)
+    G_xu: Array  # (ρ, n·m)       ∫x̄⊗u
+    G_xv: Array  # (ρ, n·q)       ∫x̄⊗v
+    delta: Array  # (ρ, n(n+1)/2) vecv(x̄(t_{l+1})) − vecv(x̄(t_l))
+    n: int
+
+
+def data_matrices(ints: IntervalIntegrals, Xj: Array) -> DataMatrices:
+    """Data matrices of x̄_j = x − X_j v from the joint integrals (Kronecker rows: a⊗b = row-major a bᵀ)."""
+    n = ints.n
+    T = np.hstack([np.eye(n), -Xj])
+    xx = T @ ints.zz @ T.T
+    xv = T @ ints.zz[:, :, n:]
+    xu = T @ ints.zu
+    rho = ints.intervals
+    xs, xe = ints.z_start @ T.T, ints.z_end @ T.T
+    delta = upper_rows(np.einsum("ki,kj->kij", xe, xe)) - upper_rows(np.einsum("ki,kj->kij", xs, xs))
+    return DataMatrices(I_xx=upper_rows(xx), G_xx=xx.reshape(rho, -1), G_xu=xu.reshape(rho, -1),
+                        G_xv=xv.reshape(rho, -1), delta=delta, n=n)
+
+
+def theta(dm: DataMatrices, R: Array) -> Array:
+    """Θ_j = [𝕀_{x̄_j}, 2Γ_{x̄_j,u}(I_n⊗R), 2Γ_{x̄_j,v}] (eq. VI data-driven)."""
+    return np.hstack([dm.I_xx, 2.0 * dm.G_xu @ np.kron(np.eye(dm.n), R), 2.0 * dm.G_xv])
+
+
+def rank_required(n: int, m: int, q: int) -> int:
+    """n(n+1)/2 + (m+q)n, the column count of Θ_j (Lemma, eq. rank)."""
+    return sym_size(n) + (m + q) * n
+
+
+class LeastSquares:
+    """One SVD of Θ with unit-norm columns, serving both its numerical rank and Θ⁺ (the paper's pseudo-inverse).
+
+    Scaling the columns first makes the rank independent of the units of x, u and v; singular values
+    below RANK_RTOL·σ_max count as zero.
+    """
+
+    def __init__(self, M: Array) -> None:
+        norms = np.linalg.norm(M, axis=0)
+        self.norms = np.where(norms > 0, norms, 1.0)  # an all-zero column adds nothing to the rank
+        self.U, self.s, self.Vt = np.linalg.svd(M / self.norms, full_matrices=False)
+        self.rank = int(np.count_nonzero(self.s > RANK_RTOL * self.s[0])) if self.s[0] > 0 else 0
+
+    def solve(self, rhs: Array) -> Array:
+        """Least-squares solution of M y = rhs (rhs may have several columns)."""
+        scale = self.s if rhs.ndim == 1 else self.s[:, None]
+        norms = self.norms if rhs.ndim == 1 else self.norms[:, None]
+        return self.Vt.T @ ((self.U.T @ rhs) / scale) / norms
+
+
+def tracking_basis(C: Array, F: Array) -> list[Array]:
+    """X_0 = 0, X_1 with C X_1 + F = 0, and X_2..X_{h+1} whose vecs span ker(I_q⊗C), h = (n−p)q."""
+    n = C.shape[1]
+    q = F.shape[1]
+    X1, *_ = np.linalg.lstsq(C, -F, rcond=None)
+    if not np.allclose(C @ X1 + F, 0.0, atol=1e-10 * max(1.0, np.abs(F).max())):
+        raise LearningError("C X + F = 0 has no solution: every reference must be reachable by the output")
+    kernel = scipy.linalg.null_space(np.kron(np.eye(q), C))
+    return [np.zeros((n, q)), X1] + [unvec(kernel[:, i], n, q) for i in range(kernel.shape[1])]
+
+
+@dataclass(frozen=True)
+class LearnedController:
+    """What Algorithm 2 returns: u = −K x + L v, and how it got there."""
+
+    K: Array
+    L: Array
+    P: Array
+    X: Array
+    U: Array
+    B_hat: Array  # P⁻¹KᵀR: the input matrix as the data see it
+    D_hat: Array  # the disturbance matrix as the data see it (j = 0)
+    vi: ViResult
+    rank: int  # min over j of rank Θ_j
+    rank_required: int
+    intervals: int
+    pi_iterations: int | None = None  # set when algorithm = "pi"
+
+
+def _check_rank(solvers: list[LeastSquares], rho: int, n: int, m: int, q: int) -> int:
+    required = rank_required(n, m, q)
+    if rho < required:
+        raise LearningError(
+            f"the learning window holds {rho} intervals but the rank condition needs at least {required}: "
+            "lengthen learning.duration_s or shorten learning.interval_steps")
+    rank = min(ls.rank for ls in solvers)
+    if rank < required:
+        raise LearningError(
+            f"rank condition failed: rank [𝕀, Γxu, Γxv] = {rank} < {required} required; the data do not excite "
+            "every direction — lengthen learning.duration_s, add exploration tones or widen exploration.band_rad_s")
+    return rank
+
+
+def vi_map_from_data(ls: LeastSquares, delta: Array, n: int, m: int, Q: Array, R: Array):
+    """The data-driven VI map: P ↦ (H + Q − KᵀRK, K) with [vecs H; vec K; …] = Θ⁺ δ vecs(P).
+
+    Θ is fixed over k, so Θ⁺δ is formed once and each evaluation is one small matrix-vector product.
+    """
+    M = ls.solve(delta)[: sym_size(n) + m * n]  # only H and K are needed inside the loop
+    ns = sym_size(n)
+
+    def vi_map(P: Array) -> tuple[Array, Array]:
+        y = M @ vecs(P)
+        H = unvecs(y[:ns], n)
+        K = unvec(y[ns:], m, n)
+        return H + Q - K.T @ R @ K, K
+
+    return vi_map
+
+
+def value_iteration_from_data(
+    traj: Trajectory,
+    *,
+    C: Array,
+    F: Array,
+    Q: Array,
+    R: Array,
+    Qbar: Array,
+    Rbar: Array,
+    interval_steps: int,
+    P0: Array,
+    threshold: float,
+    step: str = "adaptive",
+    reset_bound: float = 10.0,
+    max_evaluations: int = 100_000,
+    algorithm: str = "vi",
+    pi_initial_gain: Array | None = None,
+    pi_threshold: float | None = None,
+    pi_max_iterations: int = 50,
+    callback: ViCallback | None = None,
+) -> LearnedController:
+    """Algorithm 2 on one window of data; ``algorithm = "pi"`` refines with off-policy PI afterwards.
+
+    Returns K = K_{k*}, L = U* + K X* with (X*, U*) from Problem 1 solved on the learned S(X_j) and
+    B̂ = P⁻¹KᵀR. Raises LearningError when the window is too short, the rank condition fails, PI does
+    not converge or Problem 1 has no solution on the data.
+    """
+    if algorithm not in ALGORITHMS:
+        raise LearningError(f"unknown learning.algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
+    n, m, q = traj.x.shape[1], traj.u.shape[1], traj.v.shape[1]
+    basis = tracking_basis(C, F)
+    ints = interval_integrals(traj, interval_steps)
+    dms = [data_matrices(ints, Xj) for Xj in basis]
+    solvers = [LeastSquares(theta(dm, R)) for dm in dms]
+    rank = _check_rank(solvers, ints.intervals, n, m, q)
+    vi = value_iteration(vi_map_from_data(solvers[0], dms[0].delta, n, m, Q, R), P0, threshold=threshold, step=step,
+                         reset_bound=reset_bound, max_evaluations=max_evaluations, callback=callback)
+    P, K = vi.P, vi.K
+    pi_iterations = None
+    if algorithm == "pi":
+        K_start = vi.K if pi_initial_gain is None else pi_initial_gain
+        P, K, pi_iterations = policy_iteration_from_data(dms[0], K_start, Q, R, threshold=pi_threshold or threshold,
+                                                         max_iterations=pi_max_iterations)
+    W = [_disturbance_block(ls, dm.delta, P, n, m, q) for ls, dm in zip(solvers, dms, strict=True)]
+    # W_j = (D − S(X_j))ᵀP, so D̂ = P⁻¹W_0ᵀ (X_0 = 0) and S(X_j) = D̂ − P⁻¹W_jᵀ.
+    D_hat = np.linalg.solve(P, W[0].T)
+    S = [D_hat - np.linalg.solve(P, Wj.T) for Wj in W]
+    B_hat = np.linalg.solve(P, K.T @ R)
+    X, U = regulator_equations_from_data(basis, S, B_hat, D_hat, Qbar, Rbar)
+    return LearnedController(K=K, L=U + K @ X, P=P, X=X, U=U, B_hat=B_hat, D_hat=D_hat, vi=vi, rank=rank,
+                             rank_required=rank_required(n, m, q), intervals=ints.intervals,
+                             pi_iterations=pi_iterations)
+
+
+def _disturbance_block(ls: LeastSquares, delta: Array, P: Array, n: int, m: int, q: int) -> Array:
+    """vec((D − S(X_j))ᵀP) from the third block of Θ_j⁺ δ_j vecs(P), reshaped to q×n."""
+    y = ls.solve(delta @ vecs(P))
+    return unvec(y[sym_size(n) + m * n :], q, n)
+
+
+def regulator_equations_from_data(basis: list[Array], S: list[Array], B_hat: Array, D_hat: Array,
+                                  Qbar: Array, Rbar: Array) -> tuple[Array, Array]:
+    """Problem 1 on learned quantities: X = X_1 + Σ α_j X_j (so CX + F = 0 holds), S(X) = B̂U + D̂.
+
+    S is linear, so S(X) = S(X_1) + Σ α_j S(X_j); the unknowns are α (h) and vec U (mq), and the cost
+    Tr(XᵀQ̄X + UᵀR̄U) is a least-squares objective in them.
+    """
+    X1, kernel = basis[1], basis[2:]
+    n, q = X1.shape
+    m = B_hat.shape[1]
+    Iq = np.eye(q)
+    NX = np.column_stack([vec(Xj) for Xj in kernel]) if kernel else np.zeros((n * q, 0))
+    NS = np.column_stack([vec(Sj) for Sj in S[2:]]) if kernel else np.zeros((n * q, 0))
+    M = np.hstack([NS, -np.kron(Iq, B_hat)])
+    b = vec(D_hat - S[1])
+    sqQ = np.kron(Iq, scipy.linalg.sqrtm(Qbar).real)
+    sqR = np.kron(Iq, scipy.linalg.sqrtm(Rbar).real)
+    G = scipy.linalg.block_diag(sqQ @ NX, sqR)
+    g = np.concatenate([-sqQ @ vec(X1), np.zeros(m * q)])
+    try:
+        z = equality_constrained_least_squares(G, g, M, b, rtol=1e-6)
+    except InconsistentConstraintsError as exc:
+        raise LearningError(f"Problem 1 has no solution on the learned S(X_j) ({exc}): the data do not fit "
+                            "a regulator solution; check the exosystem model and the exploration") from exc
+    h = NX.shape[1]
+    X = X1 + unvec(NX @ z[:h], n, q)
+    U = unvec(z[h:], m, q)
+    return X, U
+
+
+def policy_iteration_from_data(dm: DataMatrices, K0: Array, Q: Array, R: Array, *, threshold: float,
+                               max_iterations: int = 50) -> tuple[Array, Array, int]:
+    """Off-policy PI (Jiang & Jiang 2012) on the same data, from a stabilising K0.
+
+    For A_k = A − BK_k: d/dt(xᵀP_k x) = −xᵀ(Q + K_kᵀRK_k)x + 2(K_k x + u)ᵀRK_{k+1}x + 2vᵀ(D)ᵀP_k x, so
+    [δ, −2(Γ_xx(I_n⊗K_kᵀR) + Γ_xu(I_n⊗R)), −2Γ_xv] [vecs P_k; vec K_{k+1}; vec(DᵀP_k)] = −𝕀 vecs(Q + K_kᵀRK_k).
+    Stops when |P_k − P_{k−1}| < threshold. Returns (P, K, iterations).
+    """
+    n = dm.n
+    m = K0.shape[0]
+    ns = sym_size(n)
+    In = np.eye(n)
+    K = np.array(K0, dtype=float)
+    P_prev = None
+    for it in range(1, max_iterations + 1):
+        lhs = np.hstack([dm.delta, -2.0 * (dm.G_xx @ np.kron(In, K.T @ R) + dm.G_xu @ np.kron(In, R)),
+                         -2.0 * dm.G_xv])
+        y, *_ = np.linalg.lstsq(lhs, -dm.I_xx @ vecs(Q + K.T @ R @ K), rcond=None)
+        P = unvecs(y[:ns], n)
+        if np.min(np.linalg.eigvalsh(P)) <= 0:
+            raise LearningError(f"policy iteration produced an indefinite P at iteration {it}: the initial gain "
+                                "is not stabilising; start PI from value iteration's K")
+        K = unvec(y[ns : ns + m * n], m, n)
+        if P_prev is not None and spectral_norm(P - P_prev) < threshold:
+            return P, K, it
+        P_prev = P
+    raise LearningError(f"policy iteration did not converge in {max_iterations} iterations")

@@ -1,0 +1,1 @@
+"""The world the flight software flies in: dynamics, the exosystem, the oracle (model-based optimum)."""

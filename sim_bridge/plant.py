@@ -1,0 +1,49 @@
+"""The plant core: exact propagation of the relative state and the exostate under a held thrust input.
+
+Pure: no clock and no bus. ``step`` advances one sample period with u held constant over it (zero-order
+hold), by the matrix exponential of :func:`sim_bridge.model.zoh_discretise`, so the truth it produces has
+no integration error for the learner to mistake for dynamics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from numerics.kron import Array
+from sim_bridge.model import OutputRegulationModel, zoh_discretise
+
+
+class Plant:
+    """z = [x; v] advanced by z ← Φ z + Γ u every ``dt`` seconds."""
+
+    def __init__(self, model: OutputRegulationModel, dt: float, x0: Array, v0: Array) -> None:
+        n, m, _, q = model.dims
+        x0, v0 = np.asarray(x0, dtype=float), np.asarray(v0, dtype=float)
+        if x0.shape != (n,) or v0.shape != (q,):
+            raise ValueError(f"initial state must have {n} entries and initial exostate {q}; "
+                             f"got {x0.shape[0]} and {v0.shape[0]}")
+        self.n, self.m = n, m
+        self.dt = dt
+        self.Phi, self.Gamma = zoh_discretise(model, dt)
+        self.z = np.concatenate([x0, v0])
+        self.k = 0
+
+    @property
+    def x(self) -> Array:
+        return self.z[: self.n].copy()
+
+    @property
+    def v(self) -> Array:
+        return self.z[self.n :].copy()
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    def step(self, u: Array) -> None:
+        """Hold ``u`` over [t_k, t_{k+1}) and advance to step k+1."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
+        self.z = self.Phi @ self.z + self.Gamma @ u
+        self.k += 1
