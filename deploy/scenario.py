@@ -358,7 +358,10 @@ class _Reader:
             return float(x) * np.eye(size)
         if not isinstance(x, list):
             raise self._fail(key, what)
-        W = self.matrix(key, shape=(size, size))
+        try:
+            W = self.matrix(key, shape=(size, size))
+        except ScenarioError:
+            raise self._fail(key, what) from None
         eig = np.linalg.eigvalsh(0.5 * (W + W.T))
         if not np.allclose(W, W.T) or (eig[0] <= 0 if definite else eig[0] < -1e-12 * max(1.0, eig[-1])):
             raise self._fail(key, what)

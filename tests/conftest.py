@@ -1,0 +1,42 @@
+"""Shared fixtures: the built-in scenarios flown once per session (exact states, seeded)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import settings
+
+from deploy.learn import fly_learning_window, learn
+from deploy.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Property tests are deterministic: the same examples on every run and machine.
+settings.register_profile("adpdock", derandomize=True, max_examples=200, deadline=None)
+settings.load_profile("adpdock")
+
+
+@pytest.fixture(scope="session")
+def paper():
+    return load_scenario("paper")
+
+
+@pytest.fixture(scope="session")
+def paper_trajectory(paper):
+    return fly_learning_window(paper)
+
+
+@pytest.fixture(scope="session")
+def paper_outcome(paper):
+    return learn(paper)
+
+
+def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    """The real ``adpdock`` entry point in a child process, as a user would call it."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True,
+                          timeout=120, cwd=cwd or ROOT, env=env, check=False)
