@@ -88,7 +88,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         line.update(f"learning: {evaluations}/{scenario.max_evaluations} evaluations, |ΔP|/ε = {residual:.3g}")
 
     try:
-        outcome = learn(scenario, callback=progress)
+        outcome = learn(scenario, callback=progress, on_stage=line.update)
     finally:
         line.close()
     report = outcome.as_json()

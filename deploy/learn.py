@@ -8,6 +8,7 @@ sampled x, u and v, and the oracle (``sim_bridge.oracle``) computes the model-ba
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -122,11 +123,19 @@ class LearnOutcome:
         }
 
 
-def learn(s: Scenario, callback: ViCallback | None = None) -> LearnOutcome:
-    """Fly the window, learn, and compare with the oracle. Raises ScenarioError for anything the user can fix."""
+def learn(s: Scenario, callback: ViCallback | None = None,
+          on_stage: Callable[[str], None] | None = None) -> LearnOutcome:
+    """Fly the window, learn, and compare with the oracle. Raises ScenarioError for anything the user can fix.
+
+    ``on_stage`` hears a short line as each stage starts; ``callback`` hears every VI evaluation.
+    """
+    say = on_stage or (lambda _text: None)
     start = time.perf_counter()
+    say("oracle: ARE, regulator equations, Algorithm 1")
     best, model_vi = oracle_for(s)  # first: an unsolvable model is the scenario's fault, said before flying
+    say(f"flying the learning window: {s.steps} samples over {s.duration_s:g} s")
     traj = fly_learning_window(s)
+    say("learning: data matrices and the rank condition")
     try:
         learned = learn_from(s, traj, callback)
     except LearningError as exc:

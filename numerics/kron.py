@@ -7,6 +7,8 @@ vecv(x)  = [x1², x1x2, ..., x1xn, x2², ..., xn²].
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -28,13 +30,23 @@ def sym_size(n: int) -> int:
     return n * (n + 1) // 2
 
 
+@lru_cache(maxsize=32)
+def _sym_layout(n: int) -> tuple[Array, Array, Array, Array]:
+    """Row and column indices of the upper triangle, the vecs weights, and the flat index of each
+    full-matrix entry in vecs order (value iteration calls vecs/unvecs thousands of times)."""
+    rows, cols = np.triu_indices(n)
+    weights = np.where(rows == cols, 1.0, 2.0)
+    position = np.empty((n, n), dtype=np.intp)
+    position[rows, cols] = np.arange(rows.size)
+    position[cols, rows] = np.arange(rows.size)
+    return rows, cols, weights, position.reshape(-1)
+
+
 def vecs(P: Array) -> Array:
     """vecs of a symmetric n×n matrix: its upper triangle row by row, off-diagonal entries doubled."""
     P = np.asarray(P, dtype=float)
-    n = P.shape[0]
-    iu = np.triu_indices(n)
-    weights = np.where(iu[0] == iu[1], 1.0, 2.0)
-    return P[iu] * weights
+    rows, cols, weights, _ = _sym_layout(P.shape[0])
+    return P[rows, cols] * weights
 
 
 def unvecs(p: Array, n: int) -> Array:
@@ -42,21 +54,18 @@ def unvecs(p: Array, n: int) -> Array:
     p = np.asarray(p, dtype=float)
     if p.shape != (sym_size(n),):
         raise ValueError(f"unvecs needs a vector of length {sym_size(n)} for n = {n}, got shape {p.shape}")
-    iu = np.triu_indices(n)
-    upper = np.zeros((n, n))
-    upper[iu] = np.where(iu[0] == iu[1], p, p / 2.0)
-    return upper + np.triu(upper, 1).T
+    _, _, weights, position = _sym_layout(n)
+    return (p / weights)[position].reshape(n, n)
 
 
 def vecv(x: Array) -> Array:
     """vecv of a vector x (length n): the products x_i x_j for i ≤ j, row by row."""
     x = np.asarray(x, dtype=float)
-    iu = np.triu_indices(x.shape[0])
-    return x[iu[0]] * x[iu[1]]
+    rows, cols, _, _ = _sym_layout(x.shape[0])
+    return x[rows] * x[cols]
 
 
 def upper_rows(M: Array) -> Array:
     """vecv-ordered entries of stacked n×n matrices M (…, n, n): ∫vecv(a) from ∫a aᵀ."""
-    n = M.shape[-1]
-    iu = np.triu_indices(n)
-    return M[..., iu[0], iu[1]]
+    rows, cols, _, _ = _sym_layout(M.shape[-1])
+    return M[..., rows, cols]

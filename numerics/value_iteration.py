@@ -17,7 +17,7 @@ Two step rules:
 * ``"adaptive"``: ε_k is chosen each step so that the residual changes by at most a fixed fraction
   ``rtol`` of itself along the step, |G(P̃) − G(P)| ≤ 2·rtol·|G(P)|. This is the Euler/Heun
   difference of an ODE solver, measured relative to the residual instead of P: it keeps every step
-  inside Euler's stability region of the linearised flow (so no scenario needs its own step) and lets
+  inside Euler's stability region of the linearised flow (Frobenius norms steer the step) (so no scenario needs its own step) and lets
   the step grow freely while the flow is smooth. It needs no stabilising initial gain, like the
   paper's rule, since it only follows the same flow faster.
 
@@ -154,8 +154,9 @@ def value_iteration(
         G_try, K_try = vi_map(P_try)
         evaluations += 1
         if step == "adaptive":
-            change = spectral_norm(G_try - G)
-            allowed = 2.0 * rtol * res
+            # Frobenius norms: the ratio only steers the step, and they cost a tenth of an eigensolve.
+            change = float(np.linalg.norm(G_try - G))
+            allowed = 2.0 * rtol * float(np.linalg.norm(G))
             if not np.isfinite(change) or change > allowed:
                 h *= max(0.2, 0.9 * allowed / change) if np.isfinite(change) and change > 0 else 0.2
                 continue

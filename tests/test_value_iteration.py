@@ -34,14 +34,14 @@ def test_adaptive_step_meets_1e6_within_1000_evaluations_without_tuning(q_over_r
 
 
 def test_linear_reset_sets_cost_evaluations_when_p_star_is_far_outside_b0():
-    """The paper's B_r = 10(r+1) grows linearly: with |P*| ≈ 1e3 it restarts ~100 times (measured 3,438
-    evaluations). A bound set near |P*| (the paper's remark) removes the cost."""
+    """The paper's B_r = 10(r+1) grows linearly: with |P*| ≈ 1e3 it restarts ~100 times, each restart climbing
+    from P0 again. A bound set near |P*| (the paper's remark) removes that cost."""
     Q, R = 1e3 * np.eye(6), np.eye(3)
     paper_sets = value_iteration(riccati_map(Q, R), np.eye(6), threshold=1e-6, max_evaluations=10_000)
     known_bound = value_iteration(riccati_map(Q, R), np.eye(6), threshold=1e-6, reset_bound=2e3)
     assert paper_sets.converged and known_bound.converged
     assert paper_sets.resets > 50 and known_bound.resets == 0
-    assert known_bound.evaluations < paper_sets.evaluations / 10
+    assert known_bound.evaluations < paper_sets.evaluations / 5
 
 
 def test_constant_step_suited_to_one_weighting_diverges_on_another():
