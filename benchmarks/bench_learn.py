@@ -25,17 +25,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deploy.learn import fly_learning_window, learn_from, max_abs, relative_error  # noqa: E402
-from deploy.scenario import builtin_names, load_scenario  # noqa: E402
-from numerics.value_iteration import value_iteration  # noqa: E402
-from services.learner.core import (  # noqa: E402
+from deploy.learn import fly_learning_window, learn_from, max_abs, relative_error
+from deploy.scenario import builtin_names, load_scenario
+from numerics.value_iteration import value_iteration
+from services.learner.core import (
     LeastSquares,
     data_matrices,
     interval_integrals,
     theta,
     vi_map_from_data,
 )
-from sim_bridge.oracle import model_based_vi, optimum, solve_are  # noqa: E402
+from sim_bridge.oracle import model_based_vi, optimum, solve_are
 
 
 def median_time(fn: Callable[[], object], repeats: int) -> tuple[float, object]:

@@ -16,10 +16,11 @@ Two step rules:
   practical number of iterations; the result then says so (``converged = False``).
 * ``"adaptive"``: ε_k is chosen each step so that the residual changes by at most a fixed fraction
   ``rtol`` of itself along the step, |G(P̃) − G(P)| ≤ 2·rtol·|G(P)|. This is the Euler/Heun
-  difference of an ODE solver, measured relative to the residual instead of P: it keeps every step
-  inside Euler's stability region of the linearised flow (Frobenius norms steer the step) (so no scenario needs its own step) and lets
-  the step grow freely while the flow is smooth. It needs no stabilising initial gain, like the
-  paper's rule, since it only follows the same flow faster.
+  difference of an ODE solver, measured relative to the residual instead of P (in Frobenius norms,
+  which only steer the step): it keeps every step inside Euler's stability region of the linearised
+  flow, so no scenario needs its own step, and lets the step grow freely while the flow is smooth.
+  It needs no stabilising initial gain, like the paper's rule, since it only follows the same flow
+  faster.
 
 The stop rule is the paper's: |P_k − P_{k−1}|/ε_{k−1} < threshold, i.e. |G(P_{k−1})| < threshold in
 the induced 2-norm. Every evaluation of the map (one least-squares product and update in Algorithm 2)
