@@ -20,7 +20,7 @@ from numerics.value_iteration import ViCallback, ViResult
 from services.common.exploration import ExplorationSignal
 from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
 from sim_bridge.oracle import Optimum, OracleError, model_based_vi, optimum
-from sim_bridge.plant import Plant
+from sim_bridge.plant.core import Plant
 
 
 def exploration_signal(s: Scenario) -> ExplorationSignal:

@@ -69,6 +69,23 @@ KEYS: dict[str, str] = {
     "learning.reset_bound": "b in B_r = {P ⪰ 0, |P| ≤ b(r+1)} (the paper: 10)",
     "learning.max_evaluations": "cap on evaluations of the VI map; reaching it is reported",
     "learning.pi_max_iterations": "cap on policy-iteration steps for algorithm = \"pi\"",
+    "learning.start_s": "adpdock run: the learning window starts this long into the run (the filter settles)",
+    "sensor.sigma": "position noise σ per axis, scenario length units",
+    "sensor.rate_hz": "position measurements per second; must divide learning.sample_rate_hz",
+    "sensor.seed": "seed of the measurement noise",
+    "estimator.model": "\"cw\" (nominal Clohessy–Wiltshire, this mean motion) or \"kinematic\" (double integrator)",
+    "estimator.accel_noise": "process noise: white acceleration density, scenario units/s²·√s",
+    "estimator.initial_position_sigma": "prior σ of the position at the first measurement",
+    "estimator.initial_velocity_sigma": "prior σ of the velocity at the first measurement",
+    "controller.thrust_limit": "per-axis saturation of the thrust acceleration",
+    "controller.stale_s": "SAFE when the estimate is older than this, s",
+    "controller.max_position_sigma": "SAFE when the estimate's position σ exceeds this",
+    "controller.recover_s": "healthy this long before SAFE hands back, s",
+    "controller.max_gain": "gains with any entry larger than this are refused",
+    "run.duration_s": "adpdock run: simulated length of the whole run, s",
+    "success.position_tolerance": "docked: |position − reference| below this ...",
+    "success.speed_tolerance": "... and |velocity − reference velocity| below this ...",
+    "success.dwell_s": "... held for this long, s",
 }
 OPTIONAL = {"description", "extends", "exosystem.E"}
 N, M, P_OUT = 6, 3, 3  # CW state, thrust axes, position outputs
@@ -110,6 +127,34 @@ class Scenario:
     reset_bound: float
     max_evaluations: int
     pi_max_iterations: int
+    learning_start_s: float
+    sensor_sigma: float
+    sensor_every: int
+    sensor_seed: int
+    estimator_model: str
+    accel_noise: float
+    initial_position_sigma: float
+    initial_velocity_sigma: float
+    thrust_limit: float
+    stale_s: float
+    max_position_sigma: float
+    recover_s: float
+    max_gain: float
+    run_duration_s: float
+    position_tolerance: float
+    speed_tolerance: float
+    dwell_s: float
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.sample_rate_hz
+
+    def window_steps(self) -> tuple[int, int]:
+        """adpdock run: the learning window's first and last step, both on command boundaries."""
+        hold = self.samples_per_command
+        k0 = round(self.learning_start_s * self.sample_rate_hz)
+        k0 += -k0 % hold
+        return k0, k0 + self.steps
 
     @property
     def steps(self) -> int:
@@ -242,6 +287,12 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
     if interval_steps % samples_per_command:
         raise ScenarioError(f"learning.interval_steps = {interval_steps} must be a multiple of "
                             f"learning.samples_per_command = {samples_per_command}")
+    sample_rate = r.number("learning.sample_rate_hz", exclusive_minimum=0.0)
+    sensor_rate = r.number("sensor.rate_hz", exclusive_minimum=0.0)
+    sensor_every = sample_rate / sensor_rate
+    if abs(sensor_every - round(sensor_every)) > 1e-9 or round(sensor_every) < 1:
+        raise ScenarioError(f"sensor.rate_hz = {sensor_rate:g} must divide learning.sample_rate_hz = {sample_rate:g} "
+                            "(the sensor measures every whole number of plant steps)")
     scenario = Scenario(
         name=name,
         description=str(flat.get("description", "")),
@@ -264,7 +315,7 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         exploration_band=(float(band[0]), float(band[1])),
         initial_gain=r.gain("exploration.initial_gain"),
         duration_s=r.number("learning.duration_s", exclusive_minimum=0.0),
-        sample_rate_hz=r.number("learning.sample_rate_hz", exclusive_minimum=0.0),
+        sample_rate_hz=sample_rate,
         samples_per_command=samples_per_command,
         interval_steps=interval_steps,
         algorithm=r.choice("learning.algorithm", ("vi", "pi")),
@@ -275,10 +326,30 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         reset_bound=r.number("learning.reset_bound", exclusive_minimum=0.0),
         max_evaluations=r.integer("learning.max_evaluations", minimum=1),
         pi_max_iterations=r.integer("learning.pi_max_iterations", minimum=1),
+        learning_start_s=r.number("learning.start_s", minimum=0.0),
+        sensor_sigma=r.number("sensor.sigma", minimum=0.0),
+        sensor_every=round(sensor_every),
+        sensor_seed=r.integer("sensor.seed", minimum=0),
+        estimator_model=r.choice("estimator.model", ("cw", "kinematic")),
+        accel_noise=r.number("estimator.accel_noise", minimum=0.0),
+        initial_position_sigma=r.number("estimator.initial_position_sigma", exclusive_minimum=0.0),
+        initial_velocity_sigma=r.number("estimator.initial_velocity_sigma", exclusive_minimum=0.0),
+        thrust_limit=r.number("controller.thrust_limit", exclusive_minimum=0.0),
+        stale_s=r.number("controller.stale_s", exclusive_minimum=0.0),
+        max_position_sigma=r.number("controller.max_position_sigma", exclusive_minimum=0.0),
+        recover_s=r.number("controller.recover_s", minimum=0.0),
+        max_gain=r.number("controller.max_gain", exclusive_minimum=0.0),
+        run_duration_s=r.number("run.duration_s", exclusive_minimum=0.0),
+        position_tolerance=r.number("success.position_tolerance", exclusive_minimum=0.0),
+        speed_tolerance=r.number("success.speed_tolerance", exclusive_minimum=0.0),
+        dwell_s=r.number("success.dwell_s", minimum=0.0),
     )
     if scenario.steps < scenario.interval_steps:
         raise ScenarioError(f"learning.duration_s = {scenario.duration_s:g} s holds fewer samples than one interval "
                             f"of {interval_steps}; lengthen the window or shorten learning.interval_steps")
+    if scenario.window_steps()[1] * scenario.dt > scenario.run_duration_s:
+        raise ScenarioError(f"run.duration_s = {scenario.run_duration_s:g} s ends before the learning window "
+                            f"(learning.start_s + learning.duration_s); lengthen the run")
     if float(np.linalg.norm(scenario.P0, 2)) > scenario.reset_bound:
         raise ScenarioError(f"learning.P0 lies outside B_0 (|P0| > learning.reset_bound = {scenario.reset_bound:g}); "
                             "shrink P0 or raise the bound")

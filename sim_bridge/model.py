@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from numerics.discretise import zoh
 from numerics.kron import Array
 
 J2_EARTH = 1.08262668e-3  # Earth's second zonal harmonic (EGM96), dimensionless
@@ -120,15 +121,10 @@ def position_output_matrix() -> Array:
 def zoh_discretise(model: OutputRegulationModel, dt: float) -> tuple[Array, Array]:
     """Exact step of the joint state z = [x; v] under a zero-order-hold input: z_{k+1} = Φ z_k + Γ u_k.
 
-    Φ and Γ are blocks of expm(dt · [[A, D, B], [0, E, 0], [0, 0, 0]]) (Van Loan), so the only error left
-    is rounding.
+    The exosystem rides along as part of the state, z' = [[A, D], [0, E]] z + [B; 0] u, so the only error
+    left is rounding.
     """
     n, m, _, q = model.dims
-    nz = n + q
-    big = np.zeros((nz + m, nz + m))
-    big[:n, :n] = model.A
-    big[:n, n:nz] = model.D
-    big[:n, nz:] = model.B
-    big[n:nz, n:nz] = model.E
-    ex = scipy.linalg.expm(dt * big)
-    return ex[:nz, :nz], ex[:nz, nz:]
+    Az = np.block([[model.A, model.D], [np.zeros((q, n)), model.E]])
+    Bz = np.vstack([model.B, np.zeros((q, m))])
+    return zoh(Az, Bz, dt)

@@ -17,7 +17,7 @@ from sim_bridge.model import (
     position_output_matrix,
     zoh_discretise,
 )
-from sim_bridge.plant import Plant
+from sim_bridge.plant.core import Plant
 
 N_BAR, R_REF = 0.00108, 7000.0
 

@@ -47,3 +47,23 @@ class Plant:
             raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
         self.z = self.Phi @ self.z + self.Gamma @ u
         self.k += 1
+
+
+class PositionSensor:
+    """Relative position with white Gaussian noise of σ per axis, every ``every``-th step; velocity is not measured.
+
+    Seeded, so the same seed gives the same noise sequence.
+    """
+
+    def __init__(self, sigma: float, every: int, seed: int) -> None:
+        if sigma < 0 or every < 1:
+            raise ValueError("sensor noise σ must be ≥ 0 and the sensor must measure every ≥ 1 steps")
+        self.sigma = sigma
+        self.every = every
+        self.rng = np.random.default_rng(seed)
+
+    def measure(self, k: int, x: Array) -> Array | None:
+        """The measured position at step k, or None on the steps between sensor samples."""
+        if k % self.every:
+            return None
+        return x[:3] + self.sigma * self.rng.standard_normal(3)

@@ -1,0 +1,145 @@
+"""The controller's mode machine: pure, with time passed in.
+
+    STANDBY ──first healthy estimate──► EXPLORE: u = −K0 x̂ + η(t)
+    EXPLORE ──validated gains──────────► TRACK:   u = −K x̂ + L v
+    any     ──stale or uncertain estimate, or invalid gains──► SAFE: u = 0 (free drift, passively safe)
+    SAFE    ──healthy for recover_s────► TRACK if validated gains are held, else EXPLORE
+
+Every command is saturated per axis at the thrust limit. What must never happen: TRACK on gains that were
+not validated, and a command beyond the limit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from numerics.kron import Array
+
+
+class Mode(IntEnum):
+    STANDBY = 0
+    EXPLORE = 1
+    TRACK = 2
+    SAFE = 3
+
+
+@dataclass(frozen=True)
+class Gains:
+    """A learned controller as the learner publishes it."""
+
+    version: int
+    K: Array  # (3, 6)
+    L: Array  # (3, q)
+    converged: bool
+    rank: int
+    rank_required: int
+
+
+@dataclass(frozen=True)
+class ControllerLimits:
+    thrust_limit: float  # per-axis saturation, scenario units of acceleration
+    stale_s: float  # an estimate older than this is stale
+    max_position_sigma: float  # SAFE when the estimate's position σ (largest axis) exceeds this
+    recover_s: float  # healthy this long before leaving SAFE
+    max_gain: float  # gains with any |entry| above this are refused
+
+
+@dataclass
+class StepResult:
+    u: Array
+    mode: Mode
+    events: list[str] = field(default_factory=list)
+
+
+def validate_gains(g: Gains, q: int, max_gain: float) -> str | None:
+    """Why the gains must not be flown, or None. Shapes and finiteness first, then the learner's own verdict."""
+    if g.K.shape != (3, 6) or g.L.shape != (3, q):
+        return f"gains have shapes K {g.K.shape}, L {g.L.shape}; expected (3, 6) and (3, {q})"
+    if not (np.all(np.isfinite(g.K)) and np.all(np.isfinite(g.L))):
+        return "gains hold a non-finite entry"
+    if not g.converged:
+        return "the learner did not converge"
+    if g.rank < g.rank_required:
+        return f"the learner's rank condition failed ({g.rank} < {g.rank_required})"
+    biggest = max(np.abs(g.K).max(), np.abs(g.L).max())
+    if biggest > max_gain:
+        return f"a gain entry of {biggest:.3g} exceeds the limit {max_gain:g}"
+    return None
+
+
+class ModeMachine:
+    """Feed it one estimate (or None when none is fresh) per step; it returns the thrust command."""
+
+    def __init__(self, limits: ControllerLimits, K0: Array, exploration: Callable[[float], Array], q: int) -> None:
+        self.limits = limits
+        self.K0 = np.asarray(K0, dtype=float)
+        self.exploration = exploration
+        self.q = q
+        self.mode = Mode.STANDBY
+        self.gains: Gains | None = None  # only ever validated gains
+        self.healthy_since: float | None = None
+        self.last_estimate_t: float | None = None
+
+    def offer_gains(self, g: Gains, t: float) -> list[str]:
+        """Take newly published gains: kept only if valid; invalid gains in TRACK send the vehicle to SAFE."""
+        reason = validate_gains(g, self.q, self.limits.max_gain)
+        if reason is not None:
+            events = [f"gains v{g.version} refused: {reason}"]
+            if self.mode is Mode.TRACK:
+                events += self._enter(Mode.SAFE, "invalid gains while tracking", t)
+            return events
+        if self.gains is not None and g.version <= self.gains.version:
+            return [f"gains v{g.version} ignored: not newer than v{self.gains.version}"]
+        self.gains = g
+        events = [f"gains v{g.version} accepted"]
+        if self.mode is Mode.EXPLORE:
+            events += self._enter(Mode.TRACK, f"gains v{g.version} validated", t)
+        return events
+
+    def step(self, t: float, x_hat: Array | None, P: Array | None, estimate_t: float | None,
+             v: Array | None) -> StepResult:
+        """One control step at time t from the latest estimate (x̂, P, its time) and exostate v."""
+        events: list[str] = []
+        problem = self._health_problem(t, x_hat, P, estimate_t, v)
+        if problem is not None:
+            self.healthy_since = None
+            if self.mode in (Mode.EXPLORE, Mode.TRACK):
+                events += self._enter(Mode.SAFE, problem, t)
+        elif self.healthy_since is None:
+            self.healthy_since = t
+        if problem is None:
+            if self.mode is Mode.STANDBY:
+                events += self._enter(Mode.EXPLORE, "estimate healthy", t)
+            elif self.mode is Mode.SAFE and t - self.healthy_since >= self.limits.recover_s:
+                target = Mode.TRACK if self.gains is not None else Mode.EXPLORE
+                events += self._enter(target, f"healthy for {self.limits.recover_s:g} s", t)
+        u = np.zeros(3)
+        if self.mode is Mode.EXPLORE:
+            u = -self.K0 @ x_hat + self.exploration(t)
+        elif self.mode is Mode.TRACK:
+            assert self.gains is not None  # TRACK is entered only with validated gains
+            u = -self.gains.K @ x_hat + self.gains.L @ v
+        return StepResult(u=np.clip(u, -self.limits.thrust_limit, self.limits.thrust_limit), mode=self.mode,
+                          events=events)
+
+    def _health_problem(self, t, x_hat, P, estimate_t, v) -> str | None:
+        if x_hat is None or estimate_t is None:
+            return "no estimate"
+        if v is None:
+            return "no exostate"
+        if t - estimate_t > self.limits.stale_s:
+            return f"estimate is {t - estimate_t:.3g} s old (limit {self.limits.stale_s:g} s)"
+        sigma = float(np.sqrt(np.max(np.diag(P)[:3])))
+        if not np.isfinite(sigma) or sigma > self.limits.max_position_sigma:
+            return f"position σ {sigma:.3g} exceeds {self.limits.max_position_sigma:g}"
+        return None
+
+    def _enter(self, mode: Mode, why: str, t: float) -> list[str]:
+        if mode is self.mode:
+            return []
+        old, self.mode = self.mode, mode
+        return [f"mode {old.name} -> {mode.name} at t = {t:.2f} s: {why}"]

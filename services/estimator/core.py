@@ -1,0 +1,136 @@
+"""Kalman filtering and fixed-interval smoothing of the relative state from position measurements.
+
+The filter is filterpy's KalmanFilter with the held thrust command as control input, x_{k+1} = F x_k + G u_k,
+on one of two process models:
+
+* ``"kinematic"``: a double integrator per axis — no orbital knowledge at all;
+* ``"cw"``: the nominal Clohessy–Wiltshire model for a given mean motion (no J2): flight software may know
+  its nominal orbit; the learner still never sees a model.
+
+The smoother is the Rauch–Tung–Striebel backward pass *with the input* in the prediction,
+x_{k+1|k} = F x_{k|k} + G u_k. filterpy 2.0's ``rts_smoother`` predicts with F x alone; on a thrusting
+vehicle that made its output two orders of magnitude worse than the filter's (shared/NOTES.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from filterpy.kalman import KalmanFilter
+
+from numerics.discretise import zoh
+from numerics.kron import Array
+
+MODELS = ("kinematic", "cw")
+
+
+def process_model(model: str, mean_motion: float) -> tuple[Array, Array]:
+    """Continuous-time (A, B) of the estimator's process model; B = [0; I3] maps thrust acceleration."""
+    A = np.zeros((6, 6))
+    A[:3, 3:] = np.eye(3)
+    if model == "cw":
+        n = mean_motion
+        A[3, 0], A[3, 4], A[4, 3], A[5, 2] = 3 * n**2, 2 * n, -2 * n, -(n**2)
+    elif model != "kinematic":
+        raise ValueError(f"unknown estimator model {model!r}; choose one of {', '.join(MODELS)}")
+    return A, np.vstack([np.zeros((3, 3)), np.eye(3)])
+
+
+def white_acceleration_noise(A: Array, dt: float, q: float) -> Array:
+    """Discrete process covariance ∫₀^dt e^{Aτ} G q Gᵀ e^{Aᵀτ} dτ, white acceleration of density q (Van Loan)."""
+    n = A.shape[0]
+    G = np.vstack([np.zeros((3, 3)), np.eye(3)])
+    big = np.block([[-A, G @ G.T * q], [np.zeros((n, n)), A.T]]) * dt
+    ex = scipy.linalg.expm(big)
+    Phi = ex[n:, n:].T
+    Qd = Phi @ ex[:n, n:]
+    return 0.5 * (Qd + Qd.T)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    k: int
+    x: Array  # (6,) filtered state
+    P: Array  # (6, 6) its covariance
+    measured: bool  # a measurement was fused at this step
+
+
+@dataclass(frozen=True)
+class SmoothedWindow:
+    """The fixed-interval smoothed states over steps k0..k1 and the inputs held between them."""
+
+    k0: int
+    x: Array  # (N+1, 6)
+    P: Array  # (N+1, 6, 6)
+    u: Array  # (N, 3): u_k held over [t_k, t_{k+1})
+
+
+class RelativeStateEstimator:
+    """One filter step per plant step: predict with the command held over the last step, update when measured.
+
+    Keeps the history of filtered and predicted moments so that any window of it can be smoothed.
+    """
+
+    def __init__(self, *, dt: float, model: str, mean_motion: float, sigma: float, accel_noise: float,
+                 initial_position_sigma: float, initial_velocity_sigma: float, history: int) -> None:
+        A, B = process_model(model, mean_motion)
+        self.F, self.G = zoh(A, B, dt)
+        self.kf = KalmanFilter(dim_x=6, dim_z=3, dim_u=3)
+        self.kf.F, self.kf.B = self.F, self.G
+        self.kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        self.kf.R = sigma**2 * np.eye(3)
+        self.kf.Q = white_acceleration_noise(A, dt, accel_noise**2)
+        self.P_initial = np.diag([initial_position_sigma**2] * 3 + [initial_velocity_sigma**2] * 3)
+        self.history = history
+        self.started = False
+        self.k = -1
+        self._filtered: list[tuple[int, Array, Array]] = []  # (k, x_k|k, P_k|k)
+        self._predicted: list[tuple[Array, Array, Array]] = []  # (u_{k−1}, x_k|k−1, P_k|k−1), aligned with _filtered
+
+    def step(self, k: int, u_prev: Array, z: Array | None) -> Estimate:
+        """Advance to step k: predict with ``u_prev`` (held over [t_{k−1}, t_k)), then fuse ``z`` if given.
+
+        The first measurement initialises the position (velocity zero with its prior σ); before it, the
+        estimator has nothing to say and raises ValueError.
+        """
+        if self.started and k != self.k + 1:
+            raise ValueError(f"estimator expected step {self.k + 1}, got {k}")
+        if not self.started:
+            if z is None:
+                raise ValueError("the estimator starts at its first measurement")
+            self.kf.x = np.concatenate([z, np.zeros(3)])
+            self.kf.P = self.P_initial.copy()
+            self.started = True
+            self._predicted.append((np.zeros(3), self.kf.x.copy(), self.kf.P.copy()))
+            self.kf.update(z)
+        else:
+            self.kf.predict(u=u_prev)
+            self._predicted.append((np.asarray(u_prev, dtype=float).copy(), self.kf.x.copy(), self.kf.P.copy()))
+            if z is not None:
+                self.kf.update(z)
+        self.k = k
+        self._filtered.append((k, self.kf.x.copy(), self.kf.P.copy()))
+        if len(self._filtered) > self.history:
+            del self._filtered[0], self._predicted[0]
+        return Estimate(k=k, x=self.kf.x.copy(), P=self.kf.P.copy(), measured=z is not None)
+
+    def smooth(self, k0: int, k1: int) -> SmoothedWindow:
+        """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring)."""
+        first = self._filtered[0][0] if self._filtered else 0
+        if not self._filtered or k0 < first or k1 > self.k or k1 <= k0:
+            raise ValueError(f"cannot smooth steps {k0}..{k1}: the history holds {first}..{self.k}")
+        i0, i1 = k0 - first, k1 - first
+        xf = np.array([f[1] for f in self._filtered[i0 : i1 + 1]])
+        Pf = np.array([f[2] for f in self._filtered[i0 : i1 + 1]])
+        u = np.array([p[0] for p in self._predicted[i0 + 1 : i1 + 1]])
+        xp = np.array([p[1] for p in self._predicted[i0 + 1 : i1 + 1]])
+        Pp = np.array([p[2] for p in self._predicted[i0 + 1 : i1 + 1]])
+        xs, Ps = xf.copy(), Pf.copy()
+        for i in range(len(xf) - 2, -1, -1):
+            # x_{i+1|i} = F x_{i|i} + G u_i is what the filter predicted; the gain C_i = P_i|i Fᵀ P_{i+1|i}⁻¹.
+            C = np.linalg.solve(Pp[i].T, (Pf[i] @ self.F.T).T).T
+            xs[i] = xf[i] + C @ (xs[i + 1] - xp[i])
+            Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i]) @ C.T
+        return SmoothedWindow(k0=k0, x=xs, P=Ps, u=u)

@@ -1,0 +1,1 @@
+"""The plant/sensor emulator: ``core`` (pure propagation and sensing) and ``node`` (the bus process)."""
