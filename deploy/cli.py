@@ -10,6 +10,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
 import numpy as np
@@ -102,6 +103,63 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from bus_schema.messages import check_vehicle
+    from deploy.launcher import LaunchError, run_mission
+
+    scenario = load_scenario(args.scenario)
+    try:
+        check_vehicle(args.vehicle)
+    except ValueError as exc:
+        raise ScenarioError(f"--vehicle: {exc}") from None
+    if args.duration is not None and args.duration <= 0:
+        raise ScenarioError("--duration must be a positive number of simulated seconds")
+    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
+    try:
+        summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime, vehicle=args.vehicle,
+                              runs_dir=Path(args.runs_dir), on_progress=line.update)
+    except LaunchError as exc:
+        line.close()
+        sys.stderr.write(f"adpdock run: {exc}\n")
+        return 1
+    finally:
+        line.close()
+    if args.json:
+        json.dump(summary, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        _print_run_summary(summary)
+    return 0
+
+
+def _print_run_summary(r: dict) -> None:
+    print(f"adpdock run {r['scenario']}: {r['sim_s']:g} s simulated in {r['wall_s']:.1f} s wall "
+          f"(start-up {r['startup_s']:.1f} s), final mode {r['mode']}")
+    if r["K"] is None:
+        print("  no gains were learned")
+    else:
+        rel = r["relative_errors"]
+        print(f"  learned gains vs the oracle: K {rel['K']:.2e}, L {rel['L']:.2e} relative")
+    docked = f"docked at t = {r['docked_at_s']:.1f} s" if r["docked"] else "NOT docked"
+    print(f"  {docked}; final tracking error {r['final_tracking_error']:.4g}, relative speed "
+          f"{r['final_relative_speed']:.3g}, delta-v {r['delta_v']:.4g}")
+    for name in r["messages"]:
+        bad = sum(r["invalid"][name].values())
+        print(f"  {name:<10} pid {r['pids'][name]:<7} published {sum(r['messages'][name].values()):>7}, "
+              f"invalid received {bad}")
+    for event in r["events"]:
+        print(f"  event: {event}")
+    print(f"  run folder: {r['run_dir']}")
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from bus_schema.messages import json_schema
+
+    json.dump(json_schema(), sys.stdout, indent=1)
+    sys.stdout.write("\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="adpdock", description="Autonomous docking flight software that learns its own "
                                                  "optimal controller from data.")
@@ -111,6 +169,16 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("scenario", help=f"a built-in scenario ({', '.join(builtin_names())}) or a .toml path")
     learn.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
     learn.set_defaults(func=_cmd_learn)
+    run = sub.add_parser("run", help="fly the scenario with every service as its own process over Zenoh")
+    run.add_argument("scenario", help=f"a built-in scenario ({', '.join(builtin_names())}) or a .toml path")
+    run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    run.add_argument("--realtime", action="store_true", help="pace the plant by the wall clock (HIL mode)")
+    run.add_argument("--duration", type=float, help="simulated seconds to fly (default: the scenario's run.duration_s)")
+    run.add_argument("--vehicle", default="deputy", help="vehicle id; every key is adpdock/<vehicle>/…")
+    run.add_argument("--runs-dir", default="runs", help="where run folders are written (default: runs)")
+    run.set_defaults(func=_cmd_run)
+    schema = sub.add_parser("schema", help="print the JSON Schema of every bus message")
+    schema.set_defaults(func=_cmd_schema)
     return parser
 
 

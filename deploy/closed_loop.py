@@ -18,43 +18,26 @@ from typing import Any
 
 import numpy as np
 
-from deploy.learn import exploration_signal, max_abs, relative_error
+from bus_schema.messages import GainSet, SmoothedTrajectory
+from deploy.configs import service_configs
+from deploy.learn import max_abs, relative_error
 from deploy.scenario import Scenario
 from numerics.kron import Array
-from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
-from services.estimator.core import RelativeStateEstimator, SmoothedWindow
-from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
+from services.controller.core import Mode
+from services.controller.node import build as build_controller
+from services.controller.node import to_gains
+from services.estimator.node import build as build_estimator
+from services.learner.core import LearnedController, LearningError
+from services.learner.node import learn as learn_window
 from sim_bridge.oracle import Optimum, optimum
-from sim_bridge.plant.core import Plant, PositionSensor
+from sim_bridge.plant.node import build as build_plant
 
 
-def make_estimator(s: Scenario) -> RelativeStateEstimator:
-    _, k_end = s.window_steps()
-    return RelativeStateEstimator(dt=s.dt, model=s.estimator_model, mean_motion=s.mean_motion, sigma=s.sensor_sigma,
-                                  accel_noise=s.accel_noise, initial_position_sigma=s.initial_position_sigma,
-                                  initial_velocity_sigma=s.initial_velocity_sigma, history=k_end + 1)
-
-
-def make_controller(s: Scenario) -> ModeMachine:
-    limits = ControllerLimits(thrust_limit=s.thrust_limit, stale_s=s.stale_s, max_position_sigma=s.max_position_sigma,
-                              recover_s=s.recover_s, max_gain=s.max_gain)
-    return ModeMachine(limits, s.initial_gain, exploration_signal(s), q=s.E.shape[0])
-
-
-def learn_window(s: Scenario, window: SmoothedWindow, v: Array) -> LearnedController:
-    """Algorithm 2 on the smoothed window; ``v`` holds the exostate at the window's steps."""
-    model = s.model()  # C and F only: what the operator specifies as tracking
-    t = (window.k0 + np.arange(window.x.shape[0])) * s.dt
-    traj = Trajectory(t=t, x=window.x, u=window.u, v=v, hold=s.samples_per_command)
-    return value_iteration_from_data(
-        traj, C=model.C, F=model.F, Q=s.Q, R=s.R, Qbar=s.Qbar, Rbar=s.Rbar, interval_steps=s.interval_steps,
-        P0=s.P0, threshold=s.threshold, step=s.step, reset_bound=s.reset_bound, max_evaluations=s.max_evaluations,
-        algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations)
-
-
-def gains_message(lc: LearnedController, version: int) -> Gains:
-    return Gains(version=version, K=lc.K, L=lc.L, converged=lc.vi.converged, rank=lc.rank,
-                 rank_required=lc.rank_required)
+def gains_message(lc: LearnedController, k: int, t: float, cfg) -> GainSet:
+    """The learner node's gains message (the same fields, so the controller sees the same numbers)."""
+    return GainSet(k=k, t=t, version=1, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
+                   P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
+                   window_k0=cfg.k0, window_k1=cfg.k1, algorithm=cfg.algorithm, converged=lc.vi.converged)
 
 
 @dataclass
@@ -100,25 +83,25 @@ def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
     }
 
 
-def gains_report(lc: LearnedController | None, best: Optimum) -> dict[str, Any]:
-    if lc is None:
-        return {"K": None, "L": None, "errors": None}
-    return {"K": lc.K.tolist(), "L": lc.L.tolist(),
-            "errors": {"K": max_abs(lc.K, best.K), "L": max_abs(lc.L, best.L)},
-            "relative_errors": {"K": relative_error(lc.K, best.K), "L": relative_error(lc.L, best.L)}}
+def gains_report(K: Array | None, L: Array | None, best: Optimum) -> dict[str, Any]:
+    """Learned gains beside the oracle's: max abs and relative errors (None when nothing was learned)."""
+    if K is None or L is None:
+        return {"K": None, "L": None, "errors": None, "relative_errors": None}
+    return {"K": K.tolist(), "L": L.tolist(),
+            "errors": {"K": max_abs(K, best.K), "L": max_abs(L, best.L)},
+            "relative_errors": {"K": relative_error(K, best.K), "L": relative_error(L, best.L)}}
 
 
 def fly_mission(s: Scenario, duration_s: float | None = None,
                 on_step: Callable[[int, float, Mode], None] | None = None) -> dict[str, Any]:
     """Fly the scenario in-process; returns the summary the multi-process run also reports."""
-    model = s.model()
-    best = optimum(model, s.Q, s.R, s.Qbar, s.Rbar)
-    plant = Plant(model, s.dt, s.x0, s.v0)
-    sensor = PositionSensor(s.sensor_sigma, s.sensor_every, s.sensor_seed)
-    estimator = make_estimator(s)
-    controller = make_controller(s)
-    k0, k_end = s.window_steps()
     steps = round((duration_s or s.run_duration_s) * s.sample_rate_hz)
+    cfg = service_configs(s, steps=steps)
+    best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
+    plant, sensor = build_plant(cfg.plant)
+    estimator = build_estimator(cfg.estimator)
+    controller = build_controller(cfg.controller)
+    k0, k_end = cfg.learner.k0, cfg.learner.k1
     log = MissionLog()
     window_v: list[Array] = []
     learned: LearnedController | None = None
@@ -131,9 +114,11 @@ def fly_mission(s: Scenario, duration_s: float | None = None,
         if k0 <= k <= k_end:
             window_v.append(v)
         if k == k_end:
+            w = estimator.smooth(k0, k_end)
+            window = SmoothedTrajectory(k0=k0, k1=k_end, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())
             try:
-                learned = learn_window(s, estimator.smooth(k0, k_end), np.array(window_v))
-                log.events += controller.offer_gains(gains_message(learned, 1), t)
+                learned = learn_window(cfg.learner, window, np.array(window_v))
+                log.events += controller.offer_gains(to_gains(gains_message(learned, k, t, cfg.learner)), t)
             except LearningError as exc:
                 log.events.append(f"learning refused: {exc}")
         if k % s.samples_per_command == 0:
@@ -151,7 +136,8 @@ def fly_mission(s: Scenario, duration_s: float | None = None,
         plant.step(command)
         u_prev = command
     arrays = log.arrays()
-    return {"scenario": s.name, **gains_report(learned, best),
+    K, L = (learned.K, learned.L) if learned is not None else (None, None)
+    return {"scenario": s.name, **gains_report(K, L, best),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
             **docking_summary(s, arrays), "mode": Mode(controller.mode).name, "events": log.events,
             "sim_s": steps * s.dt, "log": arrays}

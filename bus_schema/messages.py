@@ -1,0 +1,249 @@
+"""The bus contract: one msgspec Struct per stream, ``k`` (plant step) and ``t`` (simulated seconds) first.
+
+Keys are ``adpdock/<vehicle>/<stream>``. Lengths are the scenario's units (km for ``paper``, m for
+``docking``); accelerations are length/s². Matrices travel row-major as flat lists with their shape
+checked on decoding. Decoding validates types, lengths, finiteness and ranges; :func:`decode` turns any
+failure into :class:`InvalidMessageError` with a sentence naming what was wrong.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Any
+
+import msgspec
+
+SCHEMA_VERSION = 1
+
+# Every float on the bus is finite: the bounds reject NaN and ±inf during decoding.
+Finite = Annotated[float, msgspec.Meta(ge=-1e15, le=1e15)]
+Step = Annotated[int, msgspec.Meta(ge=0)]
+Seconds = Annotated[float, msgspec.Meta(ge=0.0, le=1e9)]
+Vec3 = Annotated[list[Finite], msgspec.Meta(min_length=3, max_length=3)]
+Vec6 = Annotated[list[Finite], msgspec.Meta(min_length=6, max_length=6)]
+Mat6 = Annotated[list[Finite], msgspec.Meta(min_length=36, max_length=36)]  # 6×6 row-major
+Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+Text = Annotated[str, msgspec.Meta(max_length=2000)]
+
+MODES = ("STANDBY", "EXPLORE", "TRACK", "SAFE")
+SEVERITIES = ("info", "warning", "error")
+
+
+class Message(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """Base: every stream's message carries the plant step k and simulated time t, then its schema version."""
+
+
+class Measurement(Message, frozen=True):
+    """sensor: the relative-position measurement of step k, and what the actuators held before it."""
+
+    k: Step
+    t: Seconds
+    position: Vec3 | None  # length units; None on plant steps between sensor samples
+    thrust_prev: Vec3  # length/s², the command the thrusters held over [t_{k−1}, t_k) (zeros at k = 0)
+    schema: int = SCHEMA_VERSION
+
+
+class Exostate(Message, frozen=True):
+    """exostate: v of the exosystem v̇ = Ev (references and disturbances), measured."""
+
+    k: Step
+    t: Seconds
+    v: Annotated[list[Finite], msgspec.Meta(min_length=1, max_length=64)]
+    schema: int = SCHEMA_VERSION
+
+
+class Truth(Message, frozen=True):
+    """truth: the plant's true relative state, for evaluation and recording only (no flight service reads it)."""
+
+    k: Step
+    t: Seconds
+    x: Vec6  # [x, y, z, ẋ, ẏ, ż], length and length/s
+    schema: int = SCHEMA_VERSION
+
+
+class StateEstimate(Message, frozen=True):
+    """estimate: the filtered relative state x̂_k|k and its covariance."""
+
+    k: Step
+    t: Seconds
+    x: Vec6
+    P: Mat6  # row-major, (length, length/s)²
+    measured: bool  # a measurement was fused at this step
+    schema: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        for i in range(6):
+            if self.P[7 * i] < 0:
+                raise ValueError(f"covariance diagonal P[{i},{i}] = {self.P[7 * i]} is negative")
+
+
+class ThrustCommand(Message, frozen=True):
+    """cmd/thrust: the thrust acceleration to hold over [t_k, t_{k+1})."""
+
+    k: Step
+    t: Seconds
+    u: Vec3  # length/s² per axis, already saturated
+    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]  # index into MODES
+    schema: int = SCHEMA_VERSION
+
+
+class GainSet(Message, frozen=True):
+    """gains: a learned controller u = −K x + L v with its provenance; version increases by one per release."""
+
+    k: Step
+    t: Seconds
+    version: Annotated[int, msgspec.Meta(ge=1)]
+    K: Annotated[list[Finite], msgspec.Meta(min_length=18, max_length=18)]  # 3×6 row-major
+    L: Annotated[list[Finite], msgspec.Meta(min_length=3, max_length=192)]  # 3×q row-major
+    P: Mat6
+    q: Annotated[int, msgspec.Meta(ge=1, le=64)]
+    rank: Annotated[int, msgspec.Meta(ge=0)]
+    rank_required: Annotated[int, msgspec.Meta(ge=1)]
+    window_k0: Step
+    window_k1: Step
+    algorithm: Annotated[str, msgspec.Meta(pattern=r"^(vi|pi)$")]
+    converged: bool
+    schema: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if len(self.L) != 3 * self.q:
+            raise ValueError(f"L has {len(self.L)} entries; 3×q needs {3 * self.q}")
+        if self.window_k1 <= self.window_k0:
+            raise ValueError("the data window must end after it starts")
+
+
+class LearnerStatus(Message, frozen=True):
+    """learner/status: where the learner is: collecting, learning, published or refused."""
+
+    k: Step
+    t: Seconds
+    state: Annotated[str, msgspec.Meta(pattern=r"^(waiting|collecting|learning|published|refused)$")]
+    progress: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]  # fraction of the window collected
+    evaluations: Annotated[int, msgspec.Meta(ge=0)]
+    message: Text
+    schema: int = SCHEMA_VERSION
+
+
+class ControllerMode(Message, frozen=True):
+    """controller/mode: the mode machine's state, published on every change and once a second."""
+
+    k: Step
+    t: Seconds
+    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]
+    reason: Text
+    schema: int = SCHEMA_VERSION
+
+
+class Event(Message, frozen=True):
+    """events: something an operator should read (mode changes, refusals, invalid messages, faults)."""
+
+    k: Step
+    t: Seconds
+    source: Name
+    severity: Annotated[int, msgspec.Meta(ge=0, le=2)]  # index into SEVERITIES
+    text: Text
+    schema: int = SCHEMA_VERSION
+
+
+class Heartbeat(Message, frozen=True):
+    """heartbeat/<service>: a liveliness token alone does not catch a hung process; a counting beat does."""
+
+    k: Step  # the last plant step the service handled
+    t: Seconds  # wall-clock seconds since the service started
+    service: Name
+    seq: Annotated[int, msgspec.Meta(ge=0)]
+    pid: Annotated[int, msgspec.Meta(ge=0)]
+    invalid: Annotated[int, msgspec.Meta(ge=0)]  # invalid messages dropped so far
+    schema: int = SCHEMA_VERSION
+
+
+class SmoothRequest(Message, frozen=True):
+    """Query to estimator/smoothed: the fixed-interval smoothed trajectory over steps k0..k1."""
+
+    k0: Step
+    k1: Step
+    schema: int = SCHEMA_VERSION
+
+
+class SmoothedTrajectory(Message, frozen=True):
+    """Reply from estimator/smoothed: x̂ at k0..k1 (row-major (N+1)×6) and the held inputs u (N×3)."""
+
+    k0: Step
+    k1: Step
+    x: list[Finite]
+    u: list[Finite]
+    schema: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        n = self.k1 - self.k0
+        if n < 1 or len(self.x) != 6 * (n + 1) or len(self.u) != 3 * n:
+            raise ValueError(f"a window of {n} steps needs {6 * (n + 1)} state and {3 * n} input entries")
+
+
+# stream name (the last part of the key) -> message type
+STREAMS: dict[str, type[Message]] = {
+    "sensor": Measurement,
+    "exostate": Exostate,
+    "truth": Truth,
+    "estimate": StateEstimate,
+    "cmd/thrust": ThrustCommand,
+    "gains": GainSet,
+    "learner/status": LearnerStatus,
+    "controller/mode": ControllerMode,
+    "events": Event,
+    "heartbeat": Heartbeat,
+    "estimator/smoothed": SmoothedTrajectory,
+}
+QUERIES: dict[str, type[Message]] = {"estimator/smoothed": SmoothRequest}
+
+_VEHICLE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+
+
+class InvalidMessageError(ValueError):
+    """A payload that does not decode as its stream's message; the text names the key and the reason."""
+
+
+def check_vehicle(vehicle: str) -> str:
+    if not _VEHICLE.match(vehicle):
+        raise ValueError(f"vehicle id {vehicle!r} must be 1–32 letters, digits, '-' or '_'")
+    return vehicle
+
+
+def key(vehicle: str, stream: str) -> str:
+    """The Zenoh key of a stream: adpdock/<vehicle>/<stream>."""
+    return f"adpdock/{check_vehicle(vehicle)}/{stream}"
+
+
+_encoder = msgspec.msgpack.Encoder()
+_decoders = {t: msgspec.msgpack.Decoder(t) for t in {*STREAMS.values(), *QUERIES.values()}}
+
+
+def encode(msg: Message) -> bytes:
+    return _encoder.encode(msg)
+
+
+def decode(payload: bytes, kind: type[Message], where: str) -> Any:
+    """Decode ``payload`` as ``kind``; raises InvalidMessageError naming ``where`` (the key) and the reason."""
+    try:
+        msg = _decoders[kind].decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+        raise InvalidMessageError(f"invalid {kind.__name__} on {where}: {exc}") from None
+    if msg.schema != SCHEMA_VERSION:
+        raise InvalidMessageError(f"invalid {kind.__name__} on {where}: schema {msg.schema}, "
+                                  f"this build speaks {SCHEMA_VERSION}")
+    return msg
+
+
+def json_schema() -> dict[str, Any]:
+    """JSON Schema of every message, for outside tools: {"streams": {stream: ref}, "$defs": {...}}."""
+    types = [*STREAMS.values(), *QUERIES.values()]
+    schemas, components = msgspec.json.schema_components(types, ref_template="#/$defs/{name}")
+    refs = dict(zip(types, schemas, strict=True))
+    return {
+        "title": "adpdock bus contract",
+        "schema_version": SCHEMA_VERSION,
+        "key_template": "adpdock/<vehicle>/<stream>",
+        "streams": {name: refs[t] for name, t in STREAMS.items()},
+        "queries": {name: refs[t] for name, t in QUERIES.items()},
+        "$defs": components,
+    }

@@ -1,0 +1,257 @@
+"""The runtime every process on the bus shares: one way to open a session, publish, subscribe and stop.
+
+* Peer mode on loopback by default, multicast scouting off, endpoints from the command line.
+* A liveliness token ``adpdock/<vehicle>/alive/<service>`` and a counting heartbeat
+  ``adpdock/<vehicle>/heartbeat/<service>``: a hung process keeps its token for the lease, the beat stops.
+* Subscriptions decode and validate; garbage is dropped, counted, logged and reported as an event naming
+  the key and the reason, and the service keeps running.
+* Commands and gains publish with congestion control BLOCK (lossless); telemetry may drop when slow.
+* SIGTERM and SIGINT end the main loop; the session is always closed (Zenoh hangs at exit otherwise).
+* Logs are JSON lines on stderr.
+
+Zenoh callbacks run on Zenoh's threads; services hand work to their main thread through a queue.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from bus_schema.messages import (
+    Event,
+    Heartbeat,
+    InvalidMessageError,
+    Message,
+    decode,
+    encode,
+    key,
+)
+
+HEARTBEAT_PERIOD_S = 0.2
+RELIABLE_STREAMS = ("cmd/thrust", "gains")  # lossless: BLOCK instead of DROP under congestion
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Where a process meets the bus. Default: peer on loopback, no multicast scouting."""
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+
+    def zenoh_config(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        return conf
+
+
+def log(service: str, level: str, message: str, **fields: Any) -> None:
+    """One structured log line (JSON) on stderr."""
+    record = {"ts": round(time.time(), 6), "service": service, "level": level, "msg": message, **fields}
+    sys.stderr.write(json.dumps(record, default=str) + "\n")
+    sys.stderr.flush()
+
+
+@dataclass
+class Counters:
+    received: dict[str, int] = field(default_factory=dict)
+    invalid: dict[str, int] = field(default_factory=dict)
+    published: dict[str, int] = field(default_factory=dict)
+
+    def bump(self, table: dict[str, int], name: str) -> None:
+        table[name] = table.get(name, 0) + 1
+
+
+class Node:
+    """A service's presence on the bus. Use as a context manager so the session is always closed."""
+
+    def __init__(self, service: str, vehicle: str, bus: BusConfig, *, quiet: bool = False) -> None:
+        self.service = service
+        self.quiet = quiet  # the launcher's own ground session keeps the operator's terminal clean
+        self.vehicle = vehicle
+        self.counters = Counters()
+        self.stop = threading.Event()
+        self.last_k = 0
+        self.sim_t = 0.0
+        self._lock = threading.Lock()
+        self._started = time.monotonic()
+        self._publishers: dict[str, Any] = {}
+        self._subscribers: list[Any] = []
+        self._token: Any = None
+        # Callbacks need the GIL while the main loop computes; a short switch interval keeps them prompt.
+        sys.setswitchinterval(0.0005)
+        self.session = zenoh.open(bus.zenoh_config())
+        self._beat = threading.Thread(target=self._heartbeat, name=f"{service}-heartbeat", daemon=True)
+        self._beat.start()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self.stop.set())
+        self._log("info", "started", vehicle=vehicle, pid=os.getpid())
+
+    def ready(self) -> None:
+        """Declare the liveliness token: call once every subscription is in place, so that a live token
+        means the service hears its inputs (declarations travel in order on a session's links)."""
+        self._token = self.session.liveliness().declare_token(self.key(f"alive/{self.service}"))
+
+    def wait_for(self, services: list[str], timeout_s: float) -> list[str]:
+        """Block until the named services are live (or the node is stopped); returns those still missing."""
+        deadline = time.monotonic() + timeout_s
+        missing = list(services)
+        while missing and not self.stop.is_set() and time.monotonic() < deadline:
+            live = {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                    for r in self.session.liveliness().get(self.key("alive/*"), timeout=1.0) if r.ok}
+            missing = [s for s in services if s not in live]
+            if missing:
+                self.stop.wait(0.05)
+        return missing
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def key(self, stream: str) -> str:
+        return key(self.vehicle, stream)
+
+    def publish(self, stream: str, msg: Message) -> None:
+        """Publish on adpdock/<vehicle>/<stream>; the publisher is declared once, BLOCK for commands and gains."""
+        pub = self._publishers.get(stream)
+        if pub is None:
+            block = stream in RELIABLE_STREAMS
+            pub = self.session.declare_publisher(
+                self.key(stream),
+                congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+                express=True)
+            self._publishers[stream] = pub
+        pub.put(encode(msg))
+        with self._lock:
+            self.counters.bump(self.counters.published, stream)
+
+    def subscribe(self, stream: str, kind: type[Message], handler: Callable[[Message], None]) -> None:
+        """Call ``handler`` with each valid message on the stream; invalid ones are dropped and reported."""
+        where = self.key(stream)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), kind, str(sample.key_expr))
+            except InvalidMessageError as exc:
+                self.reject(stream, str(exc))
+                return
+            with self._lock:
+                self.counters.bump(self.counters.received, stream)
+            handler(msg)
+
+        self._subscribers.append(self.session.declare_subscriber(where, on_sample))
+
+    def subscribe_queue(self, stream: str, kind: type[Message], inbox: queue.Queue) -> None:
+        """Valid messages of a stream, tagged with the stream name, into ``inbox`` for the main thread."""
+        self.subscribe(stream, kind, lambda msg: inbox.put((stream, msg)))
+
+    def reject(self, stream: str, reason: str) -> None:
+        """Count a dropped input and tell the operator which key and why."""
+        with self._lock:
+            self.counters.bump(self.counters.invalid, stream)
+            count = self.counters.invalid[stream]
+        self._log("warning", "dropped invalid message", key=self.key(stream), reason=reason, count=count)
+        self.event(1, f"dropped invalid message #{count} on {self.key(stream)}: {reason}")
+
+    def event(self, severity: int, text: str) -> None:
+        self.publish("events", Event(k=self.last_k, t=self.sim_t, source=self.service, severity=severity,
+                                     text=text[:2000]))
+
+    def invalid_total(self) -> int:
+        with self._lock:
+            return sum(self.counters.invalid.values())
+
+    def _heartbeat(self) -> None:
+        pub = self.session.declare_publisher(self.key(f"heartbeat/{self.service}"))
+        seq = 0
+        while not self.stop.wait(HEARTBEAT_PERIOD_S):
+            beat = Heartbeat(k=self.last_k, t=time.monotonic() - self._started, service=self.service, seq=seq,
+                             pid=os.getpid(), invalid=self.invalid_total())
+            pub.put(encode(beat))
+            seq += 1
+        pub.undeclare()
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {"received": dict(self.counters.received), "invalid": dict(self.counters.invalid),
+                    "published": dict(self.counters.published)}
+
+    def close(self) -> None:
+        self.stop.set()
+        self._beat.join(timeout=2.0)
+        for sub in self._subscribers:
+            sub.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
+        self.session.close()
+        self._log("info", "stopped", **self.counts())
+
+    def _log(self, level: str, message: str, **fields: Any) -> None:
+        if not self.quiet:
+            log(self.service, level, message, **fields)
+
+
+def bus_arguments(parser: Any) -> None:
+    """The command-line options every node takes (argparse)."""
+    parser.add_argument("--vehicle", default="deputy", help="vehicle id: keys are adpdock/<vehicle>/…")
+    parser.add_argument("--mode", choices=("peer", "client", "router"), default="peer", help="Zenoh mode")
+    parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
+    parser.add_argument("--config", required=True, help="the service's JSON configuration (written by adpdock run)")
+
+
+def bus_config(args: Any) -> BusConfig:
+    return BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect))
+
+
+class ConfigError(ValueError):
+    """A service configuration that does not decode; the message names the field."""
+
+
+def load_config(path: str, kind: type) -> Any:
+    """Decode a service's JSON configuration file into ``kind`` (a msgspec Struct)."""
+    import msgspec
+
+    try:
+        with open(path, "rb") as fh:
+            return msgspec.json.decode(fh.read(), type=kind)
+    except OSError as exc:
+        raise ConfigError(f"cannot read configuration {path}: {exc.strerror}") from None
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+        raise ConfigError(f"configuration {path} is invalid: {exc}") from None
+
+
+def service_main(service: str, run: Callable[[Any], int], argv: list[str] | None = None,
+                 description: str = "") -> int:
+    """Parse the common node arguments and run ``run(args)``; configuration errors exit 2 in one line."""
+    import argparse
+
+    class Parser(argparse.ArgumentParser):
+        def error(self, message: str) -> Any:
+            self.exit(2, f"{self.prog}: {message} (see --help)\n")
+
+    parser = Parser(prog=f"python -m {service}", description=description)
+    bus_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ConfigError, ValueError) as exc:
+        sys.stderr.write(f"{service}: {exc}\n")
+        return 2

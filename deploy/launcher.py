@@ -1,0 +1,225 @@
+"""``adpdock run``: every service as its own OS process on real Zenoh, started, watched and stopped.
+
+The launcher opens its own ground session listening on a free loopback port; each service listens on a
+random loopback port of its own and connects to it, and Zenoh's gossip meshes the peers. Processes start
+with subprocess (never fork after a session opens). The run waits until every service is live, lets the
+plant fly the scenario, then stops every process cleanly: SIGTERM, then SIGKILL for any that hang — also on
+Ctrl-C and when a service dies at start. Each run writes a folder with the configurations, one log per
+service, the plant's exact record and summary.json.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from bus_schema.messages import MODES, ControllerMode, Event, GainSet, LearnerStatus, Truth
+from bus_schema.runtime import BusConfig, Node
+from deploy.closed_loop import docking_summary, gains_report
+from deploy.configs import FLIGHT_SERVICES, service_configs
+from deploy.scenario import Scenario
+from sim_bridge.oracle import optimum
+
+MODULES = {"plant": "sim_bridge.plant", "estimator": "services.estimator", "controller": "services.controller",
+           "learner": "services.learner"}
+START_ORDER = (*FLIGHT_SERVICES, "plant")  # the plant waits for the flight services before its first step
+
+
+class LaunchError(RuntimeError):
+    """A run that could not be carried out: a service died or never came up. The text says which and where."""
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@dataclass
+class Telemetry:
+    """What the ground session hears, for the live line and the summary."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    truth: Truth | None = None
+    mode: int = 0
+    gains: GainSet | None = None
+    learner: LearnerStatus | None = None
+    events: list[Event] = field(default_factory=list)
+
+    def on(self, attr: str) -> Callable[[Any], None]:
+        def store(msg: Any) -> None:
+            with self.lock:
+                if attr == "events":
+                    self.events.append(msg)
+                elif attr == "mode":
+                    self.mode = msg.mode
+                else:
+                    setattr(self, attr, msg)
+        return store
+
+
+class ProcessGroup:
+    """The run's child processes; ``stop`` ends every one of them, whatever state it is in."""
+
+    def __init__(self) -> None:
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+
+    def start(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
+        self.logs[name] = log_path
+        with open(log_path, "wb") as log:
+            self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                                env=env)
+
+    def dead(self) -> dict[str, int]:
+        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+
+    def stop(self, grace_s: float = 10.0) -> dict[str, int]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        return {n: p.returncode for n, p in self.procs.items()}
+
+
+def service_counts(log_path: Path) -> dict[str, Any]:
+    """The message counts a service logs as it stops (its last 'stopped' line)."""
+    counts: dict[str, Any] = {}
+    with contextlib.suppress(OSError):
+        for line in log_path.read_text(errors="replace").splitlines():
+            if '"msg": "stopped"' in line:
+                with contextlib.suppress(json.JSONDecodeError):
+                    record = json.loads(line)
+                    counts = {k: record.get(k, {}) for k in ("received", "invalid", "published")}
+    return counts
+
+
+def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool = False, vehicle: str = "deputy",
+                runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
+                start_timeout_s: float = 60.0) -> dict[str, Any]:
+    """Fly the scenario with one process per service; returns the summary (also written to summary.json)."""
+    duration = duration_s or s.run_duration_s
+    steps = round(duration * s.sample_rate_hz)
+    _, k1 = s.window_steps()
+    if k1 >= steps:
+        raise LaunchError(f"--duration {duration:g} s ends before the learning window does "
+                          f"({k1 * s.dt:g} s); run longer")
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    run_dir = runs_dir / f"{s.name}-{vehicle}-{stamp}-{os.getpid()}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfgs = service_configs(s, steps=steps, realtime=realtime)
+    cfgs.plant.record_path = str(run_dir / "record.npz")
+    for name, cfg in cfgs.as_dict().items():
+        (run_dir / f"{name}.json").write_bytes(msgspec.json.encode(cfg))
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    group = ProcessGroup()
+    telemetry = Telemetry()
+    say = on_progress or (lambda _text: None)
+    started = time.monotonic()
+    with Node("ground", vehicle, BusConfig(listen=(hub,)), quiet=True) as ground:
+        ground.subscribe("truth", Truth, telemetry.on("truth"))
+        ground.subscribe("controller/mode", ControllerMode, telemetry.on("mode"))
+        ground.subscribe("gains", GainSet, telemetry.on("gains"))
+        ground.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))
+        ground.subscribe("events", Event, telemetry.on("events"))
+        ground.ready()
+        try:
+            for name in START_ORDER:
+                argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, "--connect", hub,
+                        "--listen", "tcp/127.0.0.1:0", "--config", str(run_dir / f"{name}.json")]
+                group.start(name, argv, run_dir / f"{name}.log", env)
+            say("starting services")
+            _wait_live(ground, group, start_timeout_s)
+            live_s = time.monotonic() - started
+            while group.procs["plant"].poll() is None:
+                died = {n: c for n, c in group.dead().items() if n != "plant"}
+                if died:
+                    name, code = next(iter(died.items()))
+                    raise LaunchError(f"service {name} exited with code {code} during the run; "
+                                      f"see {group.logs[name]}")
+                say(_progress_line(telemetry, s, steps))
+                time.sleep(0.1)  # the supervisor's polling period; the run itself is paced by the plant
+            if group.procs["plant"].returncode != 0:
+                raise LaunchError(f"the plant exited with code {group.procs['plant'].returncode}; "
+                                  f"see {group.logs['plant']}")
+        finally:
+            codes = group.stop()
+    wall_s = time.monotonic() - started
+    summary = _summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s, steps=steps)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _wait_live(ground: Node, group: ProcessGroup, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        died = group.dead()
+        if died:
+            name, code = next(iter(died.items()))
+            tail = group.logs[name].read_text(errors="replace").strip().splitlines()[-1:] or [""]
+            raise LaunchError(f"service {name} exited with code {code} during start-up ({tail[0][:300]}); "
+                              f"see {group.logs[name]}")
+        missing = ground.wait_for(list(START_ORDER), timeout_s=0.5)
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise LaunchError(f"services {', '.join(missing)} did not come up within {timeout_s:g} s")
+
+
+def _progress_line(tm: Telemetry, s: Scenario, steps: int) -> str:
+    with tm.lock:
+        truth, mode, learner = tm.truth, tm.mode, tm.learner
+    if truth is None:
+        return "waiting for the first step"
+    line = f"t = {truth.t:7.1f} / {steps * s.dt:g} s  mode {MODES[mode]:<7}  |x| {np.linalg.norm(truth.x[:3]):8.3f}"
+    if learner is not None:
+        line += f"  learner {learner.state} {100 * learner.progress:3.0f}%"
+    return line
+
+
+def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, codes: dict[str, int], *,
+             wall_s: float, live_s: float, steps: int) -> dict[str, Any]:
+    best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
+    record = dict(np.load(run_dir / "record.npz"))
+    g = tm.gains
+    K, L = (np.array(g.K).reshape(3, 6), np.array(g.L).reshape(3, g.q)) if g is not None else (None, None)
+    counts = {name: service_counts(path) for name, path in group.logs.items()}
+    return {
+        "scenario": s.name,
+        **gains_report(K, L, best),
+        "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
+        **docking_summary(s, record),
+        "mode": MODES[tm.mode],
+        "messages": {name: c.get("published", {}) for name, c in counts.items()},
+        "received": {name: c.get("received", {}) for name, c in counts.items()},
+        "invalid": {name: c.get("invalid", {}) for name, c in counts.items()},
+        "events": [f"[{e.source}] {e.text}" for e in tm.events],
+        "pids": {name: p.pid for name, p in group.procs.items()},
+        "exit_codes": codes,
+        "wall_s": wall_s,
+        "startup_s": live_s,
+        "sim_s": steps * s.dt,
+        "run_dir": str(run_dir),
+    }

@@ -1,0 +1,145 @@
+"""The guidance/controller process: ``python -m services.controller``.
+
+Consumes estimate, exostate, gains and learner/status; publishes cmd/thrust every plant step (a new
+command every ``hold`` steps, the held one between), controller/mode on every change, and events.
+
+Lockstep barrier: at the learning window's last step the learner's answer (gains or a refusal) must be
+known before the command of that step is computed, so that the same seed gives the same run. In real time
+there is no barrier: gains take effect when they arrive.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import sys
+import time
+
+import msgspec
+import numpy as np
+
+from bus_schema.messages import ControllerMode, Exostate, GainSet, LearnerStatus, StateEstimate, ThrustCommand
+from bus_schema.runtime import Node, bus_config, load_config, service_main
+from services.common.exploration import ExplorationSignal
+from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
+
+SERVICE = "controller"
+
+
+class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
+    dt: float
+    hold: int
+    q: int
+    thrust_limit: float
+    stale_s: float
+    max_position_sigma: float
+    recover_s: float
+    max_gain: float
+    K0: list[list[float]]
+    exploration_amplitudes: list[list[float]]
+    exploration_frequencies: list[list[float]]
+    exploration_phases: list[list[float]]
+    barrier_k: int  # the learning window's last step: lockstep waits here for the learner
+    lockstep: bool
+    barrier_timeout_s: float = 120.0
+
+
+def build(cfg: ControllerConfig) -> ModeMachine:
+    limits = ControllerLimits(thrust_limit=cfg.thrust_limit, stale_s=cfg.stale_s,
+                              max_position_sigma=cfg.max_position_sigma, recover_s=cfg.recover_s,
+                              max_gain=cfg.max_gain)
+    eta = ExplorationSignal(np.array(cfg.exploration_amplitudes), np.array(cfg.exploration_frequencies),
+                            np.array(cfg.exploration_phases))
+    return ModeMachine(limits, np.array(cfg.K0), eta, cfg.q)
+
+
+def to_gains(msg: GainSet) -> Gains:
+    return Gains(version=msg.version, K=np.array(msg.K).reshape(3, 6), L=np.array(msg.L).reshape(3, msg.q),
+                 converged=msg.converged, rank=msg.rank, rank_required=msg.rank_required)
+
+
+class Controller:
+    """The node's state: messages aligned by step, the mode machine, the held command."""
+
+    def __init__(self, node: Node, cfg: ControllerConfig) -> None:
+        self.node, self.cfg = node, cfg
+        self.machine = build(cfg)
+        self.estimates: dict[int, StateEstimate] = {}
+        self.exostates: dict[int, Exostate] = {}
+        self.command = np.zeros(3)
+        self.learner_answered = False
+        self.last_mode: Mode | None = None
+
+    def handle(self, stream: str, msg) -> None:
+        if stream == "estimate":
+            self.estimates[msg.k] = msg
+        elif stream == "exostate":
+            self.exostates[msg.k] = msg
+        elif stream == "gains":
+            self.learner_answered = True
+            self.report(self.machine.offer_gains(to_gains(msg), msg.t), msg.k, msg.t)
+        elif stream == "learner/status" and msg.state == "refused":
+            self.learner_answered = True
+
+    def ready_step(self) -> int | None:
+        """The oldest step with both its estimate and its exostate (lockstep), else None."""
+        for k in sorted(self.estimates):
+            if k in self.exostates:
+                return k
+        return None
+
+    def act(self, k: int) -> None:
+        est, exo = self.estimates.pop(k), self.exostates.pop(k)
+        for old in [j for j in self.estimates if j < k]:
+            del self.estimates[old]
+        for old in [j for j in self.exostates if j < k]:
+            del self.exostates[old]
+        if k % self.cfg.hold == 0:
+            result = self.machine.step(est.t, np.array(est.x), np.array(est.P).reshape(6, 6), est.t, np.array(exo.v))
+            self.command = result.u
+            self.report(result.events, k, est.t)
+        self.node.last_k, self.node.sim_t = k, est.t
+        self.node.publish("cmd/thrust", ThrustCommand(k=k, t=est.t, u=self.command.tolist(),
+                                                      mode=int(self.machine.mode)))
+
+    def report(self, events: list[str], k: int, t: float) -> None:
+        for text in events:
+            self.node.event(2 if "refused" in text else 0, text)
+        if self.machine.mode is not self.last_mode:
+            self.last_mode = self.machine.mode
+            reason = events[-1] if events else ""
+            self.node.publish("controller/mode", ControllerMode(k=k, t=t, mode=int(self.machine.mode),
+                                                                reason=reason[:2000]))
+
+
+def run(args) -> int:
+    cfg: ControllerConfig = load_config(args.config, ControllerConfig)
+    inbox: queue.Queue = queue.Queue()
+    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        ctl = Controller(node, cfg)
+        node.subscribe_queue("estimate", StateEstimate, inbox)
+        node.subscribe_queue("exostate", Exostate, inbox)
+        node.subscribe_queue("gains", GainSet, inbox)
+        node.subscribe_queue("learner/status", LearnerStatus, inbox)
+        node.ready()
+        barrier_since: float | None = None
+        while not node.stop.is_set():
+            with contextlib.suppress(queue.Empty):
+                ctl.handle(*inbox.get(timeout=0.2))
+            while (k := ctl.ready_step()) is not None:
+                if cfg.lockstep and k == cfg.barrier_k and not ctl.learner_answered:
+                    barrier_since = barrier_since or time.monotonic()
+                    if time.monotonic() - barrier_since < cfg.barrier_timeout_s:
+                        break  # wait for the learner before commanding this step
+                    node.event(2, f"no answer from the learner within {cfg.barrier_timeout_s:g} s; flying on")
+                    ctl.learner_answered = True
+                ctl.act(k)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

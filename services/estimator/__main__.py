@@ -1,0 +1,5 @@
+import sys
+
+from services.estimator.node import main
+
+sys.exit(main())

@@ -1,0 +1,102 @@
+"""The estimator process: ``python -m services.estimator``.
+
+Consumes sensor (position and the thrust held before it), publishes estimate (x̂ and covariance) every step,
+and answers the queryable estimator/smoothed with the RTS-smoothed trajectory over any window it still holds.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+
+import msgspec
+import numpy as np
+
+from bus_schema.messages import (
+    InvalidMessageError,
+    Measurement,
+    SmoothedTrajectory,
+    SmoothRequest,
+    StateEstimate,
+    decode,
+    encode,
+)
+from bus_schema.runtime import Node, bus_config, load_config, service_main
+from services.estimator.core import RelativeStateEstimator
+
+SERVICE = "estimator"
+
+
+class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
+    dt: float
+    model: str
+    mean_motion: float
+    sigma: float
+    accel_noise: float
+    initial_position_sigma: float
+    initial_velocity_sigma: float
+    history: int
+
+
+def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
+    return RelativeStateEstimator(dt=cfg.dt, model=cfg.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
+                                  accel_noise=cfg.accel_noise, initial_position_sigma=cfg.initial_position_sigma,
+                                  initial_velocity_sigma=cfg.initial_velocity_sigma, history=cfg.history)
+
+
+def run(args) -> int:
+    cfg: EstimatorConfig = load_config(args.config, EstimatorConfig)
+    estimator = build(cfg)
+    lock = threading.Lock()  # the queryable runs on a Zenoh thread
+    inbox: queue.Queue = queue.Queue()
+    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        where = node.key("estimator/smoothed")
+
+        def on_query(query) -> None:
+            try:
+                req = decode(query.payload.to_bytes() if query.payload else b"", SmoothRequest, where)
+                with lock:
+                    window = estimator.smooth(req.k0, req.k1)
+            except (InvalidMessageError, ValueError) as exc:
+                node.reject("estimator/smoothed", str(exc))
+                query.reply_err(str(exc).encode())
+                return
+            reply = SmoothedTrajectory(k0=req.k0, k1=req.k1, x=window.x.reshape(-1).tolist(),
+                                       u=window.u.reshape(-1).tolist())
+            query.reply(where, encode(reply))
+
+        queryable = node.session.declare_queryable(where, on_query)
+        node.subscribe_queue("sensor", Measurement, inbox)
+        node.ready()
+        try:
+            while not node.stop.is_set():
+                try:
+                    _, msg = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                expected = estimator.k + 1 if estimator.started else 0
+                if msg.k != expected:
+                    node.reject("sensor", f"measurement for step {msg.k}, expected step {expected}")
+                    continue
+                z = None if msg.position is None else np.array(msg.position)
+                try:
+                    with lock:
+                        est = estimator.step(msg.k, np.array(msg.thrust_prev), z)
+                except ValueError as exc:
+                    node.reject("sensor", str(exc))
+                    continue
+                node.last_k, node.sim_t = msg.k, msg.t
+                node.publish("estimate", StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(),
+                                                       P=est.P.reshape(-1).tolist(), measured=est.measured))
+        finally:
+            queryable.undeclare()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

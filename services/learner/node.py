@@ -1,0 +1,143 @@
+"""The ADP learner process: ``python -m services.learner``.
+
+Collects the exostate v over the learning window [k0, k1]; when the estimate of step k1 arrives it asks
+the estimator for the smoothed trajectory over the window (states and held inputs), runs data-driven value
+iteration on it and publishes gains — or, when the data cannot give a controller (the rank condition, no
+convergence), publishes learner/status "refused" and an event saying why and what would fix it.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+
+import msgspec
+import numpy as np
+
+from bus_schema.messages import (
+    Exostate,
+    GainSet,
+    InvalidMessageError,
+    LearnerStatus,
+    SmoothedTrajectory,
+    SmoothRequest,
+    StateEstimate,
+    decode,
+    encode,
+)
+from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
+
+SERVICE = "learner"
+
+
+class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
+    dt: float
+    hold: int
+    k0: int
+    k1: int
+    C: list[list[float]]
+    F: list[list[float]]
+    Q: list[list[float]]
+    R: list[list[float]]
+    Qbar: list[list[float]]
+    Rbar: list[list[float]]
+    P0: list[list[float]]
+    interval_steps: int
+    threshold: float
+    step: str
+    reset_bound: float
+    max_evaluations: int
+    algorithm: str
+    pi_max_iterations: int
+    query_timeout_s: float = 30.0
+
+
+def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> LearnedController:
+    """Algorithm 2 on the smoothed window (the same call the in-process runner makes)."""
+    n_steps = window.k1 - window.k0
+    t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
+    traj = Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
+                      v=v, hold=cfg.hold)
+    m = {name: np.array(getattr(cfg, name)) for name in ("C", "F", "Q", "R", "Qbar", "Rbar", "P0")}
+    return value_iteration_from_data(
+        traj, C=m["C"], F=m["F"], Q=m["Q"], R=m["R"], Qbar=m["Qbar"], Rbar=m["Rbar"],
+        interval_steps=cfg.interval_steps, P0=m["P0"], threshold=cfg.threshold, step=cfg.step,
+        reset_bound=cfg.reset_bound, max_evaluations=cfg.max_evaluations, algorithm=cfg.algorithm,
+        pi_max_iterations=cfg.pi_max_iterations)
+
+
+def fetch_window(node: Node, cfg: LearnerConfig) -> SmoothedTrajectory:
+    where = node.key("estimator/smoothed")
+    request = encode(SmoothRequest(k0=cfg.k0, k1=cfg.k1))
+    for reply in node.session.get(where, payload=request, timeout=cfg.query_timeout_s):
+        if reply.ok:
+            return decode(reply.ok.payload.to_bytes(), SmoothedTrajectory, where)
+        raise LearningError(f"the estimator refused the smoothing request: {reply.err.payload.to_bytes().decode()}")
+    raise LearningError(f"no answer from {where} within {cfg.query_timeout_s:g} s")
+
+
+def run(args) -> int:
+    cfg: LearnerConfig = load_config(args.config, LearnerConfig)
+    inbox: queue.Queue = queue.Queue()
+    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        node.subscribe_queue("exostate", Exostate, inbox)
+        node.subscribe_queue("estimate", StateEstimate, inbox)
+        node.ready()
+        v: dict[int, list[float]] = {}
+        done = False
+        last_report = -1.0
+        while not node.stop.is_set():
+            try:
+                stream, msg = inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            node.last_k, node.sim_t = msg.k, msg.t
+            if stream == "exostate" and cfg.k0 <= msg.k <= cfg.k1:
+                v[msg.k] = msg.v
+            if done or stream != "estimate":
+                continue
+            if msg.t - last_report >= 1.0:
+                last_report = msg.t
+                progress = min(1.0, max(0.0, (msg.k - cfg.k0) / (cfg.k1 - cfg.k0)))
+                state = "waiting" if msg.k < cfg.k0 else "collecting"
+                node.publish("learner/status", LearnerStatus(k=msg.k, t=msg.t, state=state, progress=progress,
+                                                             evaluations=0, message=""))
+            if msg.k == cfg.k1:
+                done = True
+                publish_result(node, cfg, msg, v)
+    return 0
+
+
+def publish_result(node: Node, cfg: LearnerConfig, at: StateEstimate, v: dict[int, list[float]]) -> None:
+    node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="learning", progress=1.0, evaluations=0,
+                                                 message=f"window {cfg.k0}..{cfg.k1}"))
+    try:
+        missing = [k for k in range(cfg.k0, cfg.k1 + 1) if k not in v]
+        if missing:
+            raise LearningError(f"{len(missing)} exostate samples of the window are missing (first: step {missing[0]})")
+        window = fetch_window(node, cfg)
+        lc = learn(cfg, window, np.array([v[k] for k in range(cfg.k0, cfg.k1 + 1)]))
+    except (LearningError, InvalidMessageError) as exc:
+        text = f"learning refused: {exc}"
+        log(SERVICE, "error", text)
+        node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="refused", progress=1.0,
+                                                     evaluations=0, message=text[:2000]))
+        node.event(2, text)
+        return
+    q = lc.L.shape[1]
+    node.publish("gains", GainSet(k=at.k, t=at.t, version=1, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
+                                  P=lc.P.reshape(-1).tolist(), q=q, rank=lc.rank, rank_required=lc.rank_required,
+                                  window_k0=cfg.k0, window_k1=cfg.k1, algorithm=cfg.algorithm,
+                                  converged=lc.vi.converged))
+    node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="published", progress=1.0,
+                                                 evaluations=lc.vi.evaluations, message=lc.vi.stop_reason[:2000]))
+    node.event(0 if lc.vi.converged else 1, f"gains v1 published: {lc.vi.stop_reason}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,5 @@
+import sys
+
+from sim_bridge.plant.node import main
+
+sys.exit(main())

@@ -1,0 +1,142 @@
+"""The plant/sensor emulator process: ``python -m sim_bridge.plant``. It owns simulated time.
+
+Each step k it publishes the measurement (with the thrust the actuators held before it), the exostate and
+the truth, then obtains command k and holds it over [t_k, t_{k+1}):
+
+* lockstep: it waits for command k — the same seed gives the same run, bit for bit;
+* real time: it waits until the wall clock reaches t_{k+1}; a command that has not arrived by then is a
+  deadline miss (counted) and the last command is held. This is the HIL mode: a hardware plant would
+  speak the same keys.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import time
+
+import msgspec
+import numpy as np
+
+from bus_schema.messages import Exostate, Measurement, ThrustCommand, Truth
+from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from sim_bridge.model import OutputRegulationModel
+from sim_bridge.plant.core import Plant, PositionSensor
+
+SERVICE = "plant"
+
+
+class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
+    A: list[list[float]]
+    B: list[list[float]]
+    C: list[list[float]]
+    D: list[list[float]]
+    E: list[list[float]]
+    F: list[list[float]]
+    dt: float
+    x0: list[float]
+    v0: list[float]
+    sensor_sigma: float
+    sensor_every: int
+    sensor_seed: int
+    steps: int
+    realtime: bool
+    wait_for: list[str]
+    record_path: str = ""  # where to write the exact per-step record (t, x, v, u) when the run ends
+    start_timeout_s: float = 60.0
+    command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
+
+
+def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor]:
+    m = {name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"}
+    model = OutputRegulationModel(**m)
+    return Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)), PositionSensor(
+        cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed)
+
+
+def run(args) -> int:
+    cfg: PlantConfig = load_config(args.config, PlantConfig)
+    plant, sensor = build(cfg)
+    inbox: queue.Queue = queue.Queue()
+    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        node.subscribe_queue("cmd/thrust", ThrustCommand, inbox)
+        node.ready()
+        missing = node.wait_for(cfg.wait_for, cfg.start_timeout_s)
+        if missing:
+            log(SERVICE, "error", "services never came up", missing=missing)
+            return 1
+        return fly(node, cfg, plant, sensor, inbox)
+
+
+def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, inbox: queue.Queue) -> int:
+    u = np.zeros(plant.m)
+    record: dict[str, list] = {"t": [], "x": [], "v": [], "u": []}
+    try:
+        return _fly(node, cfg, plant, sensor, inbox, u, record)
+    finally:
+        if cfg.record_path:
+            np.savez(cfg.record_path, **{name: np.array(values) for name, values in record.items()})
+
+
+def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
+    misses = 0
+    start = time.monotonic()
+    for k in range(cfg.steps):
+        if node.stop.is_set():
+            break
+        node.last_k, node.sim_t = k, plant.t
+        x, v = plant.x, plant.v
+        z = sensor.measure(k, x)
+        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist()))
+        node.publish("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))
+        node.publish("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
+                                           thrust_prev=u.tolist()))
+        deadline = start + (k + 1) * cfg.dt if cfg.realtime else time.monotonic() + cfg.command_timeout_s
+        command = await_command(node, inbox, k, deadline)
+        if command is None:
+            if not cfg.realtime:
+                if not node.stop.is_set():
+                    log(SERVICE, "error", "no command arrived", k=k, timeout_s=cfg.command_timeout_s)
+                    node.event(2, f"no thrust command for step {k} within {cfg.command_timeout_s:g} s")
+                    return 1
+                break
+            misses += 1  # real time: hold the last command
+        else:
+            u = command
+        record["t"].append(plant.t)
+        record["x"].append(x)
+        record["v"].append(v)
+        record["u"].append(u)
+        if cfg.realtime:
+            wait = start + (k + 1) * cfg.dt - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)  # pacing to the wall clock is this mode's purpose
+        plant.step(u)
+    log(SERVICE, "info", "finished", steps=plant.k, deadline_misses=misses)
+    node.event(0, f"plant finished after {plant.k} steps, {misses} deadline misses")
+    return 0
+
+
+def await_command(node: Node, inbox: queue.Queue, k: int, deadline: float) -> np.ndarray | None:
+    """The command stamped k, or None if the deadline passes first; stale commands are discarded."""
+    while not node.stop.is_set():
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return None
+        try:
+            _, msg = inbox.get(timeout=min(remaining, 0.5))
+        except queue.Empty:
+            continue
+        if msg.k == k:
+            return np.array(msg.u)
+        if msg.k > k:
+            node.reject("cmd/thrust", f"command for future step {msg.k} while at step {k}")
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
