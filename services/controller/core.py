@@ -142,4 +142,6 @@ class ModeMachine:
         if mode is self.mode:
             return []
         old, self.mode = self.mode, mode
+        if mode is Mode.SAFE:
+            self.healthy_since = None  # recovery counts from health after entering SAFE, not before
         return [f"mode {old.name} -> {mode.name} at t = {t:.2f} s: {why}"]

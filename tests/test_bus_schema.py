@@ -1,0 +1,88 @@
+"""The bus contract: round trips, every class of invalid payload named, the JSON Schema, and a seeded fuzz."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bus_schema.messages import (
+    QUERIES,
+    STREAMS,
+    Event,
+    GainSet,
+    InvalidMessageError,
+    Measurement,
+    StateEstimate,
+    ThrustCommand,
+    decode,
+    encode,
+    json_schema,
+    key,
+)
+
+EXAMPLES = [
+    Measurement(k=3, t=0.03, position=[1.0, 2.0, 3.0], thrust_prev=[0.0, 0.01, 0.0]),
+    Measurement(k=4, t=0.04, position=None, thrust_prev=[0.0, 0.01, 0.0]),
+    StateEstimate(k=3, t=0.03, x=[1.0] * 6, P=[0.0] * 36, measured=True),
+    ThrustCommand(k=3, t=0.03, u=[0.01, 0.0, -0.01], mode=1),
+    GainSet(k=9, t=1.0, version=1, K=[0.1] * 18, L=[0.2] * 9, P=[1.0] * 36, q=3, rank=57, rank_required=57,
+            window_k0=0, window_k1=9, algorithm="vi", converged=True),
+    Event(k=1, t=0.0, source="controller", severity=0, text="mode STANDBY -> EXPLORE"),
+]
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip_is_exact(msg):
+    assert decode(encode(msg), type(msg), "adpdock/deputy/x") == msg
+
+
+def raw(**fields):
+    return msgspec.msgpack.encode(fields)
+
+
+@pytest.mark.parametrize(("payload", "kind", "reason"), [
+    (b"\xc1garbage", Measurement, "malformed"),
+    (raw(k=1, t=0.0, position=[1.0, math.nan, 0.0], thrust_prev=[0, 0, 0]), Measurement, "$.position[1]"),
+    (raw(k=1, t=0.0, position=[1.0, math.inf, 0.0], thrust_prev=[0, 0, 0]), Measurement, "<= 1000000000000000.0"),
+    (raw(k=1, t=0.0, position=[1.0, 2.0], thrust_prev=[0, 0, 0]), Measurement, "length >= 3"),
+    (raw(k=-1, t=0.0, position=None, thrust_prev=[0, 0, 0]), Measurement, "$.k"),
+    (raw(k=1, t=0.0, position=None, thrust_prev=[0, 0, 0], extra=1), Measurement, "unknown field"),
+    (raw(k=1, t=0.0, position=None, thrust_prev=[0, 0, 0], schema=99), Measurement, "schema 99"),
+    (raw(k=1, t=0.0, u=[0, 0, 0], mode=7), ThrustCommand, "$.mode"),
+    (raw(k=1, t=0.0, x=[0.0] * 6, P=[-1.0] + [0.0] * 35, measured=True), StateEstimate, "negative"),
+    (raw(k=9, t=1.0, version=1, K=[0.1] * 18, L=[0.2] * 8, P=[1.0] * 36, q=3, rank=1, rank_required=1, window_k0=0,
+         window_k1=9, algorithm="vi", converged=True), GainSet, "3×q needs 9"),
+    (raw(k=9, t=1.0, version=1, K=[0.1] * 18, L=[0.2] * 9, P=[1.0] * 36, q=3, rank=1, rank_required=1, window_k0=0,
+         window_k1=9, algorithm="dqn", converged=True), GainSet, "$.algorithm"),
+])
+def test_invalid_payloads_are_named(payload, kind, reason):
+    with pytest.raises(InvalidMessageError) as err:
+        decode(payload, kind, "adpdock/deputy/sensor")
+    assert "adpdock/deputy/sensor" in str(err.value) and reason in str(err.value)
+
+
+def test_keys_are_namespaced_by_vehicle():
+    assert key("deputy-2", "cmd/thrust") == "adpdock/deputy-2/cmd/thrust"
+    with pytest.raises(ValueError, match="vehicle id"):
+        key("a/b", "truth")
+
+
+def test_json_schema_covers_every_stream():
+    schema = json_schema()
+    assert set(schema["streams"]) == set(STREAMS) and set(schema["queries"]) == set(QUERIES)
+    props = schema["$defs"]["Measurement"]["properties"]
+    assert list(props)[:2] == ["k", "t"]  # k and t first, as the contract says
+    assert schema["$defs"]["ThrustCommand"]["properties"]["u"]["minItems"] == 3
+
+
+@settings(max_examples=2000)
+@given(st.binary(max_size=300), st.sampled_from(sorted({*STREAMS.values(), *QUERIES.values()}, key=str)))
+def test_fuzzed_payloads_decode_or_are_rejected_never_crash(payload, kind):
+    try:
+        decode(payload, kind, "adpdock/deputy/fuzz")
+    except InvalidMessageError:
+        pass

@@ -1,0 +1,128 @@
+"""The controller's mode machine with time passed in: the action sequence, and what must never happen."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
+
+LIMITS = ControllerLimits(thrust_limit=0.05, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
+P_OK = 0.01 * np.eye(6)
+X = np.array([1.0, -30.0, 0.5, 0.0, 0.0, 0.0])
+V = np.array([1.0, 0.0, 0.0])
+
+
+def machine(explore=lambda t: np.array([0.01, -0.01, 0.0])):
+    return ModeMachine(LIMITS, np.zeros((3, 6)), explore, q=3)
+
+
+def good_gains(version=1, **changes):
+    g = dict(version=version, K=0.01 * np.ones((3, 6)), L=0.02 * np.ones((3, 3)), converged=True, rank=57,
+             rank_required=57)
+    g.update(changes)
+    return Gains(**g)
+
+
+def healthy(m, t):
+    return m.step(t, X, P_OK, t, V)
+
+
+def test_nominal_sequence_standby_explore_track():
+    m = machine()
+    assert m.mode is Mode.STANDBY
+    r = healthy(m, 0.0)
+    assert r.mode is Mode.EXPLORE and r.events == ["mode STANDBY -> EXPLORE at t = 0.00 s: estimate healthy"]
+    np.testing.assert_allclose(r.u, [0.01, -0.01, 0.0])  # u = −K0 x + η with K0 = 0
+    events = m.offer_gains(good_gains(), 130.0)
+    assert events[-1].startswith("mode EXPLORE -> TRACK at t = 130.00 s")
+    r = healthy(m, 130.0)
+    g = good_gains()
+    np.testing.assert_allclose(r.u, np.clip(-g.K @ X + g.L @ V, -0.05, 0.05))
+
+
+@pytest.mark.parametrize(("changes", "why"), [
+    ({"converged": False}, "did not converge"),
+    ({"rank": 50}, "rank condition failed"),
+    ({"K": np.full((3, 6), np.nan)}, "non-finite"),
+    ({"L": 1e4 * np.ones((3, 3))}, "exceeds the limit"),
+    ({"L": np.ones((3, 8))}, "expected (3, 6) and (3, 3)"),
+])
+def test_never_track_on_unvalidated_gains(changes, why):
+    m = machine()
+    healthy(m, 0.0)
+    events = m.offer_gains(good_gains(**changes), 1.0)
+    assert why in events[0] and "refused" in events[0]
+    for t in np.arange(1.0, 5.0, 0.1):
+        assert healthy(m, t).mode is Mode.EXPLORE
+    assert m.gains is None
+
+
+def test_invalid_gains_while_tracking_send_safe_and_keep_the_good_ones_out():
+    m = machine()
+    healthy(m, 0.0)
+    m.offer_gains(good_gains(), 1.0)
+    events = m.offer_gains(good_gains(version=2, converged=False), 2.0)
+    assert m.mode is Mode.SAFE and any("invalid gains while tracking" in e for e in events)
+    np.testing.assert_array_equal(healthy(m, 2.0).u, 0.0)  # SAFE fires no thrust
+    assert m.gains.version == 1
+
+
+def test_stale_estimate_enters_safe_and_recovers_after_recover_s():
+    m = machine()
+    healthy(m, 0.0)
+    m.offer_gains(good_gains(), 0.0)
+    r = m.step(2.0, X, P_OK, 1.0, V)  # an estimate 1 s old
+    assert r.mode is Mode.SAFE and "1 s old" in r.events[0]
+    np.testing.assert_array_equal(r.u, 0.0)
+    assert healthy(m, 2.5).mode is Mode.SAFE  # healthy again, but not yet for recover_s
+    assert healthy(m, 3.2).mode is Mode.SAFE
+    r = healthy(m, 3.5)
+    assert r.mode is Mode.TRACK and "healthy for 1 s" in r.events[0]
+
+
+def test_uncertain_estimate_enters_safe_then_back_to_explore_without_gains():
+    m = machine()
+    healthy(m, 0.0)
+    r = m.step(1.0, X, np.eye(6), 1.0, V)  # position σ = 1 > 0.5
+    assert r.mode is Mode.SAFE and "position σ 1 exceeds 0.5" in r.events[0]
+    healthy(m, 1.1)
+    assert healthy(m, 2.2).mode is Mode.EXPLORE
+
+
+def test_missing_inputs_enter_safe():
+    m = machine()
+    healthy(m, 0.0)
+    assert m.step(0.1, None, None, None, V).mode is Mode.SAFE
+    m2 = machine()
+    healthy(m2, 0.0)
+    assert m2.step(0.1, X, P_OK, 0.1, None).mode is Mode.SAFE
+
+
+def test_standby_waits_for_a_healthy_estimate():
+    m = machine()
+    assert m.step(0.0, None, None, None, V).mode is Mode.STANDBY
+    assert m.offer_gains(good_gains(), 0.0) == ["gains v1 accepted"]
+    assert m.mode is Mode.STANDBY  # gains alone do not start the mission
+
+
+def test_older_gains_are_ignored():
+    m = machine()
+    healthy(m, 0.0)
+    m.offer_gains(good_gains(version=2), 0.0)
+    assert "not newer" in m.offer_gains(good_gains(version=1), 1.0)[0]
+
+
+@given(arrays(float, 6, elements=st.floats(-1e4, 1e4)), st.sampled_from(["explore", "track", "safe"]))
+def test_no_command_ever_exceeds_the_thrust_limit(x, mode):
+    m = machine(explore=lambda t: np.array([1.0, -1.0, 0.5]))  # exploration beyond the limit on purpose
+    healthy(m, 0.0)
+    if mode == "track":
+        m.offer_gains(good_gains(K=np.ones((3, 6)) * 900), 0.0)
+    if mode == "safe":
+        m.step(1.0, x, 100 * np.eye(6), 1.0, V)
+    u = m.step(1.0, x, P_OK if mode != "safe" else 100 * np.eye(6), 1.0, V).u
+    assert np.all(np.abs(u) <= LIMITS.thrust_limit)

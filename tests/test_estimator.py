@@ -1,0 +1,83 @@
+"""The Kalman estimator and its smoother on a thrusting vehicle, against truth and against filterpy's smoother."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from filterpy.kalman import rts_smoother
+
+from deploy.configs import service_configs
+from deploy.learn import exploration_signal
+from deploy.scenario import load_scenario
+from services.estimator.node import build
+from sim_bridge.plant.core import Plant, PositionSensor
+
+
+def make_estimator(s):
+    return build(service_configs(s, steps=1).estimator)
+
+
+@pytest.fixture(scope="module")
+def flight():
+    """60 s of the docking scenario's exploration, measured by its lidar-class sensor."""
+    s = load_scenario("docking")
+    plant = Plant(s.model(), s.dt, s.x0, s.v0)
+    sensor = PositionSensor(s.sensor_sigma, s.sensor_every, s.sensor_seed)
+    est = make_estimator(s)
+    eta = exploration_signal(s)
+    xs, us, filtered = [], [], []
+    u = np.zeros(3)
+    for k in range(6000):
+        e = est.step(k, u, sensor.measure(k, plant.x))
+        xs.append(plant.x)
+        filtered.append(e)
+        u = eta(plant.t) if k % s.samples_per_command == 0 else u
+        us.append(u)
+        plant.step(u)
+    return s, est, np.array(xs), filtered
+
+
+def test_filter_tracks_truth_within_its_covariance(flight):
+    _, _, x, filtered = flight
+    err = np.array([f.x for f in filtered]) - x
+    sigma = np.sqrt(np.array([np.diag(f.P) for f in filtered]))
+    late = slice(1000, None)
+    # A consistent filter keeps 99.7 % within 3σ; the docking scenario's low process noise (which the learner
+    # needs) leaves it slightly overconfident: 96.6 % measured. Far below that would be a broken filter.
+    assert np.mean(np.abs(err[late]) < 3 * sigma[late]) > 0.95
+    assert np.sqrt(np.mean(err[late, :3] ** 2)) < 0.01  # m, below the sensor's 1 cm
+
+
+def test_smoother_with_input_beats_the_filter_and_filterpys_smoother(flight):
+    """filterpy's rts_smoother predicts with F x only; on a thrusting vehicle the input matters."""
+    _, est, x, filtered = flight
+    k0, k1 = 1000, 5999
+    window = est.smooth(k0, k1)
+    ours = np.abs(window.x - x[k0 : k1 + 1])[:, 3:].max()
+    filt = np.abs(np.array([f.x for f in filtered[k0 : k1 + 1]]) - x[k0 : k1 + 1])[:, 3:].max()
+    n = k1 - k0 + 1
+    fx, _, _, _ = rts_smoother(np.array([f.x for f in filtered[k0 : k1 + 1]]),
+                               np.array([f.P for f in filtered[k0 : k1 + 1]]), [est.F] * n, [est.kf.Q] * n)
+    theirs = np.abs(fx - x[k0 : k1 + 1])[:, 3:].max()
+    assert ours < filt < theirs
+    assert theirs > 10 * ours
+    # the smoothed covariance never exceeds the filtered one
+    assert np.all(np.trace(window.P, axis1=1, axis2=2) <= np.trace(np.array([f.P for f in filtered[k0 : k1 + 1]]),
+                                                                    axis1=1, axis2=2) + 1e-15)
+
+
+def test_smoothing_outside_the_history_is_refused(flight):
+    _, est, _, _ = flight
+    with pytest.raises(ValueError, match="cannot smooth steps"):
+        est.smooth(5000, 7000)
+
+
+def test_kinematic_model_runs_without_orbital_knowledge():
+    s = load_scenario("docking")
+    from dataclasses import replace
+
+    est = make_estimator(replace(s, estimator_model="kinematic"))
+    e = est.step(0, np.zeros(3), np.array([1.0, 2.0, 3.0]))
+    np.testing.assert_allclose(e.x[:3], [1.0, 2.0, 3.0], atol=0.01)
+    with pytest.raises(ValueError, match="expected step 1"):
+        est.step(5, np.zeros(3), None)
