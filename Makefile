@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 run: $(STAMP)
-	$(BIN)/adpdock learn paper
+	$(BIN)/adpdock run docking
 
 test: $(STAMP)
 	$(BIN)/ruff check .

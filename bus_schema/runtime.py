@@ -80,7 +80,7 @@ class Node:
 
     def __init__(self, service: str, vehicle: str, bus: BusConfig, *, quiet: bool = False) -> None:
         self.service = service
-        self.quiet = quiet  # the launcher's own ground session keeps the operator's terminal clean
+        self.quiet = quiet  # embedded (the launcher's ground session, tests): no logs, no signal handlers
         self.vehicle = vehicle
         self.counters = Counters()
         self.stop = threading.Event()
@@ -96,8 +96,11 @@ class Node:
         self.session = zenoh.open(bus.zenoh_config())
         self._beat = threading.Thread(target=self._heartbeat, name=f"{service}-heartbeat", daemon=True)
         self._beat.start()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self.stop.set())
+        if not quiet and threading.current_thread() is threading.main_thread():
+            # A service process ends its loop on SIGTERM/SIGINT; an embedding program (the launcher's
+            # ground session, a test) keeps its own signal handling.
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, lambda *_: self.stop.set())
         self._log("info", "started", vehicle=vehicle, pid=os.getpid())
 
     def ready(self) -> None:

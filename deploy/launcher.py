@@ -117,14 +117,10 @@ def service_counts(log_path: Path) -> dict[str, Any]:
 
 def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool = False, vehicle: str = "deputy",
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
-                start_timeout_s: float = 60.0) -> dict[str, Any]:
+                start_timeout_s: float = 60.0, hub_port: int | None = None) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json)."""
     duration = duration_s or s.run_duration_s
-    steps = round(duration * s.sample_rate_hz)
-    _, k1 = s.window_steps()
-    if k1 >= steps:
-        raise LaunchError(f"--duration {duration:g} s ends before the learning window does "
-                          f"({k1 * s.dt:g} s); run longer")
+    steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = runs_dir / f"{s.name}-{vehicle}-{stamp}-{os.getpid()}"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -132,7 +128,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     cfgs.plant.record_path = str(run_dir / "record.npz")
     for name, cfg in cfgs.as_dict().items():
         (run_dir / f"{name}.json").write_bytes(msgspec.json.encode(cfg))
-    hub = f"tcp/127.0.0.1:{free_port()}"
+    hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     group = ProcessGroup()
     telemetry = Telemetry()

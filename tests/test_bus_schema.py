@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgspec
@@ -82,7 +83,5 @@ def test_json_schema_covers_every_stream():
 @settings(max_examples=2000)
 @given(st.binary(max_size=300), st.sampled_from(sorted({*STREAMS.values(), *QUERIES.values()}, key=str)))
 def test_fuzzed_payloads_decode_or_are_rejected_never_crash(payload, kind):
-    try:
+    with contextlib.suppress(InvalidMessageError):
         decode(payload, kind, "adpdock/deputy/fuzz")
-    except InvalidMessageError:
-        pass

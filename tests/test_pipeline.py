@@ -1,0 +1,182 @@
+"""The flight software as separate processes on real Zenoh on loopback (unique ports), started and ended here.
+
+Every wait is on a predicate with a deadline; every process a test starts is gone when it ends.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from bus_schema.messages import Event
+from bus_schema.runtime import BusConfig, Node
+from deploy import launcher
+from deploy.closed_loop import fly_mission
+from deploy.launcher import LaunchError, free_port, run_mission
+from deploy.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); it has ended all the same
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split()[2] != "Z"
+
+
+def children_of(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().split()
+        except OSError:
+            continue
+        if int(fields[3]) == pid and fields[2] != "Z":
+            kids.append(int(fields[0]))
+    return kids
+
+
+def wait_until(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def docking_run(tmp_path_factory):
+    s = load_scenario("docking")
+    return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"))
+
+
+def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
+    """The product: noisy lidar-class measurements, a filter and smoother, learned gains, docking."""
+    _, r = docking_run
+    assert r["relative_errors"]["K"] < 0.01 and r["relative_errors"]["L"] < 0.01
+    assert r["docked"] is True
+    assert r["final_tracking_error"] < 0.05 and r["final_relative_speed"] < 0.01
+    assert r["max_thrust"] <= 0.05 + 1e-12
+    assert r["mode"] == "TRACK"
+    assert set(r["pids"]) == {"plant", "estimator", "controller", "learner"}
+    assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000
+    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000
+    assert all(not sum(v.values()) for v in r["invalid"].values())
+
+
+def test_every_process_has_ended(docking_run):
+    _, r = docking_run
+    assert not [name for name, pid in r["pids"].items() if alive(pid)]
+    assert all(code == 0 for code in r["exit_codes"].values())
+
+
+def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run):
+    """Same seed, same run: the multi-process lockstep record is the in-process baseline's, exactly."""
+    s, r = docking_run
+    record = np.load(Path(r["run_dir"]) / "record.npz")
+    baseline = fly_mission(s)
+    np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
+    np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
+    assert r["K"] == baseline["K"] and r["L"] == baseline["L"]
+
+
+def test_a_second_lockstep_run_repeats_the_first(docking_run, tmp_path):
+    s, first = docking_run
+    second = run_mission(s, duration_s=20.0, runs_dir=tmp_path)
+    a = np.load(Path(first["run_dir"]) / "record.npz")
+    b = np.load(Path(second["run_dir"]) / "record.npz")
+    np.testing.assert_array_equal(b["x"], a["x"][: len(b["x"])])
+    np.testing.assert_array_equal(b["u"], a["u"][: len(b["u"])])
+
+
+def test_invalid_messages_on_every_subscribed_key_are_dropped_counted_and_reported(tmp_path):
+    """Garbage and well-formed-but-wrong messages on each key a service subscribes to; all keep running."""
+    s = load_scenario("docking")
+    port = free_port()
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(run_mission(s, duration_s=40.0, runs_dir=tmp_path,
+                                                                       hub_port=port)))
+    thread.start()
+    events: list[Event] = []
+    targets = {"sensor": "estimator", "cmd/thrust": "plant", "estimate": "controller", "exostate": "learner",
+               "gains": "controller", "learner/status": "controller"}
+    with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
+        tester.subscribe("events", Event, events.append)
+        wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
+                   "every service live")
+        for stream in targets:
+            pub = tester.session.declare_publisher(tester.key(stream))
+            pub.put(b"\x00 not msgpack at all")
+            pub.put(msgspec.msgpack.encode({"k": 1, "t": float("nan")}))
+            pub.undeclare()
+        replies = list(tester.session.get(tester.key("estimator/smoothed"), payload=b"junk", timeout=5.0))
+        assert replies and replies[0].err is not None
+        wait_until(lambda: all(any(f"on adpdock/deputy/{k}" in e.text for e in events) for k in targets), 30,
+                   "an event naming every key")
+    thread.join(timeout=120)
+    assert not thread.is_alive()
+    for stream, service in targets.items():
+        assert result["invalid"][service].get(stream, 0) >= 2, (stream, service, result["invalid"])
+    assert result["invalid"]["estimator"].get("estimator/smoothed", 0) >= 1
+    assert result["sim_s"] == 40.0 and result["exit_codes"]["plant"] == 0  # the run carried on to its end
+    assert not [pid for pid in result["pids"].values() if alive(pid)]
+
+
+def test_a_service_that_dies_at_start_stops_the_run_and_leaves_nothing(tmp_path, monkeypatch):
+    monkeypatch.setitem(launcher.MODULES, "learner", "services.no_such_module")
+    started: list[int] = []
+    real_start = launcher.ProcessGroup.start
+
+    def spy(self, name, argv, log_path, env):
+        real_start(self, name, argv, log_path, env)
+        started.append(self.procs[name].pid)
+
+    monkeypatch.setattr(launcher.ProcessGroup, "start", spy)
+    with pytest.raises(LaunchError, match=r"service learner exited with code 1 during start-up"):
+        run_mission(load_scenario("docking"), duration_s=20.0, runs_dir=tmp_path)
+    assert len(started) == 4 and not [pid for pid in started if alive(pid)]
+
+
+def test_ctrl_c_ends_every_process(tmp_path):
+    """SIGINT to `adpdock run` mid-flight: it stops all four services and exits."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "docking", "--runs-dir", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+    try:
+        wait_until(lambda: len(children_of(proc.pid)) == 4 and any(tmp_path.glob("*/plant.log"))
+                   and "finished" not in next(tmp_path.glob("*/plant.log")).read_text()
+                   and '"started"' in next(tmp_path.glob("*/plant.log")).read_text(), 60, "four services running")
+        kids = children_of(proc.pid)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        assert proc.returncode == 130
+        wait_until(lambda: not [pid for pid in kids if alive(pid)], 15, "every service to end")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_service_with_a_bad_configuration_exits_2_in_one_line(tmp_path):
+    bad = tmp_path / "learner.json"
+    bad.write_text('{"dt": "fast"}')
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "services.learner", "--config", str(bad)], capture_output=True,
+                          text=True, env=env, cwd=ROOT, timeout=60, check=False)
+    assert proc.returncode == 2
+    assert "configuration" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
