@@ -10,9 +10,8 @@ there is no barrier: gains take effect when they arrive.
 
 from __future__ import annotations
 
-import contextlib
-import queue
 import sys
+import threading
 import time
 
 import msgspec
@@ -63,12 +62,33 @@ class Controller:
 
     def __init__(self, node: Node, cfg: ControllerConfig) -> None:
         self.node, self.cfg = node, cfg
+        self.lock = threading.Lock()  # inputs arrive on several Zenoh threads
+        self.barrier_since: float | None = None
         self.machine = build(cfg)
         self.estimates: dict[int, StateEstimate] = {}
         self.exostates: dict[int, Exostate] = {}
         self.command = np.zeros(3)
         self.learner_answered = False
         self.last_mode: Mode | None = None
+
+    def on(self, stream: str):
+        """The subscription callback for a stream: store the input, then act on every step that is ready."""
+        def callback(msg) -> None:
+            with self.lock:
+                self.handle(stream, msg)
+                self.pump()
+        return callback
+
+    def pump(self) -> None:
+        """Command every step whose estimate and exostate are in, unless the lockstep barrier holds it."""
+        while (k := self.ready_step()) is not None:
+            if self.cfg.lockstep and k == self.cfg.barrier_k and not self.learner_answered:
+                self.barrier_since = self.barrier_since or time.monotonic()
+                if time.monotonic() - self.barrier_since < self.cfg.barrier_timeout_s:
+                    return  # wait for the learner before commanding this step
+                self.node.event(2, f"no answer from the learner within {self.cfg.barrier_timeout_s:g} s; flying on")
+                self.learner_answered = True
+            self.act(k)
 
     def handle(self, stream: str, msg) -> None:
         if stream == "estimate":
@@ -114,26 +134,15 @@ class Controller:
 
 def run(args) -> int:
     cfg: ControllerConfig = load_config(args.config, ControllerConfig)
-    inbox: queue.Queue = queue.Queue()
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
         ctl = Controller(node, cfg)
-        node.subscribe_queue("estimate", StateEstimate, inbox)
-        node.subscribe_queue("exostate", Exostate, inbox)
-        node.subscribe_queue("gains", GainSet, inbox)
-        node.subscribe_queue("learner/status", LearnerStatus, inbox)
+        for stream, kind in (("estimate", StateEstimate), ("exostate", Exostate), ("gains", GainSet),
+                             ("learner/status", LearnerStatus)):
+            node.subscribe(stream, kind, ctl.on(stream))
         node.ready()
-        barrier_since: float | None = None
-        while not node.stop.is_set():
-            with contextlib.suppress(queue.Empty):
-                ctl.handle(*inbox.get(timeout=0.2))
-            while (k := ctl.ready_step()) is not None:
-                if cfg.lockstep and k == cfg.barrier_k and not ctl.learner_answered:
-                    barrier_since = barrier_since or time.monotonic()
-                    if time.monotonic() - barrier_since < cfg.barrier_timeout_s:
-                        break  # wait for the learner before commanding this step
-                    node.event(2, f"no answer from the learner within {cfg.barrier_timeout_s:g} s; flying on")
-                    ctl.learner_answered = True
-                ctl.act(k)
+        while not node.stop.wait(0.2):
+            with ctl.lock:
+                ctl.pump()  # lets a barrier that waited too long time out
     return 0
 
 

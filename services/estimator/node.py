@@ -6,7 +6,6 @@ and answers the queryable estimator/smoothed with the RTS-smoothed trajectory ov
 
 from __future__ import annotations
 
-import queue
 import sys
 import threading
 
@@ -48,8 +47,7 @@ def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
 def run(args) -> int:
     cfg: EstimatorConfig = load_config(args.config, EstimatorConfig)
     estimator = build(cfg)
-    lock = threading.Lock()  # the queryable runs on a Zenoh thread
-    inbox: queue.Queue = queue.Queue()
+    lock = threading.Lock()  # measurements and queries arrive on Zenoh threads
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
         where = node.key("estimator/smoothed")
 
@@ -66,29 +64,28 @@ def run(args) -> int:
                                        u=window.u.reshape(-1).tolist())
             query.reply(where, encode(reply))
 
-        queryable = node.session.declare_queryable(where, on_query)
-        node.subscribe_queue("sensor", Measurement, inbox)
-        node.ready()
-        try:
-            while not node.stop.is_set():
-                try:
-                    _, msg = inbox.get(timeout=0.2)
-                except queue.Empty:
-                    continue
+        def on_measurement(msg: Measurement) -> None:
+            # Filtering runs here, on the Zenoh thread: a hand-off to another thread costs more than the step.
+            with lock:
                 expected = estimator.k + 1 if estimator.started else 0
                 if msg.k != expected:
                     node.reject("sensor", f"measurement for step {msg.k}, expected step {expected}")
-                    continue
+                    return
                 z = None if msg.position is None else np.array(msg.position)
                 try:
-                    with lock:
-                        est = estimator.step(msg.k, np.array(msg.thrust_prev), z)
+                    est = estimator.step(msg.k, np.array(msg.thrust_prev), z)
                 except ValueError as exc:
                     node.reject("sensor", str(exc))
-                    continue
+                    return
                 node.last_k, node.sim_t = msg.k, msg.t
                 node.publish("estimate", StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(),
                                                        P=est.P.reshape(-1).tolist(), measured=est.measured))
+
+        queryable = node.session.declare_queryable(where, on_query)
+        node.subscribe("sensor", Measurement, on_measurement)
+        node.ready()
+        try:
+            node.stop.wait()
         finally:
             queryable.undeclare()
     return 0

@@ -70,7 +70,8 @@ def run(args) -> int:
 
 def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, inbox: queue.Queue) -> int:
     u = np.zeros(plant.m)
-    record: dict[str, list] = {"t": [], "x": [], "v": [], "u": []}
+    # latency: wall seconds from publishing step k's measurement to holding its command (NaN: deadline missed)
+    record: dict[str, list] = {"t": [], "x": [], "v": [], "u": [], "latency": []}
     try:
         return _fly(node, cfg, plant, sensor, inbox, u, record)
     finally:
@@ -91,6 +92,7 @@ def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
         node.publish("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))
         node.publish("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
                                            thrust_prev=u.tolist()))
+        sent = time.perf_counter()
         deadline = start + (k + 1) * cfg.dt if cfg.realtime else time.monotonic() + cfg.command_timeout_s
         command = await_command(node, inbox, k, deadline)
         if command is None:
@@ -103,6 +105,7 @@ def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
             misses += 1  # real time: hold the last command
         else:
             u = command
+        record["latency"].append(time.perf_counter() - sent if command is not None else float("nan"))
         record["t"].append(plant.t)
         record["x"].append(x)
         record["v"].append(v)
