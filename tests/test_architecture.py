@@ -50,4 +50,4 @@ def test_checker_catches_a_forbidden_import():
 
 def test_every_package_is_checked():
     packages = {p.name for p in ROOT.iterdir() if (p / "__init__.py").exists()}
-    assert packages - {"tests"} == OURS
+    assert packages - {"tests", "benchmarks"} == OURS
