@@ -180,3 +180,35 @@ def test_service_with_a_bad_configuration_exits_2_in_one_line(tmp_path):
     assert "configuration" in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
 
+
+
+def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_path):
+    """Real time (HIL mode): the estimator hangs (SIGSTOP); the controller goes SAFE on the stale estimate,
+    commands zero thrust, and hands back once estimates flow again (SIGCONT)."""
+    s = load_scenario("docking")
+    port = free_port()
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(run_mission(s, duration_s=12.0, realtime=True,
+                                                                       runs_dir=tmp_path, hub_port=port)))
+    thread.start()
+    events: list[Event] = []
+    with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
+        tester.subscribe("events", Event, events.append)
+        wait_until(lambda: any("-> EXPLORE" in e.text for e in events), 60, "exploration to begin")
+        estimator = next(pid for pid in children_of(os.getpid())
+                         if b"services.estimator" in Path(f"/proc/{pid}/cmdline").read_bytes())
+        os.kill(estimator, signal.SIGSTOP)
+        try:
+            wait_until(lambda: any("-> SAFE" in e.text for e in events), 10, "SAFE on the stale estimate")
+        finally:
+            os.kill(estimator, signal.SIGCONT)
+        wait_until(lambda: any("SAFE -> EXPLORE" in e.text for e in events), 10, "recovery to EXPLORE")
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    safe = next(e.text for e in events if "-> SAFE" in e.text)
+    assert "no estimate" in safe
+    record = np.load(Path(result["run_dir"]) / "record.npz")
+    zero = np.all(record["u"] == 0.0, axis=1)
+    first_thrust = int(np.argmax(~zero))
+    assert zero[first_thrust:].any()  # after exploration began, SAFE flew with zero thrust
+    assert not [pid for pid in result["pids"].values() if alive(pid)]

@@ -64,6 +64,7 @@ class Controller:
         self.node, self.cfg = node, cfg
         self.lock = threading.Lock()  # inputs arrive on several Zenoh threads
         self.barrier_since: float | None = None
+        self.last_estimate_wall = time.monotonic()
         self.machine = build(cfg)
         self.estimates: dict[int, StateEstimate] = {}
         self.exostates: dict[int, Exostate] = {}
@@ -81,6 +82,8 @@ class Controller:
 
     def pump(self) -> None:
         """Command every step whose estimate and exostate are in, unless the lockstep barrier holds it."""
+        if not self.cfg.lockstep:
+            self.check_stale()
         while (k := self.ready_step()) is not None:
             if self.cfg.lockstep and k == self.cfg.barrier_k and not self.learner_answered:
                 self.barrier_since = self.barrier_since or time.monotonic()
@@ -90,8 +93,22 @@ class Controller:
                 self.learner_answered = True
             self.act(k)
 
+    def check_stale(self) -> None:
+        """Real time: the plant's exostate keeps stepping; with no estimate for stale_s, fly SAFE on it."""
+        if not self.exostates or time.monotonic() - self.last_estimate_wall <= self.cfg.stale_s:
+            return
+        k = max(self.exostates)
+        exo = self.exostates.pop(k)
+        self.exostates = {j: m for j, m in self.exostates.items() if j > k}
+        result = self.machine.step(exo.t, None, None, None, np.array(exo.v))  # no estimate: SAFE, zero thrust
+        self.command = result.u
+        self.report(result.events, k, exo.t)
+        self.node.publish("cmd/thrust", ThrustCommand(k=k, t=exo.t, u=self.command.tolist(),
+                                                      mode=int(self.machine.mode)))
+
     def handle(self, stream: str, msg) -> None:
         if stream == "estimate":
+            self.last_estimate_wall = time.monotonic()
             self.estimates[msg.k] = msg
         elif stream == "exostate":
             self.exostates[msg.k] = msg
@@ -124,7 +141,7 @@ class Controller:
 
     def report(self, events: list[str], k: int, t: float) -> None:
         for text in events:
-            self.node.event(2 if "refused" in text else 0, text)
+            self.node.event(2 if "refused" in text or "-> SAFE" in text else 0, text)
         if self.machine.mode is not self.last_mode:
             self.last_mode = self.machine.mode
             reason = events[-1] if events else ""
