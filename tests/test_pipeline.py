@@ -17,12 +17,13 @@ import msgspec
 import numpy as np
 import pytest
 
-from bus_schema.messages import Event
+from bus_schema.messages import Event, ThrustCommand
 from bus_schema.runtime import BusConfig, Node
 from deploy import launcher
 from deploy.closed_loop import fly_mission
 from deploy.launcher import LaunchError, free_port, run_mission
 from deploy.scenario import load_scenario
+from services.controller.core import Mode
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -192,17 +193,20 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
                                                                        runs_dir=tmp_path, hub_port=port)))
     thread.start()
     events: list[Event] = []
+    modes: list[int] = []  # every command carries the mode it was flown in: a stream no test can miss
     with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
         tester.subscribe("events", Event, events.append)
-        wait_until(lambda: any("-> EXPLORE" in e.text for e in events), 60, "exploration to begin")
+        tester.subscribe("cmd/thrust", ThrustCommand, lambda c: modes.append(c.mode))
+        wait_until(lambda: Mode.EXPLORE in modes, 60, "exploration to begin")
         estimator = next(pid for pid in children_of(os.getpid())
                          if b"services.estimator" in Path(f"/proc/{pid}/cmdline").read_bytes())
         os.kill(estimator, signal.SIGSTOP)
         try:
-            wait_until(lambda: any("-> SAFE" in e.text for e in events), 10, "SAFE on the stale estimate")
+            wait_until(lambda: Mode.SAFE in modes, 10, "SAFE on the stale estimate")
         finally:
             os.kill(estimator, signal.SIGCONT)
-        wait_until(lambda: any("SAFE -> EXPLORE" in e.text for e in events), 10, "recovery to EXPLORE")
+        wait_until(lambda: Mode.EXPLORE in modes[modes.index(Mode.SAFE):], 10, "recovery to EXPLORE")
+        wait_until(lambda: any("-> SAFE" in e.text for e in events), 10, "the SAFE event")
     thread.join(timeout=60)
     assert not thread.is_alive()
     safe = next(e.text for e in events if "-> SAFE" in e.text)
