@@ -27,7 +27,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from bus_schema.messages import MODES, ControllerMode, Event, GainSet, LearnerStatus, Truth
+from bus_schema.messages import MODES, ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, Truth
 from bus_schema.runtime import BusConfig, Node
 from deploy.closed_loop import docking_summary, gains_report
 from deploy.configs import FLIGHT_SERVICES, service_configs
@@ -37,6 +37,7 @@ from sim_bridge.oracle import optimum
 MODULES = {"plant": "sim_bridge.plant", "estimator": "services.estimator", "controller": "services.controller",
            "learner": "services.learner"}
 START_ORDER = (*FLIGHT_SERVICES, "plant")  # the plant waits for the flight services before its first step
+HEARTBEAT_STALE_S = 5.0  # a live token with no beat for this long is a hung process (25 missed beats)
 
 
 class LaunchError(RuntimeError):
@@ -59,6 +60,17 @@ class Telemetry:
     gains: GainSet | None = None
     learner: LearnerStatus | None = None
     events: list[Event] = field(default_factory=list)
+    beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, wall time heard)
+
+    def on_beat(self, beat: Heartbeat) -> None:
+        with self.lock:
+            self.beats[beat.service] = (beat.seq, time.monotonic())
+
+    def stale(self, services: tuple[str, ...], limit_s: float) -> dict[str, float]:
+        """Services whose heartbeat has not advanced for longer than ``limit_s`` seconds."""
+        now = time.monotonic()
+        with self.lock:
+            return {s: now - self.beats[s][1] for s in services if s in self.beats and now - self.beats[s][1] > limit_s}
 
     def on(self, attr: str) -> Callable[[Any], None]:
         def store(msg: Any) -> None:
@@ -91,6 +103,7 @@ class ProcessGroup:
     def stop(self, grace_s: float = 10.0) -> dict[str, int]:
         for p in self.procs.values():
             if p.poll() is None:
+                p.send_signal(signal.SIGCONT)  # a stopped (hung) process cannot act on SIGTERM
                 p.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         for p in self.procs.values():
@@ -140,6 +153,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         ground.subscribe("gains", GainSet, telemetry.on("gains"))
         ground.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))
         ground.subscribe("events", Event, telemetry.on("events"))
+        ground.subscribe("heartbeat/*", Heartbeat, telemetry.on_beat)
         ground.ready()
         try:
             for name in START_ORDER:
@@ -147,7 +161,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                         "--listen", "tcp/127.0.0.1:0", "--config", str(run_dir / f"{name}.json")]
                 group.start(name, argv, run_dir / f"{name}.log", env)
             say("starting services")
-            _wait_live(ground, group, start_timeout_s)
+            _wait_live(ground, group, telemetry, start_timeout_s)
             live_s = time.monotonic() - started
             while group.procs["plant"].poll() is None:
                 died = {n: c for n, c in group.dead().items() if n != "plant"}
@@ -155,6 +169,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                     name, code = next(iter(died.items()))
                     raise LaunchError(f"service {name} exited with code {code} during the run; "
                                       f"see {group.logs[name]}")
+                _check_hung(group, telemetry)
                 say(_progress_line(telemetry, s, steps))
                 time.sleep(0.1)  # the supervisor's polling period; the run itself is paced by the plant
             if group.procs["plant"].returncode != 0:
@@ -168,9 +183,18 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     return summary
 
 
-def _wait_live(ground: Node, group: ProcessGroup, timeout_s: float) -> None:
+def _check_hung(group: ProcessGroup, telemetry: Telemetry) -> None:
+    hung = telemetry.stale(START_ORDER, HEARTBEAT_STALE_S)
+    if hung:
+        name, silent = next(iter(hung.items()))
+        raise LaunchError(f"service {name} is hung: alive but no heartbeat for {silent:.1f} s "
+                          f"(pid {group.procs[name].pid}); see {group.logs[name]}")
+
+
+def _wait_live(ground: Node, group: ProcessGroup, telemetry: Telemetry, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
+        _check_hung(group, telemetry)
         died = group.dead()
         if died:
             name, code = next(iter(died.items()))

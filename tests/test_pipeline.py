@@ -216,3 +216,29 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
     first_thrust = int(np.argmax(~zero))
     assert zero[first_thrust:].any()  # after exploration began, SAFE flew with zero thrust
     assert not [pid for pid in result["pids"].values() if alive(pid)]
+
+
+def test_a_hung_service_is_caught_by_its_heartbeat_and_the_run_cleaned_up(tmp_path):
+    """SIGSTOP keeps a process's liveliness token for the lease; only the stalled heartbeat tells."""
+    s = load_scenario("docking")
+    port = free_port()
+    error: list[Exception] = []
+
+    def fly():
+        try:
+            run_mission(s, duration_s=200.0, runs_dir=tmp_path, hub_port=port)
+        except LaunchError as exc:
+            error.append(exc)
+
+    thread = threading.Thread(target=fly)
+    thread.start()
+    with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
+        wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
+                   "every service live")
+    learner = next(pid for pid in children_of(os.getpid())
+                   if b"services.learner" in Path(f"/proc/{pid}/cmdline").read_bytes())
+    os.kill(learner, signal.SIGSTOP)
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    assert error and "service learner is hung: alive but no heartbeat" in str(error[0])
+    wait_until(lambda: not children_of(os.getpid()), 15, "every service to end")
