@@ -133,12 +133,15 @@ class Node:
         """Publish on adpdock/<vehicle>/<stream>; the publisher is declared once, BLOCK for commands and gains."""
         pub = self._publishers.get(stream)
         if pub is None:
-            block = stream in RELIABLE_STREAMS
-            pub = self.session.declare_publisher(
-                self.key(stream),
-                congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
-                express=True)
-            self._publishers[stream] = pub
+            with self._lock:  # callbacks on several Zenoh threads may publish a stream first at once
+                pub = self._publishers.get(stream)
+                if pub is None:
+                    block = stream in RELIABLE_STREAMS
+                    pub = self.session.declare_publisher(
+                        self.key(stream),
+                        congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+                        express=True)
+                    self._publishers[stream] = pub
         pub.put(encode(msg))
         with self._lock:
             self.counters.bump(self.counters.published, stream)
