@@ -55,6 +55,9 @@ def run(args) -> int:
             try:
                 req = decode(query.payload.to_bytes() if query.payload else b"", SmoothRequest, where)
                 with lock:
+                    if estimator.k < req.k1:  # a normal race with the learner, not an invalid request
+                        query.reply_err(f"step {req.k1} not filtered yet (at step {estimator.k})".encode())
+                        return
                     window = estimator.smooth(req.k0, req.k1)
             except (InvalidMessageError, ValueError) as exc:
                 node.reject("estimator/smoothed", str(exc))

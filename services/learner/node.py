@@ -1,15 +1,17 @@
 """The ADP learner process: ``python -m services.learner``.
 
-Collects the exostate v over the learning window [k0, k1]; when the estimate of step k1 arrives it asks
-the estimator for the smoothed trajectory over the window (states and held inputs), runs data-driven value
-iteration on it and publishes gains — or, when the data cannot give a controller (the rank condition, no
-convergence), publishes learner/status "refused" and an event saying why and what would fix it.
+Collects the exostate v over the learning window [k0, k1]; once it has v_k1 it asks the estimator for the
+smoothed trajectory over the window (states and held inputs) — again shortly if the estimator has not yet
+filtered step k1 — runs data-driven value iteration on it and publishes gains. When the data cannot give a
+controller (the rank condition, no convergence) it publishes learner/status "refused" and an event saying
+why and what would fix it.
 """
 
 from __future__ import annotations
 
 import queue
 import sys
+import time
 
 import msgspec
 import numpy as np
@@ -21,7 +23,6 @@ from bus_schema.messages import (
     LearnerStatus,
     SmoothedTrajectory,
     SmoothRequest,
-    StateEstimate,
     decode,
     encode,
 )
@@ -68,34 +69,39 @@ def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> Lear
 
 
 def fetch_window(node: Node, cfg: LearnerConfig) -> SmoothedTrajectory:
+    """Ask estimator/smoothed for the window; the estimator may still be filtering step k1, so ask again."""
     where = node.key("estimator/smoothed")
     request = encode(SmoothRequest(k0=cfg.k0, k1=cfg.k1))
-    for reply in node.session.get(where, payload=request, timeout=cfg.query_timeout_s):
-        if reply.ok:
-            return decode(reply.ok.payload.to_bytes(), SmoothedTrajectory, where)
-        raise LearningError(f"the estimator refused the smoothing request: {reply.err.payload.to_bytes().decode()}")
-    raise LearningError(f"no answer from {where} within {cfg.query_timeout_s:g} s")
+    deadline = time.monotonic() + cfg.query_timeout_s
+    refusal = "no answer"
+    while time.monotonic() < deadline and not node.stop.is_set():
+        for reply in node.session.get(where, payload=request, timeout=max(0.1, deadline - time.monotonic())):
+            if reply.ok:
+                return decode(reply.ok.payload.to_bytes(), SmoothedTrajectory, where)
+            refusal = reply.err.payload.to_bytes().decode()
+        node.stop.wait(0.002)
+    raise LearningError(f"the estimator did not serve steps {cfg.k0}..{cfg.k1} within {cfg.query_timeout_s:g} s "
+                        f"({refusal})")
 
 
 def run(args) -> int:
     cfg: LearnerConfig = load_config(args.config, LearnerConfig)
     inbox: queue.Queue = queue.Queue()
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
-        node.subscribe_queue("exostate", Exostate, inbox)
-        node.subscribe_queue("estimate", StateEstimate, inbox)
+        node.subscribe_queue("exostate", Exostate, inbox)  # the only per-step input: every delivery costs CPU
         node.ready()
         v: dict[int, list[float]] = {}
         done = False
         last_report = -1.0
         while not node.stop.is_set():
             try:
-                stream, msg = inbox.get(timeout=0.2)
+                _, msg = inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
             node.last_k, node.sim_t = msg.k, msg.t
-            if stream == "exostate" and cfg.k0 <= msg.k <= cfg.k1:
+            if cfg.k0 <= msg.k <= cfg.k1:
                 v[msg.k] = msg.v
-            if done or stream != "estimate":
+            if done:
                 continue
             if msg.t - last_report >= 1.0:
                 last_report = msg.t
@@ -109,7 +115,7 @@ def run(args) -> int:
     return 0
 
 
-def publish_result(node: Node, cfg: LearnerConfig, at: StateEstimate, v: dict[int, list[float]]) -> None:
+def publish_result(node: Node, cfg: LearnerConfig, at: Exostate, v: dict[int, list[float]]) -> None:
     node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="learning", progress=1.0, evaluations=0,
                                                  message=f"window {cfg.k0}..{cfg.k1}"))
     try:

@@ -88,11 +88,13 @@ def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
         node.last_k, node.sim_t = k, plant.t
         x, v = plant.x, plant.v
         z = sensor.measure(k, x)
-        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist()))
-        node.publish("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))
+        # The measurement first: it starts the critical path (estimator, then controller); the controller
+        # waits for whichever of estimate k and exostate k comes last, so the order changes no number.
+        sent = time.perf_counter()
         node.publish("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
                                            thrust_prev=u.tolist()))
-        sent = time.perf_counter()
+        node.publish("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))
+        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist()))
         deadline = start + (k + 1) * cfg.dt if cfg.realtime else time.monotonic() + cfg.command_timeout_s
         command = await_command(node, inbox, k, deadline)
         if command is None:
