@@ -58,6 +58,7 @@ class Truth(Message, frozen=True):
     k: Step
     t: Seconds
     x: Vec6  # [x, y, z, ẋ, ẏ, ż], length and length/s
+    e: Vec3  # the true tracking error e = Cx + Fv, length
     schema: int = SCHEMA_VERSION
 
 

@@ -23,7 +23,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NoReturn
 
 import zenoh
 
@@ -38,6 +38,7 @@ from bus_schema.messages import (
 )
 
 HEARTBEAT_PERIOD_S = 0.2
+TEARDOWN_TIMEOUT_S = 3.0  # undeclaring waits for running callbacks (Zenoh ≥ 1.8); never wait forever
 RELIABLE_STREAMS = ("cmd/thrust", "gains")  # lossless: BLOCK instead of DROP under congestion
 
 
@@ -198,16 +199,30 @@ class Node:
                     "published": dict(self.counters.published)}
 
     def close(self) -> None:
+        """Stop, report the counts, then tear the session down within TEARDOWN_TIMEOUT_S.
+
+        The counts are logged first so that a teardown that wedges cannot lose them; the teardown runs on a
+        helper thread because undeclaring blocks until in-flight callbacks return, and a run once lost a
+        controller to a shutdown that never finished.
+        """
         self.stop.set()
         self._beat.join(timeout=2.0)
-        for sub in self._subscribers:
-            sub.undeclare()
-        for pub in self._publishers.values():
-            pub.undeclare()
-        if self._token is not None:
-            self._token.undeclare()
-        self.session.close()
         self._log("info", "stopped", **self.counts())
+        finished = threading.Event()
+
+        def teardown() -> None:
+            for sub in self._subscribers:
+                sub.undeclare()
+            for pub in list(self._publishers.values()):
+                pub.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
+            self.session.close()
+            finished.set()
+
+        threading.Thread(target=teardown, name=f"{self.service}-teardown", daemon=True).start()
+        if not finished.wait(TEARDOWN_TIMEOUT_S):
+            self._log("warning", "Zenoh teardown did not finish; leaving it", timeout_s=TEARDOWN_TIMEOUT_S)
 
     def _log(self, level: str, message: str, **fields: Any) -> None:
         if not self.quiet:
@@ -245,7 +260,7 @@ def load_config(path: str, kind: type) -> Any:
 
 
 def service_main(service: str, run: Callable[[Any], int], argv: list[str] | None = None,
-                 description: str = "") -> int:
+                 description: str = "") -> NoReturn:
     """Parse the common node arguments and run ``run(args)``; configuration errors exit 2 in one line."""
     import argparse
 
@@ -257,7 +272,12 @@ def service_main(service: str, run: Callable[[Any], int], argv: list[str] | None
     bus_arguments(parser)
     args = parser.parse_args(argv)
     try:
-        return run(args)
+        code = run(args)
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"{service}: {exc}\n")
-        return 2
+        code = 2
+    # Everything is written and the session closed (or abandoned after its deadline): end the process now,
+    # so that no Zenoh thread left behind can keep it from exiting.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

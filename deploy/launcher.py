@@ -213,7 +213,7 @@ def _progress_line(tm: Telemetry, s: Scenario, steps: int) -> str:
         truth, mode, learner = tm.truth, tm.mode, tm.learner
     if truth is None:
         return "waiting for the first step"
-    line = f"t = {truth.t:7.1f} / {steps * s.dt:g} s  mode {MODES[mode]:<7}  |x| {np.linalg.norm(truth.x[:3]):8.3f}"
+    line = f"t = {truth.t:7.1f} / {steps * s.dt:g} s  mode {MODES[mode]:<7}  |e| {np.linalg.norm(truth.e):8.3f}"
     if learner is not None:
         line += f"  learner {learner.state} {100 * learner.progress:3.0f}%"
     return line

@@ -242,3 +242,15 @@ def test_a_hung_service_is_caught_by_its_heartbeat_and_the_run_cleaned_up(tmp_pa
     assert not thread.is_alive()
     assert error and "service learner is hung: alive but no heartbeat" in str(error[0])
     wait_until(lambda: not children_of(os.getpid()), 15, "every service to end")
+
+
+def test_learner_refuses_a_window_too_short_for_the_rank_condition_and_says_how_to_fix_it(tmp_path):
+    """The learner publishes no gains when the rank condition cannot hold; the controller keeps exploring."""
+    path = tmp_path / "short.toml"
+    path.write_text('extends = "docking"\n[learning]\nduration_s = 5.0\nstart_s = 1.0\n[run]\nduration_s = 8.0\n')
+    r = run_mission(load_scenario(str(path)), runs_dir=tmp_path)
+    refusal = [e for e in r["events"] if "learning refused" in e]
+    assert refusal and "holds 25 intervals but the rank condition needs at least 57" in refusal[0]
+    assert "lengthen learning.duration_s" in refusal[0]
+    assert r["K"] is None and r["mode"] == "EXPLORE"
+    assert r["exit_codes"]["plant"] == 0  # no gains, no barrier deadlock: the run flew to its end

@@ -13,6 +13,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from typing import NoReturn
 
 import msgspec
 import numpy as np
@@ -163,8 +164,8 @@ def run(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> NoReturn:
+    service_main(SERVICE, run, argv, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

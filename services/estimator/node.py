@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import threading
+from typing import NoReturn
 
 import msgspec
 import numpy as np
@@ -94,8 +95,8 @@ def run(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> NoReturn:
+    service_main(SERVICE, run, argv, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

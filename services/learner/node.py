@@ -12,6 +12,7 @@ from __future__ import annotations
 import queue
 import sys
 import time
+from typing import NoReturn
 
 import msgspec
 import numpy as np
@@ -141,8 +142,8 @@ def publish_result(node: Node, cfg: LearnerConfig, at: Exostate, v: dict[int, li
     node.event(0 if lc.vi.converged else 1, f"gains v1 published: {lc.vi.stop_reason}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> NoReturn:
+    service_main(SERVICE, run, argv, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

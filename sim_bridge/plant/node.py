@@ -14,6 +14,7 @@ from __future__ import annotations
 import queue
 import sys
 import time
+from typing import NoReturn
 
 import msgspec
 import numpy as np
@@ -48,10 +49,12 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
 
 
 def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor]:
-    m = {name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"}
-    model = OutputRegulationModel(**m)
-    return Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)), PositionSensor(
+    return Plant(model_of(cfg), cfg.dt, np.array(cfg.x0), np.array(cfg.v0)), PositionSensor(
         cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed)
+
+
+def model_of(cfg: PlantConfig) -> OutputRegulationModel:
+    return OutputRegulationModel(**{name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"})
 
 
 def run(args) -> int:
@@ -80,6 +83,7 @@ def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, inbo
 
 
 def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
+    model = model_of(cfg)
     misses = 0
     start = time.monotonic()
     for k in range(cfg.steps):
@@ -94,7 +98,7 @@ def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
         node.publish("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
                                            thrust_prev=u.tolist()))
         node.publish("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))
-        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist()))
+        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist(), e=(model.C @ x + model.F @ v).tolist()))
         deadline = start + (k + 1) * cfg.dt if cfg.realtime else time.monotonic() + cfg.command_timeout_s
         command = await_command(node, inbox, k, deadline)
         if command is None:
@@ -139,8 +143,8 @@ def await_command(node: Node, inbox: queue.Queue, k: int, deadline: float) -> np
     return None
 
 
-def main(argv: list[str] | None = None) -> int:
-    return service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> NoReturn:
+    service_main(SERVICE, run, argv, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":
