@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from bus_schema.messages import GainSet, SmoothedTrajectory
+from bus_schema.messages import SmoothedTrajectory
 from deploy.configs import service_configs
 from deploy.learn import max_abs, relative_error
 from deploy.scenario import Scenario
@@ -28,16 +28,10 @@ from services.controller.node import build as build_controller
 from services.controller.node import to_gains
 from services.estimator.node import build as build_estimator
 from services.learner.core import LearnedController, LearningError
+from services.learner.node import gains_message
 from services.learner.node import learn as learn_window
 from sim_bridge.oracle import Optimum, optimum
 from sim_bridge.plant.node import build as build_plant
-
-
-def gains_message(lc: LearnedController, k: int, t: float, cfg) -> GainSet:
-    """The learner node's gains message (the same fields, so the controller sees the same numbers)."""
-    return GainSet(k=k, t=t, version=1, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
-                   P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
-                   window_k0=cfg.k0, window_k1=cfg.k1, algorithm=cfg.algorithm, converged=lc.vi.converged)
 
 
 @dataclass
@@ -118,7 +112,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None,
             window = SmoothedTrajectory(k0=k0, k1=k_end, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())
             try:
                 learned = learn_window(cfg.learner, window, np.array(window_v))
-                log.events += controller.offer_gains(to_gains(gains_message(learned, k, t, cfg.learner)), t)
+                log.events += controller.offer_gains(to_gains(gains_message(learned, cfg.learner, k, t)), t)
             except LearningError as exc:
                 log.events.append(f"learning refused: {exc}")
         if k % s.samples_per_command == 0:

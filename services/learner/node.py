@@ -69,6 +69,13 @@ def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> Lear
         pi_max_iterations=cfg.pi_max_iterations)
 
 
+def gains_message(lc: LearnedController, cfg: LearnerConfig, k: int, t: float) -> GainSet:
+    """The gains release of a learned controller (version 1: one window per run)."""
+    return GainSet(k=k, t=t, version=1, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
+                   P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
+                   window_k0=cfg.k0, window_k1=cfg.k1, algorithm=cfg.algorithm, converged=lc.vi.converged)
+
+
 def fetch_window(node: Node, cfg: LearnerConfig) -> SmoothedTrajectory:
     """Ask estimator/smoothed for the window; the estimator may still be filtering step k1, so ask again."""
     where = node.key("estimator/smoothed")
@@ -132,11 +139,7 @@ def publish_result(node: Node, cfg: LearnerConfig, at: Exostate, v: dict[int, li
                                                      evaluations=0, message=text[:2000]))
         node.event(2, text)
         return
-    q = lc.L.shape[1]
-    node.publish("gains", GainSet(k=at.k, t=at.t, version=1, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
-                                  P=lc.P.reshape(-1).tolist(), q=q, rank=lc.rank, rank_required=lc.rank_required,
-                                  window_k0=cfg.k0, window_k1=cfg.k1, algorithm=cfg.algorithm,
-                                  converged=lc.vi.converged))
+    node.publish("gains", gains_message(lc, cfg, at.k, at.t))
     node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="published", progress=1.0,
                                                  evaluations=lc.vi.evaluations, message=lc.vi.stop_reason[:2000]))
     node.event(0 if lc.vi.converged else 1, f"gains v1 published: {lc.vi.stop_reason}")
