@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -78,3 +79,41 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, toml, message):
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+RUN_KEYS = {"K", "L", "reference", "errors", "final_tracking_error", "final_relative_speed", "docked", "delta_v",
+            "messages", "invalid", "pids", "wall_s", "sim_s"}
+
+
+def test_run_json_contract_through_the_real_command(tmp_path):
+    """A short `adpdock run --json` (no learning yet): one JSON object with the issue's keys, every pid gone."""
+    proc = run_cli("run", "docking", "--duration", "3", "--json", "--vehicle", "deputy-7", "--runs-dir", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert set(report) >= RUN_KEYS
+    assert report["K"] is None and report["docked"] is False and report["sim_s"] == 3.0
+    assert set(report["pids"]) == {"plant", "estimator", "controller", "learner"}
+    assert report["messages"]["plant"]["sensor"] == 300
+    assert (tmp_path / Path(report["run_dir"]).name / "summary.json").exists()
+    for pid in report["pids"].values():
+        assert not Path(f"/proc/{pid}").exists() or Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["run", "docking", "--vehicle", "a/b"], "--vehicle: vehicle id 'a/b' must be 1–32 letters"),
+    (["run", "docking", "--duration", "-1"], "--duration must be a positive number"),
+    (["run", "docking", "--duration", "soon"], "invalid float value: 'soon'"),
+    (["run", "nosuch"], "no built-in scenario named 'nosuch'"),
+])
+def test_run_usage_errors_exit_2_in_one_line(args, message):
+    proc = run_cli(*args)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_schema_command_prints_the_json_schema():
+    proc = run_cli("schema")
+    assert proc.returncode == 0
+    schema = json.loads(proc.stdout)
+    assert "cmd/thrust" in schema["streams"] and "$defs" in schema
