@@ -192,7 +192,7 @@ STREAMS: dict[str, type[Message]] = {
     "learner/status": LearnerStatus,
     "controller/mode": ControllerMode,
     "events": Event,
-    "heartbeat": Heartbeat,
+    "heartbeat/<service>": Heartbeat,
     "estimator/smoothed": SmoothedTrajectory,
 }
 QUERIES: dict[str, type[Message]] = {"estimator/smoothed": SmoothRequest}

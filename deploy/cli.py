@@ -47,7 +47,9 @@ class LiveLine:
         sys.stderr.flush()
 
     def close(self) -> None:
+        """Clear the line; calling it again does nothing."""
         if self.shown:
+            self.shown = False
             sys.stderr.write("\r\033[K")
             sys.stderr.flush()
 
@@ -119,7 +121,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime, vehicle=args.vehicle,
                               runs_dir=Path(args.runs_dir), on_progress=line.update)
     except LaunchError as exc:
-        line.close()
+        line.close()  # before the message, so the live line does not overwrite it
         sys.stderr.write(f"adpdock run: {exc}\n")
         return 1
     finally:

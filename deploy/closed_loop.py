@@ -12,7 +12,6 @@ per step is the bus protocol's, so the two agree bit for bit on a lockstep run:
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -86,8 +85,7 @@ def gains_report(K: Array | None, L: Array | None, best: Optimum) -> dict[str, A
             "relative_errors": {"K": relative_error(K, best.K), "L": relative_error(L, best.L)}}
 
 
-def fly_mission(s: Scenario, duration_s: float | None = None,
-                on_step: Callable[[int, float, Mode], None] | None = None) -> dict[str, Any]:
+def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     """Fly the scenario in-process; returns the summary the multi-process run also reports."""
     steps = round((duration_s or s.run_duration_s) * s.sample_rate_hz)
     cfg = service_configs(s, steps=steps)
@@ -125,8 +123,6 @@ def fly_mission(s: Scenario, duration_s: float | None = None,
         log.v.append(v)
         log.u.append(command)
         log.mode.append(int(controller.mode))
-        if on_step is not None:
-            on_step(k, t, controller.mode)
         plant.step(command)
         u_prev = command
     arrays = log.arrays()

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import msgspec
 
-from deploy.learn import exploration_signal
 from deploy.scenario import Scenario
+from services.common.exploration import ExplorationSignal
 from services.controller.node import ControllerConfig
 from services.estimator.node import EstimatorConfig
 from services.learner.node import LearnerConfig
@@ -31,6 +31,12 @@ class ServiceConfigs:
     def as_dict(self) -> dict[str, msgspec.Struct]:
         return {"plant": self.plant, "estimator": self.estimator, "controller": self.controller,
                 "learner": self.learner}
+
+
+def exploration_signal(s: Scenario) -> ExplorationSignal:
+    """The scenario's exploration η, drawn from its seed."""
+    return ExplorationSignal.sum_of_sines(axes=3, tones=s.exploration_tones, band=s.exploration_band,
+                                          peak=s.exploration_amplitude, seed=s.seed)
 
 
 def service_configs(s: Scenario, *, steps: int, realtime: bool = False) -> ServiceConfigs:

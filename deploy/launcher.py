@@ -60,11 +60,13 @@ class Telemetry:
     gains: GainSet | None = None
     learner: LearnerStatus | None = None
     events: list[Event] = field(default_factory=list)
-    beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, wall time heard)
+    beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, when it last advanced)
 
     def on_beat(self, beat: Heartbeat) -> None:
         with self.lock:
-            self.beats[beat.service] = (beat.seq, time.monotonic())
+            last = self.beats.get(beat.service)
+            if last is None or beat.seq != last[0]:  # a repeated beat is no sign of life
+                self.beats[beat.service] = (beat.seq, time.monotonic())
 
     def stale(self, services: tuple[str, ...], limit_s: float) -> dict[str, float]:
         """Services whose heartbeat has not advanced for longer than ``limit_s`` seconds."""

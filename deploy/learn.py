@@ -14,19 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from deploy.configs import exploration_signal, service_configs
 from deploy.scenario import Scenario, ScenarioError
 from numerics.kron import Array
 from numerics.value_iteration import ViCallback, ViResult
-from services.common.exploration import ExplorationSignal
-from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
+from services.learner.core import LearnedController, LearningError, Trajectory
+from services.learner.node import learn_trajectory
 from sim_bridge.oracle import Optimum, OracleError, model_based_vi, optimum
 from sim_bridge.plant.core import Plant
-
-
-def exploration_signal(s: Scenario) -> ExplorationSignal:
-    """The scenario's exploration η, drawn from its seed."""
-    return ExplorationSignal.sum_of_sines(axes=3, tones=s.exploration_tones, band=s.exploration_band,
-                                          peak=s.exploration_amplitude, seed=s.seed)
 
 
 def fly_learning_window(s: Scenario) -> Trajectory:
@@ -52,13 +47,8 @@ def fly_learning_window(s: Scenario) -> Trajectory:
 
 
 def learn_from(s: Scenario, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
-    """The learner on one window, with the scenario's settings (C and F are the operator's, not the plant's)."""
-    model = s.model()
-    return value_iteration_from_data(
-        traj, C=model.C, F=model.F, Q=s.Q, R=s.R, Qbar=s.Qbar, Rbar=s.Rbar, interval_steps=s.interval_steps,
-        P0=s.P0, threshold=s.threshold, step=s.step, reset_bound=s.reset_bound,
-        max_evaluations=s.max_evaluations, algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations,
-        callback=callback)
+    """The learner on one window, with the scenario's learner settings (C and F are the operator's, not the plant's)."""
+    return learn_trajectory(service_configs(s, steps=traj.u.shape[0]).learner, traj, callback)
 
 
 def oracle_for(s: Scenario) -> tuple[Optimum, ViResult]:

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import rts_smoother
 
-from deploy.configs import service_configs
-from deploy.learn import exploration_signal
+from deploy.configs import exploration_signal, service_configs
 from deploy.scenario import load_scenario
 from services.estimator.node import build
 from sim_bridge.plant.core import Plant, PositionSensor

@@ -117,7 +117,8 @@ def test_pi_algorithm_end_to_end(paper, paper_trajectory, paper_outcome):
 
 
 def test_policy_iteration_refuses_a_non_stabilising_start(paper, paper_trajectory):
-    """K0 = 0 leaves the marginal CW modes unstabilised: PI's precondition fails and it says so."""
+    """K = 2[I3 0] pushes on position without damping velocity: not stabilising, so PI's precondition fails
+    and it says so."""
     dm = data_matrices(interval_integrals(paper_trajectory, paper.interval_steps), np.zeros((6, 8)))
     with pytest.raises(LearningError):
         policy_iteration_from_data(dm, 2.0 * np.eye(3, 6), paper.Q, paper.R, threshold=1e-9, max_iterations=50)

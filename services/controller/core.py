@@ -82,7 +82,6 @@ class ModeMachine:
         self.mode = Mode.STANDBY
         self.gains: Gains | None = None  # only ever validated gains
         self.healthy_since: float | None = None
-        self.last_estimate_t: float | None = None
 
     def offer_gains(self, g: Gains, t: float) -> list[str]:
         """Take newly published gains: kept only if valid; invalid gains in TRACK send the vehicle to SAFE."""

@@ -99,13 +99,12 @@ class Controller:
         if not self.exostates or time.monotonic() - self.last_estimate_wall <= self.cfg.stale_s:
             return
         k = max(self.exostates)
-        exo = self.exostates.pop(k)
-        self.exostates = {j: m for j, m in self.exostates.items() if j > k}
+        exo = self.exostates[k]
+        self.drop_through(k)
         result = self.machine.step(exo.t, None, None, None, np.array(exo.v))  # no estimate: SAFE, zero thrust
         self.command = result.u
         self.report(result.events, k, exo.t)
-        self.node.publish("cmd/thrust", ThrustCommand(k=k, t=exo.t, u=self.command.tolist(),
-                                                      mode=int(self.machine.mode)))
+        self.publish_command(k, exo.t)
 
     def handle(self, stream: str, msg) -> None:
         if stream == "estimate":
@@ -127,18 +126,22 @@ class Controller:
         return None
 
     def act(self, k: int) -> None:
-        est, exo = self.estimates.pop(k), self.exostates.pop(k)
-        for old in [j for j in self.estimates if j < k]:
-            del self.estimates[old]
-        for old in [j for j in self.exostates if j < k]:
-            del self.exostates[old]
+        est, exo = self.estimates[k], self.exostates[k]
+        self.drop_through(k)
         if k % self.cfg.hold == 0:
             result = self.machine.step(est.t, np.array(est.x), np.array(est.P).reshape(6, 6), est.t, np.array(exo.v))
             self.command = result.u
             self.report(result.events, k, est.t)
-        self.node.last_k, self.node.sim_t = k, est.t
-        self.node.publish("cmd/thrust", ThrustCommand(k=k, t=est.t, u=self.command.tolist(),
-                                                      mode=int(self.machine.mode)))
+        self.publish_command(k, est.t)
+
+    def drop_through(self, k: int) -> None:
+        """Forget the inputs of step k and of every step before it: they have been acted on."""
+        self.estimates = {j: m for j, m in self.estimates.items() if j > k}
+        self.exostates = {j: m for j, m in self.exostates.items() if j > k}
+
+    def publish_command(self, k: int, t: float) -> None:
+        self.node.last_k, self.node.sim_t = k, t
+        self.node.publish("cmd/thrust", ThrustCommand(k=k, t=t, u=self.command.tolist(), mode=int(self.machine.mode)))
 
     def report(self, events: list[str], k: int, t: float) -> None:
         for text in events:

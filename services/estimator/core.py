@@ -14,7 +14,9 @@ vehicle that made its output two orders of magnitude worse than the filter's (sh
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
+from itertools import islice
 
 import numpy as np
 import scipy.linalg
@@ -38,11 +40,11 @@ def process_model(model: str, mean_motion: float) -> tuple[Array, Array]:
     return A, np.vstack([np.zeros((3, 3)), np.eye(3)])
 
 
-def white_acceleration_noise(A: Array, dt: float, q: float) -> Array:
-    """Discrete process covariance ∫₀^dt e^{Aτ} G q Gᵀ e^{Aᵀτ} dτ, white acceleration of density q (Van Loan)."""
+def white_acceleration_noise(A: Array, B: Array, dt: float, q: float) -> Array:
+    """Discrete process covariance ∫₀^dt e^{Aτ} B q Bᵀ e^{Aᵀτ} dτ: white acceleration of density q entering
+    where thrust does (Van Loan)."""
     n = A.shape[0]
-    G = np.vstack([np.zeros((3, 3)), np.eye(3)])
-    big = np.block([[-A, G @ G.T * q], [np.zeros((n, n)), A.T]]) * dt
+    big = np.block([[-A, B @ B.T * q], [np.zeros((n, n)), A.T]]) * dt
     ex = scipy.linalg.expm(big)
     Phi = ex[n:, n:].T
     Qd = Phi @ ex[:n, n:]
@@ -81,13 +83,15 @@ class RelativeStateEstimator:
         self.kf.F, self.kf.B = self.F, self.G
         self.kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
         self.kf.R = sigma**2 * np.eye(3)
-        self.kf.Q = white_acceleration_noise(A, dt, accel_noise**2)
+        self.kf.Q = white_acceleration_noise(A, B, dt, accel_noise**2)
         self.P_initial = np.diag([initial_position_sigma**2] * 3 + [initial_velocity_sigma**2] * 3)
-        self.history = history
-        self.started = False
-        self.k = -1
-        self._filtered: list[tuple[int, Array, Array]] = []  # (k, x_k|k, P_k|k)
-        self._predicted: list[tuple[Array, Array, Array]] = []  # (u_{k−1}, x_k|k−1, P_k|k−1), aligned with _filtered
+        self.k = -1  # the last step filtered; −1 before the first measurement
+        # One record per step, oldest dropped in O(1): (u_{k−1}, x_k|k−1, P_k|k−1, x_k|k, P_k|k).
+        self._history: deque[tuple[Array, Array, Array, Array, Array]] = deque(maxlen=history)
+
+    @property
+    def started(self) -> bool:
+        return self.k >= 0
 
     def step(self, k: int, u_prev: Array, z: Array | None) -> Estimate:
         """Advance to step k: predict with ``u_prev`` (held over [t_{k−1}, t_k)), then fuse ``z`` if given.
@@ -102,31 +106,25 @@ class RelativeStateEstimator:
                 raise ValueError("the estimator starts at its first measurement")
             self.kf.x = np.concatenate([z, np.zeros(3)])
             self.kf.P = self.P_initial.copy()
-            self.started = True
-            self._predicted.append((np.zeros(3), self.kf.x.copy(), self.kf.P.copy()))
-            self.kf.update(z)
+            u_prev = np.zeros(3)
         else:
             self.kf.predict(u=u_prev)
-            self._predicted.append((np.asarray(u_prev, dtype=float).copy(), self.kf.x.copy(), self.kf.P.copy()))
-            if z is not None:
-                self.kf.update(z)
+        prior = (np.asarray(u_prev, dtype=float).copy(), self.kf.x.copy(), self.kf.P.copy())
+        if z is not None:
+            self.kf.update(z)
         self.k = k
-        self._filtered.append((k, self.kf.x.copy(), self.kf.P.copy()))
-        if len(self._filtered) > self.history:
-            del self._filtered[0], self._predicted[0]
-        return Estimate(k=k, x=self.kf.x.copy(), P=self.kf.P.copy(), measured=z is not None)
+        x, P = self.kf.x.copy(), self.kf.P.copy()
+        self._history.append((*prior, x, P))
+        return Estimate(k=k, x=x, P=P, measured=z is not None)
 
     def smooth(self, k0: int, k1: int) -> SmoothedWindow:
         """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring)."""
-        first = self._filtered[0][0] if self._filtered else 0
-        if not self._filtered or k0 < first or k1 > self.k or k1 <= k0:
-            raise ValueError(f"cannot smooth steps {k0}..{k1}: the history holds {first}..{self.k}")
-        i0, i1 = k0 - first, k1 - first
-        xf = np.array([f[1] for f in self._filtered[i0 : i1 + 1]])
-        Pf = np.array([f[2] for f in self._filtered[i0 : i1 + 1]])
-        u = np.array([p[0] for p in self._predicted[i0 + 1 : i1 + 1]])
-        xp = np.array([p[1] for p in self._predicted[i0 + 1 : i1 + 1]])
-        Pp = np.array([p[2] for p in self._predicted[i0 + 1 : i1 + 1]])
+        first = self.k - len(self._history) + 1
+        if not self._history or k0 < first or k1 > self.k or k1 <= k0:
+            raise ValueError(f"cannot smooth steps {k0}..{k1}: the history holds {max(first, 0)}..{self.k}")
+        window = list(islice(self._history, k0 - first, k1 - first + 1))
+        u, xp, Pp, xf, Pf = (np.array(column) for column in zip(*window, strict=True))
+        u, xp, Pp = u[1:], xp[1:], Pp[1:]  # the prediction into step i+1, with the input held before it
         xs, Ps = xf.copy(), Pf.copy()
         for i in range(len(xf) - 2, -1, -1):
             # x_{i+1|i} = F x_{i|i} + G u_i is what the filter predicted; the gain C_i = P_i|i Fᵀ P_{i+1|i}⁻¹.

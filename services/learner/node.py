@@ -28,6 +28,7 @@ from bus_schema.messages import (
     encode,
 )
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from numerics.value_iteration import ViCallback
 from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
 
 SERVICE = "learner"
@@ -55,18 +56,23 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     query_timeout_s: float = 30.0
 
 
-def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> LearnedController:
-    """Algorithm 2 on the smoothed window (the same call the in-process runner makes)."""
-    n_steps = window.k1 - window.k0
-    t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
-    traj = Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
-                      v=v, hold=cfg.hold)
+def learn_trajectory(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
+    """Algorithm 2 with the learner's settings: the one place they meet the core (bus, in-process, adpdock learn)."""
     m = {name: np.array(getattr(cfg, name)) for name in ("C", "F", "Q", "R", "Qbar", "Rbar", "P0")}
     return value_iteration_from_data(
         traj, C=m["C"], F=m["F"], Q=m["Q"], R=m["R"], Qbar=m["Qbar"], Rbar=m["Rbar"],
         interval_steps=cfg.interval_steps, P0=m["P0"], threshold=cfg.threshold, step=cfg.step,
         reset_bound=cfg.reset_bound, max_evaluations=cfg.max_evaluations, algorithm=cfg.algorithm,
-        pi_max_iterations=cfg.pi_max_iterations)
+        pi_max_iterations=cfg.pi_max_iterations, callback=callback)
+
+
+def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> LearnedController:
+    """Algorithm 2 on the smoothed window and the exostate over it."""
+    n_steps = window.k1 - window.k0
+    t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
+    traj = Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
+                      v=v, hold=cfg.hold)
+    return learn_trajectory(cfg, traj)
 
 
 def gains_message(lc: LearnedController, cfg: LearnerConfig, k: int, t: float) -> GainSet:

@@ -22,6 +22,7 @@ class Plant:
         if x0.shape != (n,) or v0.shape != (q,):
             raise ValueError(f"initial state must have {n} entries and initial exostate {q}; "
                              f"got {x0.shape[0]} and {v0.shape[0]}")
+        self.model = model
         self.n, self.m = n, m
         self.dt = dt
         self.Phi, self.Gamma = zoh_discretise(model, dt)

@@ -43,18 +43,15 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     steps: int
     realtime: bool
     wait_for: list[str]
-    record_path: str = ""  # where to write the exact per-step record (t, x, v, u) when the run ends
+    record_path: str = ""  # where to write the exact per-step record (t, x, v, u, latency) when the run ends
     start_timeout_s: float = 60.0
     command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
 
 
 def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor]:
-    return Plant(model_of(cfg), cfg.dt, np.array(cfg.x0), np.array(cfg.v0)), PositionSensor(
+    model = OutputRegulationModel(**{name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"})
+    return Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)), PositionSensor(
         cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed)
-
-
-def model_of(cfg: PlantConfig) -> OutputRegulationModel:
-    return OutputRegulationModel(**{name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"})
 
 
 def run(args) -> int:
@@ -72,18 +69,19 @@ def run(args) -> int:
 
 
 def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, inbox: queue.Queue) -> int:
-    u = np.zeros(plant.m)
     # latency: wall seconds from publishing step k's measurement to holding its command (NaN: deadline missed)
     record: dict[str, list] = {"t": [], "x": [], "v": [], "u": [], "latency": []}
     try:
-        return _fly(node, cfg, plant, sensor, inbox, u, record)
+        return _steps(node, cfg, plant, sensor, inbox, record)
     finally:
         if cfg.record_path:
             np.savez(cfg.record_path, **{name: np.array(values) for name, values in record.items()})
 
 
-def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
-    model = model_of(cfg)
+def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, inbox: queue.Queue,
+           record: dict[str, list]) -> int:
+    C, F = plant.model.C, plant.model.F
+    u = np.zeros(plant.m)
     misses = 0
     start = time.monotonic()
     for k in range(cfg.steps):
@@ -98,7 +96,7 @@ def _fly(node, cfg, plant, sensor, inbox, u, record) -> int:
         node.publish("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
                                            thrust_prev=u.tolist()))
         node.publish("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))
-        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist(), e=(model.C @ x + model.F @ v).tolist()))
+        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist(), e=(C @ x + F @ v).tolist()))
         deadline = start + (k + 1) * cfg.dt if cfg.realtime else time.monotonic() + cfg.command_timeout_s
         command = await_command(node, inbox, k, deadline)
         if command is None:
