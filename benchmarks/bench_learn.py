@@ -25,8 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deploy.learn import fly_learning_window, learn_from, max_abs, relative_error
+from deploy.learn import fly_learning_window, learn_from
 from deploy.scenario import builtin_names, load_scenario
+from numerics.metrics import max_abs, relative_error
 from numerics.value_iteration import value_iteration
 from services.learner.core import (
     LeastSquares,

@@ -24,6 +24,7 @@ Vec6 = Annotated[list[Finite], msgspec.Meta(min_length=6, max_length=6)]
 Mat6 = Annotated[list[Finite], msgspec.Meta(min_length=36, max_length=36)]  # 6×6 row-major
 Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
 Text = Annotated[str, msgspec.Meta(max_length=2000)]
+ParamName = Annotated[str, msgspec.Meta(pattern=r"^[A-Z][A-Z0-9_]{0,15}$")]  # a MAVLink param_id: ≤ 16 chars
 
 MODES = ("STANDBY", "EXPLORE", "TRACK", "SAFE")
 SEVERITIES = ("info", "warning", "error")
@@ -120,8 +121,39 @@ class LearnerStatus(Message, frozen=True):
     t: Seconds
     state: Annotated[str, msgspec.Meta(pattern=r"^(waiting|collecting|learning|published|refused)$")]
     progress: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]  # fraction of the window collected
-    evaluations: Annotated[int, msgspec.Meta(ge=0)]
+    evaluations: Annotated[int, msgspec.Meta(ge=0)]  # evaluations of the VI map so far
     message: Text
+    window_k0: Step = 0  # the window this status is about
+    window_k1: Step = 0
+    residual: Annotated[float, msgspec.Meta(ge=0.0, le=1e15)] = 0.0  # |P_k − P_k−1|/ε_k of the last VI evaluation
+    schema: int = SCHEMA_VERSION
+
+
+class RelearnRequest(Message, frozen=True):
+    """learner/request: learn again over steps k0..k1 (the controller asks when an operator commands re-learn)."""
+
+    k: Step
+    t: Seconds
+    window_k0: Step
+    window_k1: Step
+    schema: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if self.window_k1 <= self.window_k0:
+            raise ValueError("the data window must end after it starts")
+
+
+class ControllerTelemetry(Message, frozen=True):
+    """telemetry: the controller's view, decimated to a downlink rate (a network bus has no free subscriber)."""
+
+    k: Step
+    t: Seconds
+    x: Vec6  # the estimate x̂ the command was computed from
+    sigma: Vec6  # its standard deviations √diag(P)
+    v: Annotated[list[Finite], msgspec.Meta(min_length=1, max_length=64)]  # the exostate
+    u: Vec3  # the command held over [t_k, t_k+1)
+    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]
+    gains_version: Annotated[int, msgspec.Meta(ge=0)]  # 0 while no gains are held
     schema: int = SCHEMA_VERSION
 
 
@@ -155,6 +187,65 @@ class Heartbeat(Message, frozen=True):
     seq: Annotated[int, msgspec.Meta(ge=0)]
     pid: Annotated[int, msgspec.Meta(ge=0)]
     invalid: Annotated[int, msgspec.Meta(ge=0)]  # invalid messages dropped so far
+    schema: int = SCHEMA_VERSION
+
+
+class ParamTable(Message, frozen=True):
+    """params: every parameter with its value and allowed range; published on each change, seq counts changes."""
+
+    seq: Annotated[int, msgspec.Meta(ge=0)]
+    names: list[ParamName]
+    values: list[Finite]
+    minimums: list[Finite]
+    maximums: list[Finite]
+    schema: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        n = len(self.names)
+        if not (len(self.values) == len(self.minimums) == len(self.maximums) == n):
+            raise ValueError(f"{n} names need as many values, minimums and maximums")
+        if len(set(self.names)) != n:
+            raise ValueError("parameter names must be unique")
+
+
+class ParamSet(Message, frozen=True):
+    """Query to params/set: change one parameter."""
+
+    name: ParamName
+    value: Finite
+    source: Name  # who asks (recorded in the event)
+    schema: int = SCHEMA_VERSION
+
+
+class ParamSetResult(Message, frozen=True):
+    """Reply from params/set: the value now held (the old one when refused) and why it was refused."""
+
+    name: ParamName
+    accepted: bool
+    value: Finite
+    seq: Annotated[int, msgspec.Meta(ge=0)]
+    reason: Text
+    schema: int = SCHEMA_VERSION
+
+
+OPERATOR_COMMANDS = ("abort", "resume", "relearn")
+COMMAND_RESULTS = ("accepted", "denied", "temporarily_rejected")
+
+
+class OperatorCommand(Message, frozen=True):
+    """Query to controller/command: abort to SAFE (held there), resume from it, or explore and learn again."""
+
+    command: Annotated[str, msgspec.Meta(pattern=r"^(abort|resume|relearn)$")]
+    source: Name
+    schema: int = SCHEMA_VERSION
+
+
+class CommandResult(Message, frozen=True):
+    """Reply from controller/command."""
+
+    command: Annotated[str, msgspec.Meta(pattern=r"^(abort|resume|relearn)$")]
+    result: Annotated[str, msgspec.Meta(pattern=r"^(accepted|denied|temporarily_rejected)$")]
+    reason: Text
     schema: int = SCHEMA_VERSION
 
 
@@ -193,9 +284,17 @@ STREAMS: dict[str, type[Message]] = {
     "controller/mode": ControllerMode,
     "events": Event,
     "heartbeat/<service>": Heartbeat,
-    "estimator/smoothed": SmoothedTrajectory,
+    "learner/request": RelearnRequest,
+    "telemetry": ControllerTelemetry,
+    "params": ParamTable,
 }
-QUERIES: dict[str, type[Message]] = {"estimator/smoothed": SmoothRequest}
+# query key -> (request, reply); params/get takes an empty payload
+QUERIES: dict[str, tuple[type[Message] | None, type[Message]]] = {
+    "estimator/smoothed": (SmoothRequest, SmoothedTrajectory),
+    "params/get": (None, ParamTable),
+    "params/set": (ParamSet, ParamSetResult),
+    "controller/command": (OperatorCommand, CommandResult),
+}
 
 _VEHICLE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 
@@ -216,7 +315,10 @@ def key(vehicle: str, stream: str) -> str:
 
 
 _encoder = msgspec.msgpack.Encoder()
-_decoders = {t: msgspec.msgpack.Decoder(t) for t in {*STREAMS.values(), *QUERIES.values()}}
+# every message type on the bus, streams and query payloads alike
+MESSAGE_TYPES: tuple[type[Message], ...] = tuple(sorted(
+    {*STREAMS.values(), *(t for pair in QUERIES.values() for t in pair if t is not None)}, key=lambda t: t.__name__))
+_decoders = {t: msgspec.msgpack.Decoder(t) for t in MESSAGE_TYPES}
 
 
 def encode(msg: Message) -> bytes:
@@ -237,14 +339,18 @@ def decode(payload: bytes, kind: type[Message], where: str) -> Any:
 
 def json_schema() -> dict[str, Any]:
     """JSON Schema of every message, for outside tools: {"streams": {stream: ref}, "$defs": {...}}."""
-    types = [*STREAMS.values(), *QUERIES.values()]
+    types = list(MESSAGE_TYPES)
     schemas, components = msgspec.json.schema_components(types, ref_template="#/$defs/{name}")
     refs = dict(zip(types, schemas, strict=True))
+
+    def ref(t: type[Message] | None) -> dict[str, Any] | None:
+        return None if t is None else refs[t]
+
     return {
         "title": "adpdock bus contract",
         "schema_version": SCHEMA_VERSION,
         "key_template": "adpdock/<vehicle>/<stream>",
         "streams": {name: refs[t] for name, t in STREAMS.items()},
-        "queries": {name: refs[t] for name, t in QUERIES.items()},
+        "queries": {name: {"request": ref(req), "reply": ref(rep)} for name, (req, rep) in QUERIES.items()},
         "$defs": components,
     }

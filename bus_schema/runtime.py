@@ -28,6 +28,7 @@ from typing import Any, NoReturn
 import zenoh
 
 from bus_schema.messages import (
+    QUERIES,
     Event,
     Heartbeat,
     InvalidMessageError,
@@ -39,7 +40,7 @@ from bus_schema.messages import (
 
 HEARTBEAT_PERIOD_S = 0.2
 TEARDOWN_TIMEOUT_S = 3.0  # undeclaring waits for running callbacks (Zenoh ≥ 1.8); never wait forever
-RELIABLE_STREAMS = ("cmd/thrust", "gains")  # lossless: BLOCK instead of DROP under congestion
+RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params")  # lossless: BLOCK, not DROP
 
 
 @dataclass(frozen=True)
@@ -71,9 +72,18 @@ class Counters:
     received: dict[str, int] = field(default_factory=dict)
     invalid: dict[str, int] = field(default_factory=dict)
     published: dict[str, int] = field(default_factory=dict)
+    extra: dict[str, dict[str, int]] = field(default_factory=dict)  # a service's own tables (the bridge's link)
 
     def bump(self, table: dict[str, int], name: str) -> None:
         table[name] = table.get(name, 0) + 1
+
+
+class QueryRefusedError(Exception):
+    """A query answered with a refusal (its text says why); raised by a serving handler to refuse one."""
+
+
+class NoAnswerError(QueryRefusedError):
+    """Nobody answered the query in time: the serving service is not (yet) on the bus."""
 
 
 class Node:
@@ -90,7 +100,7 @@ class Node:
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._publishers: dict[str, Any] = {}
-        self._subscribers: list[Any] = []
+        self._subscribers: list[Any] = []  # subscribers and queryables, undeclared on close
         self._token: Any = None
         # Callbacks need the GIL while the main loop computes; a short switch interval keeps them prompt.
         sys.setswitchinterval(0.0005)
@@ -163,6 +173,46 @@ class Node:
 
         self._subscribers.append(self.session.declare_subscriber(where, on_sample))
 
+    def serve(self, stream: str, handler: Callable[[Message | None], Message]) -> None:
+        """Answer queries on adpdock/<vehicle>/<stream> (one of QUERIES) with ``handler(request)``.
+
+        A request that does not decode, or that the handler finds invalid (ValueError), is rejected like any
+        garbage input; a handler raising QueryRefusedError answers with that reason without counting it as invalid.
+        """
+        request_kind, _reply_kind = QUERIES[stream]
+        where = self.key(stream)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                request = None if request_kind is None else decode(
+                    query.payload.to_bytes() if query.payload else b"", request_kind, where)
+                reply = handler(request)
+            except QueryRefusedError as exc:
+                query.reply_err(str(exc).encode())
+                return
+            except (InvalidMessageError, ValueError) as exc:
+                self.reject(stream, str(exc))
+                query.reply_err(str(exc).encode())
+                return
+            query.reply(where, encode(reply))
+
+        self._subscribers.append(self.session.declare_queryable(where, on_query))
+
+    def query(self, stream: str, request: Message | None, timeout_s: float) -> Any:
+        """Ask adpdock/<vehicle>/<stream> (one of QUERIES) and return the decoded answer.
+
+        Raises QueryRefusedError with the server's reason, NoAnswerError when nobody answered within ``timeout_s``,
+        InvalidMessageError when the answer does not decode.
+        """
+        _request_kind, reply_kind = QUERIES[stream]
+        where = self.key(stream)
+        payload = None if request is None else encode(request)
+        for reply in self.session.get(where, payload=payload, timeout=timeout_s):
+            if reply.ok:
+                return decode(reply.ok.payload.to_bytes(), reply_kind, where)
+            raise QueryRefusedError(reply.err.payload.to_bytes().decode(errors="replace"))
+        raise NoAnswerError(f"no answer on {where} within {timeout_s:g} s")
+
     def subscribe_queue(self, stream: str, kind: type[Message], inbox: queue.Queue) -> None:
         """Valid messages of a stream, tagged with the stream name, into ``inbox`` for the main thread."""
         self.subscribe(stream, kind, lambda msg: inbox.put((stream, msg)))
@@ -196,7 +246,7 @@ class Node:
     def counts(self) -> dict[str, dict[str, int]]:
         with self._lock:
             return {"received": dict(self.counters.received), "invalid": dict(self.counters.invalid),
-                    "published": dict(self.counters.published)}
+                    "published": dict(self.counters.published), **self.counters.extra}
 
     def close(self) -> None:
         """Stop, report the counts, then tear the session down within TEARDOWN_TIMEOUT_S.

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -16,6 +17,8 @@ from typing import NoReturn
 import numpy as np
 
 from deploy.scenario import ScenarioError, builtin_names, load_scenario
+
+DEFAULT_MAVLINK_URL = "udpout:127.0.0.1:14550"  # where ground tools listen
 
 EXIT_USAGE = 2
 
@@ -116,10 +119,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise ScenarioError(f"--vehicle: {exc}") from None
     if args.duration is not None and args.duration <= 0:
         raise ScenarioError("--duration must be a positive number of simulated seconds")
+    if args.mavlink is not None:
+        check_mavlink_url(args.mavlink)
+    if args.mavlink_passphrase_file:
+        check_passphrase_file(args.mavlink_passphrase_file, args.mavlink)
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     try:
         summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime, vehicle=args.vehicle,
-                              runs_dir=Path(args.runs_dir), on_progress=line.update)
+                              runs_dir=Path(args.runs_dir), on_progress=line.update, mavlink=args.mavlink,
+                              signing_passphrase_file=str(Path(args.mavlink_passphrase_file or "").resolve())
+                              if args.mavlink_passphrase_file else "")
     except LaunchError as exc:
         line.close()  # before the message, so the live line does not overwrite it
         sys.stderr.write(f"adpdock run: {exc}\n")
@@ -132,6 +141,29 @@ def _cmd_run(args: argparse.Namespace) -> int:
     else:
         _print_run_summary(summary)
     return 0
+
+
+MAVLINK_URL = re.compile(r"^(udpout|udpin|udp|tcp|tcpin):[A-Za-z0-9.\-]+:(\d{1,5})$")
+
+
+def check_mavlink_url(url: str) -> None:
+    """A MAVLink link adpdock can open: udpout/udpin/tcp/tcpin:HOST:PORT or a serial device (/dev/…[,baud])."""
+    m = MAVLINK_URL.match(url)
+    if url.startswith("/dev/") or (m and 0 < int(m.group(2)) < 65536):
+        return
+    raise ScenarioError(f"--mavlink {url!r} is not a link; give udpout:HOST:PORT (the ground tool listens there, "
+                        "e.g. udpout:127.0.0.1:14550), udpin:HOST:PORT, tcp:HOST:PORT or a serial device")
+
+
+def check_passphrase_file(path: str, url: str | None) -> None:
+    if url is None:
+        raise ScenarioError("--mavlink-passphrase-file signs the MAVLink link; add --mavlink as well")
+    try:
+        text = Path(path).read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"--mavlink-passphrase-file {path}: cannot read it ({exc})") from None
+    if not text:
+        raise ScenarioError(f"--mavlink-passphrase-file {path} is empty; write the signing passphrase in it")
 
 
 def _print_run_summary(r: dict) -> None:
@@ -178,6 +210,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=float, help="simulated seconds to fly (default: the scenario's run.duration_s)")
     run.add_argument("--vehicle", default="deputy", help="vehicle id; every key is adpdock/<vehicle>/…")
     run.add_argument("--runs-dir", default="runs", help="where run folders are written (default: runs)")
+    run.add_argument("--mavlink", nargs="?", const=DEFAULT_MAVLINK_URL, metavar="LINK",
+                     help=f"run the MAVLink bridge to ground tools on LINK (default {DEFAULT_MAVLINK_URL})")
+    run.add_argument("--mavlink-passphrase-file", metavar="FILE",
+                     help="sign the MAVLink link with the key MAVProxy derives from the passphrase in FILE "
+                          "(sha256); unsigned commands and parameter writes are then dropped")
     run.set_defaults(func=_cmd_run)
     schema = sub.add_parser("schema", help="print the JSON Schema of every bus message")
     schema.set_defaults(func=_cmd_schema)

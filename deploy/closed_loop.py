@@ -19,9 +19,9 @@ import numpy as np
 
 from bus_schema.messages import SmoothedTrajectory
 from deploy.configs import service_configs
-from deploy.learn import max_abs, relative_error
 from deploy.scenario import Scenario
 from numerics.kron import Array
+from numerics.metrics import max_abs, relative_error
 from services.controller.core import Mode
 from services.controller.node import build as build_controller
 from services.controller.node import to_gains
@@ -110,9 +110,10 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
             window = SmoothedTrajectory(k0=k0, k1=k_end, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())
             try:
                 learned = learn_window(cfg.learner, window, np.array(window_v))
-                log.events += controller.offer_gains(to_gains(gains_message(learned, cfg.learner, k, t)), t)
+                release = gains_message(learned, cfg.learner, (k0, k_end), 1, k, t)
+                log.events += controller.offer_gains(to_gains(release), t)
             except LearningError as exc:
-                log.events.append(f"learning refused: {exc}")
+                log.events += controller.learner_refused(f"learning refused: {exc}")
         if k % s.samples_per_command == 0:
             result = controller.step(t, est.x, est.P, t, v)
             command = result.u

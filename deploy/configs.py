@@ -13,24 +13,52 @@ import msgspec
 
 from deploy.scenario import Scenario
 from services.common.exploration import ExplorationSignal
+from services.common.params import ParamSpec
 from services.controller.node import ControllerConfig
 from services.estimator.node import EstimatorConfig
 from services.learner.node import LearnerConfig
+from services.mavlink_bridge.config import BridgeConfig
+from services.params.node import ParamsConfig
+from sim_bridge.oracle import optimum
 from sim_bridge.plant.node import PlantConfig
 
-FLIGHT_SERVICES = ("estimator", "controller", "learner")
+FLIGHT_SERVICES = ("params", "estimator", "controller", "learner")
+RELEARN_WINDOW_MAX = 2.0  # LRN_WIN_S may reach this multiple of learning.duration_s
+HISTORY_SLACK_S = 10.0  # filtered steps kept beyond the longest window: the learner asks after it closes
 
 
 @dataclass(frozen=True)
 class ServiceConfigs:
     plant: PlantConfig
+    params: ParamsConfig
     estimator: EstimatorConfig
     controller: ControllerConfig
     learner: LearnerConfig
+    mavlink_bridge: BridgeConfig | None = None
 
     def as_dict(self) -> dict[str, msgspec.Struct]:
-        return {"plant": self.plant, "estimator": self.estimator, "controller": self.controller,
-                "learner": self.learner}
+        configs = {"params": self.params, "estimator": self.estimator, "controller": self.controller,
+                   "learner": self.learner, "mavlink_bridge": self.mavlink_bridge, "plant": self.plant}
+        return {name: cfg for name, cfg in configs.items() if cfg is not None}
+
+
+def parameter_specs(s: Scenario) -> list[ParamSpec]:
+    """The store's table: the scenario's values, each with a range wide enough to tune and narrow enough to
+    catch a slip of a decimal point (ranges of unit-bearing values are multiples of the scenario's)."""
+    def spec(name: str, value: float, lo: float, hi: float) -> ParamSpec:
+        return ParamSpec(name, float(value), float(lo), float(hi))
+
+    return [
+        spec("CTL_THR_LIM", s.thrust_limit, 1e-3 * s.thrust_limit, 10 * s.thrust_limit),
+        spec("EXP_AMP", s.exploration_amplitude, 0.0, 10 * s.exploration_amplitude),
+        spec("SAFE_STALE_S", s.stale_s, s.dt, 60.0),
+        spec("SAFE_POS_SIGMA", s.max_position_sigma, 1e-3 * s.max_position_sigma, 1e3 * s.max_position_sigma),
+        spec("SAFE_RECOVER_S", s.recover_s, 0.0, 600.0),
+        spec("CTL_GAIN_MAX", s.max_gain, 1e-3 * s.max_gain, 1e3 * s.max_gain),
+        spec("LRN_WIN_S", s.duration_s, 0.25 * s.duration_s, RELEARN_WINDOW_MAX * s.duration_s),
+        spec("LRN_THRESHOLD", s.threshold, 1e-3 * s.threshold, 1e3 * s.threshold),
+        spec("MAV_POS_HZ", s.mavlink_position_rate_hz, 0.1, 50.0),
+    ]
 
 
 def exploration_signal(s: Scenario) -> ExplorationSignal:
@@ -39,28 +67,41 @@ def exploration_signal(s: Scenario) -> ExplorationSignal:
                                           peak=s.exploration_amplitude, seed=s.seed)
 
 
-def service_configs(s: Scenario, *, steps: int, realtime: bool = False) -> ServiceConfigs:
+def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_url: str | None = None,
+                    signing_passphrase_file: str = "") -> ServiceConfigs:
+    """Every service's configuration; the MAVLink bridge only when ``mavlink_url`` is given."""
     model = s.model()
     k0, k1 = s.window_steps()
     eta = exploration_signal(s)
+    # An operator's re-learn may ask for any window up to the longest LRN_WIN_S that ends at the current step.
+    history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.sample_rate_hz))
     plant = PlantConfig(
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor_sigma,
         sensor_every=s.sensor_every, sensor_seed=s.sensor_seed, steps=steps, realtime=realtime,
-        wait_for=list(FLIGHT_SERVICES))
+        wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else [])])
     estimator = EstimatorConfig(
         dt=s.dt, model=s.estimator_model, mean_motion=s.mean_motion, sigma=s.sensor_sigma, accel_noise=s.accel_noise,
         initial_position_sigma=s.initial_position_sigma, initial_velocity_sigma=s.initial_velocity_sigma,
-        history=k1 + 1)
+        history=history)
     controller = ControllerConfig(
         dt=s.dt, hold=s.samples_per_command, q=model.E.shape[0], thrust_limit=s.thrust_limit, stale_s=s.stale_s,
         max_position_sigma=s.max_position_sigma, recover_s=s.recover_s, max_gain=s.max_gain,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),
         exploration_frequencies=eta.frequencies.tolist(), exploration_phases=eta.phases.tolist(),
-        barrier_k=k1, lockstep=not realtime)
+        barrier_k=k1, lockstep=not realtime, relearn_window_s=s.duration_s)
     learner = LearnerConfig(
         dt=s.dt, hold=s.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),
         R=s.R.tolist(), Qbar=s.Qbar.tolist(), Rbar=s.Rbar.tolist(), P0=s.P0.tolist(), interval_steps=s.interval_steps,
         threshold=s.threshold, step=s.step, reset_bound=s.reset_bound, max_evaluations=s.max_evaluations,
-        algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations)
-    return ServiceConfigs(plant, estimator, controller, learner)
+        algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations, history=history)
+    params = ParamsConfig(params=[(p.name, p.value, p.minimum, p.maximum) for p in parameter_specs(s)])
+    bridge = None
+    if mavlink_url:
+        best = optimum(model, s.Q, s.R, s.Qbar, s.Rbar)  # simulation knows the optimum: gain_err is reported
+        bridge = BridgeConfig(url=mavlink_url, system_id=s.mavlink_system_id, length_m=s.length_m,
+                              C=model.C.tolist(), F=model.F.tolist(), services=["plant", *FLIGHT_SERVICES],
+                              position_rate_hz=s.mavlink_position_rate_hz, tlog_path="",
+                              signing_passphrase_file=signing_passphrase_file, reference_K=best.K.tolist(),
+                              reference_L=best.L.tolist())
+    return ServiceConfigs(plant, params, estimator, controller, learner, bridge)

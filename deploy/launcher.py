@@ -30,13 +30,13 @@ import numpy as np
 from bus_schema.messages import MODES, ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, Truth
 from bus_schema.runtime import BusConfig, Node
 from deploy.closed_loop import docking_summary, gains_report
-from deploy.configs import FLIGHT_SERVICES, service_configs
+from deploy.configs import service_configs
 from deploy.scenario import Scenario
 from sim_bridge.oracle import optimum
 
-MODULES = {"plant": "sim_bridge.plant", "estimator": "services.estimator", "controller": "services.controller",
-           "learner": "services.learner"}
-START_ORDER = (*FLIGHT_SERVICES, "plant")  # the plant waits for the flight services before its first step
+MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",
+           "controller": "services.controller", "learner": "services.learner",
+           "mavlink_bridge": "services.mavlink_bridge"}
 HEARTBEAT_STALE_S = 5.0  # a live token with no beat for this long is a hung process (25 missed beats)
 
 
@@ -126,21 +126,30 @@ def service_counts(log_path: Path) -> dict[str, Any]:
             if '"msg": "stopped"' in line:
                 with contextlib.suppress(json.JSONDecodeError):
                     record = json.loads(line)
-                    counts = {k: record.get(k, {}) for k in ("received", "invalid", "published")}
+                    counts = {k: record.get(k, {}) for k in ("received", "invalid", "published", "mavlink")}
     return counts
 
 
 def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool = False, vehicle: str = "deputy",
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
-                start_timeout_s: float = 60.0, hub_port: int | None = None) -> dict[str, Any]:
-    """Fly the scenario with one process per service; returns the summary (also written to summary.json)."""
+                start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
+                signing_passphrase_file: str = "") -> dict[str, Any]:
+    """Fly the scenario with one process per service; returns the summary (also written to summary.json).
+
+    ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
+    others, so the bridge sees the whole run."""
     duration = duration_s or s.run_duration_s
     steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = runs_dir / f"{s.name}-{vehicle}-{stamp}-{os.getpid()}"
     run_dir.mkdir(parents=True, exist_ok=True)
-    cfgs = service_configs(s, steps=steps, realtime=realtime)
+    cfgs = service_configs(s, steps=steps, realtime=realtime, mavlink_url=mavlink,
+                           signing_passphrase_file=signing_passphrase_file)
     cfgs.plant.record_path = str(run_dir / "record.npz")
+    cfgs.params.persist_path = str(run_dir / "params.json")
+    if cfgs.mavlink_bridge is not None:
+        cfgs.mavlink_bridge.tlog_path = str(run_dir / "mavlink.tlog")
+    services = tuple(cfgs.as_dict())  # start order: the plant last
     for name, cfg in cfgs.as_dict().items():
         (run_dir / f"{name}.json").write_bytes(msgspec.json.encode(cfg))
     hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
@@ -158,12 +167,12 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         ground.subscribe("heartbeat/*", Heartbeat, telemetry.on_beat)
         ground.ready()
         try:
-            for name in START_ORDER:
+            for name in services:
                 argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, "--connect", hub,
                         "--listen", "tcp/127.0.0.1:0", "--config", str(run_dir / f"{name}.json")]
                 group.start(name, argv, run_dir / f"{name}.log", env)
             say("starting services")
-            _wait_live(ground, group, telemetry, start_timeout_s)
+            _wait_live(ground, group, telemetry, services, start_timeout_s)
             live_s = time.monotonic() - started
             while group.procs["plant"].poll() is None:
                 died = {n: c for n, c in group.dead().items() if n != "plant"}
@@ -171,7 +180,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                     name, code = next(iter(died.items()))
                     raise LaunchError(f"service {name} exited with code {code} during the run; "
                                       f"see {group.logs[name]}")
-                _check_hung(group, telemetry)
+                _check_hung(group, telemetry, services)
                 say(_progress_line(telemetry, s, steps))
                 time.sleep(0.1)  # the supervisor's polling period; the run itself is paced by the plant
             if group.procs["plant"].returncode != 0:
@@ -185,25 +194,26 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     return summary
 
 
-def _check_hung(group: ProcessGroup, telemetry: Telemetry) -> None:
-    hung = telemetry.stale(START_ORDER, HEARTBEAT_STALE_S)
+def _check_hung(group: ProcessGroup, telemetry: Telemetry, services: tuple[str, ...]) -> None:
+    hung = telemetry.stale(services, HEARTBEAT_STALE_S)
     if hung:
         name, silent = next(iter(hung.items()))
         raise LaunchError(f"service {name} is hung: alive but no heartbeat for {silent:.1f} s "
                           f"(pid {group.procs[name].pid}); see {group.logs[name]}")
 
 
-def _wait_live(ground: Node, group: ProcessGroup, telemetry: Telemetry, timeout_s: float) -> None:
+def _wait_live(ground: Node, group: ProcessGroup, telemetry: Telemetry, services: tuple[str, ...],
+               timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
-        _check_hung(group, telemetry)
+        _check_hung(group, telemetry, services)
         died = group.dead()
         if died:
             name, code = next(iter(died.items()))
             tail = group.logs[name].read_text(errors="replace").strip().splitlines()[-1:] or [""]
             raise LaunchError(f"service {name} exited with code {code} during start-up ({tail[0][:300]}); "
                               f"see {group.logs[name]}")
-        missing = ground.wait_for(list(START_ORDER), timeout_s=0.5)
+        missing = ground.wait_for(list(services), timeout_s=0.5)
         if not missing:
             return
         if time.monotonic() > deadline:
@@ -237,6 +247,7 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "messages": {name: c.get("published", {}) for name, c in counts.items()},
         "received": {name: c.get("received", {}) for name, c in counts.items()},
         "invalid": {name: c.get("invalid", {}) for name, c in counts.items()},
+        "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
         "events": [f"[{e.source}] {e.text}" for e in tm.events],
         "pids": {name: p.pid for name, p in group.procs.items()},
         "exit_codes": codes,

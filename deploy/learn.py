@@ -16,7 +16,7 @@ import numpy as np
 
 from deploy.configs import exploration_signal, service_configs
 from deploy.scenario import Scenario, ScenarioError
-from numerics.kron import Array
+from numerics.metrics import max_abs, relative_error
 from numerics.value_iteration import ViCallback, ViResult
 from services.learner.core import LearnedController, LearningError, Trajectory
 from services.learner.node import learn_trajectory
@@ -61,15 +61,6 @@ def oracle_for(s: Scenario) -> tuple[Optimum, ViResult]:
     vi = model_based_vi(model, s.Q, s.R, s.P0, threshold=s.threshold, step=s.step, reset_bound=s.reset_bound,
                         max_evaluations=s.max_evaluations)
     return best, vi
-
-
-def max_abs(a: Array, b: Array) -> float:
-    return float(np.max(np.abs(a - b)))
-
-
-def relative_error(a: Array, b: Array) -> float:
-    """max |a − b| / max |b|: the accuracy measure the targets are stated in."""
-    return max_abs(a, b) / float(np.max(np.abs(b)))
 
 
 @dataclass(frozen=True)

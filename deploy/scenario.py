@@ -82,6 +82,9 @@ KEYS: dict[str, str] = {
     "controller.max_position_sigma": "SAFE when the estimate's position σ exceeds this",
     "controller.recover_s": "healthy this long before SAFE hands back, s",
     "controller.max_gain": "gains with any entry larger than this are refused",
+    "units.length_m": "metres per scenario length unit (1000 for km); ground tools are given metres",
+    "mavlink.system_id": "the vehicle's MAVLink system id, 1…255 (its component id is 1)",
+    "mavlink.position_rate_hz": "LOCAL_POSITION_NED and telemetry messages per wall-clock second",
     "run.duration_s": "adpdock run: simulated length of the whole run, s",
     "success.position_tolerance": "docked: |position − reference| below this ...",
     "success.speed_tolerance": "... and |velocity − reference velocity| below this ...",
@@ -140,6 +143,9 @@ class Scenario:
     max_position_sigma: float
     recover_s: float
     max_gain: float
+    length_m: float
+    mavlink_system_id: int
+    mavlink_position_rate_hz: float
     run_duration_s: float
     position_tolerance: float
     speed_tolerance: float
@@ -339,6 +345,9 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         max_position_sigma=r.number("controller.max_position_sigma", exclusive_minimum=0.0),
         recover_s=r.number("controller.recover_s", minimum=0.0),
         max_gain=r.number("controller.max_gain", exclusive_minimum=0.0),
+        length_m=r.number("units.length_m", exclusive_minimum=0.0),
+        mavlink_system_id=r.integer("mavlink.system_id", minimum=1, maximum=255),
+        mavlink_position_rate_hz=r.number("mavlink.position_rate_hz", minimum=0.1, maximum=50.0),
         run_duration_s=r.number("run.duration_s", exclusive_minimum=0.0),
         position_tolerance=r.number("success.position_tolerance", exclusive_minimum=0.0),
         speed_tolerance=r.number("success.speed_tolerance", exclusive_minimum=0.0),
@@ -382,10 +391,12 @@ class _Reader:
             raise self._fail(key, f"at most {maximum:g}")
         return float(x)
 
-    def integer(self, key: str, *, minimum: int) -> int:
+    def integer(self, key: str, *, minimum: int, maximum: int | None = None) -> int:
         x = self.flat[key]
         if not isinstance(x, int) or isinstance(x, bool) or x < minimum:
             raise self._fail(key, f"a whole number of at least {minimum}")
+        if maximum is not None and x > maximum:
+            raise self._fail(key, f"a whole number from {minimum} to {maximum}")
         return x
 
     def choice(self, key: str, options: tuple[str, ...]) -> str:

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bus_schema.messages import (
+    MESSAGE_TYPES,
     QUERIES,
     STREAMS,
     Event,
@@ -81,7 +82,7 @@ def test_json_schema_covers_every_stream():
 
 
 @settings(max_examples=2000)
-@given(st.binary(max_size=300), st.sampled_from(sorted({*STREAMS.values(), *QUERIES.values()}, key=str)))
+@given(st.binary(max_size=300), st.sampled_from(MESSAGE_TYPES))
 def test_fuzzed_payloads_decode_or_are_rejected_never_crash(payload, kind):
     with contextlib.suppress(InvalidMessageError):
         decode(payload, kind, "adpdock/deputy/fuzz")

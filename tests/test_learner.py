@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.learn import learn_from, relative_error
+from deploy.learn import learn_from
 from numerics.kron import vec, vecs
+from numerics.metrics import relative_error
 from services.learner.core import (
     LearningError,
     Trajectory,

@@ -72,7 +72,7 @@ def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     assert r["final_tracking_error"] < 0.05 and r["final_relative_speed"] < 0.01
     assert r["max_thrust"] <= 0.05 + 1e-12
     assert r["mode"] == "TRACK"
-    assert set(r["pids"]) == {"plant", "estimator", "controller", "learner"}
+    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner"}
     assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000
     assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000
     assert all(not sum(v.values()) for v in r["invalid"].values())
@@ -148,18 +148,18 @@ def test_a_service_that_dies_at_start_stops_the_run_and_leaves_nothing(tmp_path,
     monkeypatch.setattr(launcher.ProcessGroup, "start", spy)
     with pytest.raises(LaunchError, match=r"service learner exited with code 1 during start-up"):
         run_mission(load_scenario("docking"), duration_s=20.0, runs_dir=tmp_path)
-    assert len(started) == 4 and not [pid for pid in started if alive(pid)]
+    assert len(started) == 5 and not [pid for pid in started if alive(pid)]
 
 
 def test_ctrl_c_ends_every_process(tmp_path):
-    """SIGINT to `adpdock run` mid-flight: it stops all four services and exits."""
+    """SIGINT to `adpdock run` mid-flight: it stops all five services and exits."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "docking", "--runs-dir", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
     try:
-        wait_until(lambda: len(children_of(proc.pid)) == 4 and any(tmp_path.glob("*/plant.log"))
+        wait_until(lambda: len(children_of(proc.pid)) == 5 and any(tmp_path.glob("*/plant.log"))
                    and "finished" not in next(tmp_path.glob("*/plant.log")).read_text()
-                   and '"started"' in next(tmp_path.glob("*/plant.log")).read_text(), 60, "four services running")
+                   and '"started"' in next(tmp_path.glob("*/plant.log")).read_text(), 60, "five services running")
         kids = children_of(proc.pid)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)

@@ -38,5 +38,15 @@ class ExplorationSignal:
         phases = rng.uniform(0.0, 2.0 * np.pi, size=(axes, tones))
         return cls(np.full((axes, tones), peak / tones), freqs, phases)
 
+    @property
+    def peak(self) -> float:
+        """The bound on |η_i| over all axes: the largest sum of amplitudes."""
+        return float(np.abs(self.amplitudes).sum(axis=1).max())
+
+    def with_peak(self, peak: float) -> ExplorationSignal:
+        """The same tones and phases, every amplitude scaled so that the bound is ``peak``."""
+        scale = peak / self.peak if self.peak > 0 else 0.0
+        return ExplorationSignal(self.amplitudes * scale, self.frequencies, self.phases)
+
     def __call__(self, t: float) -> Array:
         return np.sum(self.amplitudes * np.sin(self.frequencies * t + self.phases), axis=1)

@@ -1,12 +1,15 @@
 """The controller's mode machine: pure, with time passed in.
 
-    STANDBY ──first healthy estimate──► EXPLORE: u = −K0 x̂ + η(t)
+    STANDBY ──first healthy estimate──► EXPLORE: u = −K0 x̂ + η(t)   (−K x̂ + L v + η(t) when re-learning)
     EXPLORE ──validated gains──────────► TRACK:   u = −K x̂ + L v
     any     ──stale or uncertain estimate, or invalid gains──► SAFE: u = 0 (free drift, passively safe)
     SAFE    ──healthy for recover_s────► TRACK if validated gains are held, else EXPLORE
 
+Operator commands: ``abort`` enters SAFE and holds it until ``resume`` (then healthy for recover_s hands
+back as above); ``relearn`` from TRACK explores again on the held gains until the learner's next gains.
+
 Every command is saturated per axis at the thrust limit. What must never happen: TRACK on gains that were
-not validated, and a command beyond the limit.
+not validated, a command beyond the limit, and leaving an operator's abort without a resume.
 """
 
 from __future__ import annotations
@@ -48,6 +51,15 @@ class ControllerLimits:
     max_gain: float  # gains with any |entry| above this are refused
 
 
+@dataclass(frozen=True)
+class CommandOutcome:
+    """An operator command's answer: accepted, denied (never in this state) or temporarily_rejected (not now)."""
+
+    result: str
+    reason: str
+    events: list[str] = field(default_factory=list)
+
+
 @dataclass
 class StepResult:
     u: Array
@@ -82,10 +94,46 @@ class ModeMachine:
         self.mode = Mode.STANDBY
         self.gains: Gains | None = None  # only ever validated gains
         self.healthy_since: float | None = None
+        self.operator_hold = False  # an abort holds SAFE until resume
+        self.awaiting_gains = True  # a learning window is open: the first one from the start
+
+    def command(self, name: str, t: float) -> CommandOutcome:
+        """An operator command at time t: "abort", "resume" or "relearn"."""
+        if name == "abort":
+            self.operator_hold = True
+            events = self._enter(Mode.SAFE, "operator abort", t)
+            return CommandOutcome("accepted", "SAFE, held until resume", events)
+        if name == "resume":
+            if not self.operator_hold:
+                if self.mode is Mode.SAFE:
+                    return CommandOutcome("temporarily_rejected", "SAFE on a fault, not an abort: it hands back "
+                                          f"by itself after {self.limits.recover_s:g} s healthy")
+                return CommandOutcome("denied", f"nothing to resume: mode {self.mode.name}, no abort held")
+            self.operator_hold = False
+            self.healthy_since = None  # recovery counts from the resume
+            return CommandOutcome("accepted", f"hands back after {self.limits.recover_s:g} s healthy",
+                                  [f"operator resume at t = {t:.2f} s"])
+        if name == "relearn":
+            if self.mode is Mode.SAFE:
+                return CommandOutcome("denied", "in SAFE: resume first")
+            if self.mode is Mode.STANDBY:
+                return CommandOutcome("temporarily_rejected", "no healthy estimate yet")
+            if self.awaiting_gains:
+                return CommandOutcome("temporarily_rejected", "a learning window is already open")
+            self.awaiting_gains = True
+            events = self._enter(Mode.EXPLORE, "operator re-learn", t)
+            return CommandOutcome("accepted", "exploring on the held gains until new ones are validated", events)
+        raise ValueError(f"unknown operator command {name!r}")
+
+    def learner_refused(self, why: str) -> list[str]:
+        """The open window gave no gains: keep flying as now, and accept a new re-learn command."""
+        self.awaiting_gains = False
+        return [f"learner gave no gains: {why}"]
 
     def offer_gains(self, g: Gains, t: float) -> list[str]:
         """Take newly published gains: kept only if valid; invalid gains in TRACK send the vehicle to SAFE."""
         reason = validate_gains(g, self.q, self.limits.max_gain)
+        self.awaiting_gains = False  # the learner answered the open window
         if reason is not None:
             events = [f"gains v{g.version} refused: {reason}"]
             if self.mode is Mode.TRACK:
@@ -113,11 +161,14 @@ class ModeMachine:
         if problem is None:
             if self.mode is Mode.STANDBY:
                 events += self._enter(Mode.EXPLORE, "estimate healthy", t)
-            elif self.mode is Mode.SAFE and t - self.healthy_since >= self.limits.recover_s:
+            elif (self.mode is Mode.SAFE and not self.operator_hold
+                  and t - self.healthy_since >= self.limits.recover_s):
                 target = Mode.TRACK if self.gains is not None else Mode.EXPLORE
                 events += self._enter(target, f"healthy for {self.limits.recover_s:g} s", t)
         u = np.zeros(3)
-        if self.mode is Mode.EXPLORE:
+        if self.mode is Mode.EXPLORE and self.gains is not None:  # re-learning: explore around the held gains
+            u = -self.gains.K @ x_hat + self.gains.L @ v + self.exploration(t)
+        elif self.mode is Mode.EXPLORE:
             u = -self.K0 @ x_hat + self.exploration(t)
         elif self.mode is Mode.TRACK:
             assert self.gains is not None  # TRACK is entered only with validated gains

@@ -1,7 +1,9 @@
 """The guidance/controller process: ``python -m services.controller``.
 
-Consumes estimate, exostate, gains and learner/status; publishes cmd/thrust every plant step (a new
-command every ``hold`` steps, the held one between), controller/mode on every change, and events.
+Consumes estimate, exostate, gains, learner/status and params; publishes cmd/thrust every plant step (a new
+command every ``hold`` steps, the held one between), controller/mode on every change, telemetry at a downlink
+rate, learner/request when an operator commands re-learn, and events. Serves controller/command (abort,
+resume, relearn) for ground tools.
 
 Lockstep barrier: at the learning window's last step the learner's answer (gains or a refusal) must be
 known before the command of that step is computed, so that the same seed gives the same run. In real time
@@ -10,6 +12,8 @@ there is no barrier: gains take effect when they arrive.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import sys
 import threading
 import time
@@ -18,12 +22,25 @@ from typing import NoReturn
 import msgspec
 import numpy as np
 
-from bus_schema.messages import ControllerMode, Exostate, GainSet, LearnerStatus, StateEstimate, ThrustCommand
+from bus_schema.messages import (
+    CommandResult,
+    ControllerMode,
+    ControllerTelemetry,
+    Exostate,
+    GainSet,
+    LearnerStatus,
+    OperatorCommand,
+    RelearnRequest,
+    StateEstimate,
+    ThrustCommand,
+)
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.common.exploration import ExplorationSignal
+from services.common.params import ParamsFollower
 from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
 
 SERVICE = "controller"
+TELEMETRY_PERIOD_S = 0.1  # simulated seconds between telemetry messages; the bridge paces the radio itself
 
 
 class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -41,6 +58,7 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     exploration_phases: list[list[float]]
     barrier_k: int  # the learning window's last step: lockstep waits here for the learner
     lockstep: bool
+    relearn_window_s: float  # length of a window opened by an operator's re-learn
     barrier_timeout_s: float = 120.0
 
 
@@ -51,6 +69,11 @@ def build(cfg: ControllerConfig) -> ModeMachine:
     eta = ExplorationSignal(np.array(cfg.exploration_amplitudes), np.array(cfg.exploration_frequencies),
                             np.array(cfg.exploration_phases))
     return ModeMachine(limits, np.array(cfg.K0), eta, cfg.q)
+
+
+# parameter name -> the ControllerLimits field it sets
+LIMIT_PARAMS = {"CTL_THR_LIM": "thrust_limit", "SAFE_STALE_S": "stale_s", "SAFE_POS_SIGMA": "max_position_sigma",
+                "SAFE_RECOVER_S": "recover_s", "CTL_GAIN_MAX": "max_gain"}
 
 
 def to_gains(msg: GainSet) -> Gains:
@@ -70,8 +93,53 @@ class Controller:
         self.estimates: dict[int, StateEstimate] = {}
         self.exostates: dict[int, Exostate] = {}
         self.command = np.zeros(3)
-        self.learner_answered = False
+        self.barrier_k = cfg.barrier_k  # the open learning window's last step
+        self.window_s = cfg.relearn_window_s
         self.last_mode: Mode | None = None
+        self.telemetry_every = max(1, round(TELEMETRY_PERIOD_S / cfg.dt))
+
+    def apply_params(self, values: dict[str, float]) -> None:
+        """A new parameter table: what differs from the values flown takes effect at the next step.
+
+        "Differs" is beyond a relative 1e-9: the table's starting values equal the configuration's but may not
+        round-trip bit for bit (the exploration peak is a sum), and lockstep runs must stay exact.
+        """
+        with self.lock:
+            now = self.settings()
+            changed = {n: v for n, v in values.items() if n in now and not math.isclose(v, now[n], rel_tol=1e-9)}
+            if not changed:
+                return
+            limits = {field: changed[name] for name, field in LIMIT_PARAMS.items() if name in changed}
+            self.machine.limits = dataclasses.replace(self.machine.limits, **limits)
+            if "EXP_AMP" in changed:
+                self.machine.exploration = self.machine.exploration.with_peak(changed["EXP_AMP"])
+            self.window_s = changed.get("LRN_WIN_S", self.window_s)
+            self.node.event(0, f"parameters in effect from step {self.node.last_k + 1} (t = {self.node.sim_t:.2f} s): "
+                               + ", ".join(f"{n} {v:g}" for n, v in changed.items()))
+
+    def settings(self) -> dict[str, float]:
+        """The parameter values the controller flies with now."""
+        limits = self.machine.limits
+        return {**{name: getattr(limits, field) for name, field in LIMIT_PARAMS.items()},
+                "EXP_AMP": self.machine.exploration.peak, "LRN_WIN_S": self.window_s}
+
+    def on_command(self, req: OperatorCommand) -> CommandResult:
+        """controller/command: an operator's abort, resume or relearn, answered with what the machine did."""
+        with self.lock:
+            t = self.node.sim_t
+            outcome = self.machine.command(req.command, t)
+            self.report(outcome.events, self.node.last_k, t)
+            if req.command == "relearn" and outcome.result == "accepted":
+                hold = self.cfg.hold
+                k0 = (self.node.last_k // hold + 1) * hold  # the next command step
+                steps = round(self.window_s / self.cfg.dt)
+                self.barrier_k = k0 + steps - steps % hold
+                self.barrier_since = None
+                self.node.publish("learner/request", RelearnRequest(k=self.node.last_k, t=t, window_k0=k0,
+                                                                    window_k1=self.barrier_k))
+            self.node.event(0 if outcome.result == "accepted" else 1,
+                            f"operator {req.command} from {req.source}: {outcome.result} ({outcome.reason})")
+        return CommandResult(command=req.command, result=outcome.result, reason=outcome.reason[:2000])
 
     def on(self, stream: str):
         """The subscription callback for a stream: store the input, then act on every step that is ready."""
@@ -86,12 +154,12 @@ class Controller:
         if not self.cfg.lockstep:
             self.check_stale()
         while (k := self.ready_step()) is not None:
-            if self.cfg.lockstep and k == self.cfg.barrier_k and not self.learner_answered:
+            if self.cfg.lockstep and k == self.barrier_k and self.machine.awaiting_gains:
                 self.barrier_since = self.barrier_since or time.monotonic()
                 if time.monotonic() - self.barrier_since < self.cfg.barrier_timeout_s:
                     return  # wait for the learner before commanding this step
-                self.node.event(2, f"no answer from the learner within {self.cfg.barrier_timeout_s:g} s; flying on")
-                self.learner_answered = True
+                self.report(self.machine.learner_refused(
+                    f"no answer within {self.cfg.barrier_timeout_s:g} s; flying on"), k, self.node.sim_t)
             self.act(k)
 
     def check_stale(self) -> None:
@@ -113,10 +181,9 @@ class Controller:
         elif stream == "exostate":
             self.exostates[msg.k] = msg
         elif stream == "gains":
-            self.learner_answered = True
             self.report(self.machine.offer_gains(to_gains(msg), msg.t), msg.k, msg.t)
-        elif stream == "learner/status" and msg.state == "refused":
-            self.learner_answered = True
+        elif stream == "learner/status" and msg.state == "refused" and msg.window_k1 == self.barrier_k:
+            self.report(self.machine.learner_refused(msg.message), msg.k, msg.t)
 
     def ready_step(self) -> int | None:
         """The oldest step with both its estimate and its exostate (lockstep), else None."""
@@ -133,6 +200,11 @@ class Controller:
             self.command = result.u
             self.report(result.events, k, est.t)
         self.publish_command(k, est.t)
+        if k % self.telemetry_every == 0:
+            g = self.machine.gains
+            self.node.publish("telemetry", ControllerTelemetry(
+                k=k, t=est.t, x=est.x, sigma=np.sqrt(np.diag(np.array(est.P).reshape(6, 6))).tolist(), v=exo.v,
+                u=self.command.tolist(), mode=int(self.machine.mode), gains_version=0 if g is None else g.version))
 
     def drop_through(self, k: int) -> None:
         """Forget the inputs of step k and of every step before it: they have been acted on."""
@@ -145,7 +217,7 @@ class Controller:
 
     def report(self, events: list[str], k: int, t: float) -> None:
         for text in events:
-            self.node.event(2 if "refused" in text or "-> SAFE" in text else 0, text)
+            self.node.event(2 if "refused" in text or "-> SAFE" in text or "no gains" in text else 0, text)
         if self.machine.mode is not self.last_mode:
             self.last_mode = self.machine.mode
             reason = events[-1] if events else ""
@@ -160,6 +232,8 @@ def run(args) -> int:
         for stream, kind in (("estimate", StateEstimate), ("exostate", Exostate), ("gains", GainSet),
                              ("learner/status", LearnerStatus)):
             node.subscribe(stream, kind, ctl.on(stream))
+        ParamsFollower(node, ctl.apply_params)
+        node.serve("controller/command", ctl.on_command)
         node.ready()
         while not node.stop.wait(0.2):
             with ctl.lock:

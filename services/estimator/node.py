@@ -13,16 +13,8 @@ from typing import NoReturn
 import msgspec
 import numpy as np
 
-from bus_schema.messages import (
-    InvalidMessageError,
-    Measurement,
-    SmoothedTrajectory,
-    SmoothRequest,
-    StateEstimate,
-    decode,
-    encode,
-)
-from bus_schema.runtime import Node, bus_config, load_config, service_main
+from bus_schema.messages import Measurement, SmoothedTrajectory, SmoothRequest, StateEstimate
+from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, service_main
 from services.estimator.core import RelativeStateEstimator
 
 SERVICE = "estimator"
@@ -50,23 +42,13 @@ def run(args) -> int:
     estimator = build(cfg)
     lock = threading.Lock()  # measurements and queries arrive on Zenoh threads
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
-        where = node.key("estimator/smoothed")
-
-        def on_query(query) -> None:
-            try:
-                req = decode(query.payload.to_bytes() if query.payload else b"", SmoothRequest, where)
-                with lock:
-                    if estimator.k < req.k1:  # a normal race with the learner, not an invalid request
-                        query.reply_err(f"step {req.k1} not filtered yet (at step {estimator.k})".encode())
-                        return
-                    window = estimator.smooth(req.k0, req.k1)
-            except (InvalidMessageError, ValueError) as exc:
-                node.reject("estimator/smoothed", str(exc))
-                query.reply_err(str(exc).encode())
-                return
-            reply = SmoothedTrajectory(k0=req.k0, k1=req.k1, x=window.x.reshape(-1).tolist(),
-                                       u=window.u.reshape(-1).tolist())
-            query.reply(where, encode(reply))
+        def on_query(req: SmoothRequest) -> SmoothedTrajectory:
+            with lock:
+                if estimator.k < req.k1:  # a normal race with the learner, not an invalid request
+                    raise QueryRefusedError(f"step {req.k1} not filtered yet (at step {estimator.k})")
+                window = estimator.smooth(req.k0, req.k1)  # ValueError: a window it does not hold
+            return SmoothedTrajectory(k0=req.k0, k1=req.k1, x=window.x.reshape(-1).tolist(),
+                                      u=window.u.reshape(-1).tolist())
 
         def on_measurement(msg: Measurement) -> None:
             # Filtering runs here, on the Zenoh thread: a hand-off to another thread costs more than the step.
@@ -85,13 +67,10 @@ def run(args) -> int:
                 node.publish("estimate", StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(),
                                                        P=est.P.reshape(-1).tolist(), measured=est.measured))
 
-        queryable = node.session.declare_queryable(where, on_query)
+        node.serve("estimator/smoothed", on_query)
         node.subscribe("sensor", Measurement, on_measurement)
         node.ready()
-        try:
-            node.stop.wait()
-        finally:
-            queryable.undeclare()
+        node.stop.wait()
     return 0
 
 

@@ -2,13 +2,15 @@
 
 Collects the exostate v over the learning window [k0, k1]; once it has v_k1 it asks the estimator for the
 smoothed trajectory over the window (states and held inputs) — again shortly if the estimator has not yet
-filtered step k1 — runs data-driven value iteration on it and publishes gains. When the data cannot give a
-controller (the rank condition, no convergence) it publishes learner/status "refused" and an event saying
-why and what would fix it.
+filtered step k1 — runs data-driven value iteration on it and publishes gains, version 1, 2, … per window.
+When the data cannot give a controller (the rank condition, no convergence) it publishes learner/status
+"refused" and an event saying why and what would fix it. A learner/request (an operator's re-learn, sent by
+the controller) opens a new window; the exostates of the last ``history`` steps are kept for it.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import sys
 import time
@@ -22,13 +24,13 @@ from bus_schema.messages import (
     GainSet,
     InvalidMessageError,
     LearnerStatus,
+    RelearnRequest,
     SmoothedTrajectory,
     SmoothRequest,
-    decode,
-    encode,
 )
-from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, log, service_main
 from numerics.value_iteration import ViCallback
+from services.common.params import ParamsFollower
 from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
 
 SERVICE = "learner"
@@ -53,6 +55,7 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     max_evaluations: int
     algorithm: str
     pi_max_iterations: int
+    history: int  # exostate steps kept for windows an operator may still open (the estimator keeps as many)
     query_timeout_s: float = 30.0
 
 
@@ -66,89 +69,134 @@ def learn_trajectory(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback 
         pi_max_iterations=cfg.pi_max_iterations, callback=callback)
 
 
-def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> LearnedController:
+def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray,
+          callback: ViCallback | None = None) -> LearnedController:
     """Algorithm 2 on the smoothed window and the exostate over it."""
     n_steps = window.k1 - window.k0
     t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
     traj = Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
                       v=v, hold=cfg.hold)
-    return learn_trajectory(cfg, traj)
+    return learn_trajectory(cfg, traj, callback)
 
 
-def gains_message(lc: LearnedController, cfg: LearnerConfig, k: int, t: float) -> GainSet:
-    """The gains release of a learned controller (version 1: one window per run)."""
-    return GainSet(k=k, t=t, version=1, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
+def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, int], version: int, k: int,
+                  t: float) -> GainSet:
+    """The gains release of a learned controller over ``window``."""
+    return GainSet(k=k, t=t, version=version, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
                    P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
-                   window_k0=cfg.k0, window_k1=cfg.k1, algorithm=cfg.algorithm, converged=lc.vi.converged)
+                   window_k0=window[0], window_k1=window[1], algorithm=cfg.algorithm, converged=lc.vi.converged)
 
 
-def fetch_window(node: Node, cfg: LearnerConfig) -> SmoothedTrajectory:
-    """Ask estimator/smoothed for the window; the estimator may still be filtering step k1, so ask again."""
-    where = node.key("estimator/smoothed")
-    request = encode(SmoothRequest(k0=cfg.k0, k1=cfg.k1))
+def fetch_window(node: Node, cfg: LearnerConfig, window: tuple[int, int]) -> SmoothedTrajectory:
+    """Ask estimator/smoothed for the window; the estimator may still be filtering its last step, so ask again."""
     deadline = time.monotonic() + cfg.query_timeout_s
     refusal = "no answer"
     while time.monotonic() < deadline and not node.stop.is_set():
-        for reply in node.session.get(where, payload=request, timeout=max(0.1, deadline - time.monotonic())):
-            if reply.ok:
-                return decode(reply.ok.payload.to_bytes(), SmoothedTrajectory, where)
-            refusal = reply.err.payload.to_bytes().decode()
+        try:
+            return node.query("estimator/smoothed", SmoothRequest(k0=window[0], k1=window[1]),
+                              timeout_s=max(0.1, deadline - time.monotonic()))
+        except QueryRefusedError as exc:
+            refusal = str(exc)
         node.stop.wait(0.002)
-    raise LearningError(f"the estimator did not serve steps {cfg.k0}..{cfg.k1} within {cfg.query_timeout_s:g} s "
-                        f"({refusal})")
+    raise LearningError(f"the estimator did not serve steps {window[0]}..{window[1]} within "
+                        f"{cfg.query_timeout_s:g} s ({refusal})")
+
+
+class Learner:
+    """The node's state: the open window, the exostates that may still belong to one, the releases so far."""
+
+    def __init__(self, node: Node, cfg: LearnerConfig) -> None:
+        self.node, self.cfg = node, cfg
+        self.window = (cfg.k0, cfg.k1)
+        self.done = False  # the open window has been answered
+        self.version = 0  # gains releases so far
+        self.v: dict[int, list[float]] = {}
+        self.latest_k = -1
+        self.last_report = -1.0
+
+    def apply_params(self, values: dict[str, float]) -> None:
+        self.cfg.threshold = values.get("LRN_THRESHOLD", self.cfg.threshold)  # read when a window is learned
+
+    def on_request(self, req: RelearnRequest) -> None:
+        """An operator's re-learn: a new window replaces the open one."""
+        self.window, self.done, self.last_report = (req.window_k0, req.window_k1), False, -1.0
+        self.node.event(0, f"re-learning over steps {req.window_k0}..{req.window_k1}")
+        if self.latest_k >= req.window_k1:
+            self.learn(self.latest_k, self.node.sim_t)
+
+    def on_exostate(self, msg: Exostate) -> None:
+        self.node.last_k, self.node.sim_t, self.latest_k = msg.k, msg.t, msg.k
+        self.v[msg.k] = msg.v
+        if len(self.v) > 2 * self.cfg.history:  # amortised pruning: keep what a window may still ask for
+            self.v = {k: x for k, x in self.v.items() if k > msg.k - self.cfg.history}
+        k0, k1 = self.window
+        if self.done:
+            return
+        if msg.t - self.last_report >= 1.0:
+            self.last_report = msg.t
+            self.status(msg.k, msg.t, "waiting" if msg.k < k0 else "collecting",
+                        progress=min(1.0, max(0.0, (msg.k - k0) / (k1 - k0))))
+        if msg.k == k1:
+            self.learn(msg.k, msg.t)
+
+    def status(self, k: int, t: float, state: str, *, progress: float = 1.0, evaluations: int = 0,
+               residual: float = 0.0, message: str = "") -> None:
+        self.node.publish("learner/status", LearnerStatus(
+            k=k, t=t, state=state, progress=progress, evaluations=evaluations, message=message[:2000],
+            window_k0=self.window[0], window_k1=self.window[1],
+            residual=min(residual, 1e15) if math.isfinite(residual) else 1e15))  # a diverged VI is still reported
+
+    def learn(self, k: int, t: float) -> None:
+        """Algorithm 2 on the open window: publish gains, or a refusal saying why."""
+        self.done = True
+        k0, k1 = self.window
+        self.status(k, t, "learning", message=f"window {k0}..{k1}")
+        reported = [0.0]
+
+        def progress(evaluations: int, _P: np.ndarray, residual: float) -> None:
+            if time.monotonic() - reported[0] >= 0.2:  # the ground sees iterations; the bus is not flooded
+                reported[0] = time.monotonic()
+                self.status(k, t, "learning", evaluations=evaluations, residual=residual,
+                            message=f"window {k0}..{k1}")
+
+        try:
+            missing = [j for j in range(k0, k1 + 1) if j not in self.v]
+            if missing:
+                raise LearningError(f"{len(missing)} exostate samples of the window are missing "
+                                    f"(first: step {missing[0]})")
+            window = fetch_window(self.node, self.cfg, self.window)
+            lc = learn(self.cfg, window, np.array([self.v[j] for j in range(k0, k1 + 1)]), callback=progress)
+        except (LearningError, InvalidMessageError) as exc:
+            text = f"learning refused: {exc}"
+            log(SERVICE, "error", text)
+            self.status(k, t, "refused", message=text)
+            self.node.event(2, text)
+            return
+        self.version += 1
+        self.node.publish("gains", gains_message(lc, self.cfg, self.window, self.version, k, t))
+        self.status(k, t, "published", evaluations=lc.vi.evaluations, residual=lc.vi.residual,
+                    message=lc.vi.stop_reason)
+        self.node.event(0 if lc.vi.converged else 1, f"gains v{self.version} published: {lc.vi.stop_reason}")
 
 
 def run(args) -> int:
     cfg: LearnerConfig = load_config(args.config, LearnerConfig)
     inbox: queue.Queue = queue.Queue()
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        learner = Learner(node, cfg)
         node.subscribe_queue("exostate", Exostate, inbox)  # the only per-step input: every delivery costs CPU
+        node.subscribe_queue("learner/request", RelearnRequest, inbox)
+        ParamsFollower(node, lambda values: inbox.put(("params", values)))  # applied between windows
         node.ready()
-        v: dict[int, list[float]] = {}
-        done = False
-        last_report = -1.0
+        handlers = {"exostate": learner.on_exostate, "learner/request": learner.on_request,
+                    "params": learner.apply_params}
         while not node.stop.is_set():
             try:
-                _, msg = inbox.get(timeout=0.2)
+                stream, msg = inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
-            node.last_k, node.sim_t = msg.k, msg.t
-            if cfg.k0 <= msg.k <= cfg.k1:
-                v[msg.k] = msg.v
-            if done:
-                continue
-            if msg.t - last_report >= 1.0:
-                last_report = msg.t
-                progress = min(1.0, max(0.0, (msg.k - cfg.k0) / (cfg.k1 - cfg.k0)))
-                state = "waiting" if msg.k < cfg.k0 else "collecting"
-                node.publish("learner/status", LearnerStatus(k=msg.k, t=msg.t, state=state, progress=progress,
-                                                             evaluations=0, message=""))
-            if msg.k == cfg.k1:
-                done = True
-                publish_result(node, cfg, msg, v)
+            handlers[stream](msg)
     return 0
-
-
-def publish_result(node: Node, cfg: LearnerConfig, at: Exostate, v: dict[int, list[float]]) -> None:
-    node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="learning", progress=1.0, evaluations=0,
-                                                 message=f"window {cfg.k0}..{cfg.k1}"))
-    try:
-        missing = [k for k in range(cfg.k0, cfg.k1 + 1) if k not in v]
-        if missing:
-            raise LearningError(f"{len(missing)} exostate samples of the window are missing (first: step {missing[0]})")
-        window = fetch_window(node, cfg)
-        lc = learn(cfg, window, np.array([v[k] for k in range(cfg.k0, cfg.k1 + 1)]))
-    except (LearningError, InvalidMessageError) as exc:
-        text = f"learning refused: {exc}"
-        log(SERVICE, "error", text)
-        node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="refused", progress=1.0,
-                                                     evaluations=0, message=text[:2000]))
-        node.event(2, text)
-        return
-    node.publish("gains", gains_message(lc, cfg, at.k, at.t))
-    node.publish("learner/status", LearnerStatus(k=at.k, t=at.t, state="published", progress=1.0,
-                                                 evaluations=lc.vi.evaluations, message=lc.vi.stop_reason[:2000]))
-    node.event(0 if lc.vi.converged else 1, f"gains v1 published: {lc.vi.stop_reason}")
 
 
 def main(argv: list[str] | None = None) -> NoReturn:

@@ -1,0 +1,106 @@
+"""Operator-tunable parameters: the names the services know, the store's pure core, and the services' client.
+
+One parameter store on the bus (``python -m services.params``) holds every value with its allowed range and is
+the only place a value changes: ground tools ask it through ``params/set``, it refuses anything out of range,
+publishes the whole table on ``params`` after each change and persists it. Services follow the table
+(:class:`ParamsFollower`); their JSON configurations hold the same starting values, so a run in which nobody
+tunes anything behaves exactly as without a store. A change takes effect at whatever plant step it arrives:
+operator input is not part of lockstep determinism.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from bus_schema.messages import ParamSetResult, ParamTable
+from bus_schema.runtime import Node, QueryRefusedError
+
+# name (a MAVLink param_id) -> what it sets; every service reads only the names it uses
+PARAMETERS: dict[str, str] = {
+    "CTL_THR_LIM": "controller: per-axis thrust limit, scenario length/s²",
+    "EXP_AMP": "controller: peak exploration input per axis, scenario length/s²",
+    "SAFE_STALE_S": "controller: SAFE when the estimate is older than this, s",
+    "SAFE_POS_SIGMA": "controller: SAFE when the estimate's position σ exceeds this, scenario length",
+    "SAFE_RECOVER_S": "controller: healthy this long before SAFE hands back, s",
+    "CTL_GAIN_MAX": "controller: gains with an entry larger than this are refused",
+    "LRN_WIN_S": "controller: length of the window a re-learn command opens, s",
+    "LRN_THRESHOLD": "learner: ε of the value-iteration stop rule",
+    "MAV_POS_HZ": "mavlink_bridge: LOCAL_POSITION_NED and telemetry messages per wall-clock second",
+}
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter as the store holds it."""
+
+    name: str
+    value: float
+    minimum: float
+    maximum: float
+
+
+class ParameterStore:
+    """The table of values and ranges; ``set`` is the only way a value changes."""
+
+    def __init__(self, specs: list[ParamSpec], seq: int = 0) -> None:
+        for p in specs:
+            if p.name not in PARAMETERS:
+                raise ValueError(f"unknown parameter {p.name}; known: {', '.join(PARAMETERS)}")
+            if not p.minimum <= p.value <= p.maximum:
+                raise ValueError(f"parameter {p.name} = {p.value:g} lies outside its range "
+                                 f"[{p.minimum:g}, {p.maximum:g}]")
+        self.specs = {p.name: p for p in specs}
+        self.seq = seq
+
+    def set(self, name: str, value: float) -> ParamSetResult:
+        """Change one value; out of range, unknown or non-finite is refused with the value kept and a reason."""
+        spec = self.specs.get(name)
+        if spec is None:
+            return ParamSetResult(name=name, accepted=False, value=0.0, seq=self.seq,
+                                  reason=f"no parameter named {name}")
+        if not math.isfinite(value) or not spec.minimum <= value <= spec.maximum:
+            return ParamSetResult(name=name, accepted=False, value=spec.value, seq=self.seq,
+                                  reason=f"{name} = {value:g} is outside [{spec.minimum:g}, {spec.maximum:g}]; "
+                                         f"kept {spec.value:g}")
+        if value != spec.value:
+            self.specs[name] = ParamSpec(name, float(value), spec.minimum, spec.maximum)
+            self.seq += 1
+        return ParamSetResult(name=name, accepted=True, value=float(value), seq=self.seq, reason="")
+
+    def table(self) -> ParamTable:
+        specs = list(self.specs.values())
+        return ParamTable(seq=self.seq, names=[p.name for p in specs], values=[p.value for p in specs],
+                          minimums=[p.minimum for p in specs], maximums=[p.maximum for p in specs])
+
+    @classmethod
+    def from_table(cls, table: ParamTable) -> ParameterStore:
+        specs = [ParamSpec(*row) for row in zip(table.names, table.values, table.minimums, table.maximums,
+                                                strict=True)]
+        return cls(specs, seq=table.seq)
+
+
+class ParamsFollower:
+    """A service's view of the store: the latest table, and ``apply(values)`` called whenever it changes.
+
+    It asks ``params/get`` once at start (a service that restarts mid-run learns what was tuned) and then
+    follows ``params``; a table not newer than the one held is ignored, so the two paths cannot reorder.
+    """
+
+    def __init__(self, node: Node, apply: Callable[[dict[str, float]], None], timeout_s: float = 0.5) -> None:
+        self.node, self.apply = node, apply
+        self.lock = threading.Lock()
+        self.table: ParamTable | None = None
+        node.subscribe("params", ParamTable, self.on_table)
+        with contextlib.suppress(QueryRefusedError):  # no store yet: the configuration holds until its first table
+            self.on_table(node.query("params/get", None, timeout_s))
+
+    def on_table(self, table: ParamTable) -> None:
+        with self.lock:
+            if self.table is not None and table.seq <= self.table.seq:
+                return
+            self.table = table
+        self.apply(dict(zip(table.names, table.values, strict=True)))

@@ -1,0 +1,1 @@
+"""The MAVLink bridge: telemetry, parameters and commands for ground tools (QGroundControl, MAVProxy)."""

@@ -1,0 +1,5 @@
+import sys
+
+from services.params.node import main
+
+sys.exit(main())

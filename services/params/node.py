@@ -1,0 +1,96 @@
+"""The parameter store process: ``python -m services.params``.
+
+Serves ``params/get`` (the whole table) and ``params/set`` (one change, refused outside its range), publishes
+the table on ``params`` when it starts and after every change, reports each accepted change as an event (a
+refusal goes back to the asker alone), and writes the table atomically to ``persist_path`` so that a restarted
+store keeps what operators tuned.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import threading
+from pathlib import Path
+from typing import NoReturn
+
+import msgspec
+
+from bus_schema.messages import ParamSet, ParamSetResult, ParamTable
+from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from services.common.params import ParameterStore, ParamSpec
+
+SERVICE = "params"
+
+
+class ParamsConfig(msgspec.Struct, forbid_unknown_fields=True):
+    params: list[tuple[str, float, float, float]]  # name, value, minimum, maximum
+    persist_path: str = ""  # where the table is kept across restarts; "" keeps it in memory only
+
+
+def load_store(cfg: ParamsConfig) -> ParameterStore:
+    """The persisted table when there is a readable one with the same names, else the configuration's."""
+    store = ParameterStore([ParamSpec(*row) for row in cfg.params])
+    if cfg.persist_path and Path(cfg.persist_path).exists():
+        try:
+            saved = ParameterStore.from_table(msgspec.json.decode(Path(cfg.persist_path).read_bytes(), type=ParamTable))
+        except (OSError, msgspec.DecodeError, msgspec.ValidationError, ValueError) as exc:
+            log(SERVICE, "warning", "ignoring the persisted parameters", path=cfg.persist_path, reason=str(exc))
+            return store
+        if set(saved.specs) == set(store.specs):
+            return saved
+    return store
+
+
+def persist(table: ParamTable, path: str) -> None:
+    """Write the table so that a reader sees the old file or the new one, never half of one."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as fh:
+        fh.write(msgspec.json.encode(table))
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def run(args) -> int:
+    cfg: ParamsConfig = load_config(args.config, ParamsConfig)
+    store = load_store(cfg)
+    lock = threading.Lock()  # queries arrive on Zenoh threads
+    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        def on_get(_request: None) -> ParamTable:
+            with lock:
+                return store.table()
+
+        def on_set(req: ParamSet) -> ParamSetResult:
+            with lock:
+                before = store.seq
+                old = store.specs[req.name].value if req.name in store.specs else None
+                result = store.set(req.name, req.value)
+                table = store.table()
+                if store.seq != before:
+                    if cfg.persist_path:
+                        with contextlib.suppress(OSError):  # a full disk must not stop the store serving
+                            persist(table, cfg.persist_path)
+                    node.publish("params", table)
+            if result.accepted and old != result.value:
+                node.event(0, f"parameter {req.name} set to {result.value:g} (was {old:g}) by {req.source}")
+            elif not result.accepted:  # the asker reports the refusal to its operator; an event would say it twice
+                log(SERVICE, "warning", "parameter change refused", source=req.source, reason=result.reason)
+            return result
+
+        node.serve("params/get", on_get)
+        node.serve("params/set", on_set)
+        node.ready()
+        with lock:
+            node.publish("params", store.table())  # for services that started before the store
+        node.stop.wait()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> NoReturn:
+    service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
