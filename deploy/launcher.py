@@ -146,7 +146,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     cfgs = service_configs(s, steps=steps, realtime=realtime, mavlink_url=mavlink,
                            signing_passphrase_file=signing_passphrase_file)
     cfgs.plant.record_path = str(run_dir / "record.npz")
-    cfgs.params.persist_path = str(run_dir / "params.json")
+    cfgs.params.persist_path = str(run_dir / "params-table.json")  # params.json is its configuration
     if cfgs.mavlink_bridge is not None:
         cfgs.mavlink_bridge.tlog_path = str(run_dir / "mavlink.tlog")
     services = tuple(cfgs.as_dict())  # start order: the plant last

@@ -126,3 +126,70 @@ def test_no_command_ever_exceeds_the_thrust_limit(x, mode):
         m.step(1.0, x, 100 * np.eye(6), 1.0, V)
     u = m.step(1.0, x, P_OK if mode != "safe" else 100 * np.eye(6), 1.0, V).u
     assert np.all(np.abs(u) <= LIMITS.thrust_limit)
+
+
+def tracking(m, t=130.0):
+    healthy(m, 0.0)
+    m.offer_gains(good_gains(), t)
+    return m
+
+
+def test_abort_holds_safe_until_resume_then_hands_back_after_recover_s():
+    m = tracking(machine())
+    outcome = m.command("abort", 131.0)
+    assert outcome.result == "accepted" and outcome.events == ["mode TRACK -> SAFE at t = 131.00 s: operator abort"]
+    for t in np.arange(131.0, 140.0, 0.1):  # healthy all along: an abort is never left by itself
+        r = healthy(m, t)
+        assert r.mode is Mode.SAFE and not r.u.any()
+    assert m.command("resume", 140.0).result == "accepted"
+    assert healthy(m, 140.0).mode is Mode.SAFE  # recovery counts from the resume
+    assert healthy(m, 140.5).mode is Mode.SAFE
+    assert healthy(m, 141.0).mode is Mode.TRACK
+
+
+def test_resume_without_an_abort_is_refused_with_the_reason():
+    m = tracking(machine())
+    assert m.command("resume", 131.0).result == "denied"
+    m.step(132.0, X, P_OK, 131.0, V)  # a stale estimate: SAFE on a fault
+    outcome = m.command("resume", 132.0)
+    assert outcome.result == "temporarily_rejected" and "hands back by itself" in outcome.reason
+
+
+def test_relearn_explores_around_the_held_gains_until_new_ones_arrive():
+    eta = np.array([0.001, -0.002, 0.003])
+    m = tracking(machine(explore=lambda t: eta))
+    outcome = m.command("relearn", 140.0)
+    assert outcome.result == "accepted" and outcome.events[-1].endswith("operator re-learn")
+    g = good_gains()
+    np.testing.assert_allclose(healthy(m, 140.0).u, np.clip(-g.K @ X + g.L @ V + eta, -0.05, 0.05))
+    assert m.command("relearn", 141.0).result == "temporarily_rejected"  # one window at a time
+    events = m.offer_gains(good_gains(version=2), 260.0)
+    assert events[-1].startswith("mode EXPLORE -> TRACK") and m.gains.version == 2
+    assert m.command("relearn", 261.0).result == "accepted"  # the window was answered: another may open
+
+
+def test_relearn_is_refused_in_safe_and_before_the_first_estimate():
+    m = machine()
+    assert m.command("relearn", 0.0).result == "temporarily_rejected"
+    tracking(m)
+    m.command("abort", 131.0)
+    assert m.command("relearn", 131.5).result == "denied"
+
+
+def test_a_learner_refusal_closes_the_window():
+    m = machine()
+    healthy(m, 0.0)
+    assert m.command("relearn", 1.0).result == "temporarily_rejected"  # the first window is open
+    m.learner_refused("rank condition")
+    assert m.command("relearn", 2.0).result == "accepted" and m.mode is Mode.EXPLORE
+
+
+def test_exploration_peak_can_be_retuned():
+    from services.common.exploration import ExplorationSignal
+
+    eta = ExplorationSignal.sum_of_sines(axes=3, tones=8, band=(0.1, 2.0), peak=0.04, seed=3)
+    assert eta.peak == pytest.approx(0.04)
+    half = eta.with_peak(0.02)
+    t = np.linspace(0, 100, 1001)
+    np.testing.assert_allclose([half(x) for x in t], [0.5 * eta(x) for x in t], rtol=1e-12)
+    assert not eta.with_peak(0.0)(1.0).any()

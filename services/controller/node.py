@@ -114,7 +114,8 @@ class Controller:
             if "EXP_AMP" in changed:
                 self.machine.exploration = self.machine.exploration.with_peak(changed["EXP_AMP"])
             self.window_s = changed.get("LRN_WIN_S", self.window_s)
-            self.node.event(0, f"parameters in effect from step {self.node.last_k + 1} (t = {self.node.sim_t:.2f} s): "
+            k_next = (self.node.last_k // self.cfg.hold + 1) * self.cfg.hold  # the next command computed
+            self.node.event(0, f"parameters in effect from step {k_next} (t = {k_next * self.cfg.dt:.2f} s): "
                                + ", ".join(f"{n} {v:g}" for n, v in changed.items()))
 
     def settings(self) -> dict[str, float]:

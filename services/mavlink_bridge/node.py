@@ -124,6 +124,7 @@ class Bridge:
                 key = signing_key(fh.read().strip())
             self.link.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self.allow_unsigned)
         self.chunk_id = 0
+        self.notes: list[str] = []  # said on the link after parsing (pymavlink calls allow_unsigned mid-parse)
         self.next_beat = self.next_position = 0.0
 
     # -- bookkeeping -------------------------------------------------------------------------------------
@@ -136,9 +137,12 @@ class Bridge:
         self.bump(f"sent_{msg.get_type()}")
 
     def allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        """pymavlink asks for every message without a valid signature (unsigned, or signed with another key)."""
         allowed = msg_id in core.UNSIGNED_ALLOWED
         if not allowed:
-            self.bump("dropped_unsigned")
+            self.bump("dropped_unauthenticated")
+            name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else f"message {msg_id}"
+            self.notes.append(f"dropped {name} without a valid signature: sign it with this vehicle's key")
         return allowed
 
     def send(self, msg: Any) -> None:
@@ -157,7 +161,7 @@ class Bridge:
             with view.lock:
                 mode = view.mode
             self.send(core.heartbeat(mode))
-            link_errors = self.counts.get("dropped_unsigned", 0) + self.counts.get("dropped_bad", 0)
+            link_errors = self.counts.get("dropped_unauthenticated", 0) + self.counts.get("dropped_bad", 0)
             self.send(core.sys_status(tuple(self.cfg.services), view.healthy(), mode, view.invalid_total(),
                                       link_errors))
         rate = view.params.get("MAV_POS_HZ", self.cfg.position_rate_hz)
@@ -171,6 +175,9 @@ class Bridge:
             params = dict(view.params)
         for e in events:
             self.say(SEVERITIES[e.severity], f"[{e.source}] {e.text}")
+        notes, self.notes = self.notes, []
+        for note in notes:
+            self.say("warning", note)
         names = list(params)
         for name in sorted(changed):  # ground tools expect PARAM_VALUE whenever a value changes
             self.send(core.param_value(name, params[name], names.index(name), len(names)))
@@ -311,7 +318,8 @@ def run(args) -> int:
         try:
             bridge.serve()
         finally:
-            node.counters.extra["mavlink"] = {**bridge.counts, "events_dropped": view.events_dropped}
+            node.counters.extra["mavlink"] = {**bridge.counts, "events_dropped": view.events_dropped,
+                                              "bad_signatures": bridge.mav.signing.badsig_count}
             bridge.close()
     return 0
 

@@ -1,0 +1,79 @@
+"""What the bus tests share: process checks, waiting on a predicate, and one service started as its own process."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); it has ended all the same
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split()[2] != "Z"
+
+
+def children_of(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().split()
+        except OSError:
+            continue
+        if int(fields[3]) == pid and fields[2] != "Z":
+            kids.append(int(fields[0]))
+    return kids
+
+
+def wait_until(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.05)
+
+
+class ServiceProcess:
+    """``python -m <module>`` with its JSON configuration, on Zenoh connecting to ``hub``; always ended on exit."""
+
+    def __init__(self, module: str, config: msgspec.Struct, folder: Path, hub: str, vehicle: str = "deputy") -> None:
+        name = module.rsplit(".", 1)[-1]
+        self.config_path = folder / f"{name}.json"
+        self.config_path.write_bytes(msgspec.json.encode(config))
+        self.log_path = folder / f"{name}.log"
+        self.argv = [sys.executable, "-m", module, "--vehicle", vehicle, "--connect", hub, "--listen",
+                     "tcp/127.0.0.1:0", "--config", str(self.config_path)]
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> ServiceProcess:
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+        return self
+
+    def stop(self) -> int:
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+    def __enter__(self) -> ServiceProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
