@@ -3,7 +3,9 @@
 * lockstep: simulated seconds per wall second of `adpdock run` (four processes, real Zenoh on loopback) and
   of the in-process loop over the same cores and scenario, measured in the same run, and their ratio;
 * latency: in real-time mode at 100 Hz, wall time from the plant publishing step k's measurement to the
-  plant holding command k (measurement → estimator → controller → plant), p50 and p99, and deadline misses.
+  plant holding command k (measurement → estimator → controller → plant), p50 and p99, and deadline misses;
+* the MAVLink bridge's cost: the same two runs again with the bridge on and MAVProxy connected as the ground
+  station, beside the runs without it (lockstep speed ratio, real-time latency).
 
     python benchmarks/bench_pipeline.py [--json] [--lockstep-s S] [--realtime-s S]
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -65,6 +68,49 @@ def raw_zenoh_round_trip(samples: int = 3000) -> np.ndarray:
     return np.array(times[100:])
 
 
+class GroundStation:
+    """MAVProxy on udpin:127.0.0.1:<port>, headless, ended on exit."""
+
+    def __init__(self, folder: Path) -> None:
+        import socket
+        import subprocess
+
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            self.port = sock.getsockname()[1]
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(sys.executable).parent / "mavproxy.py"), f"--master=udpin:127.0.0.1:{self.port}",
+             f"--state-basedir={folder}", "--aircraft=bench", "--cmd=set param_ftp 0"],
+            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=folder)
+
+    def __enter__(self) -> GroundStation:
+        return self
+
+    def cpu_s(self) -> float:
+        """MAVProxy's CPU time so far (user + system), from /proc."""
+        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def __exit__(self, *exc: object) -> None:
+        import subprocess
+
+        self.proc.stdin.write(b"exit\n")
+        self.proc.stdin.flush()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def realtime_latency(run: dict) -> dict:
+    lat = np.load(Path(run["run_dir"]) / "record.npz")["latency"]
+    ok = lat[np.isfinite(lat)]
+    return {"steps": int(lat.size), "deadline_misses": int(lat.size - ok.size),
+            "latency_ms_p50": 1e3 * float(np.percentile(ok, 50)), "latency_ms_p99": 1e3 * float(np.percentile(ok, 99)),
+            "latency_ms_max": 1e3 * float(ok.max())}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true")
@@ -81,9 +127,15 @@ def main() -> int:
         multi = args.lockstep_s / lockstep_wall
         lock_lat = np.load(Path(bus["run_dir"]) / "record.npz")["latency"]
         rt = run_mission(s, duration_s=args.realtime_s, realtime=True, runs_dir=Path(tmp))
-        lat = np.load(Path(rt["run_dir"]) / "record.npz")["latency"]
-    ok = lat[np.isfinite(lat)]
+        with GroundStation(Path(tmp)) as gcs:
+            link = f"udpout:127.0.0.1:{gcs.port}"
+            cpu0 = gcs.cpu_s()
+            bus_mav = run_mission(s, duration_s=args.lockstep_s, runs_dir=Path(tmp), mavlink=link)
+            mavproxy_cpu = gcs.cpu_s() - cpu0
+            rt_mav = run_mission(s, duration_s=args.realtime_s, realtime=True, runs_dir=Path(tmp), mavlink=link)
+        rt_report, rt_mav_report = realtime_latency(rt), realtime_latency(rt_mav)
     floor = raw_zenoh_round_trip()
+    multi_mav = args.lockstep_s / (bus_mav["wall_s"] - bus_mav["startup_s"])
     report = {
         "machine": machine(),
         "scenario": "docking",
@@ -92,10 +144,13 @@ def main() -> int:
                      "in_process_x_realtime": in_process, "ratio_multi_to_in_process": multi / in_process,
                      "startup_s": bus["startup_s"], "step_latency_ms_p50": 1e3 * float(np.median(lock_lat))},
         "raw_zenoh_round_trip_ms": {"p50": 1e3 * float(np.median(floor)), "p99": 1e3 * float(np.percentile(floor, 99))},
-        "realtime": {"wall_s": args.realtime_s, "steps": int(lat.size), "deadline_misses": int(lat.size - ok.size),
-                     "latency_ms_p50": 1e3 * float(np.percentile(ok, 50)),
-                     "latency_ms_p99": 1e3 * float(np.percentile(ok, 99)),
-                     "latency_ms_max": 1e3 * float(ok.max())},
+        "realtime": {"wall_s": args.realtime_s, **rt_report},
+        "lockstep_cpu_s": bus["cpu_s"],
+        "mavlink": {"lockstep_x_realtime": multi_mav, "ratio_to_without": multi_mav / multi,
+                    "lockstep_cpu_s": {**bus_mav["cpu_s"], "mavproxy": mavproxy_cpu},
+                    "realtime": rt_mav_report,
+                    "p99_ratio_to_without": rt_mav_report["latency_ms_p99"] / rt_report["latency_ms_p99"],
+                    "messages_sent": sum(v for k, v in (rt_mav["mavlink"] or {}).items() if k.startswith("sent_"))},
     }
     if args.json:
         json.dump(report, sys.stdout, indent=1)
@@ -109,6 +164,14 @@ def main() -> int:
         print(f"real time: {r['steps']} steps, measurement → command latency p50 {r['latency_ms_p50']:.3f} ms, "
               f"p99 {r['latency_ms_p99']:.3f} ms, max {r['latency_ms_max']:.3f} ms, "
               f"{r['deadline_misses']} deadline misses")
+        mv = report["mavlink"]
+        print(f"with the MAVLink bridge and MAVProxy connected: lockstep {mv['lockstep_x_realtime']:.1f}× real time "
+              f"({mv['ratio_to_without']:.3f} of without); real time p50 {mv['realtime']['latency_ms_p50']:.3f} ms, "
+              f"p99 {mv['realtime']['latency_ms_p99']:.3f} ms ({mv['p99_ratio_to_without']:.2f}× without), "
+              f"{mv['realtime']['deadline_misses']} deadline misses, {mv['messages_sent']} MAVLink messages sent")
+        cpu = ", ".join(f"{k} {v:.1f}" for k, v in mv["lockstep_cpu_s"].items())
+        print(f"CPU seconds over the lockstep run with the bridge: {cpu} (without it: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in report["lockstep_cpu_s"].items()) + ")")
         z = report["raw_zenoh_round_trip_ms"]
         print(f"baseline: raw Zenoh round trip (2 hops, 120 B, no codec) p50 {z['p50']:.3f} ms, p99 {z['p99']:.3f} ms; "
               f"one plant step is 3 hops")

@@ -257,7 +257,7 @@ class Node:
         """
         self.stop.set()
         self._beat.join(timeout=2.0)
-        self._log("info", "stopped", **self.counts())
+        self._log("info", "stopped", cpu_s=round(time.process_time(), 3), **self.counts())
         finished = threading.Event()
 
         def teardown() -> None:

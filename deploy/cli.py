@@ -179,8 +179,15 @@ def _print_run_summary(r: dict) -> None:
           f"{r['final_relative_speed']:.3g}, delta-v {r['delta_v']:.4g}")
     for name in r["messages"]:
         bad = sum(r["invalid"][name].values())
-        print(f"  {name:<10} pid {r['pids'][name]:<7} published {sum(r['messages'][name].values()):>7}, "
+        print(f"  {name:<14} pid {r['pids'][name]:<7} published {sum(r['messages'][name].values()):>7}, "
               f"invalid received {bad}")
+    if r.get("mavlink"):
+        link = r["mavlink"]
+        sent = sum(v for k, v in link.items() if k.startswith("sent_"))
+        heard = sum(v for k, v in link.items() if k.startswith("received_"))
+        dropped = link.get("dropped_bad", 0) + link.get("dropped_unauthenticated", 0)
+        print(f"  MAVLink: sent {sent}, received {heard}, dropped {dropped} (bad or unsigned); "
+              f"log {Path(r['run_dir']) / 'mavlink.tlog'}")
     for event in r["events"]:
         print(f"  event: {event}")
     print(f"  run folder: {r['run_dir']}")

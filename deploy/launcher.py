@@ -127,6 +127,7 @@ def service_counts(log_path: Path) -> dict[str, Any]:
                 with contextlib.suppress(json.JSONDecodeError):
                     record = json.loads(line)
                     counts = {k: record.get(k, {}) for k in ("received", "invalid", "published", "mavlink")}
+                    counts["cpu_s"] = record.get("cpu_s")
     return counts
 
 
@@ -194,6 +195,23 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     return summary
 
 
+def _final_params(run_dir: Path) -> dict[str, float] | None:
+    """The parameter values at the end: the store's persisted table once anything was tuned, else the starting
+    values of its configuration (None if neither can be read)."""
+    path = run_dir / "params-table.json"
+    if not path.exists():
+        try:
+            cfg = json.loads((run_dir / "params.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        return {name: value for name, value, _lo, _hi in cfg["params"]}
+    try:
+        table = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return dict(zip(table["names"], table["values"], strict=True))
+
+
 def _check_hung(group: ProcessGroup, telemetry: Telemetry, services: tuple[str, ...]) -> None:
     hung = telemetry.stale(services, HEARTBEAT_STALE_S)
     if hung:
@@ -248,6 +266,8 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "received": {name: c.get("received", {}) for name, c in counts.items()},
         "invalid": {name: c.get("invalid", {}) for name, c in counts.items()},
         "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
+        "cpu_s": {name: c.get("cpu_s") for name, c in counts.items()},  # each service's CPU time, as it stopped
+        "params": _final_params(run_dir),
         "events": [f"[{e.source}] {e.text}" for e in tm.events],
         "pids": {name: p.pid for name, p in group.procs.items()},
         "exit_codes": codes,

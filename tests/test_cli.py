@@ -82,7 +82,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, toml, message):
 
 
 RUN_KEYS = {"K", "L", "reference", "errors", "final_tracking_error", "final_relative_speed", "docked", "delta_v",
-            "messages", "invalid", "pids", "wall_s", "sim_s"}
+            "messages", "invalid", "pids", "wall_s", "sim_s", "params", "cpu_s", "mavlink"}
 
 
 def test_run_json_contract_through_the_real_command(tmp_path):
@@ -104,6 +104,12 @@ def test_run_json_contract_through_the_real_command(tmp_path):
     (["run", "docking", "--duration", "-1"], "--duration must be a positive number"),
     (["run", "docking", "--duration", "soon"], "invalid float value: 'soon'"),
     (["run", "nosuch"], "no built-in scenario named 'nosuch'"),
+    (["run", "docking", "--mavlink", "udp://localhost"], "--mavlink 'udp://localhost' is not a link; give udpout:"),
+    (["run", "docking", "--mavlink", "udpout:127.0.0.1:99999"], "is not a link"),
+    (["run", "docking", "--mavlink-passphrase-file", "/etc/hostname"], "add --mavlink as well"),
+    (["run", "docking", "--mavlink", "--mavlink-passphrase-file", "/no/such/file"],
+     "--mavlink-passphrase-file /no/such/file: cannot read it"),
+    (["run", "docking", "--mavlink", "--mavlink-passphrase-file", "/dev/null"], "is empty; write the signing"),
 ])
 def test_run_usage_errors_exit_2_in_one_line(args, message):
     proc = run_cli(*args)

@@ -195,19 +195,27 @@ def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavprox
     assert heartbeats == sent["sent_HEARTBEAT"] >= 20
     # one set taken; MAVProxy tries a refused set again until it gives up, each try refused
     assert sent["received_PARAM_SET"] >= 2 and sent["param_refused"] == sent["received_PARAM_SET"] - 1
+    assert result["params"]["CTL_THR_LIM"] == pytest.approx(0.01) and result["params"]["EXP_AMP"] == 0.04
 
 
-def test_with_signing_only_signed_commands_are_taken(mavproxy, tmp_path):
+def test_with_signing_only_signed_commands_are_taken(tmp_path):
     """Signing on (MAVProxy's key derivation): an unsigned command and one signed with another key are dropped,
-    counted and said; the same command signed with the vehicle's key is acknowledged and acted on."""
-    port, gcs = mavproxy
+    counted and said; the same command signed with the vehicle's key is acknowledged and acted on. MAVProxy
+    joins a run already under way and still gets the parameter list."""
+    port, hub = free_udp_port(), free_port()
     secret = tmp_path / "passphrase"
     secret.write_text("adpdock-signing-test\n")  # MAVProxy takes a passphrase of one word
     thread, result = fly(load_scenario("docking"), duration_s=15.0, realtime=True, runs_dir=tmp_path / "runs",
-                         hub_port=free_port(), mavlink=f"udpout:127.0.0.1:{port}",
-                         signing_passphrase_file=str(secret))
+                         hub_port=hub, mavlink=f"udpout:127.0.0.1:{port}", signing_passphrase_file=str(secret))
+    truth: list[Truth] = []
+    gcs = None
     try:
-        gcs.wait_for(r"Detected vehicle 1:1", timeout_s=60)
+        with Node("clock", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{hub}",)), quiet=True) as clock:
+            clock.subscribe("truth", Truth, truth.append)
+            wait_until(lambda: truth and truth[-1].t > 1.0, 60, "the run under way")
+        gcs = MAVProxy(port, tmp_path)
+        gcs.wait_for(r"Detected vehicle 1:1", timeout_s=30)
+        gcs.wait_for(r"Received 9 parameters")
         mark = gcs.send("long DO_SET_MODE 1 3")
         gcs.wait_for(r"AP: dropped COMMAND_LONG without a valid signature", mark)
         gcs.send("signing key another-passphrase")
@@ -217,6 +225,8 @@ def test_with_signing_only_signed_commands_are_taken(mavproxy, tmp_path):
         gcs.wait_for(r"Got COMMAND_ACK: DO_SET_MODE: ACCEPTED", mark)
         gcs.wait_for(r"AP: \[controller\] mode EXPLORE -> SAFE at t = [\d.]+ s: operator abort", mark)
     finally:
+        if gcs is not None:
+            gcs.close()
         thread.join(timeout=90)
     assert not thread.is_alive()
     # MAVProxy's own unsigned requests at start are dropped too; the wrongly signed command shows as a bad signature

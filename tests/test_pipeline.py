@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -16,13 +17,15 @@ import msgspec
 import numpy as np
 import pytest
 
-from bus_schema.messages import Event, ThrustCommand
+from bus_schema.messages import Event, GainSet, OperatorCommand, ThrustCommand
 from bus_schema.runtime import BusConfig, Node
 from deploy import launcher
 from deploy.closed_loop import fly_mission
 from deploy.launcher import LaunchError, free_port, run_mission
 from deploy.scenario import load_scenario
+from numerics.metrics import relative_error
 from services.controller.core import Mode
+from sim_bridge.oracle import optimum
 from tests.support import alive, children_of, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,8 +33,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def docking_run(tmp_path_factory):
+    """The docking mission with the MAVLink bridge sending to a port where no ground station listens."""
     s = load_scenario("docking")
-    return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        nobody = sock.getsockname()[1]  # closed again before the run: nothing listens there
+    return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"), mavlink=f"udpout:127.0.0.1:{nobody}")
 
 
 def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
@@ -42,7 +49,7 @@ def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     assert r["final_tracking_error"] < 0.05 and r["final_relative_speed"] < 0.01
     assert r["max_thrust"] <= 0.05 + 1e-12
     assert r["mode"] == "TRACK"
-    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner"}
+    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner", "mavlink_bridge"}
     assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000
     assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000
     assert all(not sum(v.values()) for v in r["invalid"].values())
@@ -55,7 +62,8 @@ def test_every_process_has_ended(docking_run):
 
 
 def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run):
-    """Same seed, same run: the multi-process lockstep record is the in-process baseline's, exactly."""
+    """Same seed, same run: the multi-process lockstep record is the in-process baseline's, exactly — with the
+    MAVLink bridge running and no ground station there: the bridge changes nothing on board."""
     s, r = docking_run
     record = np.load(Path(r["run_dir"]) / "record.npz")
     baseline = fly_mission(s)
@@ -64,7 +72,14 @@ def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run):
     assert r["K"] == baseline["K"] and r["L"] == baseline["L"]
 
 
+def test_the_bridge_kept_sending_with_nobody_listening(docking_run):
+    _, r = docking_run
+    assert r["mavlink"]["sent_HEARTBEAT"] >= 20 and r["mavlink"]["sent_LOCAL_POSITION_NED"] > 0
+    assert sum(r["messages"]["mavlink_bridge"].values()) == 0  # it publishes nothing on the bus
+
+
 def test_a_second_lockstep_run_repeats_the_first(docking_run, tmp_path):
+    """Without the bridge this time: the same steps, bit for bit."""
     s, first = docking_run
     second = run_mission(s, duration_s=20.0, runs_dir=tmp_path)
     a = np.load(Path(first["run_dir"]) / "record.npz")
@@ -83,25 +98,29 @@ def test_invalid_messages_on_every_subscribed_key_are_dropped_counted_and_report
     thread.start()
     events: list[Event] = []
     targets = {"sensor": "estimator", "cmd/thrust": "plant", "estimate": "controller", "exostate": "learner",
-               "gains": "controller", "learner/status": "controller"}
+               "gains": "controller", "learner/status": "controller", "learner/request": "learner",
+               "params": "controller"}
+    queries = {"estimator/smoothed": "estimator", "controller/command": "controller", "params/set": "params"}
     with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
         tester.subscribe("events", Event, events.append)
-        wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
+        wait_until(lambda: not tester.wait_for(["plant", "params", "estimator", "controller", "learner"], 0.2), 60,
                    "every service live")
         for stream in targets:
             pub = tester.session.declare_publisher(tester.key(stream))
             pub.put(b"\x00 not msgpack at all")
             pub.put(msgspec.msgpack.encode({"k": 1, "t": float("nan")}))
             pub.undeclare()
-        replies = list(tester.session.get(tester.key("estimator/smoothed"), payload=b"junk", timeout=5.0))
-        assert replies and replies[0].err is not None
+        for query in queries:
+            replies = list(tester.session.get(tester.key(query), payload=b"junk", timeout=5.0))
+            assert replies and replies[0].err is not None, query
         wait_until(lambda: all(any(f"on adpdock/deputy/{k}" in e.text for e in events) for k in targets), 30,
                    "an event naming every key")
     thread.join(timeout=120)
     assert not thread.is_alive()
     for stream, service in targets.items():
         assert result["invalid"][service].get(stream, 0) >= 2, (stream, service, result["invalid"])
-    assert result["invalid"]["estimator"].get("estimator/smoothed", 0) >= 1
+    for query, service in queries.items():
+        assert result["invalid"][service].get(query, 0) >= 1, (query, service, result["invalid"])
     assert result["sim_s"] == 40.0 and result["exit_codes"]["plant"] == 0  # the run carried on to its end
     assert not [pid for pid in result["pids"].values() if alive(pid)]
 
@@ -224,3 +243,34 @@ def test_learner_refuses_a_window_too_short_for_the_rank_condition_and_says_how_
     assert "lengthen learning.duration_s" in refusal[0]
     assert r["K"] is None and r["mode"] == "EXPLORE"
     assert r["exit_codes"]["plant"] == 0  # no gains, no barrier deadlock: the run flew to its end
+
+
+def test_an_operator_relearn_learns_a_second_window_and_swaps_its_gains_in(tmp_path):
+    """After v1, an operator's re-learn (controller/command) explores around the held gains over a new window;
+    the learner answers with v2, within 1 % of the oracle, which the controller tracks on to docking."""
+    s = load_scenario("docking")
+    port = free_port()
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(run_mission(s, duration_s=320.0, runs_dir=tmp_path,
+                                                                       hub_port=port)))
+    thread.start()
+    releases: list[GainSet] = []
+    with Node("operator", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as operator:
+        operator.subscribe("gains", GainSet, releases.append)
+        wait_until(lambda: releases, 120, "gains v1")
+        early = operator.query("controller/command", OperatorCommand(command="resume", source="test"), 5.0)
+        assert early.result == "denied"  # nothing was aborted
+        answer = operator.query("controller/command", OperatorCommand(command="relearn", source="test"), 5.0)
+        assert answer.result == "accepted"
+        again = operator.query("controller/command", OperatorCommand(command="relearn", source="test"), 5.0)
+        assert again.result == "temporarily_rejected" and "already open" in again.reason
+        wait_until(lambda: len(releases) == 2 or not thread.is_alive(), 120, "gains v2")
+    thread.join(timeout=120)
+    assert not thread.is_alive() and [g.version for g in releases] == [1, 2]
+    v1, v2 = releases
+    assert v2.window_k0 > v1.window_k1 and v2.window_k1 - v2.window_k0 == s.steps  # LRN_WIN_S = the first's
+    best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
+    assert relative_error(np.array(v2.K).reshape(3, 6), best.K) < 0.01
+    assert relative_error(np.array(v2.L).reshape(3, 3), best.L) < 0.01
+    assert result["docked"] and result["mode"] == "TRACK"
+    assert any("gains v2 validated" in e for e in result["events"])

@@ -151,6 +151,7 @@ class Learner:
         self.done = True
         k0, k1 = self.window
         self.status(k, t, "learning", message=f"window {k0}..{k1}")
+        self.node.event(0, f"learning started on steps {k0}..{k1} ({(k1 - k0) * self.cfg.dt:g} s of data)")
         reported = [0.0]
 
         def progress(evaluations: int, _P: np.ndarray, residual: float) -> None:
