@@ -5,10 +5,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import msgspec
+
+from deploy.launcher import run_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,6 +44,15 @@ def wait_until(predicate, timeout_s: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
         time.sleep(0.05)
+
+
+def fly(s, **kwargs) -> tuple[threading.Thread, dict]:
+    """``run_mission(s, **kwargs)`` on a thread, so that a test can act on the bus during the run; the summary
+    lands in the returned dict when the thread ends."""
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(run_mission(s, **kwargs)))
+    thread.start()
+    return thread, result
 
 
 class ServiceProcess:

@@ -25,9 +25,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from bus_schema.messages import Truth
 from bus_schema.runtime import BusConfig, Node
 from deploy.configs import service_configs
-from deploy.launcher import free_port, run_mission
+from deploy.launcher import free_port
 from deploy.scenario import load_scenario
-from tests.support import ServiceProcess, alive, wait_until
+from tests.support import ServiceProcess, alive, fly, wait_until
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
 
@@ -98,13 +98,6 @@ def mavproxy(tmp_path):
     gcs = MAVProxy(port, tmp_path)
     yield port, gcs
     gcs.close()
-
-
-def fly(s, **kwargs) -> tuple[threading.Thread, dict]:
-    result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(run_mission(s, **kwargs)))
-    thread.start()
-    return thread, result
 
 
 def event_step(events: list[str], pattern: str) -> int:

@@ -26,7 +26,7 @@ from deploy.scenario import load_scenario
 from numerics.metrics import relative_error
 from services.controller.core import Mode
 from sim_bridge.oracle import optimum
-from tests.support import alive, children_of, wait_until
+from tests.support import alive, children_of, fly, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -92,10 +92,7 @@ def test_invalid_messages_on_every_subscribed_key_are_dropped_counted_and_report
     """Garbage and well-formed-but-wrong messages on each key a service subscribes to; all keep running."""
     s = load_scenario("docking")
     port = free_port()
-    result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(run_mission(s, duration_s=40.0, runs_dir=tmp_path,
-                                                                       hub_port=port)))
-    thread.start()
+    thread, result = fly(s, duration_s=40.0, runs_dir=tmp_path, hub_port=port)
     events: list[Event] = []
     targets = {"sensor": "estimator", "cmd/thrust": "plant", "estimate": "controller", "exostate": "learner",
                "gains": "controller", "learner/status": "controller", "learner/request": "learner",
@@ -177,10 +174,7 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
     commands zero thrust, and hands back once estimates flow again (SIGCONT)."""
     s = load_scenario("docking")
     port = free_port()
-    result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(run_mission(s, duration_s=12.0, realtime=True,
-                                                                       runs_dir=tmp_path, hub_port=port)))
-    thread.start()
+    thread, result = fly(s, duration_s=12.0, realtime=True, runs_dir=tmp_path, hub_port=port)
     events: list[Event] = []
     modes: list[int] = []  # every command carries the mode it was flown in: a stream no test can miss
     with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
@@ -250,10 +244,7 @@ def test_an_operator_relearn_learns_a_second_window_and_swaps_its_gains_in(tmp_p
     the learner answers with v2, within 1 % of the oracle, which the controller tracks on to docking."""
     s = load_scenario("docking")
     port = free_port()
-    result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(run_mission(s, duration_s=320.0, runs_dir=tmp_path,
-                                                                       hub_port=port)))
-    thread.start()
+    thread, result = fly(s, duration_s=320.0, runs_dir=tmp_path, hub_port=port)
     releases: list[GainSet] = []
     with Node("operator", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as operator:
         operator.subscribe("gains", GainSet, releases.append)
