@@ -99,6 +99,16 @@ class ProcessGroup:
             self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                                 env=env)
 
+    def stop_one(self, name: str, grace_s: float = 10.0) -> int:
+        """SIGTERM one process and wait for it (SIGKILL after ``grace_s``)."""
+        p = self.procs[name]
+        p.send_signal(signal.SIGTERM)
+        try:
+            return p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            return p.wait()
+
     def dead(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
@@ -134,11 +144,12 @@ def service_counts(log_path: Path) -> dict[str, Any]:
 def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool = False, vehicle: str = "deputy",
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
-                signing_passphrase_file: str = "") -> dict[str, Any]:
+                signing_passphrase_file: str = "", stop: threading.Event | None = None) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
-    others, so the bridge sees the whole run."""
+    others, so the bridge sees the whole run. Setting ``stop`` ends the run early but cleanly: the plant stops
+    first (writing its record of the steps flown), then the rest, and the summary covers what was flown."""
     duration = duration_s or s.run_duration_s
     steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -176,6 +187,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
             _wait_live(ground, group, telemetry, services, start_timeout_s)
             live_s = time.monotonic() - started
             while group.procs["plant"].poll() is None:
+                if stop is not None and stop.is_set():
+                    group.stop_one("plant")
+                    break
                 died = {n: c for n, c in group.dead().items() if n != "plant"}
                 if died:
                     name, code = next(iter(died.items()))
@@ -190,7 +204,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         finally:
             codes = group.stop()
     wall_s = time.monotonic() - started
-    summary = _summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s, steps=steps)
+    summary = _summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s)
+    summary["stopped_early"] = stop is not None and stop.is_set()
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -250,7 +265,7 @@ def _progress_line(tm: Telemetry, s: Scenario, steps: int) -> str:
 
 
 def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, codes: dict[str, int], *,
-             wall_s: float, live_s: float, steps: int) -> dict[str, Any]:
+             wall_s: float, live_s: float) -> dict[str, Any]:
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
     record = dict(np.load(run_dir / "record.npz"))
     g = tm.gains
@@ -273,6 +288,6 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "exit_codes": codes,
         "wall_s": wall_s,
         "startup_s": live_s,
-        "sim_s": steps * s.dt,
+        "sim_s": len(record["t"]) * s.dt,  # the steps flown
         "run_dir": str(run_dir),
     }

@@ -115,9 +115,9 @@ def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavprox
     an abort is acknowledged and holds SAFE (zero thrust) until resume, anything else is UNSUPPORTED."""
     port, gcs = mavproxy
     s = load_scenario("docking")
-    hub = free_port()
-    thread, result = fly(s, duration_s=25.0, realtime=True, runs_dir=tmp_path / "runs", hub_port=hub,
-                         mavlink=f"udpout:127.0.0.1:{port}")
+    hub, done = free_port(), threading.Event()
+    thread, result = fly(s, duration_s=200.0, realtime=True, runs_dir=tmp_path / "runs", hub_port=hub,
+                         mavlink=f"udpout:127.0.0.1:{port}", stop=done)
     truth: list[Truth] = []
     try:
         gcs.wait_for(r"Detected vehicle 1:1", timeout_s=60)
@@ -140,14 +140,15 @@ def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavprox
         mark = gcs.send("long NAV_LAND")
         gcs.wait_for(r"Got COMMAND_ACK: NAV_LAND: UNSUPPORTED", mark)
         gcs.send("long REQUEST_MESSAGE 148")  # MAVProxy does not print this ACK; its log shows it below
+        mark = gcs.send("wp list")  # not last: MAVProxy's log may lose what arrives just before it exits
+        gcs.wait_for(r"Requesting 0 waypoints", mark)
         mark = gcs.send("long DO_SET_MODE 1 2")
         gcs.wait_for(r"Got COMMAND_ACK: DO_SET_MODE: ACCEPTED", mark)
         gcs.wait_for(r"AP: \[controller\] mode SAFE -> EXPLORE at t = [\d.]+ s: healthy for 1 s", mark)
-        mark = gcs.send("wp list")
-        gcs.wait_for(r"Requesting 0 waypoints|No waypoints|0 waypoints", mark)
     finally:
+        done.set()  # the run ends here, whatever its duration: the test never races the clock
         thread.join(timeout=90)
-    assert not thread.is_alive() and result["exit_codes"]["plant"] == 0
+    assert not thread.is_alive() and result["exit_codes"]["plant"] == 0 and result["stopped_early"]
     assert not [pid for pid in result["pids"].values() if alive(pid)]
 
     # The parameter took effect on board: from the step the controller named, no axis exceeds 0.01 m/s²;
@@ -185,7 +186,7 @@ def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavprox
     heartbeats = 0
     while (m := tlog.recv_match()) is not None:
         heartbeats += m.get_type() == "HEARTBEAT"
-    assert heartbeats == sent["sent_HEARTBEAT"] >= 20
+    assert heartbeats == sent["sent_HEARTBEAT"] >= 5
     # one set taken; MAVProxy tries a refused set again until it gives up, each try refused
     assert sent["received_PARAM_SET"] >= 2 and sent["param_refused"] == sent["received_PARAM_SET"] - 1
     assert result["params"]["CTL_THR_LIM"] == pytest.approx(0.01) and result["params"]["EXP_AMP"] == 0.04
@@ -195,11 +196,12 @@ def test_with_signing_only_signed_commands_are_taken(tmp_path):
     """Signing on (MAVProxy's key derivation): an unsigned command and one signed with another key are dropped,
     counted and said; the same command signed with the vehicle's key is acknowledged and acted on. MAVProxy
     joins a run already under way and still gets the parameter list."""
-    port, hub = free_udp_port(), free_port()
+    port, hub, done = free_udp_port(), free_port(), threading.Event()
     secret = tmp_path / "passphrase"
     secret.write_text("adpdock-signing-test\n")  # MAVProxy takes a passphrase of one word
-    thread, result = fly(load_scenario("docking"), duration_s=15.0, realtime=True, runs_dir=tmp_path / "runs",
-                         hub_port=hub, mavlink=f"udpout:127.0.0.1:{port}", signing_passphrase_file=str(secret))
+    thread, result = fly(load_scenario("docking"), duration_s=200.0, realtime=True, runs_dir=tmp_path / "runs",
+                         hub_port=hub, mavlink=f"udpout:127.0.0.1:{port}", signing_passphrase_file=str(secret),
+                         stop=done)
     truth: list[Truth] = []
     gcs = None
     try:
@@ -220,6 +222,7 @@ def test_with_signing_only_signed_commands_are_taken(tmp_path):
     finally:
         if gcs is not None:
             gcs.close()
+        done.set()
         thread.join(timeout=90)
     assert not thread.is_alive()
     # MAVProxy's own unsigned requests at start are dropped too; the wrongly signed command shows as a bad signature

@@ -88,6 +88,9 @@ class ParamsFollower:
 
     It asks ``params/get`` once at start (a service that restarts mid-run learns what was tuned) and then
     follows ``params``; a table not newer than the one held is ignored, so the two paths cannot reorder.
+    A service that started before the store may miss the store's first table (it publishes it before it has
+    heard of every subscriber); that changes nothing, since the values equal the configuration's, but one that
+    needs the table itself (the MAVLink bridge) calls :meth:`refresh`.
     """
 
     def __init__(self, node: Node, apply: Callable[[dict[str, float]], None], timeout_s: float = 0.5) -> None:
@@ -95,8 +98,14 @@ class ParamsFollower:
         self.lock = threading.Lock()
         self.table: ParamTable | None = None
         node.subscribe("params", ParamTable, self.on_table)
-        with contextlib.suppress(QueryRefusedError):  # no store yet: the configuration holds until its first table
-            self.on_table(node.query("params/get", None, timeout_s))
+        self.refresh(timeout_s)
+
+    def refresh(self, timeout_s: float = 0.5) -> bool:
+        """Ask the store for the table if none is held yet; whether one is held now."""
+        if self.table is None:
+            with contextlib.suppress(QueryRefusedError):  # no store yet: the configuration holds until it answers
+                self.on_table(self.node.query("params/get", None, timeout_s))
+        return self.table is not None
 
     def on_table(self, table: ParamTable) -> None:
         with self.lock:

@@ -5,8 +5,9 @@ to ground tools on one link (``udpout:HOST:PORT`` by default, anything pymavlink
 listens to the bus and asks the parameter store and the controller's command queryable: it publishes nothing
 the control loop waits for, so a missing or slow ground station changes nothing on board.
 
-Sends HEARTBEAT and SYS_STATUS at 1 Hz; LOCAL_POSITION_NED, NAMED_VALUE_FLOAT and DEBUG_VECT at MAV_POS_HZ
-(wall clock) from the latest telemetry; a STATUSTEXT per event; PARAM_VALUE on request and after every change.
+Sends HEARTBEAT and SYS_STATUS at 1 Hz (a HEARTBEAT at once on a mode change); LOCAL_POSITION_NED,
+NAMED_VALUE_FLOAT and DEBUG_VECT at MAV_POS_HZ (wall clock) from the latest telemetry; a STATUSTEXT per event;
+PARAM_VALUE on request and after every change.
 Answers TIMESYNC, PARAM_REQUEST_LIST/READ, PARAM_SET (through params/set), COMMAND_LONG (see core) and
 MISSION_REQUEST_LIST (MISSION_COUNT 0). With a signing key, messages that write (commands, parameter sets)
 must be signed with it; the rest may come unsigned. Every message sent is written to a .tlog.
@@ -110,8 +111,8 @@ class BusView:
 class Bridge:
     """The link loop: periodic telemetry out, requests in."""
 
-    def __init__(self, node: Node, cfg: BridgeConfig, view: BusView) -> None:
-        self.node, self.cfg, self.view = node, cfg, view
+    def __init__(self, node: Node, cfg: BridgeConfig, view: BusView, follower: ParamsFollower) -> None:
+        self.node, self.cfg, self.view, self.follower = node, cfg, view, follower
         self.C, self.F = np.array(cfg.C), np.array(cfg.F)
         self.link = mavutil.mavlink_connection(cfg.url, source_system=cfg.system_id, source_component=1,
                                                autoreconnect=True)
@@ -126,6 +127,7 @@ class Bridge:
         self.chunk_id = 0
         self.notes: list[str] = []  # said on the link after parsing (pymavlink calls allow_unsigned mid-parse)
         self.next_beat = self.next_position = 0.0
+        self.beat_mode: str | None = None  # the mode the last HEARTBEAT said
 
     # -- bookkeeping -------------------------------------------------------------------------------------
     def bump(self, name: str, by: int = 1) -> None:
@@ -156,10 +158,10 @@ class Bridge:
     # -- periodic ----------------------------------------------------------------------------------------
     def tick(self, now: float) -> None:
         view = self.view
-        if now >= self.next_beat:
-            self.next_beat = now + 1.0
-            with view.lock:
-                mode = view.mode
+        with view.lock:
+            mode = view.mode
+        if now >= self.next_beat or mode != self.beat_mode:  # a mode change is shown at once, not within 1 s
+            self.next_beat, self.beat_mode = now + 1.0, mode
             self.send(core.heartbeat(mode))
             link_errors = self.counts.get("dropped_unauthenticated", 0) + self.counts.get("dropped_bad", 0)
             self.send(core.sys_status(tuple(self.cfg.services), view.healthy(), mode, view.invalid_total(),
@@ -229,6 +231,7 @@ class Bridge:
                 mission_type=msg.mission_type))
 
     def params(self) -> dict[str, float]:
+        self.follower.refresh()  # the store may have come up after the bridge
         with self.view.lock:
             return dict(self.view.params)
 
@@ -312,8 +315,7 @@ def run(args) -> int:
                                    ("events", Event, "events")):
             node.subscribe(stream, kind, view.on(attr))
         node.subscribe("heartbeat/*", Heartbeat, view.on_beat)
-        ParamsFollower(node, view.on_params)
-        bridge = Bridge(node, cfg, view)
+        bridge = Bridge(node, cfg, view, ParamsFollower(node, view.on_params))
         node.ready()
         try:
             bridge.serve()
