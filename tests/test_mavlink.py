@@ -342,3 +342,16 @@ def test_protocol_details_with_a_raw_ground_station(tmp_path):
     ground.link.close()
     assert bridge.proc.returncode == 0 and store.proc.returncode == 0
     assert '"dropped_bad"' in bridge.log_path.read_text()
+
+
+def test_a_link_that_cannot_open_ends_the_bridge_with_one_line(tmp_path):
+    cfgs = service_configs(load_scenario("docking"), steps=10, mavlink_url="udpout:no-such-host.invalid:14550")
+    cfgs.mavlink_bridge.tlog_path = str(tmp_path / "bridge.tlog")
+    bridge = ServiceProcess("services.mavlink_bridge", cfgs.mavlink_bridge, tmp_path,
+                            f"tcp/127.0.0.1:{free_port()}")
+    with bridge:
+        bridge.proc.wait(timeout=30)
+    assert bridge.proc.returncode == 2
+    last = bridge.log_path.read_text().strip().splitlines()[-1]
+    assert last.startswith("mavlink_bridge: cannot open the MAVLink link 'udpout:no-such-host.invalid:14550'")
+    assert "Traceback" not in bridge.log_path.read_text()

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import socket
 import struct
 import sys
 import threading
@@ -42,7 +43,7 @@ from bus_schema.messages import (
     OperatorCommand,
     ParamSet,
 )
-from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, service_main
+from bus_schema.runtime import ConfigError, Node, QueryRefusedError, bus_config, load_config, service_main
 from services.common.params import ParamsFollower
 from services.mavlink_bridge import core
 from services.mavlink_bridge.config import BridgeConfig
@@ -56,6 +57,13 @@ MAX_EVENTS = 512  # events waiting for the link; beyond this the oldest are drop
 def signing_key(passphrase: str) -> bytes:
     """The 32-byte MAVLink 2 signing key MAVProxy derives from a passphrase (``signing setup``)."""
     return hashlib.sha256(passphrase.encode()).digest()
+
+
+def resolve(url: str) -> None:
+    """Fail now on a network link whose host does not resolve: mavutil would open it and send into nothing."""
+    parts = url.split(":")
+    if len(parts) == 3 and parts[0] in ("udpout", "udpin", "udp", "tcp", "tcpin"):
+        socket.getaddrinfo(parts[1], int(parts[2]))
 
 
 class BusView:
@@ -114,15 +122,21 @@ class Bridge:
     def __init__(self, node: Node, cfg: BridgeConfig, view: BusView, follower: ParamsFollower) -> None:
         self.node, self.cfg, self.view, self.follower = node, cfg, view, follower
         self.C, self.F = np.array(cfg.C), np.array(cfg.F)
-        self.link = mavutil.mavlink_connection(cfg.url, source_system=cfg.system_id, source_component=1,
-                                               autoreconnect=True)
+        try:
+            resolve(cfg.url)
+            self.link = mavutil.mavlink_connection(cfg.url, source_system=cfg.system_id, source_component=1,
+                                                   autoreconnect=True)
+            key = None
+            if cfg.signing_passphrase_file:
+                with open(cfg.signing_passphrase_file, encoding="utf-8") as fh:
+                    key = signing_key(fh.read().strip())
+        except (OSError, ValueError) as exc:  # a link that cannot open, a passphrase file that cannot be read
+            raise ConfigError(f"cannot open the MAVLink link {cfg.url!r} or its passphrase file: {exc}") from None
         self.mav = self.link.mav
         self.counts: dict[str, int] = {}
         self.tlog = open(cfg.tlog_path, "ab")  # noqa: SIM115  (closed in close())
         self.mav.set_send_callback(self.on_sent)
-        if cfg.signing_passphrase_file:
-            with open(cfg.signing_passphrase_file, encoding="utf-8") as fh:
-                key = signing_key(fh.read().strip())
+        if key is not None:
             self.link.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self.allow_unsigned)
         self.chunk_id = 0
         self.notes: list[str] = []  # said on the link after parsing (pymavlink calls allow_unsigned mid-parse)
@@ -166,7 +180,8 @@ class Bridge:
             link_errors = self.counts.get("dropped_unauthenticated", 0) + self.counts.get("dropped_bad", 0)
             self.send(core.sys_status(tuple(self.cfg.services), view.healthy(), mode, view.invalid_total(),
                                       link_errors))
-        rate = view.params.get("MAV_POS_HZ", self.cfg.position_rate_hz)
+        with view.lock:
+            rate = view.params.get("MAV_POS_HZ", self.cfg.position_rate_hz)
         if now >= self.next_position:
             self.next_position = now + 1.0 / rate
             self.send_telemetry()
