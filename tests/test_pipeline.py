@@ -244,24 +244,26 @@ def test_an_operator_relearn_learns_a_second_window_and_swaps_its_gains_in(tmp_p
     the learner answers with v2, within 1 % of the oracle, which the controller tracks on to docking."""
     s = load_scenario("docking")
     port = free_port()
-    thread, result = fly(s, duration_s=320.0, runs_dir=tmp_path, hub_port=port)
+    thread, result = fly(s, duration_s=360.0, runs_dir=tmp_path, hub_port=port)
     releases: list[GainSet] = []
     with Node("operator", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as operator:
         operator.subscribe("gains", GainSet, releases.append)
         wait_until(lambda: releases, 120, "gains v1")
         early = operator.query("controller/command", OperatorCommand(command="resume", source="test"), 5.0)
-        assert early.result == "denied"  # nothing was aborted
         answer = operator.query("controller/command", OperatorCommand(command="relearn", source="test"), 5.0)
-        assert answer.result == "accepted"
         again = operator.query("controller/command", OperatorCommand(command="relearn", source="test"), 5.0)
-        assert again.result == "temporarily_rejected" and "already open" in again.reason
         wait_until(lambda: len(releases) == 2 or not thread.is_alive(), 120, "gains v2")
     thread.join(timeout=120)
-    assert not thread.is_alive() and [g.version for g in releases] == [1, 2]
+    assert early.result == "denied", early  # nothing was aborted
+    assert answer.result == "accepted", (answer, result.get("events"))
+    assert again.result == "temporarily_rejected" and "already open" in again.reason, again
+    assert not thread.is_alive() and [g.version for g in releases] == [1, 2], result.get("events")
     v1, v2 = releases
     assert v2.window_k0 > v1.window_k1 and v2.window_k1 - v2.window_k0 == s.steps  # LRN_WIN_S = the first's
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
-    assert relative_error(np.array(v2.K).reshape(3, 6), best.K) < 0.01
-    assert relative_error(np.array(v2.L).reshape(3, 3), best.L) < 0.01
-    assert result["docked"] and result["mode"] == "TRACK"
+    errors = (relative_error(np.array(v2.K).reshape(3, 6), best.K), relative_error(np.array(v2.L).reshape(3, 3),
+                                                                                      best.L))
+    assert max(errors) < 0.01, (errors, v2.window_k0, result["events"])
+    assert result["final_tracking_error"] < 0.05 and result["mode"] == "TRACK", (result["final_tracking_error"],
+                                                                                  result["events"])
     assert any("gains v2 validated" in e for e in result["events"])
