@@ -193,6 +193,50 @@ def _print_run_summary(r: dict) -> None:
     print(f"  run folder: {r['run_dir']}")
 
 
+def _cmd_faults(args: argparse.Namespace) -> int:
+    """Fly each fault scenario and check its expectations; exit 1 if any fails."""
+    names = args.scenarios or [n for n in builtin_names() if n.startswith("fault-")]
+    scenarios = [load_scenario(n) for n in names]  # every one validated before the first flies
+    for s in scenarios:
+        if not s.expectations:
+            raise ScenarioError(f"scenario {s.name} declares no [[expect]]; add what the run must show")
+    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
+    results = []
+    try:
+        for i, s in enumerate(scenarios):
+            line.update(f"[{i + 1}/{len(scenarios)}] {s.name}")
+            if args.in_process:
+                from deploy.closed_loop import fly_mission
+
+                r = fly_mission(s)
+            else:
+                from deploy.launcher import LaunchError, run_mission
+
+                try:
+                    r = run_mission(s, runs_dir=Path(args.runs_dir), on_progress=lambda text, i=i, s=s: line.update(
+                        f"[{i + 1}/{len(scenarios)}] {s.name}: {text}"))
+                except LaunchError as exc:
+                    line.close()
+                    sys.stderr.write(f"adpdock faults: {s.name}: {exc}\n")
+                    return 1
+            results.append({"scenario": s.name, "kind": ", ".join(r["faults"]) or "none", "passed": r["passed"],
+                            "expectations": r["expectations"]})
+    finally:
+        line.close()
+    if args.json:
+        json.dump(results, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        width = max(len(r["scenario"]) for r in results)
+        for r in results:
+            print(f"{r['scenario']:<{width}}  {r['kind']:<18} {'PASS' if r['passed'] else 'FAIL'}")
+            for e in r["expectations"]:
+                print(f"{'':<{width}}    {'ok  ' if e['passed'] else 'FAIL'} {e['name']}: {e['observed']}")
+        failed = sum(not r["passed"] for r in results)
+        print(f"{len(results) - failed} of {len(results)} fault scenarios passed")
+    return 0 if all(r["passed"] for r in results) else 1
+
+
 def _cmd_schema(args: argparse.Namespace) -> int:
     from bus_schema.messages import json_schema
 
@@ -223,6 +267,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="sign the MAVLink link with the key MAVProxy derives from the passphrase in FILE "
                           "(sha256); unsigned commands and parameter writes are then dropped")
     run.set_defaults(func=_cmd_run)
+    faults = sub.add_parser("faults", help="fly fault scenarios and check the expected responses (exit 1 on a "
+                                           "failure)")
+    faults.add_argument("scenarios", nargs="*", metavar="SCENARIO",
+                        help="fault scenarios (default: every built-in fault-* scenario) or .toml paths")
+    faults.add_argument("--json", action="store_true", help="print one JSON list and nothing else on stdout")
+    faults.add_argument("--in-process", action="store_true",
+                        help="fly the same cores in one process (a quick check; the default flies every service "
+                             "as its own process over Zenoh)")
+    faults.add_argument("--runs-dir", default="runs", help="where run folders are written (default: runs)")
+    faults.set_defaults(func=_cmd_faults)
     schema = sub.add_parser("schema", help="print the JSON Schema of every bus message")
     schema.set_defaults(func=_cmd_schema)
     return parser

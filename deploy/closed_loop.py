@@ -19,6 +19,7 @@ import numpy as np
 
 from bus_schema.messages import SmoothedTrajectory
 from deploy.configs import service_configs
+from deploy.expectations import evaluate
 from deploy.scenario import Scenario
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
@@ -42,11 +43,12 @@ class MissionLog:
     x_hat: list[Array] = field(default_factory=list)
     v: list[Array] = field(default_factory=list)
     u: list[Array] = field(default_factory=list)
+    u_applied: list[Array] = field(default_factory=list)
     mode: list[int] = field(default_factory=list)
     events: list[str] = field(default_factory=list)
 
     def arrays(self) -> dict[str, Array]:
-        return {name: np.asarray(getattr(self, name)) for name in ("t", "x", "x_hat", "v", "u", "mode")}
+        return {name: np.asarray(getattr(self, name)) for name in ("t", "x", "x_hat", "v", "u", "u_applied", "mode")}
 
 
 def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
@@ -76,6 +78,14 @@ def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
     }
 
 
+def expectations_report(s: Scenario, record: dict[str, Array], docked_at_s: float | None) -> dict[str, Any]:
+    """The scenario's faults and whether each expected response held (empty without [[expect]])."""
+    outcomes = evaluate(s.expectations, s.faults, record, reference_F=s.F, thrust_limit=s.thrust_limit,
+                        docked_at_s=docked_at_s)
+    return {"faults": [f.kind for f in s.faults], "expectations": [o.as_json() for o in outcomes],
+            "passed": all(o.passed for o in outcomes)}
+
+
 def gains_report(K: Array | None, L: Array | None, best: Optimum) -> dict[str, Any]:
     """Learned gains beside the oracle's: max abs and relative errors (None when nothing was learned)."""
     if K is None or L is None:
@@ -90,7 +100,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     steps = round((duration_s or s.run_duration_s) * s.sample_rate_hz)
     cfg = service_configs(s, steps=steps)
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
-    plant, sensor = build_plant(cfg.plant)
+    plant, sensor, faults = build_plant(cfg.plant)
     estimator = build_estimator(cfg.estimator)
     controller = build_controller(cfg.controller)
     k0, k_end = cfg.learner.k0, cfg.learner.k1
@@ -99,10 +109,13 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     learned: LearnedController | None = None
     u_prev = np.zeros(3)
     command = np.zeros(3)
+    measured_t = 0.0
     for k in range(steps):
         t = k * s.dt
         x, v = plant.x, plant.v
-        est = estimator.step(k, u_prev, sensor.measure(k, x))
+        est = estimator.step(k, u_prev, faults.measure(t, sensor.measure(k, x)))
+        if est.measured:
+            measured_t = t
         if k0 <= k <= k_end:
             window_v.append(v)
         if k == k_end:
@@ -115,7 +128,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
             except LearningError as exc:
                 log.events += controller.learner_refused(f"learning refused: {exc}")
         if k % s.samples_per_command == 0:
-            result = controller.step(t, est.x, est.P, t, v)
+            result = controller.step(t, est.x, est.P, measured_t, v)
             command = result.u
             log.events += result.events
         log.t.append(t)
@@ -123,12 +136,15 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         log.x_hat.append(est.x)
         log.v.append(v)
         log.u.append(command)
+        applied = faults.actuate(t, command)
+        log.u_applied.append(applied)
         log.mode.append(int(controller.mode))
-        plant.step(command)
+        plant.step(applied)
         u_prev = command
     arrays = log.arrays()
     K, L = (learned.K, learned.L) if learned is not None else (None, None)
+    docking = docking_summary(s, arrays)
     return {"scenario": s.name, **gains_report(K, L, best),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
-            **docking_summary(s, arrays), "mode": Mode(controller.mode).name, "events": log.events,
-            "sim_s": steps * s.dt, "log": arrays}
+            **docking, **expectations_report(s, arrays, docking["docked_at_s"]), "mode": Mode(controller.mode).name,
+            "events": log.events, "sim_s": steps * s.dt, "log": arrays}

@@ -79,11 +79,12 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor_sigma,
         sensor_every=s.sensor_every, sensor_seed=s.sensor_seed, steps=steps, realtime=realtime,
+        faults=list(s.faults), fault_seed=s.sensor_seed + 1,
         wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else [])])
     estimator = EstimatorConfig(
         dt=s.dt, model=s.estimator_model, mean_motion=s.mean_motion, sigma=s.sensor_sigma, accel_noise=s.accel_noise,
         initial_position_sigma=s.initial_position_sigma, initial_velocity_sigma=s.initial_velocity_sigma,
-        history=history)
+        history=history, gate=s.innovation_gate, max_rejections=s.max_rejections)
     controller = ControllerConfig(
         dt=s.dt, hold=s.samples_per_command, q=model.E.shape[0], thrust_limit=s.thrust_limit, stale_s=s.stale_s,
         max_position_sigma=s.max_position_sigma, recover_s=s.recover_s, max_gain=s.max_gain,

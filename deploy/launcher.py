@@ -29,7 +29,7 @@ import numpy as np
 
 from bus_schema.messages import MODES, ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, Truth
 from bus_schema.runtime import BusConfig, Node
-from deploy.closed_loop import docking_summary, gains_report
+from deploy.closed_loop import docking_summary, expectations_report, gains_report
 from deploy.configs import service_configs
 from deploy.scenario import Scenario
 from sim_bridge.oracle import optimum
@@ -271,11 +271,13 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
     g = tm.gains
     K, L = (np.array(g.K).reshape(3, 6), np.array(g.L).reshape(3, g.q)) if g is not None else (None, None)
     counts = {name: service_counts(path) for name, path in group.logs.items()}
+    docking = docking_summary(s, record)
     return {
         "scenario": s.name,
         **gains_report(K, L, best),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
-        **docking_summary(s, record),
+        **docking,
+        **expectations_report(s, record, docking["docked_at_s"]),
         "mode": MODES[tm.mode],
         "messages": {name: c.get("published", {}) for name, c in counts.items()},
         "received": {name: c.get("received", {}) for name, c in counts.items()},

@@ -8,6 +8,7 @@ place defaults live; every key is documented in them and in :data:`KEYS`. Errors
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
 import tomllib
@@ -18,7 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from bus_schema.messages import MODES
+from deploy.expectations import Expectation
 from numerics.kron import Array
+from sim_bridge.faults import FaultSpec
 from sim_bridge.model import (
     ModelError,
     OutputRegulationModel,
@@ -77,8 +81,10 @@ KEYS: dict[str, str] = {
     "estimator.accel_noise": "process noise: white acceleration density, scenario units/s²·√s",
     "estimator.initial_position_sigma": "prior σ of the position at the first measurement",
     "estimator.initial_velocity_sigma": "prior σ of the velocity at the first measurement",
+    "estimator.innovation_gate": "a measurement with χ² innovation d² (3 dof) beyond this is an outlier, not fused",
+    "estimator.max_rejections": "outliers in a row after which the filter re-initialises at the measurement",
     "controller.thrust_limit": "per-axis saturation of the thrust acceleration",
-    "controller.stale_s": "SAFE when the estimate is older than this, s",
+    "controller.stale_s": "SAFE when the estimate has fused no measurement for this long, s",
     "controller.max_position_sigma": "SAFE when the estimate's position σ exceeds this",
     "controller.recover_s": "healthy this long before SAFE hands back, s",
     "controller.max_gain": "gains with any entry larger than this are refused",
@@ -89,8 +95,23 @@ KEYS: dict[str, str] = {
     "success.position_tolerance": "docked: |position − reference| below this ...",
     "success.speed_tolerance": "... and |velocity − reference velocity| below this ...",
     "success.dwell_s": "... held for this long, s",
+    "faults": "[[faults]] tables: kind (see sim_bridge/faults.py), at (s), duration (s, default: to the end), "
+              "and the kind's parameters",
+    "expect": "[[expect]] tables: kind (see deploy/expectations.py), an optional name, and the kind's parameters",
 }
-OPTIONAL = {"description", "extends", "exosystem.E"}
+OPTIONAL = {"description", "extends", "exosystem.E", "faults", "expect"}
+
+# [[faults]] and [[expect]]: the parameters each kind takes (beyond kind, at, duration / name)
+FAULT_PARAMS: dict[str, tuple[str, ...]] = {
+    "sensor_dropout": (), "sensor_bias": ("bias",), "sensor_outliers": ("rate", "magnitude"),
+    "sensor_noise": ("factor",), "thruster_stuck": ("axis", "value"), "thruster_dead": ("axis",),
+    "thrust_efficiency": ("axis", "efficiency"),
+}
+EXPECT_PARAMS: dict[str, tuple[str, ...]] = {
+    "mode_within": ("mode", "within_s", "after", "fault", "from_mode"),
+    "tracking_error_below": ("bound", "after", "after_s", "fault"),
+    "thrust_within": ("limit",), "docked": (),
+}
 N, M, P_OUT = 6, 3, 3  # CW state, thrust axes, position outputs
 
 
@@ -138,6 +159,8 @@ class Scenario:
     accel_noise: float
     initial_position_sigma: float
     initial_velocity_sigma: float
+    innovation_gate: float
+    max_rejections: int
     thrust_limit: float
     stale_s: float
     max_position_sigma: float
@@ -150,6 +173,8 @@ class Scenario:
     position_tolerance: float
     speed_tolerance: float
     dwell_s: float
+    faults: tuple[FaultSpec, ...] = ()
+    expectations: tuple[Expectation, ...] = ()
 
     @property
     def dt(self) -> float:
@@ -340,6 +365,8 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         accel_noise=r.number("estimator.accel_noise", minimum=0.0),
         initial_position_sigma=r.number("estimator.initial_position_sigma", exclusive_minimum=0.0),
         initial_velocity_sigma=r.number("estimator.initial_velocity_sigma", exclusive_minimum=0.0),
+        innovation_gate=r.number("estimator.innovation_gate", exclusive_minimum=0.0),
+        max_rejections=r.integer("estimator.max_rejections", minimum=0),
         thrust_limit=r.number("controller.thrust_limit", exclusive_minimum=0.0),
         stale_s=r.number("controller.stale_s", exclusive_minimum=0.0),
         max_position_sigma=r.number("controller.max_position_sigma", exclusive_minimum=0.0),
@@ -352,7 +379,9 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         position_tolerance=r.number("success.position_tolerance", exclusive_minimum=0.0),
         speed_tolerance=r.number("success.speed_tolerance", exclusive_minimum=0.0),
         dwell_s=r.number("success.dwell_s", minimum=0.0),
+        faults=_faults(flat.get("faults", [])),
     )
+    scenario = dataclasses.replace(scenario, expectations=_expectations(flat.get("expect", []), scenario))
     if scenario.steps < scenario.interval_steps:
         raise ScenarioError(f"learning.duration_s = {scenario.duration_s:g} s holds fewer samples than one interval "
                             f"of {interval_steps}; lengthen the window or shorten learning.interval_steps")
@@ -365,14 +394,99 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
     return scenario
 
 
+def _table_list(value: Any, key: str) -> list[dict[str, Any]]:
+    if not isinstance(value, list) or not all(isinstance(e, dict) for e in value):
+        raise ScenarioError(f"{key} must be written as [[{key}]] tables, one per entry")
+    return value
+
+
+def _entry(key: str, i: int, entry: dict[str, Any], allowed: tuple[str, ...], kinds: dict[str, tuple[str, ...]]):
+    """The kind of the i-th [[key]] entry, after checking that it names only keys its kind takes."""
+    kind = entry.get("kind")
+    if kind not in kinds:
+        raise ScenarioError(f"{key}[{i}].kind = {kind!r} is not one of {', '.join(kinds)}")
+    extra = set(entry) - {"kind", *allowed, *kinds[kind]}
+    if extra:
+        raise ScenarioError(f"{key}[{i}] ({kind}) has no key {sorted(extra)[0]}; it takes "
+                            f"{', '.join((*allowed, *kinds[kind]))}")
+    return kind
+
+
+def _faults(value: Any) -> tuple[FaultSpec, ...]:
+    faults = []
+    for i, entry in enumerate(_table_list(value, "faults")):
+        kind = _entry("faults", i, entry, ("at", "duration"), FAULT_PARAMS)
+        missing = [p for p in ("at", *FAULT_PARAMS[kind]) if p not in entry]
+        if missing:
+            raise ScenarioError(f"faults[{i}] ({kind}) needs {missing[0]}")
+        r = _Reader({f"faults[{i}].{k}": v for k, v in entry.items()}, docs=f"a {kind} fault")
+        name = f"faults[{i}]."
+        fields: dict[str, Any] = {"kind": kind, "at": r.number(name + "at", minimum=0.0)}
+        if "duration" in entry:
+            fields["duration"] = r.number(name + "duration", exclusive_minimum=0.0)
+        if "bias" in entry:
+            fields["bias"] = tuple(r.vector(name + "bias", length=3).tolist())
+        if "rate" in entry:
+            fields["rate"] = r.number(name + "rate", minimum=0.0, maximum=1.0)
+        if "magnitude" in entry:
+            fields["magnitude"] = r.number(name + "magnitude", minimum=0.0)
+        if "factor" in entry:
+            fields["factor"] = r.number(name + "factor", minimum=1.0)
+        if "axis" in entry:
+            fields["axis"] = r.integer(name + "axis", minimum=0, maximum=2)
+        if "value" in entry:
+            fields["value"] = r.number(name + "value")
+        if "efficiency" in entry:
+            fields["efficiency"] = r.number(name + "efficiency", minimum=0.0, maximum=1.0)
+        faults.append(FaultSpec(**fields))
+    return tuple(faults)
+
+
+def _expectations(value: Any, s: Scenario) -> tuple[Expectation, ...]:
+    out = []
+    for i, entry in enumerate(_table_list(value, "expect")):
+        kind = _entry("expect", i, entry, ("name",), EXPECT_PARAMS)
+        r = _Reader({f"expect[{i}].{k}": v for k, v in entry.items()}, docs=f"a {kind} expectation")
+        name = f"expect[{i}]."
+        fields: dict[str, Any] = {"kind": kind, "name": str(entry.get("name", f"{kind} #{i}"))}
+        needs = {"mode_within": ("mode", "within_s"), "tracking_error_below": ("bound",)}.get(kind, ())
+        missing = [p for p in needs if p not in entry]
+        if missing:
+            raise ScenarioError(f"expect[{i}] ({kind}) needs {missing[0]}")
+        if "mode" in entry:
+            fields["mode"] = r.choice(name + "mode", MODES)
+        if "from_mode" in entry:
+            fields["from_mode"] = r.choice(name + "from_mode", MODES)
+        if "within_s" in entry:
+            fields["within_s"] = r.number(name + "within_s", minimum=0.0)
+        if "after" in entry:
+            fields["after"] = r.choice(name + "after", ("start", "end"))
+        elif kind == "tracking_error_below":
+            fields["after"] = "end"
+        if "fault" in entry or kind in ("mode_within", "tracking_error_below"):
+            fields["fault"] = r.integer(name + "fault", minimum=0) if "fault" in entry else 0
+            if fields["fault"] >= len(s.faults):
+                raise ScenarioError(f"expect[{i}] refers to fault {fields['fault']} but the scenario declares "
+                                    f"{len(s.faults)} [[faults]]")
+        if "bound" in entry:
+            fields["bound"] = r.number(name + "bound", exclusive_minimum=0.0)
+        if "after_s" in entry:
+            fields["after_s"] = r.number(name + "after_s", minimum=0.0)
+        if "limit" in entry:
+            fields["limit"] = r.number(name + "limit", exclusive_minimum=0.0)
+        out.append(Expectation(**fields))
+    return tuple(out)
+
+
 class _Reader:
     """Typed access to the flat key table; every failure is a ScenarioError naming the key."""
 
-    def __init__(self, flat: dict[str, Any]) -> None:
+    def __init__(self, flat: dict[str, Any], docs: str | None = None) -> None:
         self.flat = flat
+        self.docs = docs  # what the keys are, when they are not KEYS (entries of [[faults]], [[expect]])
 
     def _fail(self, key: str, expected: str) -> ScenarioError:
-        return ScenarioError(f"{key} must be {expected}; got {self.flat[key]!r} ({KEYS[key]})")
+        return ScenarioError(f"{key} must be {expected}; got {self.flat[key]!r} ({self.docs or KEYS[key]})")
 
     @staticmethod
     def _is_number(x: Any) -> bool:

@@ -75,8 +75,8 @@ def test_stale_estimate_enters_safe_and_recovers_after_recover_s():
     m = machine()
     healthy(m, 0.0)
     m.offer_gains(good_gains(), 0.0)
-    r = m.step(2.0, X, P_OK, 1.0, V)  # an estimate 1 s old
-    assert r.mode is Mode.SAFE and "1 s old" in r.events[0]
+    r = m.step(2.0, X, P_OK, 1.0, V)  # the last measurement fused 1 s ago
+    assert r.mode is Mode.SAFE and "no measurement for 1 s" in r.events[0]
     np.testing.assert_array_equal(r.u, 0.0)
     assert healthy(m, 2.5).mode is Mode.SAFE  # healthy again, but not yet for recover_s
     assert healthy(m, 3.2).mode is Mode.SAFE

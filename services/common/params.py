@@ -23,7 +23,7 @@ from bus_schema.runtime import Node, QueryRefusedError
 PARAMETERS: dict[str, str] = {
     "CTL_THR_LIM": "controller: per-axis thrust limit, scenario length/s²",
     "EXP_AMP": "controller: peak exploration input per axis, scenario length/s²",
-    "SAFE_STALE_S": "controller: SAFE when the estimate is older than this, s",
+    "SAFE_STALE_S": "controller: SAFE when no measurement has been fused for this long, s",
     "SAFE_POS_SIGMA": "controller: SAFE when the estimate's position σ exceeds this, scenario length",
     "SAFE_RECOVER_S": "controller: healthy this long before SAFE hands back, s",
     "CTL_GAIN_MAX": "controller: gains with an entry larger than this are refused",

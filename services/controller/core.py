@@ -45,7 +45,7 @@ class Gains:
 @dataclass(frozen=True)
 class ControllerLimits:
     thrust_limit: float  # per-axis saturation, scenario units of acceleration
-    stale_s: float  # an estimate older than this is stale
+    stale_s: float  # an estimate that has fused no measurement for this long is stale (prediction only)
     max_position_sigma: float  # SAFE when the estimate's position σ (largest axis) exceeds this
     recover_s: float  # healthy this long before leaving SAFE
     max_gain: float  # gains with any |entry| above this are refused
@@ -149,7 +149,8 @@ class ModeMachine:
 
     def step(self, t: float, x_hat: Array | None, P: Array | None, estimate_t: float | None,
              v: Array | None) -> StepResult:
-        """One control step at time t from the latest estimate (x̂, P, its time) and exostate v."""
+        """One control step at time t from the latest estimate (x̂, P), the time of the last measurement it fused,
+        and exostate v."""
         events: list[str] = []
         problem = self._health_problem(t, x_hat, P, estimate_t, v)
         if problem is not None:
@@ -182,7 +183,7 @@ class ModeMachine:
         if v is None:
             return "no exostate"
         if t - estimate_t > self.limits.stale_s:
-            return f"estimate is {t - estimate_t:.3g} s old (limit {self.limits.stale_s:g} s)"
+            return f"no measurement for {t - estimate_t:.3g} s (limit {self.limits.stale_s:g} s)"
         sigma = float(np.sqrt(np.max(np.diag(P)[:3])))
         if not np.isfinite(sigma) or sigma > self.limits.max_position_sigma:
             return f"position σ {sigma:.3g} exceeds {self.limits.max_position_sigma:g}"

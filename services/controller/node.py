@@ -97,6 +97,7 @@ class Controller:
         self.window_s = cfg.relearn_window_s
         self.last_mode: Mode | None = None
         self.telemetry_every = max(1, round(TELEMETRY_PERIOD_S / cfg.dt))
+        self.measured_t = 0.0  # time of the last estimate that fused a measurement: its age is the staleness
 
     def apply_params(self, values: dict[str, float]) -> None:
         """A new parameter table: what differs from the values flown takes effect at the next step.
@@ -196,8 +197,11 @@ class Controller:
     def act(self, k: int) -> None:
         est, exo = self.estimates[k], self.exostates[k]
         self.drop_through(k)
+        if est.measured:
+            self.measured_t = est.t
         if k % self.cfg.hold == 0:
-            result = self.machine.step(est.t, np.array(est.x), np.array(est.P).reshape(6, 6), est.t, np.array(exo.v))
+            result = self.machine.step(est.t, np.array(est.x), np.array(est.P).reshape(6, 6), self.measured_t,
+                                       np.array(exo.v))
             self.command = result.u
             self.report(result.events, k, est.t)
         self.publish_command(k, est.t)

@@ -14,6 +14,7 @@ vehicle that made its output two orders of magnitude worse than the filter's (sh
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from itertools import islice
@@ -57,6 +58,7 @@ class Estimate:
     x: Array  # (6,) filtered state
     P: Array  # (6, 6) its covariance
     measured: bool  # a measurement was fused at this step
+    rejected: str = ""  # why this step's measurement was not fused (the innovation gate), or ""
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,8 @@ class RelativeStateEstimator:
     """
 
     def __init__(self, *, dt: float, model: str, mean_motion: float, sigma: float, accel_noise: float,
-                 initial_position_sigma: float, initial_velocity_sigma: float, history: int) -> None:
+                 initial_position_sigma: float, initial_velocity_sigma: float, history: int,
+                 gate: float = math.inf, max_rejections: int = 10) -> None:
         A, B = process_model(model, mean_motion)
         self.F, self.G = zoh(A, B, dt)
         self.kf = KalmanFilter(dim_x=6, dim_z=3, dim_u=3)
@@ -86,6 +89,11 @@ class RelativeStateEstimator:
         self.kf.Q = white_acceleration_noise(A, B, dt, accel_noise**2)
         self.P_initial = np.diag([initial_position_sigma**2] * 3 + [initial_velocity_sigma**2] * 3)
         self.k = -1  # the last step filtered; −1 before the first measurement
+        # Innovation gate: a measurement whose squared Mahalanobis distance d² = yᵀS⁻¹y exceeds ``gate`` (χ², 3
+        # degrees of freedom) is an outlier and not fused. After ``max_rejections`` in a row the filter, not the
+        # sensor, is more likely wrong (a real jump): it re-initialises at the measurement.
+        self.gate, self.max_rejections = gate, max_rejections
+        self.rejections = 0  # in a row
         # One record per step, oldest dropped in O(1): (u_{k−1}, x_k|k−1, P_k|k−1, x_k|k, P_k|k).
         self._history: deque[tuple[Array, Array, Array, Array, Array]] = deque(maxlen=history)
 
@@ -110,12 +118,28 @@ class RelativeStateEstimator:
         else:
             self.kf.predict(u=u_prev)
         prior = (np.asarray(u_prev, dtype=float).copy(), self.kf.x.copy(), self.kf.P.copy())
+        rejected = ""
+        if z is not None and self.started:
+            y = z - self.kf.H @ self.kf.x
+            d2 = float(y @ np.linalg.solve(self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R, y))
+            if d2 > self.gate:
+                self.rejections += 1
+                if self.rejections <= self.max_rejections:
+                    rejected = f"innovation d² = {d2:.3g} beyond the gate {self.gate:g} ({self.rejections} in a row)"
+                    z = None
+                else:  # the filter is lost, not the sensor: start again from the measurement
+                    self.kf.x = np.concatenate([z, self.kf.x[3:]])
+                    self.kf.P = self.P_initial.copy()
+                    rejected = f"re-initialised at the measurement after {self.max_rejections} gated in a row"
+                    self.rejections = 0
+            else:
+                self.rejections = 0
         if z is not None:
             self.kf.update(z)
         self.k = k
         x, P = self.kf.x.copy(), self.kf.P.copy()
         self._history.append((*prior, x, P))
-        return Estimate(k=k, x=x, P=P, measured=z is not None)
+        return Estimate(k=k, x=x, P=P, measured=z is not None, rejected=rejected)
 
     def smooth(self, k0: int, k1: int) -> SmoothedWindow:
         """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring)."""

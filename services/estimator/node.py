@@ -29,12 +29,15 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     initial_position_sigma: float
     initial_velocity_sigma: float
     history: int
+    gate: float  # χ² (3 degrees of freedom) beyond which a measurement is an outlier
+    max_rejections: int  # gated in a row before the filter re-initialises at the measurement
 
 
 def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
     return RelativeStateEstimator(dt=cfg.dt, model=cfg.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
                                   accel_noise=cfg.accel_noise, initial_position_sigma=cfg.initial_position_sigma,
-                                  initial_velocity_sigma=cfg.initial_velocity_sigma, history=cfg.history)
+                                  initial_velocity_sigma=cfg.initial_velocity_sigma, history=cfg.history,
+                                  gate=cfg.gate, max_rejections=cfg.max_rejections)
 
 
 def run(args) -> int:
@@ -64,6 +67,8 @@ def run(args) -> int:
                     node.reject("sensor", str(exc))
                     return
                 node.last_k, node.sim_t = msg.k, msg.t
+                if est.rejected:
+                    node.event(1, f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}")
                 node.publish("estimate", StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(),
                                                        P=est.P.reshape(-1).tolist(), measured=est.measured))
 

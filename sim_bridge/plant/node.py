@@ -21,6 +21,7 @@ import numpy as np
 
 from bus_schema.messages import Exostate, Measurement, ThrustCommand, Truth
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from sim_bridge.faults import FaultSpec, WorldFaults
 from sim_bridge.model import OutputRegulationModel
 from sim_bridge.plant.core import Plant, PositionSensor
 
@@ -44,19 +45,22 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     realtime: bool
     wait_for: list[str]
     record_path: str = ""  # where to write the exact per-step record (t, x, v, u, latency) when the run ends
+    faults: list[FaultSpec] = msgspec.field(default_factory=list)  # world faults, applied in simulated time
+    fault_seed: int = 0
     start_timeout_s: float = 60.0
     command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
 
 
-def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor]:
+def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor, WorldFaults]:
     model = OutputRegulationModel(**{name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"})
-    return Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)), PositionSensor(
-        cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed)
+    return (Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)),
+            PositionSensor(cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed),
+            WorldFaults(cfg.faults, cfg.sensor_sigma, cfg.fault_seed))
 
 
 def run(args) -> int:
     cfg: PlantConfig = load_config(args.config, PlantConfig)
-    plant, sensor = build(cfg)
+    plant, sensor, faults = build(cfg)
     inbox: queue.Queue = queue.Queue()
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
         node.subscribe_queue("cmd/thrust", ThrustCommand, inbox)
@@ -65,23 +69,26 @@ def run(args) -> int:
         if missing:
             log(SERVICE, "error", "services never came up", missing=missing)
             return 1
-        return fly(node, cfg, plant, sensor, inbox)
+        return fly(node, cfg, plant, sensor, faults, inbox)
 
 
-def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, inbox: queue.Queue) -> int:
+def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faults: WorldFaults,
+        inbox: queue.Queue) -> int:
+    # u: commanded; u_applied: what the (possibly faulty) thrusters delivered; mode: the controller's, per step;
     # latency: wall seconds from publishing step k's measurement to holding its command (NaN: deadline missed)
-    record: dict[str, list] = {"t": [], "x": [], "v": [], "u": [], "latency": []}
+    record: dict[str, list] = {"t": [], "x": [], "v": [], "u": [], "u_applied": [], "mode": [], "latency": []}
     try:
-        return _steps(node, cfg, plant, sensor, inbox, record)
+        return _steps(node, cfg, plant, sensor, faults, inbox, record)
     finally:
         if cfg.record_path:
             np.savez(cfg.record_path, **{name: np.array(values) for name, values in record.items()})
 
 
-def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, inbox: queue.Queue,
-           record: dict[str, list]) -> int:
+def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faults: WorldFaults,
+           inbox: queue.Queue, record: dict[str, list]) -> int:
     C, F = plant.model.C, plant.model.F
     u = np.zeros(plant.m)
+    mode = 0
     misses = 0
     start = time.monotonic()
     for k in range(cfg.steps):
@@ -89,7 +96,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, i
             break
         node.last_k, node.sim_t = k, plant.t
         x, v = plant.x, plant.v
-        z = sensor.measure(k, x)
+        z = faults.measure(plant.t, sensor.measure(k, x))
         # The measurement first: it starts the critical path (estimator, then controller); the controller
         # waits for whichever of estimate k and exostate k comes last, so the order changes no number.
         sent = time.perf_counter()
@@ -108,24 +115,28 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, i
                 break
             misses += 1  # real time: hold the last command
         else:
-            u = command
+            u, mode = command
+        applied = faults.actuate(plant.t, u)
         record["latency"].append(time.perf_counter() - sent if command is not None else float("nan"))
         record["t"].append(plant.t)
         record["x"].append(x)
         record["v"].append(v)
         record["u"].append(u)
+        record["u_applied"].append(applied)
+        record["mode"].append(mode)
         if cfg.realtime:
             wait = start + (k + 1) * cfg.dt - time.monotonic()
             if wait > 0:
                 time.sleep(wait)  # pacing to the wall clock is this mode's purpose
-        plant.step(u)
+        plant.step(applied)
     log(SERVICE, "info", "finished", steps=plant.k, deadline_misses=misses)
     node.event(0, f"plant finished after {plant.k} steps, {misses} deadline misses")
     return 0
 
 
-def await_command(node: Node, inbox: queue.Queue, k: int, deadline: float) -> np.ndarray | None:
-    """The command stamped k, or None if the deadline passes first; stale commands are discarded."""
+def await_command(node: Node, inbox: queue.Queue, k: int, deadline: float) -> tuple[np.ndarray, int] | None:
+    """The command stamped k and the controller's mode, or None if the deadline passes first; stale commands
+    are discarded."""
     while not node.stop.is_set():
         remaining = deadline - time.monotonic()
         if remaining <= 0:
@@ -135,7 +146,7 @@ def await_command(node: Node, inbox: queue.Queue, k: int, deadline: float) -> np
         except queue.Empty:
             continue
         if msg.k == k:
-            return np.array(msg.u)
+            return np.array(msg.u), msg.mode
         if msg.k > k:
             node.reject("cmd/thrust", f"command for future step {msg.k} while at step {k}")
     return None

@@ -1,0 +1,89 @@
+"""World faults: what orbit does to the sensor and the thrusters, applied by the plant in simulated time.
+
+Pure and seeded. A fault is active over [at, at + duration) (duration ∞: to the end of the run).
+
+Sensor faults change the measurement the flight software receives:
+    sensor_dropout      no measurement at all
+    sensor_bias         z + bias (a 3-vector, length units)
+    sensor_outliers     with probability ``rate`` per measurement, z + ``magnitude`` · (a random unit vector)
+    sensor_noise        the noise σ multiplied by ``factor`` (≥ 1)
+Thruster faults change the thrust the plant applies; the flight software still reports what it commanded:
+    thruster_stuck      axis ``axis`` delivers ``value`` whatever is commanded
+    thruster_dead       axis ``axis`` delivers nothing
+    thrust_efficiency   axis ``axis`` delivers ``efficiency`` (0…1) of the command
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+
+from numerics.kron import Array
+
+SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_outliers", "sensor_noise")
+THRUSTER_FAULTS = ("thruster_stuck", "thruster_dead", "thrust_efficiency")
+WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS
+
+
+class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """One declared world fault (a scenario's ``[[faults]]`` entry); parameters a kind does not use stay default."""
+
+    kind: str
+    at: float  # s
+    duration: float = math.inf  # s
+    bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rate: float = 0.0
+    magnitude: float = 0.0
+    factor: float = 1.0
+    axis: int = 0
+    value: float = 0.0
+    efficiency: float = 1.0
+
+    def active(self, t: float) -> bool:
+        return self.at <= t < self.at + self.duration
+
+
+class WorldFaults:
+    """The faults of a run: ``measure`` turns the true sensor reading into the faulty one, ``actuate`` the
+    commanded thrust into the applied one."""
+
+    def __init__(self, faults: list[FaultSpec], sigma: float, seed: int) -> None:
+        unknown = [f.kind for f in faults if f.kind not in WORLD_FAULTS]
+        if unknown:
+            raise ValueError(f"not world faults: {', '.join(unknown)}")
+        self.faults = faults
+        self.sigma = sigma
+        self.rng = np.random.default_rng(seed)  # its own stream: the nominal sensor noise is not disturbed
+
+    def measure(self, t: float, z: Array | None) -> Array | None:
+        if z is None:
+            return None
+        z = z.copy()
+        for f in self.faults:
+            if not f.active(t):
+                continue
+            if f.kind == "sensor_dropout":
+                return None
+            if f.kind == "sensor_bias":
+                z += np.array(f.bias)
+            elif f.kind == "sensor_outliers" and self.rng.uniform() < f.rate:
+                direction = self.rng.standard_normal(3)
+                z += f.magnitude * direction / np.linalg.norm(direction)
+            elif f.kind == "sensor_noise":
+                z += self.sigma * math.sqrt(max(f.factor**2 - 1.0, 0.0)) * self.rng.standard_normal(3)
+        return z
+
+    def actuate(self, t: float, u: Array) -> Array:
+        u = np.array(u, dtype=float)
+        for f in self.faults:
+            if not f.active(t):
+                continue
+            if f.kind == "thruster_stuck":
+                u[f.axis] = f.value
+            elif f.kind == "thruster_dead":
+                u[f.axis] = 0.0
+            elif f.kind == "thrust_efficiency":
+                u[f.axis] *= f.efficiency
+        return u
