@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from bus_schema.messages import (
     MESSAGE_TYPES,
     QUERIES,
+    SCHEMA_VERSION,
     STREAMS,
     Event,
     GainSet,
@@ -81,8 +82,38 @@ def test_json_schema_covers_every_stream():
     assert schema["$defs"]["ThrustCommand"]["properties"]["u"]["minItems"] == 3
 
 
-@settings(max_examples=2000)
+@settings(max_examples=10_000)
 @given(st.binary(max_size=300), st.sampled_from(MESSAGE_TYPES))
 def test_fuzzed_payloads_decode_or_are_rejected_never_crash(payload, kind):
     with contextlib.suppress(InvalidMessageError):
         decode(payload, kind, "adpdock/deputy/fuzz")
+
+
+# Values that break naive decoders: non-finite floats, huge and negative numbers, wrong types, deep lists.
+SCALAR = (st.none() | st.booleans() | st.integers(min_value=-2**63, max_value=2**64 - 1)
+          | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=40))
+WILD = SCALAR | st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=40) | st.lists(SCALAR, max_size=8)
+
+
+@st.composite
+def near_miss(draw):
+    """A msgpack map with the message's own field names (so decoding reaches the checks), values anywhere."""
+    kind = draw(st.sampled_from(MESSAGE_TYPES))
+    fields = draw(st.lists(st.sampled_from([*kind.__struct_fields__, "extra"]), unique=True))
+    body = {name: draw(WILD) for name in fields}
+    if draw(st.booleans()):
+        body["schema"] = SCHEMA_VERSION
+    return kind, msgspec.msgpack.encode(body)
+
+
+@settings(max_examples=3_000)
+@given(near_miss())
+def test_near_miss_messages_are_rejected_with_a_reason_or_decode_valid(case):
+    """No decoder raises anything but InvalidMessageError; what decodes re-encodes to an equal message."""
+    kind, payload = case
+    try:
+        msg = decode(payload, kind, "adpdock/deputy/fuzz")
+    except InvalidMessageError as exc:
+        assert str(exc).startswith(f"invalid {kind.__name__} on adpdock/deputy/fuzz: ")
+        return
+    assert decode(encode(msg), kind, "x") == msg

@@ -1,0 +1,58 @@
+"""The node runtime on real Zenoh: garbage on a subscribed key is dropped, counted and reported one event per
+message, valid messages still arrive, and the node keeps serving."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from bus_schema.messages import Event, Measurement, encode
+from bus_schema.runtime import BusConfig, Node
+from deploy.launcher import free_port
+from tests.support import wait_until
+
+
+def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arrive():
+    rng = np.random.default_rng(11)
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    payloads, valid = [], 0
+    for k in range(2000):
+        if rng.uniform() < 0.3:
+            payloads.append(encode(Measurement(k=k, t=k * 0.01, position=[1.0, 2.0, 3.0], thrust_prev=[0.0] * 3)))
+            valid += 1
+        else:  # random bytes, or a valid message cut short, or one with a byte flipped
+            good = encode(Measurement(k=k, t=1.0, position=None, thrust_prev=[0.0] * 3))
+            choice = rng.integers(3)
+            if choice == 0:
+                payloads.append(rng.bytes(int(rng.integers(0, 200))))
+            elif choice == 1:
+                payloads.append(good[: int(rng.integers(0, len(good) - 1))])
+            else:
+                flipped = bytearray(good)
+                flipped[-1] ^= 0xFF  # the last field (schema) becomes 0xFF-ish: a wrong schema version or garbage
+                payloads.append(bytes(flipped))
+    received: list[Measurement] = []
+    events: list[Event] = []
+    lock = threading.Lock()  # the lists fill on Zenoh's threads
+    with Node("listener", "deputy", BusConfig(listen=(hub,)), quiet=True) as listener, \
+            Node("fuzzer", "deputy", BusConfig(connect=(hub,)), quiet=True) as fuzzer:
+        listener.subscribe("sensor", Measurement, lambda m: received.append(m))
+        fuzzer.subscribe("events", Event, lambda e: events.append(e))
+        listener.ready()
+        wait_until(lambda: not fuzzer.wait_for(["listener"], 0.2), 30, "the listener live")
+        pub = fuzzer.session.declare_publisher(fuzzer.key("sensor"))
+        wait_until(lambda: pub.matching_status.matching, 30, "the subscription seen by the publisher")
+        for p in payloads:
+            pub.put(p)
+        invalid = len(payloads) - valid
+        wait_until(lambda: len(received) + listener.invalid_total() == len(payloads), 60, "every payload handled")
+        wait_until(lambda: len(events) >= invalid, 60, "an event per rejection")
+        with lock:
+            assert len(received) == valid and listener.invalid_total() == invalid
+            assert all("dropped invalid message" in e.text and "adpdock/deputy/sensor" in e.text for e in events)
+            counts = sorted(int(e.text.split("#")[1].split(" ")[0]) for e in events)
+            assert counts == list(range(1, invalid + 1))  # each rejection numbered once
+        pub.put(encode(Measurement(k=9999, t=99.99, position=None, thrust_prev=[0.0] * 3)))
+        wait_until(lambda: received[-1].k == 9999, 10, "the listener still serving")
+        pub.undeclare()
