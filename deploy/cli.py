@@ -127,6 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime, vehicle=args.vehicle,
                               runs_dir=Path(args.runs_dir), on_progress=line.update, mavlink=args.mavlink,
+                              record=args.record,
                               signing_passphrase_file=str(Path(args.mavlink_passphrase_file or "").resolve())
                               if args.mavlink_passphrase_file else "")
     except LaunchError as exc:
@@ -261,6 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=float, help="simulated seconds to fly (default: the scenario's run.duration_s)")
     run.add_argument("--vehicle", default="deputy", help="vehicle id; every key is adpdock/<vehicle>/…")
     run.add_argument("--runs-dir", default="runs", help="where run folders are written (default: runs)")
+    run.add_argument("--record", action="store_true",
+                     help="also run the recorder: every message on every key into recording.mcap (Foxglove opens "
+                          "it); it costs CPU on a small machine, see the README")
     run.add_argument("--mavlink", nargs="?", const=DEFAULT_MAVLINK_URL, metavar="LINK",
                      help=f"run the MAVLink bridge to ground tools on LINK (default {DEFAULT_MAVLINK_URL})")
     run.add_argument("--mavlink-passphrase-file", metavar="FILE",

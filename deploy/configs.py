@@ -19,6 +19,7 @@ from services.estimator.node import EstimatorConfig
 from services.learner.node import LearnerConfig
 from services.mavlink_bridge.config import BridgeConfig
 from services.params.node import ParamsConfig
+from services.recorder.node import RecorderConfig
 from sim_bridge.oracle import optimum
 from sim_bridge.plant.node import PlantConfig
 
@@ -35,10 +36,12 @@ class ServiceConfigs:
     controller: ControllerConfig
     learner: LearnerConfig
     mavlink_bridge: BridgeConfig | None = None
+    recorder: RecorderConfig | None = None
 
     def as_dict(self) -> dict[str, msgspec.Struct]:
-        configs = {"params": self.params, "estimator": self.estimator, "controller": self.controller,
-                   "learner": self.learner, "mavlink_bridge": self.mavlink_bridge, "plant": self.plant}
+        configs = {"recorder": self.recorder, "params": self.params, "estimator": self.estimator,
+                   "controller": self.controller, "learner": self.learner, "mavlink_bridge": self.mavlink_bridge,
+                   "plant": self.plant}
         return {name: cfg for name, cfg in configs.items() if cfg is not None}
 
 
@@ -68,8 +71,9 @@ def exploration_signal(s: Scenario) -> ExplorationSignal:
 
 
 def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_url: str | None = None,
-                    signing_passphrase_file: str = "") -> ServiceConfigs:
-    """Every service's configuration; the MAVLink bridge only when ``mavlink_url`` is given."""
+                    signing_passphrase_file: str = "", recording_path: str | None = None) -> ServiceConfigs:
+    """Every service's configuration; the MAVLink bridge only when ``mavlink_url`` is given, the recorder only
+    with a ``recording_path``."""
     model = s.model()
     k0, k1 = s.window_steps()
     eta = exploration_signal(s)
@@ -80,7 +84,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor_sigma,
         sensor_every=s.sensor_every, sensor_seed=s.sensor_seed, steps=steps, realtime=realtime,
         faults=list(s.faults), fault_seed=s.sensor_seed + 1,
-        wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else [])])
+        wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),
+                  *(["recorder"] if recording_path else [])])
     estimator = EstimatorConfig(
         dt=s.dt, model=s.estimator_model, mean_motion=s.mean_motion, sigma=s.sensor_sigma, accel_noise=s.accel_noise,
         initial_position_sigma=s.initial_position_sigma, initial_velocity_sigma=s.initial_velocity_sigma,
@@ -105,4 +110,5 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
                               position_rate_hz=s.mavlink_position_rate_hz, tlog_path="",
                               signing_passphrase_file=signing_passphrase_file, reference_K=best.K.tolist(),
                               reference_L=best.L.tolist())
-    return ServiceConfigs(plant, params, estimator, controller, learner, bridge)
+    recorder = RecorderConfig(path=recording_path) if recording_path else None
+    return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder)

@@ -36,7 +36,7 @@ from sim_bridge.oracle import optimum
 
 MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",
            "controller": "services.controller", "learner": "services.learner",
-           "mavlink_bridge": "services.mavlink_bridge"}
+           "mavlink_bridge": "services.mavlink_bridge", "recorder": "services.recorder"}
 HEARTBEAT_STALE_S = 5.0  # a live token with no beat for this long is a hung process (25 missed beats)
 
 
@@ -136,7 +136,7 @@ def service_counts(log_path: Path) -> dict[str, Any]:
             if '"msg": "stopped"' in line:
                 with contextlib.suppress(json.JSONDecodeError):
                     record = json.loads(line)
-                    counts = {k: record.get(k, {}) for k in ("received", "invalid", "published", "mavlink")}
+                    counts = {k: record.get(k, {}) for k in ("received", "invalid", "published", "mavlink", "recorded")}
                     counts["cpu_s"] = record.get("cpu_s")
     return counts
 
@@ -144,19 +144,22 @@ def service_counts(log_path: Path) -> dict[str, Any]:
 def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool = False, vehicle: str = "deputy",
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
-                signing_passphrase_file: str = "", stop: threading.Event | None = None) -> dict[str, Any]:
+                signing_passphrase_file: str = "", stop: threading.Event | None = None,
+                record: bool = False) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
     others, so the bridge sees the whole run. Setting ``stop`` ends the run early but cleanly: the plant stops
-    first (writing its record of the steps flown), then the rest, and the summary covers what was flown."""
+    first (writing its record of the steps flown), then the rest, and the summary covers what was flown.
+    ``record`` adds the recorder: every message on every key into recording.mcap in the run folder."""
     duration = duration_s or s.run_duration_s
     steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = runs_dir / f"{s.name}-{vehicle}-{stamp}-{os.getpid()}"
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgs = service_configs(s, steps=steps, realtime=realtime, mavlink_url=mavlink,
-                           signing_passphrase_file=signing_passphrase_file)
+                           signing_passphrase_file=signing_passphrase_file,
+                           recording_path=str(run_dir / "recording.mcap") if record else None)
     cfgs.plant.record_path = str(run_dir / "record.npz")
     cfgs.params.persist_path = str(run_dir / "params-table.json")  # params.json is its configuration
     if cfgs.mavlink_bridge is not None:
@@ -283,6 +286,7 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "received": {name: c.get("received", {}) for name, c in counts.items()},
         "invalid": {name: c.get("invalid", {}) for name, c in counts.items()},
         "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
+        "recorded": counts.get("recorder", {}).get("recorded"),  # per stream, None without the recorder
         "cpu_s": {name: c.get("cpu_s") for name, c in counts.items()},  # each service's CPU time, as it stopped
         "params": _final_params(run_dir),
         "events": [f"[{e.source}] {e.text}" for e in tm.events],

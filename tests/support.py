@@ -11,7 +11,7 @@ from pathlib import Path
 
 import msgspec
 
-from deploy.launcher import run_mission
+from deploy.launcher import LaunchError, run_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,9 +48,16 @@ def wait_until(predicate, timeout_s: float, what: str) -> None:
 
 def fly(s, **kwargs) -> tuple[threading.Thread, dict]:
     """``run_mission(s, **kwargs)`` on a thread, so that a test can act on the bus during the run; the summary
-    lands in the returned dict when the thread ends."""
+    lands in the returned dict when the thread ends (or, if the run failed, the LaunchError under "error")."""
     result: dict = {}
-    thread = threading.Thread(target=lambda: result.update(run_mission(s, **kwargs)))
+
+    def target() -> None:
+        try:
+            result.update(run_mission(s, **kwargs))
+        except LaunchError as exc:
+            result["error"] = exc
+
+    thread = threading.Thread(target=target)
     thread.start()
     return thread, result
 

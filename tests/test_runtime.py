@@ -3,8 +3,6 @@ message, valid messages still arrive, and the node keeps serving."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 
 from bus_schema.messages import Event, Measurement, encode
@@ -34,7 +32,6 @@ def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arr
                 payloads.append(bytes(flipped))
     received: list[Measurement] = []
     events: list[Event] = []
-    lock = threading.Lock()  # the lists fill on Zenoh's threads
     with Node("listener", "deputy", BusConfig(listen=(hub,)), quiet=True) as listener, \
             Node("fuzzer", "deputy", BusConfig(connect=(hub,)), quiet=True) as fuzzer:
         listener.subscribe("sensor", Measurement, lambda m: received.append(m))
@@ -48,11 +45,10 @@ def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arr
         invalid = len(payloads) - valid
         wait_until(lambda: len(received) + listener.invalid_total() == len(payloads), 60, "every payload handled")
         wait_until(lambda: len(events) >= invalid, 60, "an event per rejection")
-        with lock:
-            assert len(received) == valid and listener.invalid_total() == invalid
-            assert all("dropped invalid message" in e.text and "adpdock/deputy/sensor" in e.text for e in events)
-            counts = sorted(int(e.text.split("#")[1].split(" ")[0]) for e in events)
-            assert counts == list(range(1, invalid + 1))  # each rejection numbered once
+        assert len(received) == valid and listener.invalid_total() == invalid
+        assert all("dropped invalid message" in e.text and "adpdock/deputy/sensor" in e.text for e in events)
+        counts = sorted(int(e.text.split("#")[1].split(" ")[0]) for e in events)
+        assert counts == list(range(1, invalid + 1))  # each rejection numbered once
         pub.put(encode(Measurement(k=9999, t=99.99, position=None, thrust_prev=[0.0] * 3)))
         wait_until(lambda: received[-1].k == 9999, 10, "the listener still serving")
         pub.undeclare()

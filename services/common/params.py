@@ -88,9 +88,8 @@ class ParamsFollower:
 
     It asks ``params/get`` once at start (a service that restarts mid-run learns what was tuned) and then
     follows ``params``; a table not newer than the one held is ignored, so the two paths cannot reorder.
-    A service that started before the store may miss the store's first table (it publishes it before it has
-    heard of every subscriber); that changes nothing, since the values equal the configuration's, but one that
-    needs the table itself (the MAVLink bridge) calls :meth:`refresh`.
+    A service that started before the store holds its configuration's values, which are the store's starting
+    values, until the first change; one that needs the table itself (the MAVLink bridge) calls :meth:`refresh`.
     """
 
     def __init__(self, node: Node, apply: Callable[[dict[str, float]], None], timeout_s: float = 0.5) -> None:

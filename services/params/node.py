@@ -1,7 +1,7 @@
 """The parameter store process: ``python -m services.params``.
 
 Serves ``params/get`` (the whole table) and ``params/set`` (one change, refused outside its range), publishes
-the table on ``params`` when it starts and after every change, reports each accepted change as an event (a
+the table on ``params`` after every change, reports each accepted change as an event (a
 refusal goes back to the asker alone), and writes the table atomically to ``persist_path`` so that a restarted
 store keeps what operators tuned.
 """
@@ -82,8 +82,8 @@ def run(args) -> int:
         node.serve("params/get", on_get)
         node.serve("params/set", on_set)
         node.ready()
-        with lock:
-            node.publish("params", store.table())  # for services that started before the store
+        # No table is published at start: a publication before a subscriber is known reaches nobody, and the
+        # services start with the same values. They ask params/get when they start; changes are published.
         node.stop.wait()
     return 0
 

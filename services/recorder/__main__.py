@@ -1,0 +1,5 @@
+import sys
+
+from services.recorder.node import main
+
+sys.exit(main())

@@ -1,0 +1,100 @@
+"""What the recorder writes: one MCAP channel per key, its message type's JSON Schema, the message as JSON.
+
+The bus speaks msgpack; Foxglove decodes JSON (and protobuf, ROS), so each message is re-encoded as JSON against
+the schema of its stream. Records go straight to the file, unchunked: whatever was flushed before a crash is a
+readable prefix (the summary section is missing then; a streaming reader does not need it).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import IO
+
+import msgspec
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
+
+from bus_schema.messages import STREAMS, InvalidMessageError, Message, decode
+
+
+def stream_of(key: str, vehicle: str) -> str | None:
+    """The stream name of a key adpdock/<vehicle>/<stream>, as STREAMS names it (heartbeats share one), or None."""
+    prefix = f"adpdock/{vehicle}/"
+    if not key.startswith(prefix):
+        return None
+    stream = key[len(prefix):]
+    if stream.startswith("heartbeat/"):
+        return "heartbeat/<service>"
+    return stream if stream in STREAMS else None
+
+
+class Recording:
+    """An MCAP file being written; ``add`` takes one payload as it came off the bus."""
+
+    def __init__(self, fh: IO[bytes]) -> None:
+        self.fh = fh
+        self.writer = Writer(fh, use_chunking=False, enable_crcs=True)
+        self.writer.start(profile="", library="adpdock")
+        self.schemas: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        self.sequence: dict[str, int] = {}
+        self.recorded: dict[str, int] = {}  # per stream
+
+    def _channel(self, key: str, stream: str, kind: type[Message]) -> int:
+        channel = self.channels.get(key)
+        if channel is None:
+            schema = self.schemas.get(kind.__name__)
+            if schema is None:
+                (body,), defs = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
+                document = {**defs[kind.__name__], "$defs": defs} if "$ref" in body else body
+                schema = self.writer.register_schema(kind.__name__, "jsonschema", json.dumps(document).encode())
+                self.schemas[kind.__name__] = schema
+            channel = self.writer.register_channel(key, "json", schema, {"stream": stream})
+            self.channels[key] = channel
+        return channel
+
+    def add(self, key: str, stream: str, payload: bytes, when_ns: int | None = None) -> None:
+        """Record one message; raises InvalidMessageError for a payload that is not its stream's message."""
+        kind = STREAMS[stream]
+        msg = decode(payload, kind, key)
+        channel = self._channel(key, stream, kind)
+        now = when_ns or time.time_ns()
+        seq = self.sequence.get(key, 0)
+        self.sequence[key] = seq + 1
+        self.writer.add_message(channel, log_time=now, data=msgspec.json.encode(msg), publish_time=now, sequence=seq)
+        self.recorded[stream] = self.recorded.get(stream, 0) + 1
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+    def finish(self) -> None:
+        self.writer.finish()
+        self.fh.flush()
+
+
+def read_messages(path: str) -> list[tuple[str, str, dict]]:
+    """(key, message type, message as a dict) for every message in a recording, in order. A recording whose
+    writer was killed ends in a partial record: everything before it is returned."""
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, int]] = {}
+    out = []
+    with open(path, "rb") as fh:
+        try:
+            for record in StreamReader(fh).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record.name
+                elif isinstance(record, Channel):
+                    channels[record.id] = (record.topic, record.schema_id)
+                elif isinstance(record, McapMessage):
+                    topic, schema_id = channels[record.channel_id]
+                    out.append((topic, schemas[schema_id], json.loads(record.data)))
+        except EndOfFile:
+            pass  # the tail the writer did not finish
+    return out
+
+
+__all__ = ["InvalidMessageError", "Recording", "read_messages", "stream_of"]

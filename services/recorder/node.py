@@ -1,0 +1,72 @@
+"""The recorder process: ``python -m services.recorder``.
+
+Subscribes to adpdock/<vehicle>/** and writes every valid message into ``path`` (MCAP, JSON messages with their
+JSON Schemas, so Foxglove opens it), flushing every ``flush_interval_s``: a recorder killed mid-run leaves a
+readable file that lacks at most the last interval. Invalid payloads are dropped, counted and reported like in
+every service. It logs per stream what it recorded when it stops.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import NoReturn
+
+import msgspec
+import zenoh
+
+from bus_schema.runtime import Node, bus_config, load_config, service_main
+from services.recorder.core import InvalidMessageError, Recording, stream_of
+
+SERVICE = "recorder"
+QUEUE = 100_000  # samples waiting for the file; a full queue holds Zenoh's delivery back (nothing is dropped here)
+
+
+class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
+    path: str
+    flush_interval_s: float = 0.2
+
+
+def run(args) -> int:
+    cfg: RecorderConfig = load_config(args.config, RecorderConfig)
+    with open(cfg.path, "wb") as fh, Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        recording = Recording(fh)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            stream = stream_of(key, node.vehicle)
+            if stream is None:
+                return  # not a stream of ours (query replies travel apart from subscriptions)
+            try:
+                recording.add(key, stream, sample.payload.to_bytes())
+            except InvalidMessageError as exc:
+                node.reject(stream, str(exc))
+
+        # A channel, drained by this thread: Zenoh's threads then queue samples without taking the GIL for a
+        # Python callback each, which is what a subscriber to every key mostly pays for.
+        subscriber = node.session.declare_subscriber(node.key("**"), zenoh.handlers.FifoChannel(QUEUE))
+        node.ready()
+        next_flush = time.monotonic() + cfg.flush_interval_s
+        while not node.stop.is_set():
+            sample = subscriber.try_recv()
+            if sample is None:
+                node.stop.wait(0.002)
+            else:
+                on_sample(sample)
+            if time.monotonic() >= next_flush:
+                next_flush += cfg.flush_interval_s
+                recording.flush()
+        while (sample := subscriber.try_recv()) is not None:  # what arrived before the stop
+            on_sample(sample)
+        subscriber.undeclare()
+        recording.finish()
+        node.counters.extra["recorded"] = dict(recording.recorded)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> NoReturn:
+    service_main(SERVICE, run, argv, __doc__.splitlines()[0])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
