@@ -164,12 +164,13 @@ def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavprox
     held = (t > t_abort + 0.02) & (t < t_back - 0.02)
     assert t_back - t_abort > 1.0 and held.any() and not u[held].any()
 
-    # What MAVProxy received, from its own log (complete once it has exited).
-    gcs.close()
+    # What MAVProxy received, from its own log: its writer thread lags the link, so wait for it (MAVProxy is
+    # still running) rather than read it once.
+    expected = {"HEARTBEAT", "SYS_STATUS", "LOCAL_POSITION_NED", "NAMED_VALUE_FLOAT", "DEBUG_VECT", "STATUSTEXT",
+                "PARAM_VALUE", "COMMAND_ACK", "AUTOPILOT_VERSION", "MISSION_COUNT"}
+    wait_until(lambda: expected <= {m.get_type() for m in gcs.received()}, 30,
+               "every kind of message in MAVProxy's log")
     got = gcs.received()
-    kinds = {m.get_type() for m in got}
-    assert {"HEARTBEAT", "SYS_STATUS", "LOCAL_POSITION_NED", "NAMED_VALUE_FLOAT", "DEBUG_VECT", "STATUSTEXT",
-            "PARAM_VALUE", "COMMAND_ACK", "AUTOPILOT_VERSION", "MISSION_COUNT"} <= kinds
     beats = [m for m in got if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1]
     assert {m.custom_mode for m in beats} >= {1, 3}  # EXPLORE and SAFE were both reported
     assert any(m.system_status == mavlink.MAV_STATE_CRITICAL for m in beats if m.custom_mode == 3)

@@ -52,3 +52,30 @@ def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arr
         pub.put(encode(Measurement(k=9999, t=99.99, position=None, thrust_prev=[0.0] * 3)))
         wait_until(lambda: received[-1].k == 9999, 10, "the listener still serving")
         pub.undeclare()
+
+
+def test_the_estimator_joins_late_and_predicts_through_lost_messages(tmp_path):
+    """A real estimator process: its first message is step 100 (it joined a running plant), then steps 106..
+    arrive after 101..105 were lost; it estimates on, and says what it did."""
+    from bus_schema.messages import StateEstimate
+    from deploy.configs import service_configs
+    from deploy.scenario import load_scenario
+    from tests.support import ServiceProcess
+
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    cfg = service_configs(load_scenario("docking"), steps=10).estimator
+    estimates: list[StateEstimate] = []
+    events: list[Event] = []
+    with Node("plant", "deputy", BusConfig(listen=(hub,)), quiet=True) as plant, \
+            ServiceProcess("services.estimator", cfg, tmp_path, hub):
+        plant.subscribe("estimate", StateEstimate, estimates.append)
+        plant.subscribe("events", Event, events.append)
+        plant.ready()
+        wait_until(lambda: not plant.wait_for(["estimator"], 0.2), 30, "the estimator live")
+        for k in [100, *range(106, 111)]:
+            plant.publish("sensor", Measurement(k=k, t=k * 0.01, position=[1.0, -30.0, 0.5],
+                                                thrust_prev=[0.0] * 3))
+        wait_until(lambda: estimates and estimates[-1].k == 110, 20, "the estimate of step 110")
+        wait_until(lambda: any("no sensor message for steps 101..105" in e.text for e in events), 10, "the gap said")
+    assert [e.k for e in estimates] == [100, 106, 107, 108, 109, 110]
+    np.testing.assert_allclose(estimates[-1].x[:3], [1.0, -30.0, 0.5], atol=1e-3)

@@ -2,6 +2,8 @@
 
 Consumes sensor (position and the thrust held before it), publishes estimate (x̂ and covariance) every step,
 and answers the queryable estimator/smoothed with the RTS-smoothed trajectory over any window it still holds.
+It starts at the first measurement it hears, whatever its step (a restarted estimator joins a running plant),
+and predicts through steps whose messages were lost.
 """
 
 from __future__ import annotations
@@ -56,10 +58,16 @@ def run(args) -> int:
         def on_measurement(msg: Measurement) -> None:
             # Filtering runs here, on the Zenoh thread: a hand-off to another thread costs more than the step.
             with lock:
-                expected = estimator.k + 1 if estimator.started else 0
-                if msg.k != expected:
-                    node.reject("sensor", f"measurement for step {msg.k}, expected step {expected}")
+                if estimator.started and msg.k <= estimator.k:
+                    node.reject("sensor", f"measurement for step {msg.k}, already at step {estimator.k}")
                     return
+                if estimator.started and msg.k > estimator.k + 1:
+                    # Lost messages: predict through the steps they held, with the thrust held before this one
+                    # (commands are held for several steps, so that is the best guess the bus leaves).
+                    first = estimator.k + 1
+                    for j in range(first, msg.k):
+                        estimator.step(j, np.array(msg.thrust_prev), None)
+                    node.event(1, f"no sensor message for steps {first}..{msg.k - 1}: predicted through them")
                 z = None if msg.position is None else np.array(msg.position)
                 try:
                     est = estimator.step(msg.k, np.array(msg.thrust_prev), z)
