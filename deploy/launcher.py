@@ -213,6 +213,15 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     return summary
 
 
+def _recording(run_dir: Path) -> dict[str, Any] | None:
+    """Where the recording is and how often it was flushed, None without the recorder."""
+    try:
+        cfg = json.loads((run_dir / "recorder.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return {"path": cfg["path"], "flush_interval_s": cfg.get("flush_interval_s", 0.2)}
+
+
 def _final_params(run_dir: Path) -> dict[str, float] | None:
     """The parameter values at the end: the store's persisted table once anything was tuned, else the starting
     values of its configuration (None if neither can be read)."""
@@ -287,6 +296,8 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "invalid": {name: c.get("invalid", {}) for name, c in counts.items()},
         "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
         "recorded": counts.get("recorder", {}).get("recorded"),  # per stream, None without the recorder
+        # a recorder killed mid-run loses at most what arrived within one flush interval
+        "recording": _recording(run_dir),
         "cpu_s": {name: c.get("cpu_s") for name, c in counts.items()},  # each service's CPU time, as it stopped
         "params": _final_params(run_dir),
         "events": [f"[{e.source}] {e.text}" for e in tm.events],

@@ -25,6 +25,7 @@ def test_a_recorded_run_holds_every_message_with_its_schema(tmp_path):
         for stream, n in counts.items():
             published[stream] = published.get(stream, 0) + n
     recorded = r["recorded"]
+    assert r["recording"] == {"path": str(Path(r["run_dir"]) / "recording.mcap"), "flush_interval_s": 0.2}
     for stream, n in published.items():
         if stream in RELIABLE_STREAMS or stream in ("sensor", "exostate", "estimate"):
             assert recorded.get(stream) == n, (stream, n, recorded)
