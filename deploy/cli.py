@@ -57,6 +57,12 @@ class LiveLine:
             sys.stderr.flush()
 
 
+def _print_json(obj: object) -> None:
+    """--json: one JSON document and nothing else on stdout."""
+    json.dump(obj, sys.stdout)
+    sys.stdout.write("\n")
+
+
 def _format_matrix(M: np.ndarray, indent: str = "    ") -> str:
     return "\n".join(indent + " ".join(f"{x:+.6f}" for x in row) for row in M)
 
@@ -99,8 +105,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         line.close()
     report = outcome.as_json()
     if args.json:
-        json.dump(report, sys.stdout)
-        sys.stdout.write("\n")
+        _print_json(report)
     else:
         _print_summary(report)
     if not report["converged"]:
@@ -137,8 +142,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         line.close()
     if args.json:
-        json.dump(summary, sys.stdout)
-        sys.stdout.write("\n")
+        _print_json(summary)
     else:
         _print_run_summary(summary)
     return 0
@@ -225,8 +229,7 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     finally:
         line.close()
     if args.json:
-        json.dump(results, sys.stdout)
-        sys.stdout.write("\n")
+        _print_json(results)
     else:
         width = max(len(r["scenario"]) for r in results)
         for r in results:
