@@ -136,7 +136,7 @@ class Learner:
             self.last_report = msg.t
             self.status(msg.k, msg.t, "waiting" if msg.k < k0 else "collecting",
                         progress=min(1.0, max(0.0, (msg.k - k0) / (k1 - k0))))
-        if msg.k == k1:
+        if msg.k >= k1:  # ≥: if the window's last exostate was lost, the first after it closes the window
             self.learn(msg.k, msg.t)
 
     def status(self, k: int, t: float, state: str, *, progress: float = 1.0, evaluations: int = 0,
