@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bus_schema.messages import Event, Measurement, encode
+from bus_schema.messages import Event, Heartbeat, Measurement, encode
 from bus_schema.runtime import BusConfig, Node
 from deploy.launcher import free_port
 from tests.support import wait_until
@@ -32,10 +32,12 @@ def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arr
                 payloads.append(bytes(flipped))
     received: list[Measurement] = []
     events: list[Event] = []
+    beats: list[Heartbeat] = []
     with Node("listener", "deputy", BusConfig(listen=(hub,)), quiet=True) as listener, \
             Node("fuzzer", "deputy", BusConfig(connect=(hub,)), quiet=True) as fuzzer:
         listener.subscribe("sensor", Measurement, lambda m: received.append(m))
         fuzzer.subscribe("events", Event, lambda e: events.append(e))
+        fuzzer.subscribe("heartbeat/listener", Heartbeat, lambda b: beats.append(b))
         listener.ready()
         wait_until(lambda: not fuzzer.wait_for(["listener"], 0.2), 30, "the listener live")
         pub = fuzzer.session.declare_publisher(fuzzer.key("sensor"))
@@ -44,11 +46,14 @@ def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arr
             pub.put(p)
         invalid = len(payloads) - valid
         wait_until(lambda: len(received) + listener.invalid_total() == len(payloads), 60, "every payload handled")
-        wait_until(lambda: len(events) >= invalid, 60, "an event per rejection")
+        # The count is exact and reaches the ground in every heartbeat; the events themselves are best-effort
+        # (DROP: a flood of garbage must not let its reports slow the service), each numbered once.
+        wait_until(lambda: beats and beats[-1].invalid == invalid, 30, "the heartbeat counting every rejection")
         assert len(received) == valid and listener.invalid_total() == invalid
-        assert all("dropped invalid message" in e.text and "adpdock/deputy/sensor" in e.text for e in events)
-        counts = sorted(int(e.text.split("#")[1].split(" ")[0]) for e in events)
-        assert counts == list(range(1, invalid + 1))  # each rejection numbered once
+        assert events and all("dropped invalid message" in e.text and "adpdock/deputy/sensor" in e.text
+                              for e in events)
+        counts = [int(e.text.split("#")[1].split(" ")[0]) for e in events]
+        assert len(set(counts)) == len(counts) and set(counts) <= set(range(1, invalid + 1))
         pub.put(encode(Measurement(k=9999, t=99.99, position=None, thrust_prev=[0.0] * 3)))
         wait_until(lambda: received[-1].k == 9999, 10, "the listener still serving")
         pub.undeclare()
