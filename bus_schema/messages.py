@@ -228,10 +228,6 @@ class ParamSetResult(Message, frozen=True):
     schema: int = SCHEMA_VERSION
 
 
-OPERATOR_COMMANDS = ("abort", "resume", "relearn")
-COMMAND_RESULTS = ("accepted", "denied", "temporarily_rejected")
-
-
 class OperatorCommand(Message, frozen=True):
     """Query to controller/command: abort to SAFE (held there), resume from it, or explore and learn again."""
 

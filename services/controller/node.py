@@ -115,9 +115,13 @@ class Controller:
             if "EXP_AMP" in changed:
                 self.machine.exploration = self.machine.exploration.with_peak(changed["EXP_AMP"])
             self.window_s = changed.get("LRN_WIN_S", self.window_s)
-            k_next = (self.node.last_k // self.cfg.hold + 1) * self.cfg.hold  # the next command computed
+            k_next = self.next_command_step()
             self.node.event(0, f"parameters in effect from step {k_next} (t = {k_next * self.cfg.dt:.2f} s): "
                                + ", ".join(f"{n} {v:g}" for n, v in changed.items()))
+
+    def next_command_step(self) -> int:
+        """The first step after the last one commanded at which a new command is computed (every ``hold``)."""
+        return (self.node.last_k // self.cfg.hold + 1) * self.cfg.hold
 
     def settings(self) -> dict[str, float]:
         """The parameter values the controller flies with now."""
@@ -132,10 +136,9 @@ class Controller:
             outcome = self.machine.command(req.command, t)
             self.report(outcome.events, self.node.last_k, t)
             if req.command == "relearn" and outcome.result == "accepted":
-                hold = self.cfg.hold
-                k0 = (self.node.last_k // hold + 1) * hold  # the next command step
+                k0 = self.next_command_step()
                 steps = round(self.window_s / self.cfg.dt)
-                self.barrier_k = k0 + steps - steps % hold
+                self.barrier_k = k0 + steps - steps % self.cfg.hold
                 self.barrier_since = None
                 self.node.publish("learner/request", RelearnRequest(k=self.node.last_k, t=t, window_k0=k0,
                                                                     window_k1=self.barrier_k))

@@ -44,6 +44,7 @@ from bus_schema.messages import (
     ParamSet,
 )
 from bus_schema.runtime import ConfigError, Node, QueryRefusedError, bus_config, load_config, service_main
+from numerics.metrics import relative_error
 from services.common.params import ParamsFollower
 from services.mavlink_bridge import core
 from services.mavlink_bridge.config import BridgeConfig
@@ -144,8 +145,8 @@ class Bridge:
         self.beat_mode: str | None = None  # the mode the last HEARTBEAT said
 
     # -- bookkeeping -------------------------------------------------------------------------------------
-    def bump(self, name: str, by: int = 1) -> None:
-        self.counts[name] = self.counts.get(name, 0) + by
+    def bump(self, name: str) -> None:
+        self.counts[name] = self.counts.get(name, 0) + 1
 
     def on_sent(self, msg: Any) -> None:
         """pymavlink's send callback: every packet sent goes to the .tlog (MAVProxy's format: µs, then bytes)."""
@@ -195,9 +196,8 @@ class Bridge:
         notes, self.notes = self.notes, []
         for note in notes:
             self.say("warning", note)
-        names = list(params)
         for name in sorted(changed):  # ground tools expect PARAM_VALUE whenever a value changes
-            self.send(core.param_value(name, params[name], names.index(name), len(names)))
+            self.send_value(params, name)
 
     def send_telemetry(self) -> None:
         with self.view.lock:
@@ -216,8 +216,8 @@ class Bridge:
             self.send(core.named_value(learner.t, "lrn_resid", learner.residual))
         if gains is not None and self.cfg.reference_K is not None and self.cfg.reference_L is not None:
             K, L = np.array(gains.K).reshape(3, 6), np.array(gains.L).reshape(3, gains.q)
-            Kr, Lr = np.array(self.cfg.reference_K), np.array(self.cfg.reference_L)
-            err = max(np.abs(K - Kr).max() / np.abs(Kr).max(), np.abs(L - Lr).max() / np.abs(Lr).max())
+            err = max(relative_error(K, np.array(self.cfg.reference_K)),
+                      relative_error(L, np.array(self.cfg.reference_L)))
             self.send(core.named_value(gains.t, "gain_err", err))
 
     # -- requests ----------------------------------------------------------------------------------------
@@ -250,18 +250,23 @@ class Bridge:
         with self.view.lock:
             return dict(self.view.params)
 
+    def send_value(self, params: dict[str, float], name: str, value: float | None = None) -> None:
+        """PARAM_VALUE of one parameter, indexed as in the store's table (``value``: what to say it holds)."""
+        names = list(params)
+        self.send(core.param_value(name, params[name] if value is None else value, names.index(name), len(names)))
+
     def send_all_params(self) -> None:
         params = self.params()
-        for i, (name, value) in enumerate(params.items()):
-            self.send(core.param_value(name, value, i, len(params)))
+        for name in params:
+            self.send_value(params, name)
 
     def send_param(self, name: str, index: int) -> None:
         params = self.params()
         names = list(params)
-        if index >= 0 and index < len(names):
+        if 0 <= index < len(names):
             name = names[index]
         if name in params:
-            self.send(core.param_value(name, params[name], names.index(name), len(names)))
+            self.send_value(params, name)
 
     def set_param(self, name: str, value: float) -> None:
         """PARAM_SET through the store; PARAM_VALUE with the value now held (the old one when refused)."""
@@ -277,9 +282,7 @@ class Bridge:
             self.say("warning", f"PARAM_SET {name} refused: {reason}")
             self.bump("param_refused")
         if name in params:
-            held = params[name] if result is None else result.value
-            names = list(params)
-            self.send(core.param_value(name, held, names.index(name), len(names)))
+            self.send_value(params, name, None if result is None else result.value)
 
     def command(self, msg: Any) -> None:
         action = core.interpret_command(msg.command, msg.param1, msg.param2)

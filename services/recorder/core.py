@@ -18,7 +18,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from bus_schema.messages import STREAMS, InvalidMessageError, Message, decode
+from bus_schema.messages import STREAMS, Message, decode
 
 
 def stream_of(key: str, vehicle: str) -> str | None:
@@ -95,6 +95,3 @@ def read_messages(path: str) -> list[tuple[str, str, dict]]:
         except EndOfFile:
             pass  # the tail the writer did not finish
     return out
-
-
-__all__ = ["InvalidMessageError", "Recording", "read_messages", "stream_of"]

@@ -15,8 +15,9 @@ from typing import NoReturn
 import msgspec
 import zenoh
 
+from bus_schema.messages import InvalidMessageError
 from bus_schema.runtime import Node, bus_config, load_config, service_main
-from services.recorder.core import InvalidMessageError, Recording, stream_of
+from services.recorder.core import Recording, stream_of
 
 SERVICE = "recorder"
 QUEUE = 100_000  # samples waiting for the file; a full queue holds Zenoh's delivery back (nothing is dropped here)
