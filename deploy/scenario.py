@@ -12,6 +12,7 @@ import dataclasses
 import difflib
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -412,6 +413,20 @@ def _entry(key: str, i: int, entry: dict[str, Any], allowed: tuple[str, ...], ki
     return kind
 
 
+# how each [[faults]] parameter is read and bounded
+FAULT_READERS: dict[str, Callable[[_Reader, str], Any]] = {
+    "at": lambda r, k: r.number(k, minimum=0.0),
+    "duration": lambda r, k: r.number(k, exclusive_minimum=0.0),
+    "bias": lambda r, k: tuple(r.vector(k, length=3).tolist()),
+    "rate": lambda r, k: r.number(k, minimum=0.0, maximum=1.0),
+    "magnitude": lambda r, k: r.number(k, minimum=0.0),
+    "factor": lambda r, k: r.number(k, minimum=1.0),
+    "axis": lambda r, k: r.integer(k, minimum=0, maximum=2),
+    "value": lambda r, k: r.number(k),
+    "efficiency": lambda r, k: r.number(k, minimum=0.0, maximum=1.0),
+}
+
+
 def _faults(value: Any) -> tuple[FaultSpec, ...]:
     faults = []
     for i, entry in enumerate(_table_list(value, "faults")):
@@ -420,24 +435,9 @@ def _faults(value: Any) -> tuple[FaultSpec, ...]:
         if missing:
             raise ScenarioError(f"faults[{i}] ({kind}) needs {missing[0]}")
         r = _Reader({f"faults[{i}].{k}": v for k, v in entry.items()}, docs=f"a {kind} fault")
-        name = f"faults[{i}]."
-        fields: dict[str, Any] = {"kind": kind, "at": r.number(name + "at", minimum=0.0)}
-        if "duration" in entry:
-            fields["duration"] = r.number(name + "duration", exclusive_minimum=0.0)
-        if "bias" in entry:
-            fields["bias"] = tuple(r.vector(name + "bias", length=3).tolist())
-        if "rate" in entry:
-            fields["rate"] = r.number(name + "rate", minimum=0.0, maximum=1.0)
-        if "magnitude" in entry:
-            fields["magnitude"] = r.number(name + "magnitude", minimum=0.0)
-        if "factor" in entry:
-            fields["factor"] = r.number(name + "factor", minimum=1.0)
-        if "axis" in entry:
-            fields["axis"] = r.integer(name + "axis", minimum=0, maximum=2)
-        if "value" in entry:
-            fields["value"] = r.number(name + "value")
-        if "efficiency" in entry:
-            fields["efficiency"] = r.number(name + "efficiency", minimum=0.0, maximum=1.0)
+        fields: dict[str, Any] = {"kind": kind}
+        for param in (p for p in entry if p != "kind"):  # in the order written
+            fields[param] = FAULT_READERS[param](r, f"faults[{i}].{param}")
         faults.append(FaultSpec(**fields))
     return tuple(faults)
 
