@@ -6,6 +6,8 @@
 * Subscriptions decode and validate; garbage is dropped, counted, logged and reported as an event naming
   the key and the reason, and the service keeps running.
 * Commands and gains publish with congestion control BLOCK (lossless); telemetry may drop when slow.
+* A run's bus faults (``--bus-faults FILE``: loss, delay, garbage on a key) are applied here, in ``publish``,
+  and counted per stream in the ``lost``, ``delayed`` and ``garbled`` tables.
 * SIGTERM and SIGINT end the main loop; the session is always closed (Zenoh hangs at exit otherwise).
 * Logs are JSON lines on stderr.
 
@@ -14,6 +16,8 @@ Zenoh callbacks run on Zenoh's threads; services hand work to their main thread 
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import json
 import os
 import queue
@@ -27,6 +31,7 @@ from typing import Any, NoReturn
 
 import zenoh
 
+from bus_schema.faults import BusFaultPlan, BusFaults
 from bus_schema.messages import (
     QUERIES,
     Event,
@@ -50,6 +55,7 @@ class BusConfig:
     mode: str = "peer"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
+    faults: BusFaultPlan | None = None  # the run's bus faults, applied to what this process publishes
 
     def zenoh_config(self) -> zenoh.Config:
         conf = zenoh.Config()
@@ -77,6 +83,10 @@ class Counters:
     def bump(self, table: dict[str, int], name: str) -> None:
         table[name] = table.get(name, 0) + 1
 
+    def note(self, table: str, name: str) -> None:
+        """Count one in a service's own table (created on first use)."""
+        self.bump(self.extra.setdefault(table, {}), name)
+
 
 class QueryRefusedError(Exception):
     """A query answered with a refusal (its text says why); raised by a serving handler to refuse one."""
@@ -102,6 +112,11 @@ class Node:
         self._publishers: dict[str, Any] = {}
         self._subscribers: list[Any] = []  # subscribers and queryables, undeclared on close
         self._token: Any = None
+        self._faults = None if bus.faults is None else BusFaults(bus.faults, service)
+        self._delayed: list[tuple[float, int, str, bytes]] = []  # (due, seq, stream, payload): a heap
+        self._delay_wake = threading.Condition(self._lock)
+        self._delay_seq = itertools.count()
+        self._delayer: threading.Thread | None = None
         # Callbacks need the GIL while the main loop computes; a short switch interval keeps them prompt.
         sys.setswitchinterval(0.0005)
         self.session = zenoh.open(bus.zenoh_config())
@@ -141,7 +156,23 @@ class Node:
         return key(self.vehicle, stream)
 
     def publish(self, stream: str, msg: Message) -> None:
-        """Publish on adpdock/<vehicle>/<stream>; the publisher is declared once, BLOCK for commands and gains."""
+        """Publish on adpdock/<vehicle>/<stream>, through the run's bus faults if it has any."""
+        payload = encode(msg)
+        if self._faults is not None:
+            with self._lock:  # the fault plan's random stream is shared by every publishing thread
+                delivery = self._faults.apply(stream, self.sim_t, payload)
+                if delivery.fault is not None:
+                    self.counters.note(delivery.fault, stream)
+            if delivery.payload is None:
+                return
+            if delivery.delay_s > 0:
+                self._send_later(stream, delivery.payload, delivery.delay_s)
+                return
+            payload = delivery.payload
+        self._put(stream, payload)
+
+    def _put(self, stream: str, payload: bytes) -> None:
+        """Send now; the publisher is declared once, BLOCK for the reliable streams."""
         pub = self._publishers.get(stream)
         if pub is None:
             with self._lock:  # callbacks on several Zenoh threads may publish a stream first at once
@@ -153,9 +184,29 @@ class Node:
                         congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
                         express=True)
                     self._publishers[stream] = pub
-        pub.put(encode(msg))
+        pub.put(payload)
         with self._lock:
             self.counters.bump(self.counters.published, stream)
+
+    def _send_later(self, stream: str, payload: bytes, delay_s: float) -> None:
+        """A delayed message waits on one thread, in due order (jitter may reorder a stream, as links do)."""
+        with self._lock:
+            heapq.heappush(self._delayed, (time.monotonic() + delay_s, next(self._delay_seq), stream, payload))
+            if self._delayer is None:
+                self._delayer = threading.Thread(target=self._deliver_delayed, name=f"{self.service}-delay",
+                                                 daemon=True)
+                self._delayer.start()
+            self._delay_wake.notify()
+
+    def _deliver_delayed(self) -> None:
+        while not self.stop.is_set():
+            with self._lock:
+                wait = self._delayed[0][0] - time.monotonic() if self._delayed else 0.2
+                if wait > 0:
+                    self._delay_wake.wait(wait)
+                    continue
+                _due, _seq, stream, payload = heapq.heappop(self._delayed)
+            self._put(stream, payload)
 
     def subscribe(self, stream: str, kind: type[Message], handler: Callable[[Message], None]) -> None:
         """Call ``handler`` with each valid message on the stream; invalid ones are dropped and reported."""
@@ -216,6 +267,11 @@ class Node:
     def subscribe_queue(self, stream: str, kind: type[Message], inbox: queue.Queue) -> None:
         """Valid messages of a stream, tagged with the stream name, into ``inbox`` for the main thread."""
         self.subscribe(stream, kind, lambda msg: inbox.put((stream, msg)))
+
+    def note(self, table: str, stream: str) -> None:
+        """Count one message of ``stream`` in one of the service's own tables (``duplicates``, ``late``, …)."""
+        with self._lock:
+            self.counters.note(table, stream)
 
     def reject(self, stream: str, reason: str) -> None:
         """Count a dropped input and tell the operator which key and why."""
@@ -286,10 +342,13 @@ def bus_arguments(parser: Any) -> None:
     parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
     parser.add_argument("--config", required=True, help="the service's JSON configuration (written by adpdock run)")
+    parser.add_argument("--bus-faults", default="", metavar="FILE",
+                        help="the run's bus faults (JSON, written by adpdock run) to apply to what this node publishes")
 
 
 def bus_config(args: Any) -> BusConfig:
-    return BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect))
+    faults = load_config(args.bus_faults, BusFaultPlan) if args.bus_faults else None
+    return BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), faults=faults)
 
 
 class ConfigError(ValueError):

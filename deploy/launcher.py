@@ -136,7 +136,7 @@ def service_counts(log_path: Path) -> dict[str, Any]:
             if '"msg": "stopped"' in line:
                 with contextlib.suppress(json.JSONDecodeError):
                     record = json.loads(line)
-                    counts = {k: record.get(k, {}) for k in ("received", "invalid", "published", "mavlink", "recorded")}
+                    counts = {k: v for k, v in record.items() if isinstance(v, dict)}  # every table it keeps
                     counts["cpu_s"] = record.get("cpu_s")
     return counts
 
@@ -294,6 +294,13 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "messages": {name: c.get("published", {}) for name, c in counts.items()},
         "received": {name: c.get("received", {}) for name, c in counts.items()},
         "invalid": {name: c.get("invalid", {}) for name, c in counts.items()},
+        # lockstep steps whose messages the plant sent again (a late command), and how the services took them
+        "resent": counts.get("plant", {}).get("resent", {}),
+        "duplicates": {name: c["duplicates"] for name, c in counts.items() if "duplicates" in c},
+        "late": {name: c["late"] for name, c in counts.items() if "late" in c},
+        # what the run's bus faults did to each service's publishes
+        "bus_faults": {name: {f: c[f] for f in ("lost", "delayed", "garbled") if f in c}
+                       for name, c in counts.items() if any(f in c for f in ("lost", "delayed", "garbled"))},
         "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
         "recorded": counts.get("recorder", {}).get("recorded"),  # per stream, None without the recorder
         # a recorder killed mid-run loses at most what arrived within one flush interval

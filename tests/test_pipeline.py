@@ -50,7 +50,10 @@ def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     assert r["max_thrust"] <= 0.05 + 1e-12
     assert r["mode"] == "TRACK"
     assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner", "mavlink_bridge"}
-    assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000
+    # the plant sends a step again while the learner's barrier holds its command; each repeat is answered again
+    resent = r["resent"].get("sensor", 0)
+    assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000 + resent
+    assert r["duplicates"].get("estimator", {}).get("sensor", 0) == resent
     assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000
     assert all(not sum(v.values()) for v in r["invalid"].values())
 

@@ -98,6 +98,7 @@ class Controller:
         self.last_mode: Mode | None = None
         self.telemetry_every = max(1, round(TELEMETRY_PERIOD_S / cfg.dt))
         self.measured_t = 0.0  # time of the last estimate that fused a measurement: its age is the staleness
+        self.acted_k = -1  # the last step commanded
 
     def apply_params(self, values: dict[str, float]) -> None:
         """A new parameter table: what differs from the values flown takes effect at the next step.
@@ -180,6 +181,15 @@ class Controller:
         self.publish_command(k, exo.t)
 
     def handle(self, stream: str, msg) -> None:
+        if stream in ("estimate", "exostate") and msg.k <= self.acted_k:
+            # Already commanded. The plant sends a step again when its command is late (lost on the way, or
+            # this controller restarted): the answer is the command it was given, again. Older ones are late.
+            if stream == "estimate" and msg.k == self.acted_k:
+                self.node.note("duplicates", stream)
+                self.publish_command(msg.k, msg.t)
+            elif msg.k < self.acted_k:
+                self.node.note("late", stream)
+            return
         if stream == "estimate":
             self.last_estimate_wall = time.monotonic()
             self.estimates[msg.k] = msg
@@ -220,6 +230,7 @@ class Controller:
         self.exostates = {j: m for j, m in self.exostates.items() if j > k}
 
     def publish_command(self, k: int, t: float) -> None:
+        self.acted_k = max(self.acted_k, k)
         self.node.last_k, self.node.sim_t = k, t
         self.node.publish("cmd/thrust", ThrustCommand(k=k, t=t, u=self.command.tolist(), mode=int(self.machine.mode)))
 

@@ -3,7 +3,9 @@
 Consumes sensor (position and the thrust held before it), publishes estimate (x̂ and covariance) every step,
 and answers the queryable estimator/smoothed with the RTS-smoothed trajectory over any window it still holds.
 It starts at the first measurement it hears, whatever its step (a restarted estimator joins a running plant),
-and predicts through steps whose messages were lost.
+and predicts through steps whose messages were lost. A repeated measurement of the step it is at (the lockstep
+plant sends a step again when its command is late) is answered with the same estimate again; an older one is
+late and dropped. Both are counted (``duplicates``, ``late``), neither is invalid.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ def run(args) -> int:
     cfg: EstimatorConfig = load_config(args.config, EstimatorConfig)
     estimator = build(cfg)
     lock = threading.Lock()  # measurements and queries arrive on Zenoh threads
+    last: list[StateEstimate] = []  # the estimate of the step the filter is at
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
         def on_query(req: SmoothRequest) -> SmoothedTrajectory:
             with lock:
@@ -59,7 +62,11 @@ def run(args) -> int:
             # Filtering runs here, on the Zenoh thread: a hand-off to another thread costs more than the step.
             with lock:
                 if estimator.started and msg.k <= estimator.k:
-                    node.reject("sensor", f"measurement for step {msg.k}, already at step {estimator.k}")
+                    if msg.k == estimator.k and last:
+                        node.note("duplicates", "sensor")
+                        node.publish("estimate", last[0])
+                    else:
+                        node.note("late", "sensor")
                     return
                 if estimator.started and msg.k > estimator.k + 1:
                     # Lost messages: predict through the steps they held, with the thrust held before this one
@@ -77,8 +84,9 @@ def run(args) -> int:
                 node.last_k, node.sim_t = msg.k, msg.t
                 if est.rejected:
                     node.event(1, f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}")
-                node.publish("estimate", StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(),
-                                                       P=est.P.reshape(-1).tolist(), measured=est.measured))
+                last[:] = [StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),
+                                         measured=est.measured)]
+                node.publish("estimate", last[0])
 
         node.serve("estimator/smoothed", on_query)
         node.subscribe("sensor", Measurement, on_measurement)

@@ -125,6 +125,9 @@ class Learner:
             self.learn(self.latest_k, self.node.sim_t)
 
     def on_exostate(self, msg: Exostate) -> None:
+        if msg.k <= self.latest_k:  # the lockstep plant sent a step again, or a delayed message came late
+            self.node.note("duplicates" if msg.k == self.latest_k else "late", "exostate")
+            return
         self.node.last_k, self.node.sim_t, self.latest_k = msg.k, msg.t, msg.k
         self.v[msg.k] = msg.v
         if len(self.v) > 2 * self.cfg.history:  # amortised pruning: keep what a window may still ask for

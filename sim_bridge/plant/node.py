@@ -3,7 +3,10 @@
 Each step k it publishes the measurement (with the thrust the actuators held before it), the exostate and
 the truth, then obtains command k and holds it over [t_k, t_{k+1}):
 
-* lockstep: it waits for command k — the same seed gives the same run, bit for bit;
+* lockstep: it waits for command k — the same seed gives the same run, bit for bit. A command that has not
+  come within ``resend_s`` has its step's messages sent again, identical: a message lost on the way (or a
+  service restarted since) is made good, and every service answers a repeated step with what it answered
+  before, so the run stays exact;
 * real time: it waits until the wall clock reaches t_{k+1}; a command that has not arrived by then is a
   deadline miss (counted) and the last command is held. This is the HIL mode: a hardware plant would
   speak the same keys.
@@ -49,6 +52,7 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     fault_seed: int = 0
     start_timeout_s: float = 60.0
     command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
+    resend_s: float = 0.1  # lockstep: wall seconds without command k before step k's messages are sent again
 
 
 def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor, WorldFaults]:
@@ -90,6 +94,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
     u = np.zeros(plant.m)
     mode = 0
     misses = 0
+    resent = 0
     start = time.monotonic()
     for k in range(cfg.steps):
         if node.stop.is_set():
@@ -100,12 +105,23 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
         # The measurement first: it starts the critical path (estimator, then controller); the controller
         # waits for whichever of estimate k and exostate k comes last, so the order changes no number.
         sent = time.perf_counter()
-        node.publish("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
-                                           thrust_prev=u.tolist()))
-        node.publish("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))
-        node.publish("truth", Truth(k=k, t=plant.t, x=x.tolist(), e=(C @ x + F @ v).tolist()))
-        deadline = start + (k + 1) * cfg.dt if cfg.realtime else time.monotonic() + cfg.command_timeout_s
-        command = await_command(node, inbox, k, deadline)
+        step_messages = (("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
+                                                thrust_prev=u.tolist())),
+                         ("exostate", Exostate(k=k, t=plant.t, v=v.tolist())),
+                         ("truth", Truth(k=k, t=plant.t, x=x.tolist(), e=(C @ x + F @ v).tolist())))
+        for stream, msg in step_messages:
+            node.publish(stream, msg)
+        if cfg.realtime:
+            command = await_command(node, inbox, k, start + (k + 1) * cfg.dt)
+        else:
+            given_up = time.monotonic() + cfg.command_timeout_s
+            while (command := await_command(node, inbox, k, min(given_up, time.monotonic() + cfg.resend_s))) is None:
+                if node.stop.is_set() or time.monotonic() >= given_up:
+                    break
+                resent += 1
+                for stream, msg in step_messages[:2]:  # the flight inputs; truth is for the ground only
+                    node.note("resent", stream)
+                    node.publish(stream, msg)
         if command is None:
             if not cfg.realtime:
                 if not node.stop.is_set():
@@ -129,8 +145,8 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
             if wait > 0:
                 time.sleep(wait)  # pacing to the wall clock is this mode's purpose
         plant.step(applied)
-    log(SERVICE, "info", "finished", steps=plant.k, deadline_misses=misses)
-    node.event(0, f"plant finished after {plant.k} steps, {misses} deadline misses")
+    log(SERVICE, "info", "finished", steps=plant.k, deadline_misses=misses, resent_steps=resent)
+    node.event(0, f"plant finished after {plant.k} steps, {misses} deadline misses, {resent} steps sent again")
     return 0
 
 

@@ -1,0 +1,84 @@
+"""Bus faults: what a congested, lossy or corrupting link does to the messages on one key.
+
+Applied where a node publishes (:meth:`bus_schema.runtime.Node.publish`), so every subscriber of the key sees the
+same fault, and in simulated time (the publisher's ``sim_t``), so a scenario declares them like world faults:
+
+    message_loss     a ``fraction`` of the messages on ``key`` are never sent
+    message_delay    every message on ``key`` is sent ``delay_s`` + U(0, ``jitter_s``) wall seconds late
+                     (jitter may reorder them)
+    message_garbage  a ``fraction`` of the messages on ``key`` are sent as bytes that no decoder accepts
+
+Pure and seeded: the same seed, service and sequence of publishes give the same faults.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+
+import msgspec
+import numpy as np
+
+BUS_FAULTS = ("message_loss", "message_delay", "message_garbage")
+# A byte that msgpack never uses as a type tag: a payload starting with it can never decode as a message.
+_NEVER_MSGPACK = b"\xc1"
+
+
+class BusFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """One declared bus fault on the stream ``key`` (e.g. "sensor"), active over [at, at + duration)."""
+
+    kind: str
+    key: str
+    at: float
+    duration: float = math.inf
+    fraction: float = 1.0
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+
+    def active(self, stream: str, t: float) -> bool:
+        return stream == self.key and self.at <= t < self.at + self.duration
+
+
+class BusFaultPlan(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """What every node of a run reads from ``--bus-faults FILE``."""
+
+    faults: list[BusFault]
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """What to do with one publish: send ``payload`` (None: lose it) after ``delay_s``; ``fault`` names what
+    was done to it, if anything."""
+
+    payload: bytes | None
+    delay_s: float = 0.0
+    fault: str | None = None  # "lost", "delayed" or "garbled"
+
+
+class BusFaults:
+    """Decides each publish's fate. One per node; the random stream is the run's seed and the service's name."""
+
+    def __init__(self, plan: BusFaultPlan, service: str) -> None:
+        unknown = [f.kind for f in plan.faults if f.kind not in BUS_FAULTS]
+        if unknown:
+            raise ValueError(f"not bus faults: {', '.join(unknown)}")
+        self.faults = plan.faults
+        self.rng = np.random.default_rng([plan.seed, zlib.crc32(service.encode())])
+
+    def apply(self, stream: str, t: float, payload: bytes) -> Delivery:
+        delay = 0.0
+        fault = None
+        for f in self.faults:
+            if not f.active(stream, t):
+                continue
+            if f.kind == "message_loss" and self.rng.uniform() < f.fraction:
+                return Delivery(None, fault="lost")
+            if f.kind == "message_garbage" and self.rng.uniform() < f.fraction:
+                payload = _NEVER_MSGPACK + self.rng.bytes(max(0, len(payload) - 1))
+                fault = "garbled"
+            elif f.kind == "message_delay":
+                delay += f.delay_s + f.jitter_s * self.rng.uniform()
+                fault = fault or "delayed"
+        return Delivery(payload, delay, fault)
