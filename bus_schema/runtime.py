@@ -46,6 +46,7 @@ from bus_schema.messages import (
 HEARTBEAT_PERIOD_S = 0.2
 TEARDOWN_TIMEOUT_S = 3.0  # undeclaring waits for running callbacks (Zenoh ≥ 1.8); never wait forever
 RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params")  # lossless: BLOCK, not DROP
+TX_QUEUE_BATCHES = 16  # Zenoh's largest transmit queue per link and priority
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,10 @@ class BusConfig:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        # Room for 16 batches (default 2) per link before a best-effort (DROP) message is dropped: a subscriber
+        # that falls behind for a moment (the recorder, under a lockstep run's load) then loses nothing, and one
+        # that hangs still cannot hold its publisher back longer than the drop wait (1 ms).
+        conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
         return conf
 
 
@@ -284,6 +289,13 @@ class Node:
     def event(self, severity: int, text: str) -> None:
         self.publish("events", Event(k=self.last_k, t=self.sim_t, source=self.service, severity=severity,
                                      text=text[:2000]))
+
+    def announce(self, text: str, timeout_s: float = 5.0) -> None:
+        """An event sent once the node has met the running plant on the bus: a restarted service's first
+        words would otherwise go out before anyone's subscriptions have reached it."""
+        self.wait_for(["plant"], timeout_s)
+        self._log("info", text)
+        self.event(0, text)
 
     def invalid_total(self) -> int:
         with self._lock:

@@ -130,7 +130,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         check_passphrase_file(args.mavlink_passphrase_file, args.mavlink)
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     try:
-        summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime, vehicle=args.vehicle,
+        summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime or None, vehicle=args.vehicle,
                               runs_dir=Path(args.runs_dir), on_progress=line.update, mavlink=args.mavlink,
                               record=args.record,
                               signing_passphrase_file=str(Path(args.mavlink_passphrase_file or "").resolve())
@@ -193,6 +193,14 @@ def _print_run_summary(r: dict) -> None:
         dropped = link.get("dropped_bad", 0) + link.get("dropped_unauthenticated", 0)
         print(f"  MAVLink: sent {sent}, received {heard}, dropped {dropped} (bad or unsigned); "
               f"log {Path(r['run_dir']) / 'mavlink.tlog'}")
+    for name, restarts in r["restarts"].items():
+        for x in restarts:
+            print(f"  restarted {name} at t = {x['at_s']:.2f} s: {x['reason']} (new pid {x['pid']})")
+    for name, tables in r["bus_faults"].items():
+        print(f"  bus faults on {name}'s messages: " + ", ".join(
+            f"{what} {n} on {stream}" for what, streams in tables.items() for stream, n in streams.items()))
+    if r["resent"]:
+        print(f"  lockstep steps sent again (a command came late): {r['resent'].get('sensor', 0)}")
     for event in r["events"]:
         print(f"  event: {event}")
     print(f"  run folder: {r['run_dir']}")
@@ -200,11 +208,18 @@ def _print_run_summary(r: dict) -> None:
 
 def _cmd_faults(args: argparse.Namespace) -> int:
     """Fly each fault scenario and check its expectations; exit 1 if any fails."""
+    from deploy.closed_loop import needs_bus
+
     names = args.scenarios or [n for n in builtin_names() if n.startswith("fault-")]
     scenarios = [load_scenario(n) for n in names]  # every one validated before the first flies
     for s in scenarios:
         if not s.expectations:
             raise ScenarioError(f"scenario {s.name} declares no [[expect]]; add what the run must show")
+        if args.in_process and args.scenarios and needs_bus(s):
+            raise ScenarioError(f"scenario {s.name} injects {needs_bus(s)}, which needs the services on the bus; "
+                                "drop --in-process")
+    skipped = [s.name for s in scenarios if args.in_process and needs_bus(s)]
+    scenarios = [s for s in scenarios if s.name not in skipped]
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     results = []
     try:
@@ -220,12 +235,13 @@ def _cmd_faults(args: argparse.Namespace) -> int:
                 try:
                     r = run_mission(s, runs_dir=Path(args.runs_dir), on_progress=lambda text, i=i, s=s: line.update(
                         f"[{i + 1}/{len(scenarios)}] {s.name}: {text}"))
-                except LaunchError as exc:
-                    line.close()
-                    sys.stderr.write(f"adpdock faults: {s.name}: {exc}\n")
-                    return 1
+                except LaunchError as exc:  # a run that could not finish fails its scenario; the suite goes on
+                    r = {"faults": [f.kind for f in s.faults], "passed": False, "messages": None, "recorded": None,
+                         "expectations": [{"name": "the run completes", "passed": False, "observed": str(exc)}]}
             results.append({"scenario": s.name, "kind": ", ".join(r["faults"]) or "none", "passed": r["passed"],
-                            "expectations": r["expectations"]})
+                            "expectations": r["expectations"],
+                            # per service and stream; None in-process (no bus) and, for recorded, without --record
+                            "published": r.get("messages"), "recorded": r.get("recorded")})
     finally:
         line.close()
     if args.json:
@@ -237,7 +253,8 @@ def _cmd_faults(args: argparse.Namespace) -> int:
             for e in r["expectations"]:
                 print(f"{'':<{width}}    {'ok  ' if e['passed'] else 'FAIL'} {e['name']}: {e['observed']}")
         failed = sum(not r["passed"] for r in results)
-        print(f"{len(results) - failed} of {len(results)} fault scenarios passed")
+        print(f"{len(results) - failed} of {len(results)} fault scenarios passed"
+              + (f"; {len(skipped)} skipped, they need the bus: {', '.join(skipped)}" if skipped else ""))
     return 0 if all(r["passed"] for r in results) else 1
 
 

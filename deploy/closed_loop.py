@@ -19,7 +19,7 @@ import numpy as np
 
 from bus_schema.messages import SmoothedTrajectory
 from deploy.configs import service_configs
-from deploy.expectations import evaluate
+from deploy.expectations import RunFacts, evaluate
 from deploy.scenario import Scenario
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
@@ -30,6 +30,7 @@ from services.estimator.node import build as build_estimator
 from services.learner.core import LearnedController, LearningError
 from services.learner.node import gains_message
 from services.learner.node import learn as learn_window
+from sim_bridge.faults import FaultSpec
 from sim_bridge.oracle import Optimum, optimum
 from sim_bridge.plant.node import build as build_plant
 
@@ -78,10 +79,11 @@ def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
     }
 
 
-def expectations_report(s: Scenario, record: dict[str, Array], docked_at_s: float | None) -> dict[str, Any]:
+def expectations_report(s: Scenario, record: dict[str, Array], docked_at_s: float | None,
+                        facts: RunFacts) -> dict[str, Any]:
     """The scenario's faults and whether each expected response held (empty without [[expect]])."""
     outcomes = evaluate(s.expectations, s.faults, record, reference_F=s.F, thrust_limit=s.thrust_limit,
-                        docked_at_s=docked_at_s)
+                        docked_at_s=docked_at_s, facts=facts)
     return {"faults": [f.kind for f in s.faults], "expectations": [o.as_json() for o in outcomes],
             "passed": all(o.passed for o in outcomes)}
 
@@ -95,8 +97,20 @@ def gains_report(K: Array | None, L: Array | None, best: Optimum) -> dict[str, A
             "relative_errors": {"K": relative_error(K, best.K), "L": relative_error(L, best.L)}}
 
 
+def needs_bus(s: Scenario) -> str | None:
+    """The first fault the in-process run cannot fly: bus and process faults need the bus and its processes,
+    a clock stall real time. None if there is none."""
+    kinds = [f.kind for f in s.faults if not isinstance(f, FaultSpec) or f.kind == "clock_stall"]
+    return kinds[0] if kinds else None
+
+
 def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
-    """Fly the scenario in-process; returns the summary the multi-process run also reports."""
+    """Fly the scenario in-process; returns the summary the multi-process run also reports.
+
+    World faults only (see :func:`needs_bus`)."""
+    if needs_bus(s):
+        raise ValueError(f"scenario {s.name} injects {needs_bus(s)}, which needs the services on the bus; "
+                         "run it without --in-process")
     steps = round((duration_s or s.run_duration_s) * s.sample_rate_hz)
     cfg = service_configs(s, steps=steps)
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
@@ -142,9 +156,11 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         plant.step(applied)
         u_prev = command
     arrays = log.arrays()
+    facts = RunFacts(events=[("in-process", e) for e in log.events])
     K, L = (learned.K, learned.L) if learned is not None else (None, None)
     docking = docking_summary(s, arrays)
     return {"scenario": s.name, **gains_report(K, L, best),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
-            **docking, **expectations_report(s, arrays, docking["docked_at_s"]), "mode": Mode(controller.mode).name,
+            **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
+            "mode": Mode(controller.mode).name,
             "events": log.events, "sim_s": steps * s.dt, "log": arrays}

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import msgspec
 
+from bus_schema.faults import BusFault, BusFaultPlan
 from deploy.scenario import Scenario
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamSpec
@@ -20,6 +21,7 @@ from services.learner.node import LearnerConfig
 from services.mavlink_bridge.config import BridgeConfig
 from services.params.node import ParamsConfig
 from services.recorder.node import RecorderConfig
+from sim_bridge.faults import FaultSpec
 from sim_bridge.oracle import optimum
 from sim_bridge.plant.node import PlantConfig
 
@@ -64,6 +66,12 @@ def parameter_specs(s: Scenario) -> list[ParamSpec]:
     ]
 
 
+def bus_fault_plan(s: Scenario) -> BusFaultPlan | None:
+    """The scenario's bus faults for every node (None without any)."""
+    faults = [f for f in s.faults if isinstance(f, BusFault)]
+    return BusFaultPlan(faults=faults, seed=s.sensor_seed + 2) if faults else None
+
+
 def exploration_signal(s: Scenario) -> ExplorationSignal:
     """The scenario's exploration η, drawn from its seed."""
     return ExplorationSignal.sum_of_sines(axes=3, tones=s.exploration_tones, band=s.exploration_band,
@@ -83,7 +91,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor_sigma,
         sensor_every=s.sensor_every, sensor_seed=s.sensor_seed, steps=steps, realtime=realtime,
-        faults=list(s.faults), fault_seed=s.sensor_seed + 1,
+        faults=[f for f in s.faults if isinstance(f, FaultSpec)], fault_seed=s.sensor_seed + 1,
         wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),
                   *(["recorder"] if recording_path else [])])
     estimator = EstimatorConfig(

@@ -1,4 +1,4 @@
-"""``adpdock run``: every service as its own OS process on real Zenoh, started, watched and stopped.
+"""``adpdock run``: every service as its own OS process on real Zenoh, started, supervised and stopped.
 
 The launcher opens its own ground session listening on a free loopback port; each service listens on a
 random loopback port of its own and connects to it, and Zenoh's gossip meshes the peers. Processes start
@@ -6,6 +6,12 @@ with subprocess (never fork after a session opens). The run waits until every se
 plant fly the scenario, then stops every process cleanly: SIGTERM, then SIGKILL for any that hang — also on
 Ctrl-C and when a service dies at start. Each run writes a folder with the configurations, one log per
 service, the plant's exact record and summary.json.
+
+During the run the :class:`Supervisor` restarts a service that exits or hangs (its heartbeat stops for
+HANG_S) after a backoff, with the same configuration; a restarted learner or controller reloads the persisted
+gains, a restarted estimator initialises from the next measurement, and in lockstep the plant sends its step
+again until the command comes. The plant is the world: if it dies, the run ends. The scenario's process faults
+(SIGKILL, SIGSTOP of a service at a simulated time) are injected here, and its bus faults handed to every node.
 """
 
 from __future__ import annotations
@@ -30,14 +36,19 @@ import numpy as np
 from bus_schema.messages import MODES, ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, Truth
 from bus_schema.runtime import BusConfig, Node
 from deploy.closed_loop import docking_summary, expectations_report, gains_report
-from deploy.configs import service_configs
+from deploy.configs import bus_fault_plan, service_configs
+from deploy.expectations import RunFacts
+from deploy.process_faults import ProcessFault
 from deploy.scenario import Scenario
 from sim_bridge.oracle import optimum
 
 MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",
            "controller": "services.controller", "learner": "services.learner",
            "mavlink_bridge": "services.mavlink_bridge", "recorder": "services.recorder"}
-HEARTBEAT_STALE_S = 5.0  # a live token with no beat for this long is a hung process (25 missed beats)
+HEARTBEAT_STALE_S = 5.0  # during start-up, a live token with no beat for this long is a hung process
+HANG_S = 3.0  # during the run, no beat for this long (15 missed) is a hang: the supervisor replaces the process
+RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 4.0)  # wait before a service's 1st, 2nd, … restart; one more is a crash loop
+START_GRACE_S = 10.0  # a restarted process has this long to send its first beat
 
 
 class LaunchError(RuntimeError):
@@ -61,6 +72,15 @@ class Telemetry:
     learner: LearnerStatus | None = None
     events: list[Event] = field(default_factory=list)
     beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, when it last advanced)
+
+    def sim_t(self) -> float:
+        with self.lock:
+            return -1.0 if self.truth is None else self.truth.t
+
+    def forget(self, service: str, grace_s: float) -> None:
+        """A replaced process: its successor's beats count from zero, and it has ``grace_s`` to send one."""
+        with self.lock:
+            self.beats[service] = (-1, time.monotonic() + grace_s)
 
     def on_beat(self, beat: Heartbeat) -> None:
         with self.lock:
@@ -89,15 +109,31 @@ class Telemetry:
 class ProcessGroup:
     """The run's child processes; ``stop`` ends every one of them, whatever state it is in."""
 
-    def __init__(self) -> None:
+    def __init__(self, env: dict[str, str]) -> None:
+        self.env = env
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
+        self.argv: dict[str, list[str]] = {}
 
-    def start(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
-        self.logs[name] = log_path
+    def start(self, name: str, argv: list[str], log_path: Path) -> None:
+        self.logs[name], self.argv[name] = log_path, argv
         with open(log_path, "wb") as log:
             self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                                env=env)
+                                                env=self.env)
+
+    def restart(self, name: str) -> int:
+        """Start the service again with the same arguments, its log continued; returns the new pid."""
+        with open(self.logs[name], "ab") as log:
+            self.procs[name] = subprocess.Popen(self.argv[name], stdout=log, stderr=subprocess.STDOUT,
+                                                stdin=subprocess.DEVNULL, env=self.env)
+        return self.procs[name].pid
+
+    def kill(self, name: str) -> None:
+        """SIGKILL and reap (a stopped process dies too)."""
+        p = self.procs[name]
+        if p.poll() is None:
+            p.kill()
+        p.wait()
 
     def stop_one(self, name: str, grace_s: float = 10.0) -> int:
         """SIGTERM one process and wait for it (SIGKILL after ``grace_s``)."""
@@ -112,20 +148,86 @@ class ProcessGroup:
     def dead(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
-    def stop(self, grace_s: float = 10.0) -> dict[str, int]:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGCONT)  # a stopped (hung) process cannot act on SIGTERM
-                p.send_signal(signal.SIGTERM)
+    def stop(self, grace_s: float = 10.0, last: tuple[str, ...] = ("recorder",)) -> dict[str, int]:
+        """End every process: SIGTERM, SIGKILL after ``grace_s``. Those in ``last`` (the recorder) are ended
+        after the others, so that they hear everything the others said."""
         deadline = time.monotonic() + grace_s
-        for p in self.procs.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        for group in ([n for n in self.procs if n not in last], [n for n in self.procs if n in last]):
+            procs = [self.procs[n] for n in group]
+            for p in procs:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGCONT)  # a stopped (hung) process cannot act on SIGTERM
+                    p.send_signal(signal.SIGTERM)
+            for p in procs:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
         return {n: p.returncode for n, p in self.procs.items()}
+
+
+class Supervisor:
+    """Restarts services that exit or hang, with backoff; gives up (LaunchError) on a crash loop."""
+
+    def __init__(self, group: ProcessGroup, telemetry: Telemetry, services: tuple[str, ...]) -> None:
+        self.group, self.telemetry = group, telemetry
+        self.services = tuple(n for n in services if n != "plant")
+        self.pending: dict[str, float] = {}  # service -> when to start it again
+        self.restarts: dict[str, list[dict[str, Any]]] = {}
+
+    def check(self) -> None:
+        now = time.monotonic()
+        for name, code in self.group.dead().items():
+            if name in self.services and name not in self.pending:
+                self._schedule(name, f"exited with code {code}", now)
+        watched = tuple(n for n in self.services if n not in self.pending)
+        for name, silent in self.telemetry.stale(watched, HANG_S).items():
+            self.group.kill(name)
+            self._schedule(name, f"hung: no heartbeat for {silent:.1f} s", now)
+        for name, due in list(self.pending.items()):
+            if now >= due:
+                del self.pending[name]
+                self.telemetry.forget(name, START_GRACE_S)
+                self.restarts[name][-1]["pid"] = self.group.restart(name)
+
+    def _schedule(self, name: str, reason: str, now: float) -> None:
+        done = self.restarts.setdefault(name, [])
+        if len(done) >= len(RESTART_BACKOFF_S):
+            raise LaunchError(f"service {name} {reason} after {len(done)} restarts; giving up (see "
+                              f"{self.group.logs[name]})")
+        self.pending[name] = now + RESTART_BACKOFF_S[len(done)]
+        done.append({"at_s": round(self.telemetry.sim_t(), 3), "reason": reason, "pid": None})
+
+
+class ProcessFaultInjector:
+    """The scenario's process faults, each fired once the run's simulated time reaches it, each at a live process
+    of its own: a fault due while its service is down (or already hit) waits for the next process."""
+
+    def __init__(self, faults: list[ProcessFault], group: ProcessGroup, telemetry: Telemetry) -> None:
+        self.waiting, self.group, self.telemetry = list(faults), group, telemetry
+        self.resume: list[tuple[float, subprocess.Popen]] = []  # SIGCONT due for a hung process
+        self.fired: list[dict[str, Any]] = []
+
+    def check(self) -> None:
+        t, now = self.telemetry.sim_t(), time.monotonic()
+        hit = {x["pid"] for x in self.fired}
+        for f in [f for f in self.waiting if t >= f.at]:
+            p = self.group.procs[f.service]
+            if p.poll() is not None or p.pid in hit:
+                continue
+            self.waiting.remove(f)
+            hit.add(p.pid)
+            os.kill(p.pid, signal.SIGKILL if f.kind == "service_kill" else signal.SIGSTOP)
+            self.fired.append({"kind": f.kind, "service": f.service, "at_s": round(t, 3), "pid": p.pid})
+            if f.kind == "service_hang" and f.duration < float("inf"):
+                self.resume.append((now + f.duration, p))
+        for due, p in list(self.resume):
+            if now >= due:
+                self.resume.remove((due, p))
+                if p.poll() is None:  # not replaced by the supervisor meanwhile
+                    p.send_signal(signal.SIGCONT)
 
 
 def service_counts(log_path: Path) -> dict[str, Any]:
@@ -141,7 +243,7 @@ def service_counts(log_path: Path) -> dict[str, Any]:
     return counts
 
 
-def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool = False, vehicle: str = "deputy",
+def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool | None = None, vehicle: str = "deputy",
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
                 signing_passphrase_file: str = "", stop: threading.Event | None = None,
@@ -151,7 +253,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
     others, so the bridge sees the whole run. Setting ``stop`` ends the run early but cleanly: the plant stops
     first (writing its record of the steps flown), then the rest, and the summary covers what was flown.
-    ``record`` adds the recorder: every message on every key into recording.mcap in the run folder."""
+    ``record`` adds the recorder: every message on every key into recording.mcap in the run folder.
+    ``realtime`` None: as the scenario says (run.realtime)."""
+    realtime = s.realtime if realtime is None else realtime
     duration = duration_s or s.run_duration_s
     steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -162,15 +266,22 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                            recording_path=str(run_dir / "recording.mcap") if record else None)
     cfgs.plant.record_path = str(run_dir / "record.npz")
     cfgs.params.persist_path = str(run_dir / "params-table.json")  # params.json is its configuration
+    cfgs.learner.gains_path = cfgs.controller.gains_path = str(run_dir / "gains.json")  # survives restarts
     if cfgs.mavlink_bridge is not None:
         cfgs.mavlink_bridge.tlog_path = str(run_dir / "mavlink.tlog")
     services = tuple(cfgs.as_dict())  # start order: the plant last
     for name, cfg in cfgs.as_dict().items():
         (run_dir / f"{name}.json").write_bytes(msgspec.json.encode(cfg))
+    bus_faults: list[str] = []
+    plan = bus_fault_plan(s)
+    if plan is not None:
+        (run_dir / "bus-faults.json").write_bytes(msgspec.json.encode(plan))
+        bus_faults = ["--bus-faults", str(run_dir / "bus-faults.json")]
     hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    group = ProcessGroup()
+    group = ProcessGroup(env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
     telemetry = Telemetry()
+    supervisor = Supervisor(group, telemetry, services)
+    injector = ProcessFaultInjector([f for f in s.faults if isinstance(f, ProcessFault)], group, telemetry)
     say = on_progress or (lambda _text: None)
     started = time.monotonic()
     with Node("ground", vehicle, BusConfig(listen=(hub,)), quiet=True) as ground:
@@ -184,8 +295,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         try:
             for name in services:
                 argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, "--connect", hub,
-                        "--listen", "tcp/127.0.0.1:0", "--config", str(run_dir / f"{name}.json")]
-                group.start(name, argv, run_dir / f"{name}.log", env)
+                        "--listen", "tcp/127.0.0.1:0", "--config", str(run_dir / f"{name}.json"), *bus_faults]
+                group.start(name, argv, run_dir / f"{name}.log")
             say("starting services")
             _wait_live(ground, group, telemetry, services, start_timeout_s)
             live_s = time.monotonic() - started
@@ -193,21 +304,18 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 if stop is not None and stop.is_set():
                     group.stop_one("plant")
                     break
-                died = {n: c for n, c in group.dead().items() if n != "plant"}
-                if died:
-                    name, code = next(iter(died.items()))
-                    raise LaunchError(f"service {name} exited with code {code} during the run; "
-                                      f"see {group.logs[name]}")
-                _check_hung(group, telemetry, services)
+                injector.check()
+                supervisor.check()
                 say(_progress_line(telemetry, s, steps))
                 time.sleep(0.1)  # the supervisor's polling period; the run itself is paced by the plant
             if group.procs["plant"].returncode != 0:
-                raise LaunchError(f"the plant exited with code {group.procs['plant'].returncode}; "
-                                  f"see {group.logs['plant']}")
+                raise LaunchError(f"the plant exited with code {group.procs['plant'].returncode} "
+                                  f"({_last_error(group.logs['plant'])}); see {group.logs['plant']}")
         finally:
             codes = group.stop()
     wall_s = time.monotonic() - started
-    summary = _summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s)
+    summary = _summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s,
+                       restarts=supervisor.restarts, injected=injector.fired)
     summary["stopped_early"] = stop is not None and stop.is_set()
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
@@ -219,7 +327,12 @@ def _recording(run_dir: Path) -> dict[str, Any] | None:
         cfg = json.loads((run_dir / "recorder.json").read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return {"path": cfg["path"], "flush_interval_s": cfg.get("flush_interval_s", 0.2)}
+    first = Path(cfg["path"])
+    # a restarted recorder goes on in recording.1.mcap, …: every file, in the order written
+    files = [first, *sorted(first.parent.glob(f"{first.stem}.*{first.suffix}"),
+                            key=lambda p: int(p.suffixes[-2][1:]) if p.suffixes[-2][1:].isdigit() else 0)]
+    return {"path": cfg["path"], "files": [str(p) for p in files if p.exists()],
+            "flush_interval_s": cfg.get("flush_interval_s", 0.2)}
 
 
 def _final_params(run_dir: Path) -> dict[str, float] | None:
@@ -239,6 +352,18 @@ def _final_params(run_dir: Path) -> dict[str, float] | None:
     return dict(zip(table["names"], table["values"], strict=True))
 
 
+def _last_error(log_path: Path) -> str:
+    """The last error a service logged, in its own words (or its last line)."""
+    lines = log_path.read_text(errors="replace").strip().splitlines() or [""]
+    for line in reversed(lines):
+        with contextlib.suppress(json.JSONDecodeError, AttributeError):
+            record = json.loads(line)
+            if record.get("level") == "error":
+                fields = ", ".join(f"{k} {v}" for k, v in record.items() if k not in ("ts", "service", "level", "msg"))
+                return (record.get("msg", "") + (f" ({fields})" if fields else ""))[:300]
+    return lines[-1][:300]
+
+
 def _check_hung(group: ProcessGroup, telemetry: Telemetry, services: tuple[str, ...]) -> None:
     hung = telemetry.stale(services, HEARTBEAT_STALE_S)
     if hung:
@@ -255,9 +380,8 @@ def _wait_live(ground: Node, group: ProcessGroup, telemetry: Telemetry, services
         died = group.dead()
         if died:
             name, code = next(iter(died.items()))
-            tail = group.logs[name].read_text(errors="replace").strip().splitlines()[-1:] or [""]
-            raise LaunchError(f"service {name} exited with code {code} during start-up ({tail[0][:300]}); "
-                              f"see {group.logs[name]}")
+            raise LaunchError(f"service {name} exited with code {code} during start-up "
+                              f"({_last_error(group.logs[name])}); see {group.logs[name]}")
         missing = ground.wait_for(list(services), timeout_s=0.5)
         if not missing:
             return
@@ -277,19 +401,24 @@ def _progress_line(tm: Telemetry, s: Scenario, steps: int) -> str:
 
 
 def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, codes: dict[str, int], *,
-             wall_s: float, live_s: float) -> dict[str, Any]:
+             wall_s: float, live_s: float, restarts: dict[str, list[dict[str, Any]]],
+             injected: list[dict[str, Any]]) -> dict[str, Any]:
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
     record = dict(np.load(run_dir / "record.npz"))
     g = tm.gains
     K, L = (np.array(g.K).reshape(3, 6), np.array(g.L).reshape(3, g.q)) if g is not None else (None, None)
     counts = {name: service_counts(path) for name, path in group.logs.items()}
     docking = docking_summary(s, record)
+    facts = RunFacts(events=[(e.source, e.text) for e in tm.events], restarts={n: len(r) for n, r in restarts.items()},
+                     counts={name: {t: v for t, v in c.items() if isinstance(v, dict)} for name, c in counts.items()})
     return {
         "scenario": s.name,
         **gains_report(K, L, best),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
         **docking,
-        **expectations_report(s, record, docking["docked_at_s"]),
+        **expectations_report(s, record, docking["docked_at_s"], facts),
+        "restarts": restarts,  # service -> [{at_s (simulated), reason, pid}]
+        "process_faults": injected,
         "mode": MODES[tm.mode],
         "messages": {name: c.get("published", {}) for name, c in counts.items()},
         "received": {name: c.get("received", {}) for name, c in counts.items()},

@@ -20,8 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from bus_schema.messages import MODES
+from bus_schema.faults import BusFault
+from bus_schema.messages import MODES, STREAMS
 from deploy.expectations import Expectation
+from deploy.process_faults import RESTARTABLE, ProcessFault
 from numerics.kron import Array
 from sim_bridge.faults import FaultSpec
 from sim_bridge.model import (
@@ -93,11 +95,12 @@ KEYS: dict[str, str] = {
     "mavlink.system_id": "the vehicle's MAVLink system id, 1…255 (its component id is 1)",
     "mavlink.position_rate_hz": "LOCAL_POSITION_NED and telemetry messages per wall-clock second",
     "run.duration_s": "adpdock run: simulated length of the whole run, s",
+    "run.realtime": "adpdock run / faults: pace the plant to the wall clock (true) or fly in lockstep (false)",
     "success.position_tolerance": "docked: |position − reference| below this ...",
     "success.speed_tolerance": "... and |velocity − reference velocity| below this ...",
     "success.dwell_s": "... held for this long, s",
-    "faults": "[[faults]] tables: kind (see sim_bridge/faults.py), at (s), duration (s, default: to the end), "
-              "and the kind's parameters",
+    "faults": "[[faults]] tables: kind (world: sim_bridge/faults.py, bus: bus_schema/faults.py, process: "
+              "deploy/process_faults.py), at (s), duration (s, default: to the end), and the kind's parameters",
     "expect": "[[expect]] tables: kind (see deploy/expectations.py), an optional name, and the kind's parameters",
 }
 OPTIONAL = {"description", "extends", "exosystem.E", "faults", "expect"}
@@ -106,12 +109,18 @@ OPTIONAL = {"description", "extends", "exosystem.E", "faults", "expect"}
 FAULT_PARAMS: dict[str, tuple[str, ...]] = {
     "sensor_dropout": (), "sensor_bias": ("bias",), "sensor_outliers": ("rate", "magnitude"),
     "sensor_noise": ("factor",), "thruster_stuck": ("axis", "value"), "thruster_dead": ("axis",),
-    "thrust_efficiency": ("axis", "efficiency"),
+    "thrust_efficiency": ("axis", "efficiency"), "clock_stall": ("duration",),
+    "message_loss": ("key", "fraction"), "message_delay": ("key", "delay_s", "jitter_s"),
+    "message_garbage": ("key", "fraction"), "service_kill": ("service",), "service_hang": ("service",),
 }
+BUS_KINDS = ("message_loss", "message_delay", "message_garbage")
+PROCESS_KINDS = ("service_kill", "service_hang")
 EXPECT_PARAMS: dict[str, tuple[str, ...]] = {
     "mode_within": ("mode", "within_s", "after", "fault", "from_mode"),
+    "mode_never": ("mode", "fault", "after_s"),
     "tracking_error_below": ("bound", "after", "after_s", "fault"),
-    "thrust_within": ("limit",), "docked": (),
+    "thrust_within": ("limit",), "docked": (), "deadlines_met": ("count",),
+    "restarted": ("service", "count"), "event": ("contains", "source"), "rejections_counted": ("fault",),
 }
 N, M, P_OUT = 6, 3, 3  # CW state, thrust axes, position outputs
 
@@ -174,7 +183,8 @@ class Scenario:
     position_tolerance: float
     speed_tolerance: float
     dwell_s: float
-    faults: tuple[FaultSpec, ...] = ()
+    realtime: bool = False
+    faults: tuple[FaultSpec | BusFault | ProcessFault, ...] = ()
     expectations: tuple[Expectation, ...] = ()
 
     @property
@@ -380,6 +390,7 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         position_tolerance=r.number("success.position_tolerance", exclusive_minimum=0.0),
         speed_tolerance=r.number("success.speed_tolerance", exclusive_minimum=0.0),
         dwell_s=r.number("success.dwell_s", minimum=0.0),
+        realtime=r.boolean("run.realtime"),
         faults=_faults(flat.get("faults", [])),
     )
     scenario = dataclasses.replace(scenario, expectations=_expectations(flat.get("expect", []), scenario))
@@ -389,6 +400,8 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
     if scenario.window_steps()[1] * scenario.dt > scenario.run_duration_s:
         raise ScenarioError(f"run.duration_s = {scenario.run_duration_s:g} s ends before the learning window "
                             f"(learning.start_s + learning.duration_s); lengthen the run")
+    if any(f.kind == "clock_stall" for f in scenario.faults) and not scenario.realtime:
+        raise ScenarioError("a clock_stall fault stalls the real-time clock; set run.realtime = true")
     if float(np.linalg.norm(scenario.P0, 2)) > scenario.reset_bound:
         raise ScenarioError(f"learning.P0 lies outside B_0 (|P0| > learning.reset_bound = {scenario.reset_bound:g}); "
                             "shrink P0 or raise the bound")
@@ -424,10 +437,15 @@ FAULT_READERS: dict[str, Callable[[_Reader, str], Any]] = {
     "axis": lambda r, k: r.integer(k, minimum=0, maximum=2),
     "value": lambda r, k: r.number(k),
     "efficiency": lambda r, k: r.number(k, minimum=0.0, maximum=1.0),
+    "key": lambda r, k: r.choice(k, tuple(s for s in STREAMS if "<" not in s)),
+    "fraction": lambda r, k: r.number(k, minimum=0.0, maximum=1.0),
+    "delay_s": lambda r, k: r.number(k, minimum=0.0, maximum=10.0),
+    "jitter_s": lambda r, k: r.number(k, minimum=0.0, maximum=10.0),
+    "service": lambda r, k: r.choice(k, RESTARTABLE),
 }
 
 
-def _faults(value: Any) -> tuple[FaultSpec, ...]:
+def _faults(value: Any) -> tuple[FaultSpec | BusFault | ProcessFault, ...]:
     faults = []
     for i, entry in enumerate(_table_list(value, "faults")):
         kind = _entry("faults", i, entry, ("at", "duration"), FAULT_PARAMS)
@@ -438,7 +456,8 @@ def _faults(value: Any) -> tuple[FaultSpec, ...]:
         fields: dict[str, Any] = {"kind": kind}
         for param in (p for p in entry if p != "kind"):  # in the order written
             fields[param] = FAULT_READERS[param](r, f"faults[{i}].{param}")
-        faults.append(FaultSpec(**fields))
+        spec = BusFault if kind in BUS_KINDS else ProcessFault if kind in PROCESS_KINDS else FaultSpec
+        faults.append(spec(**fields))
     return tuple(faults)
 
 
@@ -449,7 +468,8 @@ def _expectations(value: Any, s: Scenario) -> tuple[Expectation, ...]:
         r = _Reader({f"expect[{i}].{k}": v for k, v in entry.items()}, docs=f"a {kind} expectation")
         name = f"expect[{i}]."
         fields: dict[str, Any] = {"kind": kind, "name": str(entry.get("name", f"{kind} #{i}"))}
-        needs = {"mode_within": ("mode", "within_s"), "tracking_error_below": ("bound",)}.get(kind, ())
+        needs = {"mode_within": ("mode", "within_s"), "mode_never": ("mode",),
+                 "tracking_error_below": ("bound",)}.get(kind, ())
         missing = [p for p in needs if p not in entry]
         if missing:
             raise ScenarioError(f"expect[{i}] ({kind}) needs {missing[0]}")
@@ -463,7 +483,7 @@ def _expectations(value: Any, s: Scenario) -> tuple[Expectation, ...]:
             fields["after"] = r.choice(name + "after", ("start", "end"))
         elif kind == "tracking_error_below":
             fields["after"] = "end"
-        if "fault" in entry or kind in ("mode_within", "tracking_error_below"):
+        if "fault" in entry or kind in ("mode_within", "mode_never", "tracking_error_below", "rejections_counted"):
             fields["fault"] = r.integer(name + "fault", minimum=0) if "fault" in entry else 0
             if fields["fault"] >= len(s.faults):
                 raise ScenarioError(f"expect[{i}] refers to fault {fields['fault']} but the scenario declares "
@@ -474,6 +494,21 @@ def _expectations(value: Any, s: Scenario) -> tuple[Expectation, ...]:
             fields["after_s"] = r.number(name + "after_s", minimum=0.0)
         if "limit" in entry:
             fields["limit"] = r.number(name + "limit", exclusive_minimum=0.0)
+        if "service" in entry:
+            fields["service"] = r.choice(name + "service", RESTARTABLE)
+        if "count" in entry:
+            fields["count"] = r.integer(name + "count", minimum=0)
+        elif kind == "deadlines_met":
+            fields["count"] = 0
+        if kind == "event":
+            if not isinstance(entry.get("contains"), str) or not entry["contains"]:
+                raise ScenarioError(f"expect[{i}] (event) needs contains, the text the event must hold")
+            fields["contains"] = entry["contains"]
+            if "source" in entry:
+                fields["source"] = r.choice(name + "source", ("plant", *RESTARTABLE))
+        if kind == "rejections_counted" and s.faults[fields["fault"]].kind != "message_garbage":
+            raise ScenarioError(f"expect[{i}] (rejections_counted) refers to fault {fields['fault']}, a "
+                                f"{s.faults[fields['fault']].kind}; it needs a message_garbage fault")
         out.append(Expectation(**fields))
     return tuple(out)
 
@@ -504,6 +539,12 @@ class _Reader:
         if maximum is not None and x > maximum:
             raise self._fail(key, f"at most {maximum:g}")
         return float(x)
+
+    def boolean(self, key: str) -> bool:
+        x = self.flat[key]
+        if not isinstance(x, bool):
+            raise self._fail(key, "true or false")
+        return x
 
     def integer(self, key: str, *, minimum: int, maximum: int | None = None) -> int:
         x = self.flat[key]

@@ -11,6 +11,9 @@ Thruster faults change the thrust the plant applies; the flight software still r
     thruster_stuck      axis ``axis`` delivers ``value`` whatever is commanded
     thruster_dead       axis ``axis`` delivers nothing
     thrust_efficiency   axis ``axis`` delivers ``efficiency`` (0…1) of the command
+The rig's timing (real-time runs only):
+    clock_stall         at ``at`` the plant's clock stops for ``duration`` wall seconds, then runs on from where it
+                        stopped: no step is skipped and none is hurried to catch up
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ from numerics.kron import Array
 
 SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_outliers", "sensor_noise")
 THRUSTER_FAULTS = ("thruster_stuck", "thruster_dead", "thrust_efficiency")
-WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS
+TIMING_FAULTS = ("clock_stall",)
+WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS + TIMING_FAULTS
 
 
 class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -56,6 +60,14 @@ class WorldFaults:
         self.faults = faults
         self.sigma = sigma
         self.rng = np.random.default_rng(seed)  # its own stream: the nominal sensor noise is not disturbed
+        self.stalled: set[int] = set()  # the clock stalls that have happened
+
+    def stall_s(self, t: float) -> float:
+        """Wall seconds the clock stalls before the step at t: each clock_stall once, at the first step at or
+        after its start."""
+        due = [i for i, f in enumerate(self.faults) if f.kind == "clock_stall" and i not in self.stalled and t >= f.at]
+        self.stalled.update(due)
+        return sum(self.faults[i].duration for i in due)
 
     def measure(self, t: float, z: Array | None) -> Array | None:
         if z is None:

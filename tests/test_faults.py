@@ -1,22 +1,24 @@
 """World faults and the responses they must meet: the pure fault models, the estimator's innovation gate, scenario
-declarations with one-sentence errors, every built-in fault scenario passing, each with a negative case that shows
-its expectations can fail, and `adpdock faults` through the real command on real processes."""
+declarations with one-sentence errors, every built-in world-fault scenario passing, each with a negative case that
+shows its expectations can fail, and `adpdock faults` through the real command on real processes. Bus, process and
+clock faults, which need the services on the bus, are in tests/test_bus_faults.py."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
 import numpy as np
 import pytest
 
-from deploy.closed_loop import fly_mission
+from deploy.closed_loop import fly_mission, needs_bus
 from deploy.scenario import ScenarioError, builtin_names, load_scenario
 from services.estimator.core import RelativeStateEstimator
 from sim_bridge.faults import FaultSpec, WorldFaults
 from tests.conftest import run_cli
 
-FAULT_SCENARIOS = [n for n in builtin_names() if n.startswith("fault-")]
+FAULT_SCENARIOS = [n for n in builtin_names() if n.startswith("fault-") and not needs_bus(load_scenario(n))]
 
 
 def test_sensor_faults_act_only_while_active():
@@ -71,6 +73,17 @@ def test_the_innovation_gate_drops_an_outlier_and_says_why():
     assert est.step(51, np.zeros(3), 0.01 * rng.standard_normal(3)).measured
 
 
+def test_the_covariance_grows_through_a_dropout_and_shrinks_when_measurements_return():
+    est = estimator()
+    rng = np.random.default_rng(1)
+    for k in range(50):
+        est.step(k, np.zeros(3), 0.01 * rng.standard_normal(3))
+    sigma = [float(np.sqrt(est.step(50 + i, np.zeros(3), None).P[0, 0])) for i in range(30)]  # 3 s, no sensor
+    assert all(b > a for a, b in itertools.pairwise(sigma)) and sigma[-1] > 1.5 * sigma[0]
+    back = float(np.sqrt(est.step(80, np.zeros(3), 0.01 * rng.standard_normal(3)).P[0, 0]))
+    assert back < sigma[-1]
+
+
 def test_a_jump_that_persists_re_initialises_the_filter():
     est = estimator(max_rejections=3)
     for k in range(20):
@@ -116,10 +129,15 @@ def test_each_fault_scenario_can_fail(name, tmp_path):
 
 
 def test_every_fault_kind_has_a_scenario():
+    from bus_schema.faults import BUS_FAULTS
+    from deploy.process_faults import PROCESS_FAULTS
+    from deploy.scenario import FAULT_PARAMS
     from sim_bridge.faults import WORLD_FAULTS
 
-    kinds = {load_scenario(n).faults[0].kind for n in FAULT_SCENARIOS}
-    assert kinds == set(WORLD_FAULTS) and set(NEGATIVE) == set(FAULT_SCENARIOS)
+    every = [n for n in builtin_names() if n.startswith("fault-")]
+    kinds = {f.kind for n in every for f in load_scenario(n).faults}
+    assert kinds == set(WORLD_FAULTS) | set(BUS_FAULTS) | set(PROCESS_FAULTS) == set(FAULT_PARAMS)
+    assert set(NEGATIVE) == set(FAULT_SCENARIOS)
 
 
 @pytest.mark.parametrize(("toml", "message"), [
@@ -134,6 +152,16 @@ def test_every_fault_kind_has_a_scenario():
     ('[[faults]]\nkind = "sensor_dropout"\nat = 1.0\n[[expect]]\nkind = "mode_within"\nmode = "PANIC"\nwithin_s = 1\n',
      "expect[0].mode must be one of"),
     ('[[expect]]\nkind = "tracking_error_below"\n', "expect[0] (tracking_error_below) needs bound"),
+    ('[[faults]]\nkind = "message_loss"\nat = 1.0\nkey = "nowhere"\nfraction = 0.1\n',
+     "faults[0].key must be one of \"sensor\""),
+    ('[[faults]]\nkind = "message_garbage"\nat = 1.0\nkey = "sensor"\nfraction = 2\n',
+     "faults[0].fraction must be at most 1"),
+    ('[[faults]]\nkind = "service_kill"\nat = 1.0\nservice = "plant"\n', "faults[0].service must be one of \"params\""),
+    ('[[faults]]\nkind = "clock_stall"\nat = 1.0\nduration = 1.0\n', "set run.realtime = true"),
+    ('[[faults]]\nkind = "sensor_dropout"\nat = 1.0\n[[expect]]\nkind = "rejections_counted"\n',
+     "it needs a message_garbage fault"),
+    ('[[expect]]\nkind = "event"\n', "expect[0] (event) needs contains"),
+    ('[run]\nrealtime = "yes"\n', "run.realtime must be true or false"),
 ])
 def test_bad_fault_declarations_are_one_sentence(tmp_path, toml, message):
     path = tmp_path / "bad.toml"

@@ -10,7 +10,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import msgspec
@@ -130,8 +129,8 @@ def test_a_service_that_dies_at_start_stops_the_run_and_leaves_nothing(tmp_path,
     started: list[int] = []
     real_start = launcher.ProcessGroup.start
 
-    def spy(self, name, argv, log_path, env):
-        real_start(self, name, argv, log_path, env)
+    def spy(self, name, argv, log_path):
+        real_start(self, name, argv, log_path)
         started.append(self.procs[name].pid)
 
     monkeypatch.setattr(launcher.ProcessGroup, "start", spy)
@@ -204,30 +203,23 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
     assert not [pid for pid in result["pids"].values() if alive(pid)]
 
 
-def test_a_hung_service_is_caught_by_its_heartbeat_and_the_run_cleaned_up(tmp_path):
-    """SIGSTOP keeps a process's liveliness token for the lease; only the stalled heartbeat tells."""
+def test_a_hung_service_is_caught_by_its_heartbeat_and_replaced(tmp_path):
+    """SIGSTOP keeps a process's liveliness token for the lease; only the stalled heartbeat tells. The supervisor
+    kills the hung learner, starts it again, and the run goes on to its end with nothing left behind."""
     s = load_scenario("docking")
     port = free_port()
-    error: list[Exception] = []
-
-    def fly():
-        try:
-            run_mission(s, duration_s=200.0, runs_dir=tmp_path, hub_port=port)
-        except LaunchError as exc:
-            error.append(exc)
-
-    thread = threading.Thread(target=fly)
-    thread.start()
+    thread, result = fly(s, duration_s=20.0, runs_dir=tmp_path, hub_port=port)
     with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
         wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
                    "every service live")
     learner = next(pid for pid in children_of(os.getpid())
                    if b"services.learner" in Path(f"/proc/{pid}/cmdline").read_bytes())
     os.kill(learner, signal.SIGSTOP)
-    thread.join(timeout=60)
-    assert not thread.is_alive()
-    assert error and "service learner is hung: alive but no heartbeat" in str(error[0])
-    wait_until(lambda: not children_of(os.getpid()), 15, "every service to end")
+    thread.join(timeout=90)
+    assert not thread.is_alive() and "error" not in result, result.get("error")
+    (restart,) = result["restarts"]["learner"]
+    assert restart["reason"].startswith("hung: no heartbeat for") and restart["pid"] != learner
+    assert not alive(learner) and not [pid for pid in result["pids"].values() if alive(pid)]
 
 
 def test_learner_refuses_a_window_too_short_for_the_rank_condition_and_says_how_to_fix_it(tmp_path):

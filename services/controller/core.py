@@ -1,6 +1,7 @@
 """The controller's mode machine: pure, with time passed in.
 
     STANDBY ──first healthy estimate──► EXPLORE: u = −K0 x̂ + η(t)   (−K x̂ + L v + η(t) when re-learning)
+            (a controller restarted holding validated gains goes straight to TRACK)
     EXPLORE ──validated gains──────────► TRACK:   u = −K x̂ + L v
     any     ──stale or uncertain estimate, or invalid gains──► SAFE: u = 0 (free drift, passively safe)
     SAFE    ──healthy for recover_s────► TRACK if validated gains are held, else EXPLORE
@@ -160,7 +161,9 @@ class ModeMachine:
         elif self.healthy_since is None:
             self.healthy_since = t
         if problem is None:
-            if self.mode is Mode.STANDBY:
+            if self.mode is Mode.STANDBY and self.gains is not None:  # restarted with the persisted gains
+                events += self._enter(Mode.TRACK, f"estimate healthy, gains v{self.gains.version} held", t)
+            elif self.mode is Mode.STANDBY:
                 events += self._enter(Mode.EXPLORE, "estimate healthy", t)
             elif (self.mode is Mode.SAFE and not self.operator_hold
                   and t - self.healthy_since >= self.limits.recover_s):

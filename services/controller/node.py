@@ -37,6 +37,7 @@ from bus_schema.messages import (
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamsFollower
+from services.common.persist import load_gains
 from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
 
 SERVICE = "controller"
@@ -60,6 +61,7 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     lockstep: bool
     relearn_window_s: float  # length of a window opened by an operator's re-learn
     barrier_timeout_s: float = 120.0
+    gains_path: str = ""  # the learner's last release: a restarted controller flies it instead of exploring
 
 
 def build(cfg: ControllerConfig) -> ModeMachine:
@@ -99,6 +101,18 @@ class Controller:
         self.telemetry_every = max(1, round(TELEMETRY_PERIOD_S / cfg.dt))
         self.measured_t = 0.0  # time of the last estimate that fused a measurement: its age is the staleness
         self.acted_k = -1  # the last step commanded
+
+    def reload(self) -> str | None:
+        """A restart: take the persisted gains (validated like any others). What to tell the operator, or None
+        on a first start."""
+        try:
+            g = load_gains(self.cfg.gains_path)
+        except ValueError as exc:
+            return f"persisted gains ignored: {exc}"
+        if g is None:
+            return None
+        events = self.machine.offer_gains(to_gains(g), g.t)
+        return f"restarted: {'; '.join(events)} (reloaded from {self.cfg.gains_path})"
 
     def apply_params(self, values: dict[str, float]) -> None:
         """A new parameter table: what differs from the values flown takes effect at the next step.
@@ -248,12 +262,15 @@ def run(args) -> int:
     cfg: ControllerConfig = load_config(args.config, ControllerConfig)
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
         ctl = Controller(node, cfg)
+        reloaded = ctl.reload()
         for stream, kind in (("estimate", StateEstimate), ("exostate", Exostate), ("gains", GainSet),
                              ("learner/status", LearnerStatus)):
             node.subscribe(stream, kind, ctl.on(stream))
         ParamsFollower(node, ctl.apply_params)
         node.serve("controller/command", ctl.on_command)
         node.ready()
+        if reloaded:
+            node.announce(reloaded)
         while not node.stop.wait(0.2):
             with ctl.lock:
                 ctl.pump()  # lets a barrier that waited too long time out

@@ -22,6 +22,7 @@ from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config,
 from services.estimator.core import RelativeStateEstimator
 
 SERVICE = "estimator"
+UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
 
 
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -76,6 +77,18 @@ def run(args) -> int:
                         estimator.step(j, np.array(msg.thrust_prev), None)
                     node.event(1, f"no sensor message for steps {first}..{msg.k - 1}: predicted through them")
                 z = None if msg.position is None else np.array(msg.position)
+                if not estimator.started and z is None:
+                    # Joined between sensor samples (a restart): nothing is known yet, and the estimate says so,
+                    # so that the controller commands this step (zero thrust: SAFE or STANDBY) and the plant
+                    # moves on to the step that brings a position.
+                    node.note("before first position", "sensor")
+                    node.publish("estimate", StateEstimate(k=msg.k, t=msg.t, x=[0.0] * 6,
+                                                           P=np.diag([UNKNOWN_VARIANCE] * 6).reshape(-1).tolist(),
+                                                           measured=False))
+                    return
+                if not estimator.started and msg.k > 0:
+                    node.event(1, f"estimator started at step {msg.k} (t = {msg.t:.2f} s): initialised from this "
+                                  "measurement")
                 try:
                     est = estimator.step(msg.k, np.array(msg.thrust_prev), z)
                 except ValueError as exc:

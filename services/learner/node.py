@@ -6,6 +6,9 @@ filtered step k1 — runs data-driven value iteration on it and publishes gains,
 When the data cannot give a controller (the rank condition, no convergence) it publishes learner/status
 "refused" and an event saying why and what would fix it. A learner/request (an operator's re-learn, sent by
 the controller) opens a new window; the exostates of the last ``history`` steps are kept for it.
+
+Each release is written atomically to ``gains_path``: a restarted learner reads it back and does not learn the
+answered window again (the controller, restarted, reads the same file).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from bus_schema.messages import (
 from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, log, service_main
 from numerics.value_iteration import ViCallback
 from services.common.params import ParamsFollower
+from services.common.persist import load_gains, save_gains
 from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
 
 SERVICE = "learner"
@@ -57,6 +61,7 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     pi_max_iterations: int
     history: int  # exostate steps kept for windows an operator may still open (the estimator keeps as many)
     query_timeout_s: float = 30.0
+    gains_path: str = ""  # the last release, kept across a restart ("" keeps nothing)
 
 
 def learn_trajectory(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
@@ -113,6 +118,20 @@ class Learner:
         self.v: dict[int, list[float]] = {}
         self.latest_k = -1
         self.last_report = -1.0
+
+    def reload(self) -> str | None:
+        """A restart: the persisted release answers the window it was learned on; nothing is learned again.
+        Returns what to tell the operator (None on a first start)."""
+        try:
+            g = load_gains(self.cfg.gains_path)
+        except ValueError as exc:
+            return f"persisted gains ignored: {exc}"
+        if g is None:
+            return None
+        self.version = g.version
+        self.window, self.done = (g.window_k0, g.window_k1), True
+        return (f"restarted: gains v{g.version} (window {g.window_k0}..{g.window_k1}) reloaded from "
+                f"{self.cfg.gains_path}; not learning again")
 
     def apply_params(self, values: dict[str, float]) -> None:
         self.cfg.threshold = values.get("LRN_THRESHOLD", self.cfg.threshold)  # read when a window is learned
@@ -177,7 +196,13 @@ class Learner:
             self.node.event(2, text)
             return
         self.version += 1
-        self.node.publish("gains", gains_message(lc, self.cfg, self.window, self.version, k, t))
+        release = gains_message(lc, self.cfg, self.window, self.version, k, t)
+        if self.cfg.gains_path:
+            try:
+                save_gains(self.cfg.gains_path, release)  # before publishing: what is flown is on disk
+            except OSError as exc:
+                self.node.event(1, f"gains v{self.version} not persisted: {exc.strerror}")
+        self.node.publish("gains", release)
         self.status(k, t, "published", evaluations=lc.vi.evaluations, residual=lc.vi.residual,
                     message=lc.vi.stop_reason)
         self.node.event(0 if lc.vi.converged else 1, f"gains v{self.version} published: {lc.vi.stop_reason}")
@@ -188,10 +213,13 @@ def run(args) -> int:
     inbox: queue.Queue = queue.Queue()
     with Node(SERVICE, args.vehicle, bus_config(args)) as node:
         learner = Learner(node, cfg)
+        reloaded = learner.reload()
         node.subscribe_queue("exostate", Exostate, inbox)  # the only per-step input: every delivery costs CPU
         node.subscribe_queue("learner/request", RelearnRequest, inbox)
         ParamsFollower(node, lambda values: inbox.put(("params", values)))  # applied between windows
         node.ready()
+        if reloaded:
+            node.announce(reloaded)
         handlers = {"exostate": learner.on_exostate, "learner/request": learner.on_request,
                     "params": learner.apply_params}
         while not node.stop.is_set():

@@ -9,10 +9,8 @@ store keeps what operators tuned.
 from __future__ import annotations
 
 import contextlib
-import os
 import sys
 import threading
-from pathlib import Path
 from typing import NoReturn
 
 import msgspec
@@ -20,6 +18,7 @@ import msgspec
 from bus_schema.messages import ParamSet, ParamSetResult, ParamTable
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from services.common.params import ParameterStore, ParamSpec
+from services.common.persist import read_json, write_atomic
 
 SERVICE = "params"
 
@@ -32,25 +31,13 @@ class ParamsConfig(msgspec.Struct, forbid_unknown_fields=True):
 def load_store(cfg: ParamsConfig) -> ParameterStore:
     """The persisted table when there is a readable one with the same names, else the configuration's."""
     store = ParameterStore([ParamSpec(*row) for row in cfg.params])
-    if cfg.persist_path and Path(cfg.persist_path).exists():
-        try:
-            saved = ParameterStore.from_table(msgspec.json.decode(Path(cfg.persist_path).read_bytes(), type=ParamTable))
-        except (OSError, msgspec.DecodeError, msgspec.ValidationError, ValueError) as exc:
-            log(SERVICE, "warning", "ignoring the persisted parameters", path=cfg.persist_path, reason=str(exc))
-            return store
-        if set(saved.specs) == set(store.specs):
-            return saved
-    return store
-
-
-def persist(table: ParamTable, path: str) -> None:
-    """Write the table so that a reader sees the old file or the new one, never half of one."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as fh:
-        fh.write(msgspec.json.encode(table))
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        table = read_json(cfg.persist_path, ParamTable)
+        saved = None if table is None else ParameterStore.from_table(table)
+    except ValueError as exc:
+        log(SERVICE, "warning", "ignoring the persisted parameters", path=cfg.persist_path, reason=str(exc))
+        return store
+    return saved if saved is not None and set(saved.specs) == set(store.specs) else store
 
 
 def run(args) -> int:
@@ -71,7 +58,7 @@ def run(args) -> int:
                 if store.seq != before:
                     if cfg.persist_path:
                         with contextlib.suppress(OSError):  # a full disk must not stop the store serving
-                            persist(table, cfg.persist_path)
+                            write_atomic(cfg.persist_path, msgspec.json.encode(table))
                     node.publish("params", table)
             if result.accepted and old != result.value:
                 node.event(0, f"parameter {req.name} set to {result.value:g} (was {old:g}) by {req.source}")

@@ -3,20 +3,22 @@
 Subscribes to adpdock/<vehicle>/** and writes every valid message into ``path`` (MCAP, JSON messages with their
 JSON Schemas, so Foxglove opens it), flushing every ``flush_interval_s``: a recorder killed mid-run leaves a
 readable file that lacks at most the last interval. Invalid payloads are dropped, counted and reported like in
-every service. It logs per stream what it recorded when it stops.
+every service. It logs per stream what it recorded when it stops. A restarted recorder never overwrites: it
+writes ``<name>.1.mcap``, ``<name>.2.mcap``, … beside the first file.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 from typing import NoReturn
 
 import msgspec
 import zenoh
 
 from bus_schema.messages import InvalidMessageError
-from bus_schema.runtime import Node, bus_config, load_config, service_main
+from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from services.recorder.core import Recording, stream_of
 
 SERVICE = "recorder"
@@ -28,9 +30,22 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
     flush_interval_s: float = 0.2
 
 
+def next_free(path: str) -> str:
+    """``path`` if nothing is there yet, else the first free ``<stem>.<n><suffix>``."""
+    p = Path(path)
+    n = 0
+    while p.exists():
+        n += 1
+        p = Path(path).with_name(f"{Path(path).stem}.{n}{Path(path).suffix}")
+    return str(p)
+
+
 def run(args) -> int:
     cfg: RecorderConfig = load_config(args.config, RecorderConfig)
-    with open(cfg.path, "wb") as fh, Node(SERVICE, args.vehicle, bus_config(args)) as node:
+    path = next_free(cfg.path)
+    with open(path, "xb") as fh, Node(SERVICE, args.vehicle, bus_config(args)) as node:
+        if path != cfg.path:
+            log(SERVICE, "info", "restarted: recording to a new file", path=path)
         recording = Recording(fh)
 
         def on_sample(sample: zenoh.Sample) -> None:

@@ -8,8 +8,9 @@ the truth, then obtains command k and holds it over [t_k, t_{k+1}):
   service restarted since) is made good, and every service answers a repeated step with what it answered
   before, so the run stays exact;
 * real time: it waits until the wall clock reaches t_{k+1}; a command that has not arrived by then is a
-  deadline miss (counted) and the last command is held. This is the HIL mode: a hardware plant would
-  speak the same keys.
+  deadline miss (counted) and the newest command that did arrive, even a late one, is held. This is the HIL
+  mode: a hardware plant would speak the same keys. A clock_stall fault stops the clock for a while; the
+  schedule then runs on from the step it stopped at (no burst of catch-up steps).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     fault_seed: int = 0
     start_timeout_s: float = 60.0
     command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
-    resend_s: float = 0.1  # lockstep: wall seconds without command k before step k's messages are sent again
+    resend_s: float = 0.05  # lockstep: wall seconds without command k before step k's messages are sent again
 
 
 def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor, WorldFaults]:
@@ -99,6 +100,11 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
     for k in range(cfg.steps):
         if node.stop.is_set():
             break
+        stall = faults.stall_s(plant.t) if cfg.realtime else 0.0
+        if stall > 0:
+            node.event(1, f"clock stalled at t = {plant.t:.2f} s for {stall:g} s (fault)")
+            node.stop.wait(stall)
+            start += stall  # the schedule runs on from here: no catch-up burst
         node.last_k, node.sim_t = k, plant.t
         x, v = plant.x, plant.v
         z = faults.measure(plant.t, sensor.measure(k, x))
@@ -112,16 +118,20 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
         for stream, msg in step_messages:
             node.publish(stream, msg)
         if cfg.realtime:
-            command = await_command(node, inbox, k, start + (k + 1) * cfg.dt)
+            on_time, late = await_command(node, inbox, k, start + (k + 1) * cfg.dt)
+            misses += on_time is None
+            command = on_time or late  # a late command is still the controller's newest word
         else:
             given_up = time.monotonic() + cfg.command_timeout_s
-            while (command := await_command(node, inbox, k, min(given_up, time.monotonic() + cfg.resend_s))) is None:
-                if node.stop.is_set() or time.monotonic() >= given_up:
+            while True:
+                on_time, _ = await_command(node, inbox, k, min(given_up, time.monotonic() + cfg.resend_s))
+                if on_time is not None or node.stop.is_set() or time.monotonic() >= given_up:
                     break
                 resent += 1
                 for stream, msg in step_messages[:2]:  # the flight inputs; truth is for the ground only
                     node.note("resent", stream)
                     node.publish(stream, msg)
+            command = on_time
         if command is None:
             if not cfg.realtime:
                 if not node.stop.is_set():
@@ -129,11 +139,11 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
                     node.event(2, f"no thrust command for step {k} within {cfg.command_timeout_s:g} s")
                     return 1
                 break
-            misses += 1  # real time: hold the last command
+            # real time: nothing new came; hold the last command
         else:
             u, mode = command
         applied = faults.actuate(plant.t, u)
-        record["latency"].append(time.perf_counter() - sent if command is not None else float("nan"))
+        record["latency"].append(time.perf_counter() - sent if on_time is not None else float("nan"))
         record["t"].append(plant.t)
         record["x"].append(x)
         record["v"].append(v)
@@ -150,22 +160,26 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
     return 0
 
 
-def await_command(node: Node, inbox: queue.Queue, k: int, deadline: float) -> tuple[np.ndarray, int] | None:
-    """The command stamped k and the controller's mode, or None if the deadline passes first; stale commands
-    are discarded."""
+def await_command(node: Node, inbox: queue.Queue, k: int,
+                  deadline: float) -> tuple[tuple[np.ndarray, int] | None, tuple[np.ndarray, int] | None]:
+    """The command stamped k with the controller's mode (None if the deadline passes first), and the newest
+    command for an earlier step that came in meanwhile (late; None if none did)."""
+    late = None
     while not node.stop.is_set():
         remaining = deadline - time.monotonic()
         if remaining <= 0:
-            return None
+            break
         try:
             _, msg = inbox.get(timeout=min(remaining, 0.5))
         except queue.Empty:
             continue
         if msg.k == k:
-            return np.array(msg.u), msg.mode
+            return (np.array(msg.u), msg.mode), late
         if msg.k > k:
             node.reject("cmd/thrust", f"command for future step {msg.k} while at step {k}")
-    return None
+        else:
+            late = np.array(msg.u), msg.mode
+    return None, late
 
 
 def main(argv: list[str] | None = None) -> NoReturn:

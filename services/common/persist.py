@@ -1,0 +1,46 @@
+"""What a service keeps across its own restart: written atomically, read back or ignored with a reason.
+
+The launcher restarts a crashed or hung service with the same configuration; what it learned or was told
+must survive that. The learner writes each gains release to ``gains_path``; a restarted learner or
+controller reads it back instead of learning again. The parameter store keeps its table the same way.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from bus_schema.messages import GainSet
+
+
+def write_atomic(path: str, data: bytes) -> None:
+    """Write so that a reader (or a restart after a crash mid-write) sees the old file or the new one, never
+    half of one: a temporary file, flushed to disk, renamed over the old."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def read_json(path: str, kind: type) -> Any:
+    """The persisted ``kind`` at ``path``, or None if there is none; ValueError (with the reason) if it is
+    there but unreadable."""
+    if not path or not Path(path).exists():
+        return None
+    try:
+        return msgspec.json.decode(Path(path).read_bytes(), type=kind)
+    except (OSError, msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from None
+
+
+def save_gains(path: str, gains: GainSet) -> None:
+    write_atomic(path, msgspec.json.encode(gains))
+
+
+def load_gains(path: str) -> GainSet | None:
+    return read_json(path, GainSet)
