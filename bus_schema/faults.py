@@ -13,7 +13,6 @@ Pure and seeded: the same seed, service and sequence of publishes give the same 
 
 from __future__ import annotations
 
-import math
 import zlib
 from dataclasses import dataclass
 
@@ -31,13 +30,13 @@ class BusFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     kind: str
     key: str
     at: float
-    duration: float = math.inf
+    duration: float | None = None  # s; None: to the end of the run (JSON has no infinity)
     fraction: float = 1.0
     delay_s: float = 0.0
     jitter_s: float = 0.0
 
     def active(self, stream: str, t: float) -> bool:
-        return stream == self.key and self.at <= t < self.at + self.duration
+        return stream == self.key and self.at <= t and (self.duration is None or t < self.at + self.duration)
 
 
 class BusFaultPlan(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

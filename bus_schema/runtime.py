@@ -5,7 +5,9 @@
   ``adpdock/<vehicle>/heartbeat/<service>``: a hung process keeps its token for the lease, the beat stops.
 * Subscriptions decode and validate; garbage is dropped, counted, logged and reported as an event naming
   the key and the reason, and the service keeps running.
-* Commands and gains publish with congestion control BLOCK (lossless); telemetry may drop when slow.
+* Commands, gains, re-learn requests and parameters publish with congestion control BLOCK (lossless); the
+  per-step streams with DROP, so that a hung subscriber cannot stall the plant, over a 16-batch transmit queue
+  that a subscriber lagging for a moment does not overflow (a normal run loses nothing, the recorder shows).
 * A run's bus faults (``--bus-faults FILE``: loss, delay, garbage on a key) are applied here, in ``publish``,
   and counted per stream in the ``lost``, ``delayed`` and ``garbled`` tables.
 * SIGTERM and SIGINT end the main loop; the session is always closed (Zenoh hangs at exit otherwise).

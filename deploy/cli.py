@@ -248,8 +248,9 @@ def _cmd_faults(args: argparse.Namespace) -> int:
         _print_json(results)
     else:
         width = max(len(r["scenario"]) for r in results)
+        kinds = max(len(r["kind"]) for r in results)
         for r in results:
-            print(f"{r['scenario']:<{width}}  {r['kind']:<18} {'PASS' if r['passed'] else 'FAIL'}")
+            print(f"{r['scenario']:<{width}}  {r['kind']:<{kinds}}  {'PASS' if r['passed'] else 'FAIL'}")
             for e in r["expectations"]:
                 print(f"{'':<{width}}    {'ok  ' if e['passed'] else 'FAIL'} {e['name']}: {e['observed']}")
         failed = sum(not r["passed"] for r in results)

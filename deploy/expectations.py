@@ -138,7 +138,9 @@ WALL_CLOCK_FAULTS = ("clock_stall", "service_hang")  # their duration is wall ti
 
 def fault_end(f: Any, end_t: float) -> float:
     """When a fault ends in simulated time (at most the run's end)."""
-    return f.at if f.kind in WALL_CLOCK_FAULTS else min(f.at + f.duration, end_t)
+    if f.kind in WALL_CLOCK_FAULTS:
+        return f.at
+    return end_t if f.duration is None else min(f.at + f.duration, end_t)
 
 
 def _rejections(e: Expectation, f: Any, facts: RunFacts) -> Outcome:

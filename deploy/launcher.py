@@ -221,7 +221,7 @@ class ProcessFaultInjector:
             hit.add(p.pid)
             os.kill(p.pid, signal.SIGKILL if f.kind == "service_kill" else signal.SIGSTOP)
             self.fired.append({"kind": f.kind, "service": f.service, "at_s": round(t, 3), "pid": p.pid})
-            if f.kind == "service_hang" and f.duration < float("inf"):
+            if f.kind == "service_hang" and f.duration is not None:
                 self.resume.append((now + f.duration, p))
         for due, p in list(self.resume):
             if now >= due:

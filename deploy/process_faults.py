@@ -9,8 +9,6 @@ The supervisor's answer to both is the same as to any crash or hang: restart the
 
 from __future__ import annotations
 
-import math
-
 import msgspec
 
 PROCESS_FAULTS = ("service_kill", "service_hang")
@@ -22,4 +20,4 @@ class ProcessFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     kind: str
     service: str
     at: float  # simulated s
-    duration: float = math.inf  # wall s (service_hang)
+    duration: float | None = None  # wall s (service_hang); None: until the supervisor replaces it

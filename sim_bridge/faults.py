@@ -1,6 +1,6 @@
 """World faults: what orbit does to the sensor and the thrusters, applied by the plant in simulated time.
 
-Pure and seeded. A fault is active over [at, at + duration) (duration ∞: to the end of the run).
+Pure and seeded. A fault is active over [at, at + duration) (no duration: to the end of the run).
 
 Sensor faults change the measurement the flight software receives:
     sensor_dropout      no measurement at all
@@ -36,7 +36,7 @@ class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
     kind: str
     at: float  # s
-    duration: float = math.inf  # s
+    duration: float | None = None  # s; None: to the end of the run (JSON has no infinity)
     bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rate: float = 0.0
     magnitude: float = 0.0
@@ -46,7 +46,7 @@ class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     efficiency: float = 1.0
 
     def active(self, t: float) -> bool:
-        return self.at <= t < self.at + self.duration
+        return self.at <= t and (self.duration is None or t < self.at + self.duration)
 
 
 class WorldFaults:
@@ -67,7 +67,7 @@ class WorldFaults:
         after its start."""
         due = [i for i, f in enumerate(self.faults) if f.kind == "clock_stall" and i not in self.stalled and t >= f.at]
         self.stalled.update(due)
-        return sum(self.faults[i].duration for i in due)
+        return sum(self.faults[i].duration or 0.0 for i in due)
 
     def measure(self, t: float, z: Array | None) -> Array | None:
         if z is None:

@@ -4,7 +4,6 @@ crash-loop guard, and a lockstep run with message loss equal to the nominal run 
 
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys
@@ -97,6 +96,13 @@ def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_p
     assert not [pid for pid in r["pids"].values() if alive(pid)]
 
 
+def test_negative_a_controller_that_tolerates_long_silences_does_not_go_safe_on_a_stall(tmp_path):
+    """stale_s = 10 s: a 2 s stall of the real-time clock passes unnoticed, and the expectation says so."""
+    s = _variant(tmp_path, "fault-clock-stall", "[controller]\nstale_s = 10.0\n")
+    r = run_mission(s, duration_s=25.0, runs_dir=tmp_path)
+    assert _failed(r)["SAFE from the first step after the stall"] == "never SAFE after the fault's start"
+
+
 def _variant(tmp_path: Path, name: str, toml: str):
     path = tmp_path / f"negative-{name}.toml"
     path.write_text(f'extends = "{name}"\n{toml}')
@@ -176,7 +182,7 @@ def test_the_in_process_run_refuses_what_needs_the_bus():
     for name in BUS_SCENARIOS:
         with pytest.raises(ValueError, match="needs the services on the bus"):
             fly_mission(load_scenario(name))
-    assert math.isinf(load_scenario("fault-service-kill").faults[0].duration)
+    assert load_scenario("fault-service-kill").faults[0].duration is None
 
 
 @pytest.mark.parametrize(("content", "message"), [

@@ -32,6 +32,15 @@ def test_sensor_faults_act_only_while_active():
     assert w.measure(1.5, None) is None  # between sensor samples nothing is invented
 
 
+def test_a_fault_to_the_end_of_the_run_survives_the_configuration_file():
+    """JSON has no infinity: "to the end" is no duration at all, and a service's configuration keeps it."""
+    import msgspec
+
+    spec = FaultSpec("sensor_bias", at=5.0, bias=(0.5, 0.0, 0.0))
+    back = msgspec.json.decode(msgspec.json.encode(spec), type=FaultSpec)
+    assert back == spec and back.duration is None and back.active(1e9)
+
+
 def test_outliers_and_noise_have_their_rate_and_size():
     z = np.zeros(3)
     w = WorldFaults([FaultSpec("sensor_outliers", at=0.0, rate=0.1, magnitude=2.0)], sigma=0.01, seed=3)
@@ -172,15 +181,17 @@ def test_bad_fault_declarations_are_one_sentence(tmp_path, toml, message):
 
 
 def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
-    """The real command on real processes: the dropout scenario passes, a scenario whose SAFE is disabled
-    fails, the table says which expectation and what was seen, and the exit code is 1."""
+    """The real command on real processes: the bias scenario (a fault to the end of the run) passes, a dropout
+    scenario whose SAFE is disabled fails, the table says which expectation and what was seen, and the exit
+    code is 1."""
     bad = tmp_path / "no-safe.toml"
     bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n')
-    proc = run_cli("faults", "fault-sensor-dropout", str(bad), "--json", "--runs-dir", str(tmp_path / "runs"))
+    proc = run_cli("faults", "fault-sensor-bias", str(bad), "--json", "--runs-dir", str(tmp_path / "runs"))
     assert proc.returncode == 1, proc.stderr
     results = json.loads(proc.stdout)
-    assert [r["scenario"] for r in results] == ["fault-sensor-dropout", "no-safe"]
-    assert results[0]["passed"] and results[0]["kind"] == "sensor_dropout"
+    assert [r["scenario"] for r in results] == ["fault-sensor-bias", "no-safe"]
+    assert results[0]["passed"] and results[0]["kind"] == "sensor_bias", results[0]
+    assert results[0]["published"]["plant"]["sensor"] >= 30000 and results[0]["recorded"] is None
     assert not results[1]["passed"]
     failed = [e for e in results[1]["expectations"] if not e["passed"]]
     assert failed[0]["name"] == "SAFE within 0.6 s of the dropout" and "never SAFE" in failed[0]["observed"]
