@@ -53,7 +53,10 @@ def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     resent = r["resent"].get("sensor", 0)
     assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000 + resent
     assert r["duplicates"].get("estimator", {}).get("sensor", 0) == resent
-    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000
+    # an estimate repeated after its step was commanded (the original was just late) is answered with the command
+    again = r["duplicates"].get("controller", {}).get("estimate", 0)
+    assert again <= resent
+    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000 + again
     assert all(not sum(v.values()) for v in r["invalid"].values())
 
 
