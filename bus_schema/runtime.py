@@ -59,18 +59,36 @@ class BusConfig:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     faults: BusFaultPlan | None = None  # the run's bus faults, applied to what this process publishes
+    config_file: str = ""  # a Zenoh configuration file (a client of a secure router): it decides mode and endpoints
 
     def zenoh_config(self) -> zenoh.Config:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps(self.mode))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.config_file:
+            try:
+                conf = zenoh.Config.from_file(self.config_file)
+            except Exception as exc:  # zenoh raises its own error type; the text says what is wrong
+                raise ConfigError(f"Zenoh configuration {self.config_file} is invalid: {exc}") from None
+        else:
+            conf = zenoh.Config()
+            conf.insert_json5("mode", json.dumps(self.mode))
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         # Room for 16 batches (default 2) per link before a best-effort (DROP) message is dropped: a subscriber
         # that falls behind for a moment (the recorder, under a lockstep run's load) then loses nothing, and one
         # that hangs still cannot hold its publisher back longer than the drop wait (1 ms).
         conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
         return conf
+
+    def open(self) -> zenoh.Session:
+        """A session on this bus; BusUnavailableError in one sentence when it cannot be opened (no router there,
+        or it refused these credentials)."""
+        conf = self.zenoh_config()
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:  # zenoh.ZError; its text ends in a source location, kept out of the sentence
+            reason = str(exc).split(" at /")[0].strip()
+            raise BusUnavailableError(f"cannot join the bus ({reason}); is the router up, and are the "
+                                      "credentials this process was given on its list?") from None
 
 
 def log(service: str, level: str, message: str, **fields: Any) -> None:
@@ -116,7 +134,7 @@ class Node:
         self.sim_t = 0.0
         self._lock = threading.Lock()
         self._started = time.monotonic()
-        self._publishers: dict[str, Any] = {}
+        self._keys: dict[str, zenoh.KeyExpr] = {}  # stream -> its key, parsed once
         self._subscribers: list[Any] = []  # subscribers and queryables, undeclared on close
         self._token: Any = None
         self._faults = None if bus.faults is None else BusFaults(bus.faults, service)
@@ -126,7 +144,7 @@ class Node:
         self._delayer: threading.Thread | None = None
         # Callbacks need the GIL while the main loop computes; a short switch interval keeps them prompt.
         sys.setswitchinterval(0.0005)
-        self.session = zenoh.open(bus.zenoh_config())
+        self.session = bus.open()
         self._beat = threading.Thread(target=self._heartbeat, name=f"{service}-heartbeat", daemon=True)
         self._beat.start()
         if not quiet and threading.current_thread() is threading.main_thread():
@@ -179,19 +197,18 @@ class Node:
         self._put(stream, payload)
 
     def _put(self, stream: str, payload: bytes) -> None:
-        """Send now; the publisher is declared once, BLOCK for the reliable streams."""
-        pub = self._publishers.get(stream)
-        if pub is None:
-            with self._lock:  # callbacks on several Zenoh threads may publish a stream first at once
-                pub = self._publishers.get(stream)
-                if pub is None:
-                    block = stream in RELIABLE_STREAMS
-                    pub = self.session.declare_publisher(
-                        self.key(stream),
-                        congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
-                        express=True)
-                    self._publishers[stream] = pub
-        pub.put(payload)
+        """Send now, BLOCK for the reliable streams.
+
+        A session put, not a declared publisher: measured with Zenoh 1.10.2, a router's access-control list
+        passes only the first message of a declared publisher (the later ones name the key by a declared id),
+        so every publication goes out with its full key.
+        """
+        where = self._keys.get(stream)
+        if where is None:
+            where = self._keys.setdefault(stream, zenoh.KeyExpr(self.key(stream)))
+        block = stream in RELIABLE_STREAMS
+        self.session.put(where, payload, express=True,
+                         congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP)
         with self._lock:
             self.counters.bump(self.counters.published, stream)
 
@@ -304,14 +321,13 @@ class Node:
             return sum(self.counters.invalid.values())
 
     def _heartbeat(self) -> None:
-        pub = self.session.declare_publisher(self.key(f"heartbeat/{self.service}"))
+        where = zenoh.KeyExpr(self.key(f"heartbeat/{self.service}"))
         seq = 0
         while not self.stop.wait(HEARTBEAT_PERIOD_S):
             beat = Heartbeat(k=self.last_k, t=time.monotonic() - self._started, service=self.service, seq=seq,
                              pid=os.getpid(), invalid=self.invalid_total())
-            pub.put(encode(beat))
+            self.session.put(where, encode(beat))
             seq += 1
-        pub.undeclare()
 
     def counts(self) -> dict[str, dict[str, int]]:
         with self._lock:
@@ -333,8 +349,6 @@ class Node:
         def teardown() -> None:
             for sub in self._subscribers:
                 sub.undeclare()
-            for pub in list(self._publishers.values()):
-                pub.undeclare()
             if self._token is not None:
                 self._token.undeclare()
             self.session.close()
@@ -356,13 +370,21 @@ def bus_arguments(parser: Any) -> None:
     parser.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
     parser.add_argument("--config", required=True, help="the service's JSON configuration (written by adpdock run)")
+    parser.add_argument("--zenoh-config", default="", metavar="FILE",
+                        help="a Zenoh configuration file (e.g. a client of a secure router, written by adpdock run "
+                             "--secure); it replaces --mode, --listen and --connect")
     parser.add_argument("--bus-faults", default="", metavar="FILE",
                         help="the run's bus faults (JSON, written by adpdock run) to apply to what this node publishes")
 
 
 def bus_config(args: Any) -> BusConfig:
     faults = load_config(args.bus_faults, BusFaultPlan) if args.bus_faults else None
-    return BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), faults=faults)
+    return BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), faults=faults,
+                     config_file=args.zenoh_config)
+
+
+class BusUnavailableError(RuntimeError):
+    """No session could be opened: the text says why."""
 
 
 class ConfigError(ValueError):
@@ -399,6 +421,9 @@ def service_main(service: str, run: Callable[[Any], int], argv: list[str] | None
     except (ConfigError, ValueError) as exc:
         sys.stderr.write(f"{service}: {exc}\n")
         code = 2
+    except BusUnavailableError as exc:
+        sys.stderr.write(f"{service}: {exc}\n")
+        code = 1
     # Everything is written and the session closed (or abandoned after its deadline): end the process now,
     # so that no Zenoh thread left behind can keep it from exiting.
     sys.stdout.flush()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
@@ -17,6 +18,7 @@ from typing import NoReturn
 import numpy as np
 
 from deploy.scenario import ScenarioError, builtin_names, load_scenario
+from deploy.security import Keys
 
 DEFAULT_MAVLINK_URL = "udpout:127.0.0.1:14550"  # where ground tools listen
 
@@ -128,11 +130,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         check_mavlink_url(args.mavlink)
     if args.mavlink_passphrase_file:
         check_passphrase_file(args.mavlink_passphrase_file, args.mavlink)
+    keys = secure_keys(args, Path(args.runs_dir) / f"keys-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     try:
         summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime or None, vehicle=args.vehicle,
                               runs_dir=Path(args.runs_dir), on_progress=line.update, mavlink=args.mavlink,
-                              record=args.record,
+                              record=args.record, secure=keys, router=args.router,
                               signing_passphrase_file=str(Path(args.mavlink_passphrase_file or "").resolve())
                               if args.mavlink_passphrase_file else "")
     except LaunchError as exc:
@@ -259,6 +262,45 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     return 0 if all(r["passed"] for r in results) else 1
 
 
+def _cmd_keys_init(args: argparse.Namespace) -> int:
+    from deploy.keys import KeysError, init
+
+    try:
+        keys = init(Path(args.dir), tls=args.tls)
+    except KeysError as exc:
+        raise ScenarioError(str(exc)) from None
+    made = sorted(p.name for p in keys.root.iterdir())
+    print(f"adpdock keys init: {len(made)} files in {keys.root} (mode 0600): {', '.join(made)}")
+    return 0
+
+
+def secure_keys(args: argparse.Namespace, run_folder_keys: Path) -> Keys | None:
+    """The credentials a --secure run uses, checked; None without --secure. Usage errors are ScenarioErrors."""
+    from deploy.keys import KeysError, init
+
+    if not args.secure:
+        if args.keys or args.tls or args.router:
+            raise ScenarioError("--keys, --tls and --router go with --secure; add --secure")
+        return None
+    if args.router and not re.match(r"^(tcp|tls)/[A-Za-z0-9.\-]+:\d{1,5}$", args.router):
+        raise ScenarioError(f"--router {args.router!r} is not an endpoint like tcp/127.0.0.1:7447 or "
+                            "tls/127.0.0.1:7447")
+    if args.router and args.router.startswith("tls/") != args.tls:
+        raise ScenarioError("--router must be a tls/ endpoint with --tls, and a tcp/ one without it")
+    if args.keys:
+        keys = Keys(Path(args.keys))
+        if not keys.dictionary.exists():
+            raise ScenarioError(f"--keys {args.keys} holds no credentials; make them with adpdock keys init "
+                                f"{args.keys}{' --tls' if args.tls else ''}")
+        if args.tls and not keys.tls:
+            raise ScenarioError(f"--keys {args.keys} holds no certificates; make them with adpdock keys init DIR --tls")
+        return keys
+    try:
+        return init(run_folder_keys, tls=args.tls)
+    except KeysError as exc:
+        raise ScenarioError(f"--secure: {exc}") from None
+
+
 def _cmd_schema(args: argparse.Namespace) -> int:
     from bus_schema.messages import json_schema
 
@@ -291,7 +333,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mavlink-passphrase-file", metavar="FILE",
                      help="sign the MAVLink link with the key MAVProxy derives from the passphrase in FILE "
                           "(sha256); unsigned commands and parameter writes are then dropped")
+    run.add_argument("--secure", action="store_true",
+                     help="through a Zenoh router that authenticates every process (its own user and password) and "
+                          "checks every message against the access-control list (deploy/security.py)")
+    run.add_argument("--keys", metavar="DIR", help="--secure: the credentials of `adpdock keys init DIR` (default: "
+                                                   "fresh ones in the run folder)")
+    run.add_argument("--tls", action="store_true", help="--secure: mutual TLS between every process and the router")
+    run.add_argument("--router", metavar="ENDPOINT",
+                     help="--secure: where the router listens (default tcp/127.0.0.1 or tls/127.0.0.1 on a free port)")
     run.set_defaults(func=_cmd_run)
+    keys = sub.add_parser("keys", help="credentials for --secure runs")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True, parser_class=_Parser)
+    keys_init = keys_sub.add_parser("init", help="make a password per process (and with --tls a CA and a certificate "
+                                                 "per process), each file mode 0600")
+    keys_init.add_argument("dir", help="an empty or new folder")
+    keys_init.add_argument("--tls", action="store_true", help="also a CA and per-process certificates (openssl)")
+    keys_init.set_defaults(func=_cmd_keys_init)
     faults = sub.add_parser("faults", help="fly fault scenarios and check the expected responses (exit 1 on a "
                                            "failure)")
     faults.add_argument("scenarios", nargs="*", metavar="SCENARIO",

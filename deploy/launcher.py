@@ -34,12 +34,13 @@ import msgspec
 import numpy as np
 
 from bus_schema.messages import MODES, ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, Truth
-from bus_schema.runtime import BusConfig, Node
+from bus_schema.runtime import BusConfig, BusUnavailableError, Node
 from deploy.closed_loop import docking_summary, expectations_report, gains_report
 from deploy.configs import bus_fault_plan, service_configs
 from deploy.expectations import RunFacts
 from deploy.process_faults import ProcessFault
 from deploy.scenario import Scenario
+from deploy.security import Keys, client_settings, router_settings, zenoh_file
 from sim_bridge.oracle import optimum
 
 MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",
@@ -148,11 +149,12 @@ class ProcessGroup:
     def dead(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
-    def stop(self, grace_s: float = 10.0, last: tuple[str, ...] = ("recorder",)) -> dict[str, int]:
-        """End every process: SIGTERM, SIGKILL after ``grace_s``. Those in ``last`` (the recorder) are ended
-        after the others, so that they hear everything the others said."""
+    def stop(self, grace_s: float = 10.0, last: tuple[str, ...] = ("recorder", "router")) -> dict[str, int]:
+        """End every process: SIGTERM, SIGKILL after ``grace_s``. Those in ``last`` are ended after the others,
+        one by one in that order: the recorder hears everything the others said, through the router."""
         deadline = time.monotonic() + grace_s
-        for group in ([n for n in self.procs if n not in last], [n for n in self.procs if n in last]):
+        stages = [[n for n in self.procs if n not in last], *[[n] for n in last if n in self.procs]]
+        for group in stages:
             procs = [self.procs[n] for n in group]
             for p in procs:
                 if p.poll() is None:
@@ -247,14 +249,16 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
                 signing_passphrase_file: str = "", stop: threading.Event | None = None,
-                record: bool = False) -> dict[str, Any]:
+                record: bool = False, secure: Keys | None = None, router: str | None = None) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
     others, so the bridge sees the whole run. Setting ``stop`` ends the run early but cleanly: the plant stops
     first (writing its record of the steps flown), then the rest, and the summary covers what was flown.
     ``record`` adds the recorder: every message on every key into recording.mcap in the run folder.
-    ``realtime`` None: as the scenario says (run.realtime)."""
+    ``realtime`` None: as the scenario says (run.realtime). ``secure``: the credentials of ``adpdock keys init``;
+    a router (listening on ``router``, default a free loopback port, TLS when the keys hold certificates)
+    authenticates every process and checks every message against the access-control list."""
     realtime = s.realtime if realtime is None else realtime
     duration = duration_s or s.run_duration_s
     steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
@@ -277,14 +281,28 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     if plan is not None:
         (run_dir / "bus-faults.json").write_bytes(msgspec.json.encode(plan))
         bus_faults = ["--bus-faults", str(run_dir / "bus-faults.json")]
-    hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
     group = ProcessGroup(env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    if secure is None:
+        hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
+        ground_bus = BusConfig(listen=(hub,))
+
+        def bus_args(_name: str) -> list[str]:
+            return ["--connect", hub, "--listen", "tcp/127.0.0.1:0"]
+    else:
+        zenoh_dir = _secure_configs(run_dir, secure, services, vehicle, router or
+                                    f"{'tls' if secure.tls else 'tcp'}/127.0.0.1:{hub_port or free_port()}")
+        group.start("router", [sys.executable, "-m", "deploy.router", "--config", str(zenoh_dir / "router.json5")],
+                    run_dir / "router.log")
+        ground_bus = BusConfig(config_file=str(zenoh_dir / "ground.json5"))
+
+        def bus_args(name: str) -> list[str]:
+            return ["--zenoh-config", str(zenoh_dir / f"{name}.json5")]
     telemetry = Telemetry()
     supervisor = Supervisor(group, telemetry, services)
     injector = ProcessFaultInjector([f for f in s.faults if isinstance(f, ProcessFault)], group, telemetry)
     say = on_progress or (lambda _text: None)
     started = time.monotonic()
-    with Node("ground", vehicle, BusConfig(listen=(hub,)), quiet=True) as ground:
+    with _ground_node(vehicle, ground_bus, group) as ground:
         ground.subscribe("truth", Truth, telemetry.on("truth"))
         ground.subscribe("controller/mode", ControllerMode, telemetry.on("mode"))
         ground.subscribe("gains", GainSet, telemetry.on("gains"))
@@ -294,8 +312,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         ground.ready()
         try:
             for name in services:
-                argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, "--connect", hub,
-                        "--listen", "tcp/127.0.0.1:0", "--config", str(run_dir / f"{name}.json"), *bus_faults]
+                argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, *bus_args(name),
+                        "--config", str(run_dir / f"{name}.json"), *bus_faults]
                 group.start(name, argv, run_dir / f"{name}.log")
             say("starting services")
             _wait_live(ground, group, telemetry, services, start_timeout_s)
@@ -304,6 +322,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 if stop is not None and stop.is_set():
                     group.stop_one("plant")
                     break
+                if "router" in group.dead():
+                    raise LaunchError(f"the router exited with code {group.dead()['router']} during the run "
+                                      f"({_last_error(group.logs['router'])}); see {group.logs['router']}")
                 injector.check()
                 supervisor.check()
                 say(_progress_line(telemetry, s, steps))
@@ -350,6 +371,38 @@ def _final_params(run_dir: Path) -> dict[str, float] | None:
     except (OSError, json.JSONDecodeError):
         return None
     return dict(zip(table["names"], table["values"], strict=True))
+
+
+ROUTER_START_S = 15.0  # the router process has this long to accept the launcher's own session
+
+
+def _secure_configs(run_dir: Path, keys: Keys, services: tuple[str, ...], vehicle: str, endpoint: str) -> Path:
+    """The router's and every process's Zenoh configuration files (they hold passwords: 0600, folder 0700)."""
+    zenoh_dir = run_dir / "zenoh"
+    zenoh_dir.mkdir(mode=0o700)
+    files = {"router": router_settings(keys, endpoint, vehicle),
+             **{name: client_settings(keys, name, endpoint) for name in (*services, "ground")}}
+    for name, settings in files.items():
+        fd = os.open(zenoh_dir / f"{name}.json5", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(zenoh_file(settings))
+    return zenoh_dir
+
+
+def _ground_node(vehicle: str, bus: BusConfig, group: ProcessGroup) -> Node:
+    """The launcher's own session; with a router, once the router accepts it."""
+    deadline = time.monotonic() + ROUTER_START_S
+    while True:
+        try:
+            return Node("ground", vehicle, bus, quiet=True)
+        except BusUnavailableError as exc:
+            if "router" not in group.procs:
+                raise LaunchError(str(exc)) from None
+            if "router" in group.dead() or time.monotonic() > deadline:
+                group.stop()
+                raise LaunchError(f"the router did not accept the launcher ({exc}); "
+                                  f"see {group.logs['router']}") from None
+            time.sleep(0.1)  # the router process is starting: ask again
 
 
 def _last_error(log_path: Path) -> str:

@@ -1,0 +1,158 @@
+"""Who may say what on the bus: the roles, the router's access-control list, and each process's Zenoh settings.
+
+``adpdock run --secure`` puts a router between the processes. Every process is a Zenoh client of it with its own
+user name and password (``transport/auth/usrpwd``), and with ``--tls`` its own certificate (mutual TLS). The
+router checks every message against an access-control list built from :data:`ROLES`, denying whatever a role
+does not name. So only the controller can put a thrust command, only the plant can put sensor, exostate and
+truth, no flight service can subscribe to truth, only the learner can put gains, and the ground side (the MAVLink
+bridge, the recorder, the launcher's own session) reads, writing only through the parameter store and the
+controller's operator-command query. Pure: the functions return dictionaries that become Zenoh JSON5.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bus_schema.messages import key
+
+
+@dataclass(frozen=True)
+class Role:
+    """What one process does on the bus, by stream name (relative to adpdock/<vehicle>/)."""
+
+    publishes: tuple[str, ...] = ()
+    subscribes: tuple[str, ...] = ()
+    serves: tuple[str, ...] = ()  # queryables
+    asks: tuple[str, ...] = ()  # queries
+
+
+COMMON_PUBLISHES = ("events",)  # every node reports; its heartbeat and liveliness token are added per name
+ROLES: dict[str, Role] = {
+    "plant": Role(publishes=("sensor", "exostate", "truth"), subscribes=("cmd/thrust",)),
+    "params": Role(publishes=("params",), serves=("params/get", "params/set")),
+    "estimator": Role(publishes=("estimate",), subscribes=("sensor",), serves=("estimator/smoothed",)),
+    "controller": Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
+                       subscribes=("estimate", "exostate", "gains", "learner/status", "params"),
+                       serves=("controller/command",), asks=("params/get",)),
+    "learner": Role(publishes=("gains", "learner/status"), subscribes=("exostate", "learner/request", "params"),
+                    asks=("estimator/smoothed", "params/get")),
+    "mavlink_bridge": Role(subscribes=("telemetry", "controller/mode", "learner/status", "gains", "events",
+                                       "heartbeat/*", "params"),
+                           asks=("params/get", "params/set", "controller/command")),
+    "recorder": Role(subscribes=("**",)),
+    # the launcher's ground session: watches the run
+    "ground": Role(subscribes=("truth", "controller/mode", "gains", "learner/status", "events", "heartbeat/*")),
+}
+
+
+def acl(vehicle: str, roles: dict[str, Role] = ROLES) -> dict[str, Any]:
+    """The router's ``access_control`` section: default deny, one allow-rule per (role, kind of message)."""
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def rule(name: str, what: str, messages: list[str], flows: list[str], streams: tuple[str, ...]) -> str:
+        rid = f"{name}: {what}"
+        rules.append({"id": rid, "permission": "allow", "messages": messages, "flows": flows,
+                      "key_exprs": [key(vehicle, s) for s in streams]})
+        return rid
+
+    for name, r in roles.items():
+        ids = [
+            # liveliness: its own token; asking who else is alive (answered from the tokens the router forwards:
+            # measured, a liveliness query is answered only when the tokens may go out to the asker)
+            rule(name, "liveliness", ["liveliness_token"], ["ingress"], (f"alive/{name}",)),
+            rule(name, "who is alive", ["liveliness_query"], ["ingress"], ("alive/*",)),
+            rule(name, "sees the living", ["liveliness_token"], ["egress"], ("alive/*",)),
+            rule(name, "publishes", ["put"], ["ingress"], (*COMMON_PUBLISHES, f"heartbeat/{name}", *r.publishes)),
+        ]
+        if r.subscribes:
+            ids.append(rule(name, "subscribes", ["declare_subscriber"], ["ingress"], r.subscribes))
+            ids.append(rule(name, "hears", ["put"], ["egress"], r.subscribes))
+        if r.serves:
+            ids.append(rule(name, "serves", ["declare_queryable", "reply"], ["ingress"], r.serves))
+            ids.append(rule(name, "is asked", ["query"], ["egress"], r.serves))
+        if r.asks:
+            ids.append(rule(name, "asks", ["query"], ["ingress"], r.asks))
+            ids.append(rule(name, "is answered", ["reply"], ["egress"], r.asks))
+        policies.append({"id": name, "rules": ids, "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": [{"id": name, "usernames": [name]} for name in roles], "policies": policies}
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Where ``adpdock keys init DIR`` put a deployment's credentials."""
+
+    root: Path
+
+    def password_file(self, name: str) -> Path:
+        return self.root / f"{name}.password"
+
+    @property
+    def dictionary(self) -> Path:  # the router's user:password list
+        return self.root / "router.usrpwd"
+
+    @property
+    def ca(self) -> Path:
+        return self.root / "ca.pem"
+
+    def cert(self, name: str) -> Path:
+        return self.root / f"{name}.pem"
+
+    def private_key(self, name: str) -> Path:
+        return self.root / f"{name}.key"
+
+    @property
+    def tls(self) -> bool:
+        return self.ca.exists()
+
+
+def router_settings(keys: Keys, listen: str, vehicle: str, *, with_acl: bool = True) -> dict[str, Any]:
+    """The router's Zenoh settings (key path → value): listen, authenticate every client, check every message."""
+    settings: dict[str, Any] = {
+        "mode": "router", "listen/endpoints": [listen], "connect/endpoints": [],
+        "scouting/multicast/enabled": False,
+        "transport/auth/usrpwd/dictionary_file": str(keys.dictionary),
+    }
+    if with_acl:
+        settings["access_control"] = acl(vehicle)
+    if listen.startswith("tls/"):
+        settings.update({
+            "transport/link/tls/root_ca_certificate": str(keys.ca),
+            "transport/link/tls/listen_private_key": str(keys.private_key("router")),
+            "transport/link/tls/listen_certificate": str(keys.cert("router")),
+            "transport/link/tls/enable_mtls": True,
+        })
+    return settings
+
+
+def client_settings(keys: Keys, name: str, router: str) -> dict[str, Any]:
+    """A process's Zenoh settings as a client of the router, with its own credentials."""
+    settings: dict[str, Any] = {
+        "mode": "client", "connect/endpoints": [router], "listen/endpoints": [],
+        "transport/auth/usrpwd/user": name,
+        "transport/auth/usrpwd/password": keys.password_file(name).read_text().strip(),
+    }
+    if router.startswith("tls/"):
+        settings.update({
+            "transport/link/tls/root_ca_certificate": str(keys.ca),
+            "transport/link/tls/connect_private_key": str(keys.private_key(name)),
+            "transport/link/tls/connect_certificate": str(keys.cert(name)),
+            "transport/link/tls/enable_mtls": True,
+        })
+    return settings
+
+
+def zenoh_file(settings: dict[str, Any]) -> str:
+    """Settings (key path → value) as a Zenoh configuration file (JSON5 is a superset of JSON)."""
+    tree: dict[str, Any] = {}
+    for path, value in settings.items():
+        *parents, leaf = path.split("/")
+        node = tree
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return json.dumps(tree, indent=2) + "\n"
