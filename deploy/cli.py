@@ -301,6 +301,14 @@ def secure_keys(args: argparse.Namespace, run_folder_keys: Path) -> Keys | None:
         raise ScenarioError(f"--secure: {exc}") from None
 
 
+def _cmd_units(args: argparse.Namespace) -> int:
+    from deploy.units import render
+
+    written = render(Path(args.dir), args.python)
+    print(f"adpdock units: {len(written)} files in {args.dir}: {', '.join(p.name for p in written)}")
+    return 0
+
+
 def _cmd_schema(args: argparse.Namespace) -> int:
     from bus_schema.messages import json_schema
 
@@ -349,6 +357,11 @@ def build_parser() -> argparse.ArgumentParser:
     keys_init.add_argument("dir", help="an empty or new folder")
     keys_init.add_argument("--tls", action="store_true", help="also a CA and per-process certificates (openssl)")
     keys_init.set_defaults(func=_cmd_keys_init)
+    units = sub.add_parser("units", help="write systemd unit templates (adpdock-<service>@.service, instance = "
+                                         "vehicle id) for this checkout into DIR")
+    units.add_argument("dir", help="where to write them (then copy to /etc/systemd/system)")
+    units.add_argument("--python", default=sys.executable, help="the interpreter the units run (default: this one)")
+    units.set_defaults(func=_cmd_units)
     faults = sub.add_parser("faults", help="fly fault scenarios and check the expected responses (exit 1 on a "
                                            "failure)")
     faults.add_argument("scenarios", nargs="*", metavar="SCENARIO",
