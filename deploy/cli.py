@@ -130,12 +130,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         check_mavlink_url(args.mavlink)
     if args.mavlink_passphrase_file:
         check_passphrase_file(args.mavlink_passphrase_file, args.mavlink)
+    args.secure = args.secure or args.netns
     keys = secure_keys(args, Path(args.runs_dir) / f"keys-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     try:
         summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime or None, vehicle=args.vehicle,
                               runs_dir=Path(args.runs_dir), on_progress=line.update, mavlink=args.mavlink,
-                              record=args.record, secure=keys, router=args.router,
+                              record=args.record, secure=keys, router=args.router, netns=args.netns,
                               signing_passphrase_file=str(Path(args.mavlink_passphrase_file or "").resolve())
                               if args.mavlink_passphrase_file else "")
     except LaunchError as exc:
@@ -349,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--tls", action="store_true", help="--secure: mutual TLS between every process and the router")
     run.add_argument("--router", metavar="ENDPOINT",
                      help="--secure: where the router listens (default tcp/127.0.0.1 or tls/127.0.0.1 on a free port)")
+    run.add_argument("--netns", action="store_true",
+                     help="every service on a host of its own: a network namespace reaching the router over a veth "
+                          "pair (needs root or CAP_NET_ADMIN; implies --secure)")
     run.set_defaults(func=_cmd_run)
     keys = sub.add_parser("keys", help="credentials for --secure runs")
     keys_sub = keys.add_subparsers(dest="keys_command", required=True, parser_class=_Parser)

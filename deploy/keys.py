@@ -15,6 +15,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+from deploy.netns import MAX_HOSTS, SUBNET
 from deploy.security import ROLES, Keys
 
 CERT_DAYS = 365
@@ -53,6 +54,14 @@ def _openssl(*args: str) -> None:
         raise KeysError(f"openssl {args[0]} failed: {proc.stderr.strip().splitlines()[-1:]}")
 
 
+def _names(name: str) -> str:
+    """The names a certificate is valid for: the router's are loopback and its end of every namespace's veth
+    (deploy/netns.py), so that a client checks it whichever way it reaches the router."""
+    if name != "router":
+        return f"DNS:{name},IP:127.0.0.1"
+    return ",".join(["DNS:localhost", "IP:127.0.0.1", *(f"IP:{SUBNET}.{i}.1" for i in range(1, MAX_HOSTS + 1))])
+
+
 def _certificates(keys: Keys, names: tuple[str, ...]) -> None:
     old = os.umask(0o077)  # every key and certificate 0600
     try:
@@ -67,7 +76,7 @@ def _certificates(keys: Keys, names: tuple[str, ...]) -> None:
                      "-keyout", str(keys.private_key(name)), "-out", str(csr), "-subj", f"/CN={name}")
             ext.write_text("basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature,keyEncipherment\n"
                            "extendedKeyUsage=serverAuth,clientAuth\n"
-                           f"subjectAltName=DNS:{'localhost' if name == 'router' else name},IP:127.0.0.1\n")
+                           f"subjectAltName={_names(name)}\n")
             _openssl("x509", "-req", "-in", str(csr), "-CA", str(keys.ca), "-CAkey", str(ca_key), "-CAcreateserial",
                      "-out", str(keys.cert(name)), "-days", str(CERT_DAYS), "-extfile", str(ext))
             csr.unlink()

@@ -38,6 +38,7 @@ from bus_schema.runtime import BusConfig, BusUnavailableError, Node
 from deploy.closed_loop import docking_summary, expectations_report, gains_report
 from deploy.configs import bus_fault_plan, service_configs
 from deploy.expectations import RunFacts
+from deploy.netns import Hosts, NamespaceError
 from deploy.process_faults import ProcessFault
 from deploy.scenario import Scenario
 from deploy.security import Keys, client_settings, router_settings, zenoh_file
@@ -249,7 +250,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
                 signing_passphrase_file: str = "", stop: threading.Event | None = None,
-                record: bool = False, secure: Keys | None = None, router: str | None = None) -> dict[str, Any]:
+                record: bool = False, secure: Keys | None = None, router: str | None = None,
+                netns: bool = False) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
@@ -258,7 +260,10 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     ``record`` adds the recorder: every message on every key into recording.mcap in the run folder.
     ``realtime`` None: as the scenario says (run.realtime). ``secure``: the credentials of ``adpdock keys init``;
     a router (listening on ``router``, default a free loopback port, TLS when the keys hold certificates)
-    authenticates every process and checks every message against the access-control list."""
+    authenticates every process and checks every message against the access-control list. ``netns`` (with
+    ``secure``): every service on a host of its own, a network namespace reaching the router over a veth pair."""
+    if netns and secure is None:
+        raise ValueError("netns runs go through the secure router: give secure= credentials")
     realtime = s.realtime if realtime is None else realtime
     duration = duration_s or s.run_duration_s
     steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
@@ -281,59 +286,73 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     if plan is not None:
         (run_dir / "bus-faults.json").write_bytes(msgspec.json.encode(plan))
         bus_faults = ["--bus-faults", str(run_dir / "bus-faults.json")]
-    group = ProcessGroup(env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
-    if secure is None:
-        hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
-        ground_bus = BusConfig(listen=(hub,))
+    with contextlib.ExitStack() as stack:  # the run's namespaces, removed once every process has ended
+        group = ProcessGroup(env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+        if secure is None:
+            hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
+            ground_bus = BusConfig(listen=(hub,))
 
-        def bus_args(_name: str) -> list[str]:
-            return ["--connect", hub, "--listen", "tcp/127.0.0.1:0"]
-    else:
-        zenoh_dir = _secure_configs(run_dir, secure, services, vehicle, router or
-                                    f"{'tls' if secure.tls else 'tcp'}/127.0.0.1:{hub_port or free_port()}")
-        group.start("router", [sys.executable, "-m", "deploy.router", "--config", str(zenoh_dir / "router.json5")],
-                    run_dir / "router.log")
-        ground_bus = BusConfig(config_file=str(zenoh_dir / "ground.json5"))
+            def bus_args(_name: str) -> list[str]:
+                return ["--connect", hub, "--listen", "tcp/127.0.0.1:0"]
+        else:
+            endpoint = router or f"{'tls' if secure.tls else 'tcp'}/127.0.0.1:{hub_port or free_port()}"
+            if netns:  # the router listens on every address: loopback for the launcher, the veths for the hosts
+                try:
+                    hosts = stack.enter_context(Hosts(services))
+                except NamespaceError as exc:
+                    raise LaunchError(str(exc)) from None
+                scheme, port = endpoint.split("/")[0], endpoint.rsplit(":", 1)[1]
+                endpoints = {name: f"{scheme}/{h.router_address}:{port}" for name, h in hosts.items()}
+                zenoh_dir = _secure_configs(run_dir, secure, vehicle, f"{scheme}/0.0.0.0:{port}",
+                                            {**endpoints, "ground": endpoint})
+            else:
+                zenoh_dir = _secure_configs(run_dir, secure, vehicle, endpoint,
+                                            {name: endpoint for name in (*services, "ground")})
+            group.start("router", [sys.executable, "-m", "deploy.router", "--config", str(zenoh_dir / "router.json5")],
+                        run_dir / "router.log")
+            ground_bus = BusConfig(config_file=str(zenoh_dir / "ground.json5"))
 
-        def bus_args(name: str) -> list[str]:
-            return ["--zenoh-config", str(zenoh_dir / f"{name}.json5")]
-    telemetry = Telemetry()
-    supervisor = Supervisor(group, telemetry, services)
-    injector = ProcessFaultInjector([f for f in s.faults if isinstance(f, ProcessFault)], group, telemetry)
-    say = on_progress or (lambda _text: None)
-    started = time.monotonic()
-    with _ground_node(vehicle, ground_bus, group) as ground:
-        ground.subscribe("truth", Truth, telemetry.on("truth"))
-        ground.subscribe("controller/mode", ControllerMode, telemetry.on("mode"))
-        ground.subscribe("gains", GainSet, telemetry.on("gains"))
-        ground.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))
-        ground.subscribe("events", Event, telemetry.on("events"))
-        ground.subscribe("heartbeat/*", Heartbeat, telemetry.on_beat)
-        ground.ready()
-        try:
-            for name in services:
-                argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, *bus_args(name),
-                        "--config", str(run_dir / f"{name}.json"), *bus_faults]
-                group.start(name, argv, run_dir / f"{name}.log")
-            say("starting services")
-            _wait_live(ground, group, telemetry, services, start_timeout_s)
-            live_s = time.monotonic() - started
-            while group.procs["plant"].poll() is None:
-                if stop is not None and stop.is_set():
-                    group.stop_one("plant")
-                    break
-                if "router" in group.dead():
-                    raise LaunchError(f"the router exited with code {group.dead()['router']} during the run "
-                                      f"({_last_error(group.logs['router'])}); see {group.logs['router']}")
-                injector.check()
-                supervisor.check()
-                say(_progress_line(telemetry, s, steps))
-                time.sleep(0.1)  # the supervisor's polling period; the run itself is paced by the plant
-            if group.procs["plant"].returncode != 0:
-                raise LaunchError(f"the plant exited with code {group.procs['plant'].returncode} "
-                                  f"({_last_error(group.logs['plant'])}); see {group.logs['plant']}")
-        finally:
-            codes = group.stop()
+            def bus_args(name: str) -> list[str]:
+                return ["--zenoh-config", str(zenoh_dir / f"{name}.json5")]
+        telemetry = Telemetry()
+        supervisor = Supervisor(group, telemetry, services)
+        injector = ProcessFaultInjector([f for f in s.faults if isinstance(f, ProcessFault)], group, telemetry)
+        say = on_progress or (lambda _text: None)
+        started = time.monotonic()
+        with _ground_node(vehicle, ground_bus, group) as ground:
+            ground.subscribe("truth", Truth, telemetry.on("truth"))
+            ground.subscribe("controller/mode", ControllerMode, telemetry.on("mode"))
+            ground.subscribe("gains", GainSet, telemetry.on("gains"))
+            ground.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))
+            ground.subscribe("events", Event, telemetry.on("events"))
+            ground.subscribe("heartbeat/*", Heartbeat, telemetry.on_beat)
+            ground.ready()
+            try:
+                for name in services:
+                    argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, *bus_args(name),
+                            "--config", str(run_dir / f"{name}.json"), *bus_faults]
+                    if netns:
+                        argv = hosts[name].wrap(argv)
+                    group.start(name, argv, run_dir / f"{name}.log")
+                say("starting services")
+                _wait_live(ground, group, telemetry, services, start_timeout_s)
+                live_s = time.monotonic() - started
+                while group.procs["plant"].poll() is None:
+                    if stop is not None and stop.is_set():
+                        group.stop_one("plant")
+                        break
+                    if "router" in group.dead():
+                        raise LaunchError(f"the router exited with code {group.dead()['router']} during the run "
+                                          f"({_last_error(group.logs['router'])}); see {group.logs['router']}")
+                    injector.check()
+                    supervisor.check()
+                    say(_progress_line(telemetry, s, steps))
+                    time.sleep(0.1)  # the supervisor's polling period; the run itself is paced by the plant
+                if group.procs["plant"].returncode != 0:
+                    raise LaunchError(f"the plant exited with code {group.procs['plant'].returncode} "
+                                      f"({_last_error(group.logs['plant'])}); see {group.logs['plant']}")
+            finally:
+                codes = group.stop()
     wall_s = time.monotonic() - started
     summary = _summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s,
                        restarts=supervisor.restarts, injected=injector.fired)
@@ -376,12 +395,13 @@ def _final_params(run_dir: Path) -> dict[str, float] | None:
 ROUTER_START_S = 15.0  # the router process has this long to accept the launcher's own session
 
 
-def _secure_configs(run_dir: Path, keys: Keys, services: tuple[str, ...], vehicle: str, endpoint: str) -> Path:
-    """The router's and every process's Zenoh configuration files (they hold passwords: 0600, folder 0700)."""
+def _secure_configs(run_dir: Path, keys: Keys, vehicle: str, listen: str, endpoints: dict[str, str]) -> Path:
+    """The router's and every process's Zenoh configuration files (they hold passwords: 0600, folder 0700);
+    ``endpoints``: where each process reaches the router."""
     zenoh_dir = run_dir / "zenoh"
     zenoh_dir.mkdir(mode=0o700)
-    files = {"router": router_settings(keys, endpoint, vehicle),
-             **{name: client_settings(keys, name, endpoint) for name in (*services, "ground")}}
+    files = {"router": router_settings(keys, listen, vehicle),
+             **{name: client_settings(keys, name, where) for name, where in endpoints.items()}}
     for name, settings in files.items():
         fd = os.open(zenoh_dir / f"{name}.json5", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "w") as fh:
