@@ -6,7 +6,8 @@ router checks every message against an access-control list built from :data:`ROL
 does not name. So only the controller can put a thrust command, only the plant can put sensor, exostate and
 truth, no flight service can subscribe to truth, only the learner can put gains, and the ground side (the MAVLink
 bridge, the recorder, the launcher's own session) reads, writing only through the parameter store and the
-controller's operator-command query. Pure: the functions return dictionaries that become Zenoh JSON5.
+controller's operator-command query. The functions build dictionaries that become Zenoh JSON5 (``client_settings``
+reads the process's password file; nothing else here touches the disk but ``write_examples``).
 """
 
 from __future__ import annotations
@@ -131,10 +132,14 @@ def router_settings(keys: Keys, listen: str, vehicle: str, *, with_acl: bool = T
 
 def client_settings(keys: Keys, name: str, router: str) -> dict[str, Any]:
     """A process's Zenoh settings as a client of the router, with its own credentials."""
+    return _client_settings(keys, name, router, password=keys.password_file(name).read_text().strip())
+
+
+def _client_settings(keys: Keys, name: str, router: str, *, password: str) -> dict[str, Any]:
     settings: dict[str, Any] = {
         "mode": "client", "connect/endpoints": [router], "listen/endpoints": [],
-        "transport/auth/usrpwd/user": name,
-        "transport/auth/usrpwd/password": keys.password_file(name).read_text().strip(),
+        "scouting/multicast/enabled": False,
+        "transport/auth/usrpwd/user": name, "transport/auth/usrpwd/password": password,
     }
     if router.startswith("tls/"):
         settings.update({
@@ -156,3 +161,30 @@ def zenoh_file(settings: dict[str, Any]) -> str:
             node = node.setdefault(p, {})
         node[leaf] = value
     return json.dumps(tree, indent=2) + "\n"
+
+
+EXAMPLE_KEYS = Path("/etc/adpdock/deputy/keys")  # where the example files expect `adpdock keys init` output
+EXAMPLE_ROUTER = "tls/192.0.2.1:7447"  # the flight computer's address on the vehicle network (an example)
+
+
+def example_configs(vehicle: str = "deputy") -> dict[str, str]:
+    """The documented Zenoh files of deploy/zenoh/: the router's, one client per process (named as in a run
+    folder's zenoh/ and in the systemd units' /etc/adpdock/<vehicle>/zenoh/), and a plain peer's."""
+    keys = Keys(EXAMPLE_KEYS)
+    files = {"router.json5": zenoh_file(router_settings(keys, "tls/0.0.0.0:7447", vehicle))}
+    for name in ROLES:
+        settings = {**_client_settings(keys, name, EXAMPLE_ROUTER, password=f"<{name}.password>")}
+        files[f"{name}.json5"] = zenoh_file(settings)
+    files["peer.json5"] = zenoh_file({"mode": "peer", "listen/endpoints": ["tcp/127.0.0.1:0"],
+                                      "connect/endpoints": ["tcp/127.0.0.1:7447"],
+                                      "scouting/multicast/enabled": False})
+    return files
+
+
+EXAMPLES = Path(__file__).resolve().parent / "zenoh"
+
+
+def write_examples() -> None:
+    """Regenerate deploy/zenoh/ from this module."""
+    for name, text in example_configs().items():
+        (EXAMPLES / name).write_text(text)

@@ -4,6 +4,7 @@ against the CA, and one-sentence usage errors with exit code 2."""
 from __future__ import annotations
 
 import subprocess
+from pathlib import Path
 
 from deploy.security import ROLES, acl
 from tests.conftest import run_cli
@@ -50,3 +51,18 @@ def test_the_list_names_only_the_controller_for_thrust_and_only_the_plant_for_th
     assert who("put", "ingress", "adpdock/deputy/gains") == {"learner"}
     assert who("declare_subscriber", "ingress", "adpdock/deputy/truth") == {"ground"}  # and the recorder's **
     assert who("query", "ingress", "adpdock/deputy/params/set") == {"mavlink_bridge"}
+
+
+def test_the_documented_zenoh_files_are_the_ones_the_code_writes_and_zenoh_reads_them():
+    import zenoh
+
+    from deploy.security import example_configs
+
+    folder = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
+    expected = example_configs()
+    assert {p.name for p in folder.glob("*.json5")} == set(expected)
+    for name, text in expected.items():
+        assert (folder / name).read_text() == text, (
+            f"deploy/zenoh/{name} is stale: regenerate with "
+            "python -c 'from deploy.security import write_examples; write_examples()'")
+        zenoh.Config.from_file(str(folder / name))  # raises if Zenoh cannot read it
