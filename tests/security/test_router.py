@@ -150,9 +150,13 @@ def test_with_tls_a_client_without_a_certificate_is_refused(keys, tmp_path):
 
 @pytest.mark.parametrize("tls", [False, True])
 def test_a_secure_run_is_the_local_run_bit_for_bit(keys, tmp_path, tls):
-    """Every service a client of the router with its own credentials (and certificate): the same lockstep run."""
+    """Every service a client of the router with its own credentials (and certificate): the same lockstep run.
+    With TLS also the ground side: the MAVLink bridge (to a port nobody listens on) and the recorder, whose
+    credentials let them read everything they need."""
     s = load_scenario("docking")
-    r = run_mission(s, duration_s=20.0, runs_dir=tmp_path, secure=keys if tls else Keys(_password_only(keys, tmp_path)))
+    ground = {"record": True, "mavlink": f"udpout:127.0.0.1:{free_port()}"} if tls else {}
+    r = run_mission(s, duration_s=20.0, runs_dir=tmp_path, secure=keys if tls else Keys(_password_only(keys, tmp_path)),
+                    **ground)
     assert (Path(r["run_dir"]) / "zenoh" / "router.json5").stat().st_mode & 0o777 == 0o600
     assert all(not sum(v.values()) for v in r["invalid"].values())
     record = np.load(Path(r["run_dir"]) / "record.npz")
@@ -160,6 +164,13 @@ def test_a_secure_run_is_the_local_run_bit_for_bit(keys, tmp_path, tls):
     np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
     np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
     assert not [pid for pid in r["pids"].values() if alive(pid)]
+    if tls:
+        assert r["received"]["mavlink_bridge"]["telemetry"] == 200  # 10 Hz of 20 s
+        published: dict[str, int] = {}
+        for counts in r["messages"].values():
+            for stream, n in counts.items():
+                published[stream] = published.get(stream, 0) + n
+        assert {k: n for k, n in r["recorded"].items() if k != "heartbeat/<service>"} == published
 
 
 def _password_only(keys: Keys, tmp_path: Path) -> Path:
