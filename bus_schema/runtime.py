@@ -200,8 +200,8 @@ class Node:
         """Send now, BLOCK for the reliable streams.
 
         A session put, not a declared publisher: measured with Zenoh 1.10.2, a router's access-control list
-        passes only the first message of a declared publisher (the later ones name the key by a declared id),
-        so every publication goes out with its full key.
+        passes only the first message of a declared publisher and drops the rest (express or not, DROP or
+        BLOCK), while session puts on the same key all pass.
         """
         where = self._keys.get(stream)
         if where is None:

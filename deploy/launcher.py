@@ -251,7 +251,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
                 signing_passphrase_file: str = "", stop: threading.Event | None = None,
                 record: bool = False, secure: Keys | None = None, router: str | None = None,
-                netns: bool = False) -> dict[str, Any]:
+                netns: bool = False, command_timeout_s: float | None = None) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
@@ -274,6 +274,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                            signing_passphrase_file=signing_passphrase_file,
                            recording_path=str(run_dir / "recording.mcap") if record else None)
     cfgs.plant.record_path = str(run_dir / "record.npz")
+    if command_timeout_s is not None:  # lockstep: how long the plant waits for a command before it gives up
+        cfgs.plant.command_timeout_s = command_timeout_s
     cfgs.params.persist_path = str(run_dir / "params-table.json")  # params.json is its configuration
     cfgs.learner.gains_path = cfgs.controller.gains_path = str(run_dir / "gains.json")  # survives restarts
     if cfgs.mavlink_bridge is not None:

@@ -64,7 +64,7 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
         # lockstep: each lost step was sent again, and the run is the nominal one, bit for bit
         lost = r["bus_faults"]["plant"]["lost"]["sensor"]
         assert lost > 0 and r["resent"]["sensor"] >= lost
-        baseline = fly_mission(load_scenario("docking"))
+        baseline = fly_mission(load_scenario("docking"), duration_s=s.run_duration_s)
         record = np.load(Path(r["run_dir"]) / "record.npz")
         np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
         np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
@@ -99,7 +99,7 @@ def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_p
 def test_negative_a_controller_that_tolerates_long_silences_does_not_go_safe_on_a_stall(tmp_path):
     """stale_s = 10 s: a 2 s stall of the real-time clock passes unnoticed, and the expectation says so."""
     s = _variant(tmp_path, "fault-clock-stall", "[controller]\nstale_s = 10.0\n")
-    r = run_mission(s, duration_s=25.0, runs_dir=tmp_path)
+    r = run_mission(s, duration_s=21.0, runs_dir=tmp_path)
     assert _failed(r)["SAFE from the first step after the stall"] == "never SAFE after the fault's start"
 
 
@@ -144,12 +144,12 @@ def test_negative_garbage_on_a_key_no_service_takes_is_counted_by_nobody(tmp_pat
 
 
 def test_negative_every_sensor_message_lost_stops_a_lockstep_run_with_the_reason(tmp_path):
-    """Nothing the plant sends again can get through: after its command timeout (30 s) the plant gives up,
-    and the run fails naming the step."""
+    """Nothing the plant sends again can get through: after its command timeout (30 s by default, 3 s here)
+    the plant gives up, and the run fails naming the step."""
     s = _variant(tmp_path, "fault-message-loss",
                  '[[faults]]\nkind = "message_loss"\nkey = "sensor"\nfraction = 1.0\nat = 1.0\nduration = 1.0\n')
-    with pytest.raises(LaunchError, match=r"the plant exited with code 1 \(no command arrived \(k 100, timeout_s 30"):
-        run_mission(s, duration_s=5.0, runs_dir=tmp_path)
+    with pytest.raises(LaunchError, match=r"the plant exited with code 1 \(no command arrived \(k 100, timeout_s 3"):
+        run_mission(s, duration_s=5.0, runs_dir=tmp_path, command_timeout_s=3.0)
 
 
 def test_negative_a_delay_beyond_the_period_misses_deadlines_in_real_time(tmp_path):

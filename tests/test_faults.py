@@ -185,7 +185,7 @@ def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
     scenario whose SAFE is disabled fails, the table says which expectation and what was seen, and the exit
     code is 1."""
     bad = tmp_path / "no-safe.toml"
-    bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n')
+    bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n[run]\nduration_s = 170.0\n')
     proc = run_cli("faults", "fault-sensor-bias", str(bad), "--json", "--runs-dir", str(tmp_path / "runs"))
     assert proc.returncode == 1, proc.stderr
     results = json.loads(proc.stdout)
