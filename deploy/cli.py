@@ -346,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="through a Zenoh router that authenticates every process (its own user and password) and "
                           "checks every message against the access-control list (deploy/security.py)")
     run.add_argument("--keys", metavar="DIR", help="--secure: the credentials of `adpdock keys init DIR` (default: "
-                                                   "fresh ones in the run folder)")
+                                                   "fresh ones in the runs folder)")
     run.add_argument("--tls", action="store_true", help="--secure: mutual TLS between every process and the router")
     run.add_argument("--router", metavar="ENDPOINT",
                      help="--secure: where the router listens (default tcp/127.0.0.1 or tls/127.0.0.1 on a free port)")
