@@ -42,5 +42,10 @@ def save_gains(path: str, gains: GainSet) -> None:
     write_atomic(path, msgspec.json.encode(gains))
 
 
-def load_gains(path: str) -> GainSet | None:
-    return read_json(path, GainSet)
+def reload_gains(path: str) -> tuple[GainSet | None, str | None]:
+    """What a restarted learner or controller finds: (the release, None), (None, why it was ignored), or (None,
+    None) on a first start."""
+    try:
+        return read_json(path, GainSet), None
+    except ValueError as exc:
+        return None, f"persisted gains ignored: {exc}"

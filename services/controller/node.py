@@ -37,7 +37,7 @@ from bus_schema.messages import (
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamsFollower
-from services.common.persist import load_gains
+from services.common.persist import reload_gains
 from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
 
 SERVICE = "controller"
@@ -105,12 +105,9 @@ class Controller:
     def reload(self) -> str | None:
         """A restart: take the persisted gains (validated like any others). What to tell the operator, or None
         on a first start."""
-        try:
-            g = load_gains(self.cfg.gains_path)
-        except ValueError as exc:
-            return f"persisted gains ignored: {exc}"
+        g, ignored = reload_gains(self.cfg.gains_path)
         if g is None:
-            return None
+            return ignored
         events = self.machine.offer_gains(to_gains(g), g.t)
         return f"restarted: {'; '.join(events)} (reloaded from {self.cfg.gains_path})"
 

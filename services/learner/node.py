@@ -34,7 +34,7 @@ from bus_schema.messages import (
 from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, log, service_main
 from numerics.value_iteration import ViCallback
 from services.common.params import ParamsFollower
-from services.common.persist import load_gains, save_gains
+from services.common.persist import reload_gains, save_gains
 from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
 
 SERVICE = "learner"
@@ -122,12 +122,9 @@ class Learner:
     def reload(self) -> str | None:
         """A restart: the persisted release answers the window it was learned on; nothing is learned again.
         Returns what to tell the operator (None on a first start)."""
-        try:
-            g = load_gains(self.cfg.gains_path)
-        except ValueError as exc:
-            return f"persisted gains ignored: {exc}"
+        g, ignored = reload_gains(self.cfg.gains_path)
         if g is None:
-            return None
+            return ignored
         self.version = g.version
         self.window, self.done = (g.window_k0, g.window_k1), True
         return (f"restarted: gains v{g.version} (window {g.window_k0}..{g.window_k1}) reloaded from "
