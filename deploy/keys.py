@@ -25,7 +25,8 @@ class KeysError(ValueError):
     """Credentials that cannot be made as asked; the text says what to change."""
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
+    """A new file only its owner can read (never over an existing one)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
@@ -41,8 +42,8 @@ def init(root: Path, *, tls: bool, names: tuple[str, ...] = tuple(ROLES)) -> Key
     root.chmod(0o700)
     passwords = {name: secrets.token_urlsafe(24) for name in names}
     for name, password in passwords.items():
-        _write_private(keys.password_file(name), password + "\n")
-    _write_private(keys.dictionary, "".join(f"{name}:{pw}\n" for name, pw in passwords.items()))
+        write_private(keys.password_file(name), password + "\n")
+    write_private(keys.dictionary, "".join(f"{name}:{pw}\n" for name, pw in passwords.items()))
     if tls:
         _certificates(keys, names)
     return keys

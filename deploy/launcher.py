@@ -38,10 +38,12 @@ from bus_schema.runtime import BusConfig, BusUnavailableError, Node
 from deploy.closed_loop import docking_summary, expectations_report, gains_report
 from deploy.configs import bus_fault_plan, service_configs
 from deploy.expectations import RunFacts
+from deploy.keys import write_private
 from deploy.netns import Hosts, NamespaceError
 from deploy.process_faults import ProcessFault
 from deploy.scenario import Scenario
 from deploy.security import Keys, client_settings, router_settings, zenoh_file
+from services.recorder.node import recording_files
 from sim_bridge.oracle import optimum
 
 MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",
@@ -119,13 +121,14 @@ class ProcessGroup:
 
     def start(self, name: str, argv: list[str], log_path: Path) -> None:
         self.logs[name], self.argv[name] = log_path, argv
-        with open(log_path, "wb") as log:
-            self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                                env=self.env)
+        self._spawn(name, "wb")
 
     def restart(self, name: str) -> int:
         """Start the service again with the same arguments, its log continued; returns the new pid."""
-        with open(self.logs[name], "ab") as log:
+        return self._spawn(name, "ab")
+
+    def _spawn(self, name: str, log_mode: str) -> int:
+        with open(self.logs[name], log_mode) as log:
             self.procs[name] = subprocess.Popen(self.argv[name], stdout=log, stderr=subprocess.STDOUT,
                                                 stdin=subprocess.DEVNULL, env=self.env)
         return self.procs[name].pid
@@ -369,11 +372,7 @@ def _recording(run_dir: Path) -> dict[str, Any] | None:
         cfg = json.loads((run_dir / "recorder.json").read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    first = Path(cfg["path"])
-    # a restarted recorder goes on in recording.1.mcap, …: every file, in the order written
-    files = [first, *sorted(first.parent.glob(f"{first.stem}.*{first.suffix}"),
-                            key=lambda p: int(p.suffixes[-2][1:]) if p.suffixes[-2][1:].isdigit() else 0)]
-    return {"path": cfg["path"], "files": [str(p) for p in files if p.exists()],
+    return {"path": cfg["path"], "files": recording_files(cfg["path"]),
             "flush_interval_s": cfg.get("flush_interval_s", 0.2)}
 
 
@@ -405,9 +404,7 @@ def _secure_configs(run_dir: Path, keys: Keys, vehicle: str, listen: str, endpoi
     files = {"router": router_settings(keys, listen, vehicle),
              **{name: client_settings(keys, name, where) for name, where in endpoints.items()}}
     for name, settings in files.items():
-        fd = os.open(zenoh_dir / f"{name}.json5", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(zenoh_file(settings))
+        write_private(zenoh_dir / f"{name}.json5", zenoh_file(settings))
     return zenoh_dir
 
 

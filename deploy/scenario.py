@@ -461,51 +461,43 @@ def _faults(value: Any) -> tuple[FaultSpec | BusFault | ProcessFault, ...]:
     return tuple(faults)
 
 
+# how each [[expect]] parameter is read and bounded; what a kind needs, and its defaults
+EXPECT_READERS: dict[str, Callable[[_Reader, str], Any]] = {
+    "mode": lambda r, k: r.choice(k, MODES),
+    "from_mode": lambda r, k: r.choice(k, MODES),
+    "within_s": lambda r, k: r.number(k, minimum=0.0),
+    "after": lambda r, k: r.choice(k, ("start", "end")),
+    "fault": lambda r, k: r.integer(k, minimum=0),
+    "bound": lambda r, k: r.number(k, exclusive_minimum=0.0),
+    "after_s": lambda r, k: r.number(k, minimum=0.0),
+    "limit": lambda r, k: r.number(k, exclusive_minimum=0.0),
+    "service": lambda r, k: r.choice(k, RESTARTABLE),
+    "count": lambda r, k: r.integer(k, minimum=0),
+    "contains": lambda r, k: r.text(k),
+    "source": lambda r, k: r.choice(k, ("plant", *RESTARTABLE)),
+}
+EXPECT_NEEDS = {"mode_within": ("mode", "within_s"), "mode_never": ("mode",), "tracking_error_below": ("bound",),
+                "event": ("contains",)}
+EXPECT_DEFAULTS: dict[str, dict[str, Any]] = {"tracking_error_below": {"after": "end"}, "deadlines_met": {"count": 0}}
+
+
 def _expectations(value: Any, s: Scenario) -> tuple[Expectation, ...]:
     out = []
     for i, entry in enumerate(_table_list(value, "expect")):
         kind = _entry("expect", i, entry, ("name",), EXPECT_PARAMS)
-        r = _Reader({f"expect[{i}].{k}": v for k, v in entry.items()}, docs=f"a {kind} expectation")
-        name = f"expect[{i}]."
-        fields: dict[str, Any] = {"kind": kind, "name": str(entry.get("name", f"{kind} #{i}"))}
-        needs = {"mode_within": ("mode", "within_s"), "mode_never": ("mode",),
-                 "tracking_error_below": ("bound",)}.get(kind, ())
-        missing = [p for p in needs if p not in entry]
+        missing = [p for p in EXPECT_NEEDS.get(kind, ()) if p not in entry]
         if missing:
             raise ScenarioError(f"expect[{i}] ({kind}) needs {missing[0]}")
-        if "mode" in entry:
-            fields["mode"] = r.choice(name + "mode", MODES)
-        if "from_mode" in entry:
-            fields["from_mode"] = r.choice(name + "from_mode", MODES)
-        if "within_s" in entry:
-            fields["within_s"] = r.number(name + "within_s", minimum=0.0)
-        if "after" in entry:
-            fields["after"] = r.choice(name + "after", ("start", "end"))
-        elif kind == "tracking_error_below":
-            fields["after"] = "end"
-        if "fault" in entry or kind in ("mode_within", "mode_never", "tracking_error_below", "rejections_counted"):
-            fields["fault"] = r.integer(name + "fault", minimum=0) if "fault" in entry else 0
+        r = _Reader({f"expect[{i}].{k}": v for k, v in entry.items()}, docs=f"a {kind} expectation")
+        fields: dict[str, Any] = {"kind": kind, "name": str(entry.get("name", f"{kind} #{i}")),
+                                  **EXPECT_DEFAULTS.get(kind, {})}
+        for param in (p for p in entry if p not in ("kind", "name")):
+            fields[param] = EXPECT_READERS[param](r, f"expect[{i}].{param}")
+        if "fault" in EXPECT_PARAMS[kind]:  # the times refer to a declared fault, the first by default
+            fields.setdefault("fault", 0)
             if fields["fault"] >= len(s.faults):
                 raise ScenarioError(f"expect[{i}] refers to fault {fields['fault']} but the scenario declares "
                                     f"{len(s.faults)} [[faults]]")
-        if "bound" in entry:
-            fields["bound"] = r.number(name + "bound", exclusive_minimum=0.0)
-        if "after_s" in entry:
-            fields["after_s"] = r.number(name + "after_s", minimum=0.0)
-        if "limit" in entry:
-            fields["limit"] = r.number(name + "limit", exclusive_minimum=0.0)
-        if "service" in entry:
-            fields["service"] = r.choice(name + "service", RESTARTABLE)
-        if "count" in entry:
-            fields["count"] = r.integer(name + "count", minimum=0)
-        elif kind == "deadlines_met":
-            fields["count"] = 0
-        if kind == "event":
-            if not isinstance(entry.get("contains"), str) or not entry["contains"]:
-                raise ScenarioError(f"expect[{i}] (event) needs contains, the text the event must hold")
-            fields["contains"] = entry["contains"]
-            if "source" in entry:
-                fields["source"] = r.choice(name + "source", ("plant", *RESTARTABLE))
         if kind == "rejections_counted" and s.faults[fields["fault"]].kind != "message_garbage":
             raise ScenarioError(f"expect[{i}] (rejections_counted) refers to fault {fields['fault']}, a "
                                 f"{s.faults[fields['fault']].kind}; it needs a message_garbage fault")
@@ -539,6 +531,12 @@ class _Reader:
         if maximum is not None and x > maximum:
             raise self._fail(key, f"at most {maximum:g}")
         return float(x)
+
+    def text(self, key: str) -> str:
+        x = self.flat[key]
+        if not isinstance(x, str) or not x:
+            raise self._fail(key, "a text (in quotes), not empty")
+        return x
 
     def boolean(self, key: str) -> bool:
         x = self.flat[key]

@@ -30,14 +30,26 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
     flush_interval_s: float = 0.2
 
 
-def next_free(path: str) -> str:
-    """``path`` if nothing is there yet, else the first free ``<stem>.<n><suffix>``."""
+def numbered(path: str, n: int) -> Path:
+    """The n-th file of a recording: ``path`` itself, then ``<stem>.<n><suffix>`` for each restart."""
     p = Path(path)
+    return p if n == 0 else p.with_name(f"{p.stem}.{n}{p.suffix}")
+
+
+def next_free(path: str) -> str:
+    """The first file of the recording that is not written yet."""
     n = 0
-    while p.exists():
+    while numbered(path, n).exists():
         n += 1
-        p = Path(path).with_name(f"{Path(path).stem}.{n}{Path(path).suffix}")
-    return str(p)
+    return str(numbered(path, n))
+
+
+def recording_files(path: str) -> list[str]:
+    """Every file a recording (with its restarts) wrote, in the order written."""
+    files: list[str] = []
+    while numbered(path, len(files)).exists():
+        files.append(str(numbered(path, len(files))))
+    return files
 
 
 def run(args) -> int:
