@@ -114,6 +114,25 @@ class GainSet(Message, frozen=True):
             raise ValueError("the data window must end after it starts")
 
 
+TRACE_MAX = 4000  # VI evaluations a trace keeps (evenly thinned beyond): enough for a figure, one message
+
+
+class ViTrace(Message, frozen=True):
+    """learner/trace: the value matrices P_k of one learning's value iteration, published with its gains, so that
+    a report (from the run folder or a recording) can plot |P_k − P*| against k as the paper does."""
+
+    k: Step
+    t: Seconds
+    version: Annotated[int, msgspec.Meta(ge=1)]  # the gains release these iterations produced
+    evaluations: Annotated[list[Step], msgspec.Meta(max_length=TRACE_MAX)]  # k of each kept P_k
+    P: Annotated[list[Finite], msgspec.Meta(max_length=36 * TRACE_MAX)]  # the kept P_k, each 6×6 row-major
+    schema: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if len(self.P) != 36 * len(self.evaluations):
+            raise ValueError(f"{len(self.evaluations)} evaluations need {36 * len(self.evaluations)} P entries")
+
+
 class LearnerStatus(Message, frozen=True):
     """learner/status: where the learner is: collecting, learning, published or refused."""
 
@@ -277,6 +296,7 @@ STREAMS: dict[str, type[Message]] = {
     "cmd/thrust": ThrustCommand,
     "gains": GainSet,
     "learner/status": LearnerStatus,
+    "learner/trace": ViTrace,
     "controller/mode": ControllerMode,
     "events": Event,
     "heartbeat/<service>": Heartbeat,

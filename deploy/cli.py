@@ -145,10 +145,35 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 1
     finally:
         line.close()
+    if not args.no_report:
+        from deploy.report import load_run_dir, write_report
+
+        line.update("writing the report")
+        summary["report"] = str(write_report(load_run_dir(Path(summary["run_dir"])),
+                                             Path(summary["run_dir"]) / "report"))
+        line.close()
     if args.json:
         _print_json(summary)
     else:
         _print_run_summary(summary)
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from deploy.report import default_out, gains_table, load, write_report
+
+    path = Path(args.path)
+    data = load(path)
+    html_path = write_report(data, Path(args.out) if args.out else default_out(path))
+    table = gains_table(data)
+    if args.json:
+        _print_json({"report": str(html_path), "figures": sorted(p.name for p in html_path.parent.glob("*.png")),
+                     "gains": table})
+        return 0
+    print(f"adpdock report {data.scenario.name}: {html_path}")
+    for name, row in table.items():
+        rel = "not learned" if row["relative_error"] is None else f"{row['relative_error']:.2e} relative"
+        print(f"  {name} against the oracle: {rel}")
     return 0
 
 
@@ -208,6 +233,8 @@ def _print_run_summary(r: dict) -> None:
     for event in r["events"]:
         print(f"  event: {event}")
     print(f"  run folder: {r['run_dir']}")
+    if r.get("report"):
+        print(f"  report: {r['report']}")
 
 
 def _cmd_faults(args: argparse.Namespace) -> int:
@@ -353,7 +380,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--netns", action="store_true",
                      help="every service on a host of its own: a network namespace reaching the router over a veth "
                           "pair (needs root or CAP_NET_ADMIN; implies --secure)")
+    run.add_argument("--no-report", action="store_true",
+                     help="skip the report (figures and report.html in the run folder) written after the run")
     run.set_defaults(func=_cmd_run)
+    report = sub.add_parser("report", help="figures and one HTML page from a run folder or an MCAP recording")
+    report.add_argument("path", help="a run folder of adpdock run, or a recording.mcap of adpdock run --record")
+    report.add_argument("--out", metavar="DIR", help="where to write (default: <run folder>/report, or "
+                                                     "<recording>-report beside a recording)")
+    report.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
+    report.set_defaults(func=_cmd_report)
     keys = sub.add_parser("keys", help="credentials for --secure runs")
     keys_sub = keys.add_subparsers(dest="keys_command", required=True, parser_class=_Parser)
     keys_init = keys_sub.add_parser("init", help="make a password per process (and with --tls a CA and a certificate "

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import msgspec
 
 from bus_schema.faults import BusFault, BusFaultPlan
-from deploy.scenario import Scenario
+from deploy.scenario import Scenario, scenario_json
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamSpec
 from services.controller.node import ControllerConfig
@@ -118,5 +118,5 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
                               position_rate_hz=s.mavlink_position_rate_hz, tlog_path="",
                               signing_passphrase_file=signing_passphrase_file, reference_K=best.K.tolist(),
                               reference_L=best.L.tolist())
-    recorder = RecorderConfig(path=recording_path) if recording_path else None
+    recorder = RecorderConfig(path=recording_path, scenario=scenario_json(s)) if recording_path else None
     return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder)

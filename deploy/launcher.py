@@ -33,7 +33,17 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from bus_schema.messages import MODES, ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, Truth
+from bus_schema.messages import (
+    MODES,
+    ControllerMode,
+    Event,
+    GainSet,
+    Heartbeat,
+    LearnerStatus,
+    StateEstimate,
+    Truth,
+    ViTrace,
+)
 from bus_schema.runtime import BusConfig, BusUnavailableError, Node
 from deploy.closed_loop import docking_summary, expectations_report, gains_report
 from deploy.configs import bus_fault_plan, service_configs
@@ -41,7 +51,7 @@ from deploy.expectations import RunFacts
 from deploy.keys import write_private
 from deploy.netns import Hosts, NamespaceError
 from deploy.process_faults import ProcessFault
-from deploy.scenario import Scenario
+from deploy.scenario import Scenario, scenario_json
 from deploy.security import Keys, client_settings, router_settings, zenoh_file
 from services.recorder.node import recording_files
 from sim_bridge.oracle import optimum
@@ -76,6 +86,8 @@ class Telemetry:
     learner: LearnerStatus | None = None
     events: list[Event] = field(default_factory=list)
     beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, when it last advanced)
+    estimates: dict[int, StateEstimate] = field(default_factory=dict)  # by step: a step sent again is kept once
+    traces: list[ViTrace] = field(default_factory=list)
 
     def sim_t(self) -> float:
         with self.lock:
@@ -103,6 +115,10 @@ class Telemetry:
             with self.lock:
                 if attr == "events":
                     self.events.append(msg)
+                elif attr == "traces":
+                    self.traces.append(msg)
+                elif attr == "estimates":
+                    self.estimates[msg.k] = msg
                 elif attr == "mode":
                     self.mode = msg.mode
                 else:
@@ -284,6 +300,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     if cfgs.mavlink_bridge is not None:
         cfgs.mavlink_bridge.tlog_path = str(run_dir / "mavlink.tlog")
     services = tuple(cfgs.as_dict())  # start order: the plant last
+    (run_dir / "scenario.json").write_text(scenario_json(s))  # what `adpdock report` rebuilds the scenario from
     for name, cfg in cfgs.as_dict().items():
         (run_dir / f"{name}.json").write_bytes(msgspec.json.encode(cfg))
     bus_faults: list[str] = []
@@ -330,6 +347,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
             ground.subscribe("gains", GainSet, telemetry.on("gains"))
             ground.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))
             ground.subscribe("events", Event, telemetry.on("events"))
+            ground.subscribe("estimate", StateEstimate, telemetry.on("estimates"))  # for the report
+            ground.subscribe("learner/trace", ViTrace, telemetry.on("traces"))
             ground.subscribe("heartbeat/*", Heartbeat, telemetry.on_beat)
             ground.ready()
             try:
@@ -359,11 +378,24 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
             finally:
                 codes = group.stop()
     wall_s = time.monotonic() - started
+    save_telemetry(run_dir, telemetry)
     summary = _summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s,
                        restarts=supervisor.restarts, injected=injector.fired)
     summary["stopped_early"] = stop is not None and stop.is_set()
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def save_telemetry(run_dir: Path, tm: Telemetry) -> None:
+    """What the report needs beside the plant's record, as the ground heard it: every step's estimate (x̂ and
+    √diag P) in estimates.npz, every learning's value iterates in vi_trace.json."""
+    with tm.lock:
+        est = [tm.estimates[k] for k in sorted(tm.estimates)]
+        traces = list(tm.traces)
+    np.savez(run_dir / "estimates.npz", k=np.array([e.k for e in est], dtype=int).reshape(-1),
+             x=np.array([e.x for e in est], dtype=float).reshape(-1, 6),
+             sigma=np.sqrt(np.array([np.diag(np.reshape(e.P, (6, 6))) for e in est], dtype=float).reshape(-1, 6)))
+    (run_dir / "vi_trace.json").write_bytes(msgspec.json.encode(traces))
 
 
 def _recording(run_dir: Path) -> dict[str, Any] | None:

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -186,6 +187,10 @@ class Scenario:
     realtime: bool = False
     faults: tuple[FaultSpec | BusFault | ProcessFault, ...] = ()
     expectations: tuple[Expectation, ...] = ()
+    # The flat table (extends resolved) this scenario was validated from: a run folder or a recording keeps it,
+    # so a report rebuilds the same scenario. A dataclasses.replace()d scenario no longer matches it; make
+    # variants that fly with derive().
+    table: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def dt(self) -> float:
@@ -277,6 +282,26 @@ def load_scenario(spec: str) -> Scenario:
         table = _builtin_table(spec)
         name = spec
     return _validate(name, _resolve_extends(_flatten(table), (name,)))
+
+
+def scenario_json(s: Scenario) -> str:
+    """What a run folder (scenario.json) and a recording keep of the scenario: its name and table."""
+    return json.dumps({"name": s.name, "table": s.table})
+
+
+def scenario_from_json(text: str, origin: str) -> Scenario:
+    """The scenario :func:`scenario_json` saved, validated again; ScenarioError names ``origin`` if it is not one."""
+    try:
+        saved = json.loads(text)
+        name, table = saved["name"], saved["table"]
+    except (json.JSONDecodeError, TypeError, KeyError) as exc:
+        raise ScenarioError(f"{origin} holds no saved scenario ({exc}); it was not written by adpdock run") from None
+    return _validate(str(name), dict(table))
+
+
+def derive(s: Scenario, changes: dict[str, Any]) -> Scenario:
+    """``s`` with some dotted keys changed (e.g. {"sensor.sigma": 0.02}), validated like a file."""
+    return _validate(s.name, {**s.table, **changes})
 
 
 def _unknown_key_message(key: str) -> str:
@@ -393,7 +418,8 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         realtime=r.boolean("run.realtime"),
         faults=_faults(flat.get("faults", [])),
     )
-    scenario = dataclasses.replace(scenario, expectations=_expectations(flat.get("expect", []), scenario))
+    scenario = dataclasses.replace(scenario, expectations=_expectations(flat.get("expect", []), scenario),
+                                   table=flat)
     if scenario.steps < scenario.interval_steps:
         raise ScenarioError(f"learning.duration_s = {scenario.duration_s:g} s holds fewer samples than one interval "
                             f"of {interval_steps}; lengthen the window or shorten learning.interval_steps")

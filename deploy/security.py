@@ -38,14 +38,16 @@ ROLES: dict[str, Role] = {
     "controller": Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
                        subscribes=("estimate", "exostate", "gains", "learner/status", "params"),
                        serves=("controller/command",), asks=("params/get",)),
-    "learner": Role(publishes=("gains", "learner/status"), subscribes=("exostate", "learner/request", "params"),
+    "learner": Role(publishes=("gains", "learner/status", "learner/trace"),
+                    subscribes=("exostate", "learner/request", "params"),
                     asks=("estimator/smoothed", "params/get")),
     "mavlink_bridge": Role(subscribes=("telemetry", "controller/mode", "learner/status", "gains", "events",
                                        "heartbeat/*", "params"),
                            asks=("params/get", "params/set", "controller/command")),
     "recorder": Role(subscribes=("**",)),
     # the launcher's ground session: watches the run
-    "ground": Role(subscribes=("truth", "controller/mode", "gains", "learner/status", "events", "heartbeat/*")),
+    "ground": Role(subscribes=("truth", "estimate", "controller/mode", "gains", "learner/status", "learner/trace",
+                               "events", "heartbeat/*")),
 }
 
 

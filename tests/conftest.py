@@ -35,6 +35,23 @@ def paper_outcome(paper):
     return learn(paper)
 
 
+@pytest.fixture(scope="session")
+def docking_run(tmp_path_factory):
+    """The whole docking mission over the bus, once per session: (scenario, summary). The MAVLink bridge sends to a
+    port where no ground station listens, and the recorder records (tests/test_report.py re-plots the run from
+    its folder and from its recording)."""
+    import socket
+
+    from deploy.launcher import run_mission
+
+    s = load_scenario("docking")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        nobody = sock.getsockname()[1]  # closed again before the run: nothing listens there
+    return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"), mavlink=f"udpout:127.0.0.1:{nobody}",
+                          record=True)
+
+
 def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     """The real ``adpdock`` entry point in a child process, as a user would call it."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}

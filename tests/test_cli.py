@@ -95,6 +95,7 @@ def test_run_json_contract_through_the_real_command(tmp_path):
     assert set(report["pids"]) == {"plant", "params", "estimator", "controller", "learner"}
     assert report["messages"]["plant"]["sensor"] == 300
     assert (tmp_path / Path(report["run_dir"]).name / "summary.json").exists()
+    assert Path(report["report"]).is_file() and Path(report["report"]).parent == Path(report["run_dir"]) / "report"
     for pid in report["pids"].values():
         assert not Path(f"/proc/{pid}").exists() or Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -30,16 +29,6 @@ from tests.support import alive, children_of, fly, wait_until
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def docking_run(tmp_path_factory):
-    """The docking mission with the MAVLink bridge sending to a port where no ground station listens."""
-    s = load_scenario("docking")
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        nobody = sock.getsockname()[1]  # closed again before the run: nothing listens there
-    return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"), mavlink=f"udpout:127.0.0.1:{nobody}")
-
-
 def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     """The product: noisy lidar-class measurements, a filter and smoother, learned gains, docking."""
     _, r = docking_run
@@ -48,7 +37,7 @@ def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     assert r["final_tracking_error"] < 0.05 and r["final_relative_speed"] < 0.01
     assert r["max_thrust"] <= 0.05 + 1e-12
     assert r["mode"] == "TRACK"
-    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner", "mavlink_bridge"}
+    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner", "mavlink_bridge", "recorder"}
     # the plant sends a step again while the learner's barrier holds its command; each repeat is answered again
     resent = r["resent"].get("sensor", 0)
     assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000 + resent

@@ -30,6 +30,28 @@ ALGORITHMS = ("vi", "pi")
 RANK_RTOL = 1e-9
 
 
+class ValueTrace:
+    """The iterates P_k of one value iteration, at most ``limit`` of them: when full, every other one is dropped
+    the evaluations kept are the multiples of 2 (4, …) from then on, so they stay evenly spread over k."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit, self.stride = limit, 1
+        self.evaluations: list[int] = []
+        self.P: list[Array] = []
+
+    def __call__(self, evaluation: int, P: Array, _residual: float) -> None:
+        if evaluation % self.stride:
+            return
+        if len(self.P) == self.limit:
+            self.stride *= 2
+            kept = [i for i, e in enumerate(self.evaluations) if e % self.stride == 0]
+            self.evaluations, self.P = [self.evaluations[i] for i in kept], [self.P[i] for i in kept]
+            if evaluation % self.stride:
+                return
+        self.evaluations.append(evaluation)
+        self.P.append(np.array(P, dtype=float))
+
+
 class LearningError(ValueError):
     """The data cannot give the controller: too few intervals, a failed rank condition, no convergence."""
 

@@ -23,6 +23,7 @@ import msgspec
 import numpy as np
 
 from bus_schema.messages import (
+    TRACE_MAX,
     Exostate,
     GainSet,
     InvalidMessageError,
@@ -30,12 +31,19 @@ from bus_schema.messages import (
     RelearnRequest,
     SmoothedTrajectory,
     SmoothRequest,
+    ViTrace,
 )
 from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, log, service_main
 from numerics.value_iteration import ViCallback
 from services.common.params import ParamsFollower
 from services.common.persist import reload_gains, save_gains
-from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
+from services.learner.core import (
+    LearnedController,
+    LearningError,
+    Trajectory,
+    ValueTrace,
+    value_iteration_from_data,
+)
 
 SERVICE = "learner"
 
@@ -172,8 +180,10 @@ class Learner:
         self.status(k, t, "learning", message=f"window {k0}..{k1}")
         self.node.event(0, f"learning started on steps {k0}..{k1} ({(k1 - k0) * self.cfg.dt:g} s of data)")
         reported = [0.0]
+        trace = ValueTrace(TRACE_MAX)
 
-        def progress(evaluations: int, _P: np.ndarray, residual: float) -> None:
+        def progress(evaluations: int, P: np.ndarray, residual: float) -> None:
+            trace(evaluations, P, residual)
             if time.monotonic() - reported[0] >= 0.2:  # the ground sees iterations; the bus is not flooded
                 reported[0] = time.monotonic()
                 self.status(k, t, "learning", evaluations=evaluations, residual=residual,
@@ -200,6 +210,10 @@ class Learner:
             except OSError as exc:
                 self.node.event(1, f"gains v{self.version} not persisted: {exc.strerror}")
         self.node.publish("gains", release)
+        # The iterates, for the |P_k − P*| figure; a diverging iterate is clipped to what the bus carries.
+        self.node.publish("learner/trace", ViTrace(
+            k=k, t=t, version=self.version, evaluations=trace.evaluations,
+            P=np.clip(np.nan_to_num(np.array(trace.P).reshape(-1), nan=1e15), -1e15, 1e15).tolist()))
         self.status(k, t, "published", evaluations=lc.vi.evaluations, residual=lc.vi.residual,
                     message=lc.vi.stop_reason)
         self.node.event(0 if lc.vi.converged else 1, f"gains v{self.version} published: {lc.vi.stop_reason}")

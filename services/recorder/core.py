@@ -13,12 +13,14 @@ from typing import IO
 
 import msgspec
 from mcap.exceptions import EndOfFile
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from bus_schema.messages import STREAMS, Message, decode
+
+METADATA = "adpdock"  # the metadata record: the vehicle and the scenario (name and table, JSON) of the run
 
 
 def stream_of(key: str, vehicle: str) -> str | None:
@@ -35,10 +37,12 @@ def stream_of(key: str, vehicle: str) -> str | None:
 class Recording:
     """An MCAP file being written; ``add`` takes one payload as it came off the bus."""
 
-    def __init__(self, fh: IO[bytes]) -> None:
+    def __init__(self, fh: IO[bytes], metadata: dict[str, str] | None = None) -> None:
         self.fh = fh
         self.writer = Writer(fh, use_chunking=False, enable_crcs=True)
         self.writer.start(profile="", library="adpdock")
+        if metadata:  # first, so that even a recording cut short says what was flown
+            self.writer.add_metadata(METADATA, metadata)
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
         self.sequence: dict[str, int] = {}
@@ -79,13 +83,21 @@ class Recording:
 def read_messages(path: str) -> list[tuple[str, str, dict]]:
     """(key, message type, message as a dict) for every message in a recording, in order. A recording whose
     writer was killed ends in a partial record: everything before it is returned."""
+    return read_recording(path)[0]
+
+
+def read_recording(path: str) -> tuple[list[tuple[str, str, dict]], dict[str, str]]:
+    """The messages (as :func:`read_messages`) and the adpdock metadata ({} in a recording without it)."""
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, int]] = {}
     out = []
+    metadata: dict[str, str] = {}
     with open(path, "rb") as fh:
         try:
             for record in StreamReader(fh).records:
-                if isinstance(record, Schema):
+                if isinstance(record, Metadata) and record.name == METADATA:
+                    metadata = dict(record.metadata)
+                elif isinstance(record, Schema):
                     schemas[record.id] = record.name
                 elif isinstance(record, Channel):
                     channels[record.id] = (record.topic, record.schema_id)
@@ -94,4 +106,4 @@ def read_messages(path: str) -> list[tuple[str, str, dict]]:
                     out.append((topic, schemas[schema_id], json.loads(record.data)))
         except EndOfFile:
             pass  # the tail the writer did not finish
-    return out
+    return out, metadata

@@ -28,6 +28,7 @@ QUEUE = 100_000  # samples waiting for the file; a full queue holds Zenoh's deli
 class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
     path: str
     flush_interval_s: float = 0.2
+    scenario: str = ""  # the scenario flown, {"name", "table"} as JSON: written into the recording's metadata
 
 
 def numbered(path: str, n: int) -> Path:
@@ -58,7 +59,7 @@ def run(args) -> int:
     with open(path, "xb") as fh, Node(SERVICE, args.vehicle, bus_config(args)) as node:
         if path != cfg.path:
             log(SERVICE, "info", "restarted: recording to a new file", path=path)
-        recording = Recording(fh)
+        recording = Recording(fh, {"vehicle": node.vehicle, **({"scenario": cfg.scenario} if cfg.scenario else {})})
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)

@@ -1,0 +1,367 @@
+"""``adpdock report``: the paper's figures and the flight's, from a run folder or an MCAP recording.
+
+One :class:`RunData` whatever the source. A run folder holds the plant's exact record (record.npz: truth,
+commanded and applied thrust, mode per step), what the launcher's ground session heard (estimates.npz,
+vi_trace.json), the persisted gains (gains.json) and the scenario (scenario.json). A recording holds the same
+streams as they crossed the bus, and the scenario in its metadata, so an old run can be re-plotted without its
+folder (only the applied thrust, which never crosses the bus, is missing then).
+
+The figures: |P_k − P*| against the VI iteration k, the relative positions x, y, z against time, y against x,
+the deputy against the chief's port (the paper's four), then thrust, the mode timeline and the estimation error
+with its 3σ band. PNGs (matplotlib, headless) and one self-contained HTML page that embeds them with the
+learned gains against the oracle's.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus_schema.messages import MODES
+from deploy.closed_loop import docking_summary
+from deploy.scenario import Scenario, ScenarioError, scenario_from_json
+from numerics.kron import Array
+from numerics.metrics import max_abs, relative_error
+from services.common.persist import reload_gains
+from sim_bridge.oracle import optimum
+
+UNKNOWN_SIGMA = 1e5  # σ at or above this is the estimator's "nothing known yet" (√1e12): left out of the figures
+AXES = ("x", "y", "z")
+
+
+@dataclass
+class Trace:
+    """One learning's value iterates: P_k at the kept evaluations k."""
+
+    version: int
+    evaluations: Array  # (N,)
+    P: Array  # (N, 6, 6)
+
+
+@dataclass
+class RunData:
+    """A flight, per plant step, and what was learned in it."""
+
+    scenario: Scenario
+    source: str  # the run folder or recording read
+    t: Array  # (N,) s
+    x: Array  # (N, 6) truth
+    v: Array  # (N, q) exostate
+    u: Array  # (N, 3) commanded thrust, held per step
+    mode: Array  # (N,) index into MODES
+    u_applied: Array | None = None  # (N, 3) what the thrusters delivered (run folder only)
+    est_k: Array = field(default_factory=lambda: np.zeros(0, dtype=int))  # steps with an estimate
+    est_x: Array = field(default_factory=lambda: np.zeros((0, 6)))
+    est_sigma: Array = field(default_factory=lambda: np.zeros((0, 6)))  # √diag P
+    traces: list[Trace] = field(default_factory=list)
+    K: Array | None = None  # the last gains release (None: nothing learned)
+    L: Array | None = None
+
+
+class ReportError(ScenarioError):
+    """A path that is no run folder or recording; the text says what it lacks and how to get it."""
+
+
+def load(path: Path) -> RunData:
+    """A run folder of ``adpdock run`` or a recording (.mcap) of its recorder."""
+    if path.is_dir():
+        return load_run_dir(path)
+    if path.suffix == ".mcap" and path.is_file():
+        return load_recording(path)
+    raise ReportError(f"{path} is neither a run folder nor an .mcap recording; give the folder adpdock run printed "
+                      "or its recording.mcap")
+
+
+def load_run_dir(folder: Path) -> RunData:
+    for name in ("scenario.json", "record.npz"):
+        if not (folder / name).is_file():
+            raise ReportError(f"{folder} has no {name}; give the folder of a finished adpdock run")
+    s = scenario_from_json((folder / "scenario.json").read_text(), str(folder / "scenario.json"))
+    rec = np.load(folder / "record.npz")
+    data = RunData(scenario=s, source=str(folder), t=rec["t"], x=rec["x"], v=rec["v"], u=rec["u"],
+                   mode=rec["mode"] if "mode" in rec.files else np.zeros(len(rec["t"]), dtype=int),
+                   u_applied=rec["u_applied"] if "u_applied" in rec.files else None)
+    if (folder / "estimates.npz").is_file():
+        est = np.load(folder / "estimates.npz")
+        data.est_k, data.est_x, data.est_sigma = est["k"], est["x"], est["sigma"]
+    if (folder / "vi_trace.json").is_file():
+        data.traces = [_trace(tr) for tr in json.loads((folder / "vi_trace.json").read_text())]
+    gains, _ignored = reload_gains(str(folder / "gains.json"))
+    if gains is not None:
+        data.K, data.L = np.reshape(gains.K, (3, 6)), np.reshape(gains.L, (3, gains.q))
+    return data
+
+
+def _trace(msg: dict[str, Any]) -> Trace:
+    return Trace(version=int(msg["version"]), evaluations=np.array(msg["evaluations"], dtype=int),
+                 P=np.reshape(np.array(msg["P"], dtype=float), (-1, 6, 6)))
+
+
+def load_recording(path: Path) -> RunData:
+    from mcap.exceptions import McapError
+
+    from services.recorder.core import read_recording
+
+    try:
+        messages, metadata = read_recording(str(path))
+    except (McapError, ValueError, KeyError) as exc:
+        raise ReportError(f"{path} is not a readable MCAP recording ({exc}); give a recording.mcap of adpdock run "
+                          "--record") from None
+    if "scenario" not in metadata:
+        raise ReportError(f"{path} does not say which scenario was flown (recorded before adpdock kept it); "
+                          "re-plot its run folder instead")
+    s = scenario_from_json(metadata["scenario"], f"the metadata of {path}")
+    by_stream: dict[str, dict[int, dict]] = {}
+    traces: list[Trace] = []
+    gains = None
+    prefix = f"adpdock/{metadata.get('vehicle', '')}/"
+    for key, _kind, msg in messages:
+        stream = key.removeprefix(prefix)
+        if stream == "learner/trace":
+            traces.append(_trace(msg))
+        elif stream == "gains":
+            gains = msg
+        elif stream in ("truth", "exostate", "cmd/thrust", "estimate"):
+            by_stream.setdefault(stream, {})[msg["k"]] = msg  # a step sent again is the same step
+    truth = by_stream.get("truth", {})
+    if not truth:
+        raise ReportError(f"{path} holds no truth messages; record a whole run with adpdock run --record")
+    steps = np.arange(max(truth) + 1)
+    x = _per_step(steps, truth, "x", 6)
+    v = _per_step(steps, by_stream.get("exostate", {}), "v", s.E.shape[0])
+    commands = by_stream.get("cmd/thrust", {})
+    u = _per_step(steps, commands, "u", 3, hold=True)
+    mode = _per_step(steps, {k: {"mode": [c["mode"]]} for k, c in commands.items()}, "mode", 1, hold=True)[:, 0]
+    est = by_stream.get("estimate", {})
+    est_k = np.array(sorted(k for k in est if k < len(steps)), dtype=int)
+    data = RunData(scenario=s, source=str(path), t=steps * s.dt, x=x, v=v, u=u, mode=mode.astype(int),
+                   est_k=est_k, est_x=np.array([est[k]["x"] for k in est_k]).reshape(-1, 6),
+                   est_sigma=np.sqrt(np.array([np.diag(np.reshape(est[k]["P"], (6, 6))) for k in est_k])
+                                     ).reshape(-1, 6),
+                   traces=traces)
+    if gains is not None:
+        data.K, data.L = np.reshape(gains["K"], (3, 6)), np.reshape(gains["L"], (3, gains["q"]))
+    return data
+
+
+def _per_step(steps: Array, msgs: dict[int, dict], name: str, width: int, hold: bool = False) -> Array:
+    """One row per step from messages keyed by step; a step without one is NaN, or with ``hold`` the last value
+    before it (a command is held until the next; zero before the first)."""
+    out = np.full((len(steps), width), 0.0 if hold else np.nan)
+    last = np.zeros(width)
+    for k in steps:
+        if k in msgs:
+            last = np.asarray(msgs[k][name], dtype=float)
+            out[k] = last
+        elif hold:
+            out[k] = last
+    return out
+
+
+def length_unit(s: Scenario) -> str:
+    return {1.0: "m", 1000.0: "km"}.get(s.length_m, f"{s.length_m:g} m")
+
+
+def estimate_errors(data: RunData) -> tuple[Array, Array, Array]:
+    """(steps, estimate − truth, σ) where the estimator knew something (its "nothing known" estimates left out)."""
+    keep = (data.est_k < len(data.t)) & np.all(data.est_sigma < UNKNOWN_SIGMA, axis=1)
+    k = data.est_k[keep]
+    return k, data.est_x[keep] - data.x[k], data.est_sigma[keep]
+
+
+def figures(data: RunData) -> dict[str, tuple[str, Any]]:
+    """name -> (caption, matplotlib Figure), in the order the report shows them."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless: no display is needed or used
+    import matplotlib.pyplot as plt
+
+    s, t, x = data.scenario, data.t, data.x
+    unit = length_unit(s)
+    ref = -(data.v @ s.F.T)  # the reference −Fv: where the chief's port is
+    k0, k1 = s.window_steps()
+    window = (k0 * s.dt, k1 * s.dt)
+    out: dict[str, tuple[str, Any]] = {}
+
+    def shade(ax: Any) -> None:
+        if window[0] < t[-1]:
+            ax.axvspan(window[0], min(window[1], t[-1]), color="0.9", label="learning window")
+
+    if data.traces:
+        best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for tr in data.traces:
+            ax.semilogy(tr.evaluations, np.linalg.norm(tr.P - best.P, axis=(1, 2)), label=f"gains v{tr.version}")
+        ax.set(xlabel="iteration k (evaluations of the VI map)", ylabel="‖P_k − P*‖ (Frobenius)",
+               title="Convergence of the learned value matrix P_k to P* (data-driven VI)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+        out["vi_convergence"] = ("The norm of P_k − P* at each iteration k of the data-driven value iteration "
+                                 "(P* from the model's ARE, which the learner never sees).", fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    shade(ax)
+    for i, axis in enumerate(AXES):
+        ax.plot(t, x[:, i], label=axis)
+    ax.set(xlabel="time t [s]", ylabel=f"relative position [{unit}]",
+           title="Relative positions of the deputy in the chief's Hill frame")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    out["positions"] = ("The relative positions x (radial), y (along-track) and z (cross-track) against time.", fig)
+
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    ax.plot(x[:, 0], x[:, 1], label="deputy")
+    ax.plot(x[0, 0], x[0, 1], "o", label="start")
+    ax.plot(x[-1, 0], x[-1, 1], "s", label="end")
+    ax.plot(ref[:, 0], ref[:, 1], "k.", markersize=2, label="chief's port (reference −Fv)")
+    ax.set(xlabel=f"x (radial) [{unit}]", ylabel=f"y (along-track) [{unit}]", title="y against x (z left free)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    out["y_against_x"] = ("The approach in the orbital plane: y-position against x-position.", fig)
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for i, (ax, axis) in enumerate(zip(axes, AXES, strict=True)):
+        shade(ax)
+        ax.plot(t, x[:, i], label=f"deputy {axis}")
+        ax.plot(t, ref[:, i], "--", label=f"chief's port {axis}_ref")
+        ax.set_ylabel(f"{axis} [{unit}]")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize="small")
+    axes[0].set_title("Deputy's position against the chief's port (x_ref, y_ref, z_ref) = −Fv")
+    axes[-1].set_xlabel("time t [s]")
+    out["deputy_vs_chief"] = ("The deputy's position and the reference it must track, per axis.", fig)
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for i, (ax, axis) in enumerate(zip(axes, AXES, strict=True)):
+        shade(ax)
+        ax.plot(t, data.u[:, i], label="commanded")
+        if data.u_applied is not None and not np.array_equal(data.u_applied, data.u):
+            ax.plot(t, data.u_applied[:, i], "--", label="applied (thruster faults)")
+        for sign in (1, -1):
+            ax.axhline(sign * s.thrust_limit, color="r", linewidth=0.8, linestyle=":",
+                       label="thrust limit" if sign > 0 else None)
+        ax.set_ylabel(f"u_{axis} [{unit}/s²]")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize="small")
+    axes[0].set_title("Thrust (acceleration) per axis")
+    axes[-1].set_xlabel("time t [s]")
+    out["thrust"] = ("The commanded thrust per axis (and what the thrusters delivered, where a fault changed it).",
+                     fig)
+
+    fig, ax = plt.subplots(figsize=(8, 2.8))
+    ax.step(t, data.mode, where="post")
+    ax.set_yticks(range(len(MODES)), MODES)
+    ax.set_ylim(-0.5, len(MODES) - 0.5)
+    ax.set(xlabel="time t [s]", ylabel="mode", title="Controller mode")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    out["modes"] = ("The controller's mode machine: STANDBY, EXPLORE (the learning window), TRACK, SAFE.", fig)
+
+    k, err, sigma = estimate_errors(data)
+    if len(k):
+        fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
+        names = [*(f"{a}" for a in AXES), *(f"{a}̇" for a in AXES)]
+        units = [unit] * 3 + [f"{unit}/s"] * 3
+        for j in range(6):
+            ax = axes[j % 3, j // 3]
+            ax.fill_between(k * s.dt, -3 * sigma[:, j], 3 * sigma[:, j], color="C0", alpha=0.25, label="±3σ")
+            ax.plot(k * s.dt, err[:, j], "C1", linewidth=0.6, label="estimate − truth")
+            ax.set_ylabel(f"{names[j]} error [{units[j]}]")
+            # The start-up transient (σ from the initial covariance) would flatten the rest: clip the axis to it.
+            lim = 1.5 * max(np.percentile(np.abs(err[:, j]), 99), np.median(3 * sigma[:, j]))
+            if lim > 0:
+                ax.set_ylim(-lim, lim)
+            ax.grid(True, alpha=0.3)
+        axes[0, 0].legend(loc="upper right", fontsize="small")
+        within = float(np.mean(np.abs(err) <= 3 * sigma))
+        axes[0, 0].set_title("Position estimation error")
+        axes[0, 1].set_title("Velocity estimation error")
+        for ax in axes[-1]:
+            ax.set_xlabel("time t [s]")
+        fig.suptitle(f"Kalman filter error with its 3σ band ({100 * within:.1f} % of errors inside)")
+        fig.tight_layout()
+        out["estimation_error"] = ("The filtered estimate minus the truth, per state, with ±3σ from the filter's "
+                                   "own covariance.", fig)
+    for _caption, f in out.values():
+        if not f.get_layout_engine():
+            f.tight_layout()
+    return out
+
+
+def gains_table(data: RunData) -> dict[str, Any]:
+    """The learned gains against the oracle's: per matrix, max |learned − oracle| and relative error."""
+    s = data.scenario
+    best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
+    rows = {}
+    for name, learned, oracle in (("K", data.K, best.K), ("L", data.L, best.L)):
+        rows[name] = {"learned": None if learned is None else learned.tolist(), "oracle": oracle.tolist(),
+                      "max_abs_error": None if learned is None else max_abs(learned, oracle),
+                      "relative_error": None if learned is None else relative_error(learned, oracle)}
+    return rows
+
+
+def _number(x: float | None) -> str:
+    return "—" if x is None else f"{x:.3e}"
+
+
+def _matrix_html(M: list[list[float]] | None) -> str:
+    if M is None:
+        return "<em>not learned</em>"
+    body = "".join("<tr>" + "".join(f"<td>{v:+.6g}</td>" for v in row) + "</tr>" for row in M)
+    return f"<table class='m'>{body}</table>"
+
+
+def write_report(data: RunData, out_dir: Path) -> Path:
+    """The PNGs and report.html (which embeds them) in ``out_dir``; returns the HTML's path."""
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = data.scenario
+    docking = docking_summary(s, {"t": data.t, "x": data.x, "v": data.v, "u": data.u})
+    table = gains_table(data)
+    sections = []
+    for name, (caption, fig) in figures(data).items():
+        png = out_dir / f"{name}.png"
+        fig.savefig(png, dpi=110)
+        plt.close(fig)
+        encoded = base64.b64encode(png.read_bytes()).decode()
+        sections.append(f"<figure><img alt='{name}' src='data:image/png;base64,{encoded}'>"
+                        f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    docked = f"docked at t = {docking['docked_at_s']:.1f} s" if docking["docked"] else "not docked"
+    facts = [f"scenario <b>{html.escape(s.name)}</b>: {html.escape(s.description)}",
+             f"source: {html.escape(data.source)}",
+             f"{len(data.t)} steps ({len(data.t) * s.dt:g} s simulated at {s.sample_rate_hz:g} Hz); {docked}; "
+             f"final tracking error {docking['final_tracking_error']:.3g} {length_unit(s)}; "
+             f"delta-v {docking['delta_v']:.4g} {length_unit(s)}/s"]
+    gain_rows = "".join(
+        f"<tr><th>{name}</th><td>{_matrix_html(r['learned'])}</td><td>{_matrix_html(r['oracle'])}</td>"
+        f"<td>{_number(r['max_abs_error'])}</td><td>{_number(r['relative_error'])}</td></tr>"
+        for name, r in table.items())
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>adpdock report: {html.escape(s.name)}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}} img{{max-width:100%}}
+table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}
+table.m td{{border:none;font-family:monospace}} figcaption{{color:#444;margin-bottom:2em}}</style></head>
+<body><h1>adpdock report: {html.escape(s.name)}</h1>
+<ul>{''.join(f'<li>{f}</li>' for f in facts)}</ul>
+<h2>Learned gains against the oracle (model-based optimum)</h2>
+<table><tr><th></th><th>learned</th><th>oracle</th><th>max |learned − oracle|</th><th>relative error</th></tr>
+{gain_rows}</table>
+<h2>Figures</h2>
+{''.join(sections)}
+</body></html>
+"""
+    path = out_dir / "report.html"
+    path.write_text(page, encoding="utf-8")
+    return path
+
+
+def default_out(path: Path) -> Path:
+    """Where a report goes: ``<run folder>/report``, or ``<recording>-report`` beside a recording."""
+    return path / "report" if path.is_dir() else path.with_name(f"{path.stem}-report")
