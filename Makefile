@@ -21,7 +21,9 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q --durations=15
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_learn.py
+	@mkdir -p benchmarks
+	$(BIN)/adpdock bench --json > benchmarks/results.json.tmp && mv benchmarks/results.json.tmp benchmarks/results.json
+	$(BIN)/adpdock bench --render benchmarks/results.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info

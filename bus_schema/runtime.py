@@ -127,6 +127,7 @@ class Node:
     def __init__(self, service: str, vehicle: str, bus: BusConfig, *, quiet: bool = False) -> None:
         self.service = service
         self.quiet = quiet  # embedded (the launcher's ground session, tests): no logs, no signal handlers
+        self.ready_cpu_s = 0.0  # CPU time when it declared itself ready (0: never)
         self.vehicle = vehicle
         self.counters = Counters()
         self.stop = threading.Event()
@@ -158,6 +159,7 @@ class Node:
         """Declare the liveliness token: call once every subscription is in place, so that a live token
         means the service hears its inputs (declarations travel in order on a session's links)."""
         self._token = self.session.liveliness().declare_token(self.key(f"alive/{self.service}"))
+        self.ready_cpu_s = time.process_time()  # start-up (imports, session) apart from the flight's own CPU
 
     def wait_for(self, services: list[str], timeout_s: float) -> list[str]:
         """Block until the named services are live (or the node is stopped); returns those still missing."""
@@ -343,7 +345,8 @@ class Node:
         """
         self.stop.set()
         self._beat.join(timeout=2.0)
-        self._log("info", "stopped", cpu_s=round(time.process_time(), 3), **self.counts())
+        self._log("info", "stopped", cpu_s=round(time.process_time(), 3),
+                  cpu_ready_s=round(self.ready_cpu_s, 3), **self.counts())
         finished = threading.Event()
 
         def teardown() -> None:

@@ -126,6 +126,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise ScenarioError(f"--vehicle: {exc}") from None
     if args.duration is not None and args.duration <= 0:
         raise ScenarioError("--duration must be a positive number of simulated seconds")
+    if not 1 <= args.vehicles <= MAX_VEHICLES:
+        raise ScenarioError(f"--vehicles must be a whole number from 1 to {MAX_VEHICLES}")
+    if args.vehicles > 1:
+        return _run_fleet(args, scenario)
     if args.mavlink is not None:
         check_mavlink_url(args.mavlink)
     if args.mavlink_passphrase_file:
@@ -156,6 +160,58 @@ def _cmd_run(args: argparse.Namespace) -> int:
         _print_json(summary)
     else:
         _print_run_summary(summary)
+    return 0
+
+
+MAX_VEHICLES = 16  # five processes each: 80 processes is more than a small flight computer runs
+
+
+def _run_fleet(args: argparse.Namespace, scenario) -> int:
+    """``adpdock run --vehicles N``: N vehicles on one bus, each its own namespace (adpdock/<vehicle>-i/)."""
+    from bus_schema.messages import check_vehicle
+    from deploy.launcher import LaunchError, fleet_ids, run_fleet
+
+    alone = [flag for flag, on in (("--mavlink", args.mavlink is not None), ("--secure", args.secure),
+                                   ("--netns", args.netns), ("--router", args.router)) if on]
+    if alone:
+        raise ScenarioError(f"{alone[0]} flies one vehicle; drop it or --vehicles")
+    try:
+        check_vehicle(fleet_ids(args.vehicle, args.vehicles)[-1])
+    except ValueError as exc:
+        raise ScenarioError(f"--vehicle {args.vehicle!r} is too long a prefix for {args.vehicles} vehicles ({exc})") \
+            from None
+    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
+    try:
+        fleet = run_fleet(scenario, args.vehicles, vehicle=args.vehicle, runs_dir=Path(args.runs_dir),
+                          duration_s=args.duration, realtime=args.realtime or None, record=args.record,
+                          on_progress=line.update)
+    except LaunchError as exc:
+        line.close()
+        sys.stderr.write(f"adpdock run: {exc}\n")
+        return 1
+    finally:
+        line.close()
+    if not args.no_report:
+        from deploy.report import load_run_dir, write_report
+
+        for r in fleet["runs"]:
+            line.update(f"writing the report of {Path(r['run_dir']).name}")
+            r["report"] = str(write_report(load_run_dir(Path(r["run_dir"])), Path(r["run_dir"]) / "report"))
+        line.close()
+    if args.json:
+        _print_json(fleet)
+        return 0
+    print(f"adpdock run {scenario.name} --vehicles {fleet['vehicles']}: one bus, {fleet['wall_s']:.1f} s wall")
+    for r in fleet["runs"]:
+        docked = f"docked at {r['docked_at_s']:.1f} s" if r["docked"] else "not docked"
+        print(f"  {Path(r['run_dir']).name}: {docked}, final mode {r['mode']}"
+              + (f", report {r['report']}" if r.get("report") else ""))
+    if "latency_ms_p99" in fleet:
+        print(f"  measurement → command latency over every vehicle: p50 {fleet['latency_ms_p50']:.3f} ms, "
+              f"p99 {fleet['latency_ms_p99']:.3f} ms; {fleet['deadline_misses']} deadline misses in {fleet['steps']} "
+              "steps")
+    print(f"  CPU per vehicle {fleet['cpu_s_per_vehicle']:.1f} s ({fleet['cpu_per_sim_s_per_vehicle']:.3f} s per "
+          "simulated second)")
     return 0
 
 
@@ -290,6 +346,40 @@ def _cmd_faults(args: argparse.Namespace) -> int:
     return 0 if all(r["passed"] for r in results) else 1
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from deploy.bench import SECTIONS, markdown, render, run_bench
+
+    if args.render:
+        try:
+            report = json.loads(Path(args.render).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ScenarioError(f"--render {args.render}: cannot read it as JSON ({exc}); give the file adpdock "
+                                "bench --json wrote") from None
+        if not isinstance(report, dict) or "machine" not in report or not set(report) & set(SECTIONS):
+            raise ScenarioError(f"--render {args.render} is not the output of adpdock bench --json")
+        try:
+            written = render(report, Path(args.out))
+        except (KeyError, TypeError) as exc:
+            raise ScenarioError(f"--render {args.render}: a section lacks {exc}; it was written by another version "
+                                "of adpdock bench, measure again") from None
+        print(f"adpdock bench: wrote {', '.join(str(p) for p in written)}")
+        return 0
+    unknown = [name for name in args.only or () if name not in SECTIONS]
+    if unknown:
+        raise ScenarioError(f"--only {unknown[0]} is no section; choose from {', '.join(SECTIONS)}")
+    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
+    try:
+        report = run_bench(args.quick, tuple(s for s in SECTIONS if not args.only or s in args.only),
+                           on_progress=line.update)
+    finally:
+        line.close()
+    if args.json:
+        _print_json(report)
+    else:
+        sys.stdout.write(markdown(report))
+    return 0
+
+
 def _cmd_keys_init(args: argparse.Namespace) -> int:
     from deploy.keys import KeysError, init
 
@@ -360,6 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--realtime", action="store_true", help="pace the plant by the wall clock (HIL mode)")
     run.add_argument("--duration", type=float, help="simulated seconds to fly (default: the scenario's run.duration_s)")
     run.add_argument("--vehicle", default="deputy", help="vehicle id; every key is adpdock/<vehicle>/…")
+    run.add_argument("--vehicles", type=int, default=1, metavar="N",
+                     help="fly N vehicles at once on one bus, ids <vehicle>-1 … <vehicle>-N, each with its own "
+                          "processes and run folder")
     run.add_argument("--runs-dir", default="runs", help="where run folders are written (default: runs)")
     run.add_argument("--record", action="store_true",
                      help="also run the recorder: every message on every key into recording.mcap (Foxglove opens "
@@ -411,6 +504,17 @@ def build_parser() -> argparse.ArgumentParser:
                              "as its own process over Zenoh)")
     faults.add_argument("--runs-dir", default="runs", help="where run folders are written (default: runs)")
     faults.set_defaults(func=_cmd_faults)
+    bench = sub.add_parser("bench", help="measure every performance figure beside its baseline (ratios); "
+                                         "--render writes BENCHMARKS.md from a saved --json")
+    bench.add_argument("--quick", action="store_true", help="fewer points and shorter flights (~3 min instead of "
+                                                            "~10)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
+    bench.add_argument("--only", nargs="+", metavar="SECTION", help="measure only these sections")
+    bench.add_argument("--render", metavar="JSON", help="measure nothing: write BENCHMARKS.md and its plots from "
+                                                        "this saved adpdock bench --json")
+    bench.add_argument("--out", default="BENCHMARKS.md", help="with --render: the Markdown file to write (plots go "
+                                                              "to benchmarks/ beside it; default BENCHMARKS.md)")
+    bench.set_defaults(func=_cmd_bench)
     schema = sub.add_parser("schema", help="print the JSON Schema of every bus message")
     schema.set_defaults(func=_cmd_schema)
     return parser

@@ -262,6 +262,7 @@ def service_counts(log_path: Path) -> dict[str, Any]:
                     record = json.loads(line)
                     counts = {k: v for k, v in record.items() if isinstance(v, dict)}  # every table it keeps
                     counts["cpu_s"] = record.get("cpu_s")
+                    counts["cpu_ready_s"] = record.get("cpu_ready_s")
     return counts
 
 
@@ -270,7 +271,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
                 signing_passphrase_file: str = "", stop: threading.Event | None = None,
                 record: bool = False, secure: Keys | None = None, router: str | None = None,
-                netns: bool = False, command_timeout_s: float | None = None) -> dict[str, Any]:
+                netns: bool = False, command_timeout_s: float | None = None, join: str | None = None,
+                gate: threading.Barrier | None = None) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
@@ -280,7 +282,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     ``realtime`` None: as the scenario says (run.realtime). ``secure``: the credentials of ``adpdock keys init``;
     a router (listening on ``router``, default a free loopback port, TLS when the keys hold certificates)
     authenticates every process and checks every message against the access-control list. ``netns`` (with
-    ``secure``): every service on a host of its own, a network namespace reaching the router over a veth pair."""
+    ``secure``): every service on a host of its own, a network namespace reaching the router over a veth pair.
+    ``join``: meet the bus at this endpoint (another process listens there, see :func:`run_fleet`) instead of
+    opening it here; ``gate``: once every service but the plant is live, wait there before starting the plant."""
     if netns and secure is None:
         raise ValueError("netns runs go through the secure router: give secure= credentials")
     realtime = s.realtime if realtime is None else realtime
@@ -311,8 +315,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     with contextlib.ExitStack() as stack:  # the run's namespaces, removed once every process has ended
         group = ProcessGroup(env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
         if secure is None:
-            hub = f"tcp/127.0.0.1:{hub_port or free_port()}"
-            ground_bus = BusConfig(listen=(hub,))
+            hub = join or f"tcp/127.0.0.1:{hub_port or free_port()}"
+            ground_bus = BusConfig(connect=(hub,), listen=("tcp/127.0.0.1:0",)) if join else BusConfig(listen=(hub,))
 
             def bus_args(_name: str) -> list[str]:
                 return ["--connect", hub, "--listen", "tcp/127.0.0.1:0"]
@@ -353,12 +357,16 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
             ground.ready()
             try:
                 for name in services:
+                    if name == "plant" and gate is not None:  # the plant is last: the others are starting
+                        _wait_live(ground, group, telemetry, services[:-1], start_timeout_s)
+                        say("waiting for the other vehicles")
+                        gate.wait(timeout=start_timeout_s)
                     argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, *bus_args(name),
                             "--config", str(run_dir / f"{name}.json"), *bus_faults]
                     if netns:
                         argv = hosts[name].wrap(argv)
                     group.start(name, argv, run_dir / f"{name}.log")
-                say("starting services")
+                    say("starting services")
                 _wait_live(ground, group, telemetry, services, start_timeout_s)
                 live_s = time.monotonic() - started
                 while group.procs["plant"].poll() is None:
@@ -539,6 +547,9 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         # a recorder killed mid-run loses at most what arrived within one flush interval
         "recording": _recording(run_dir),
         "cpu_s": {name: c.get("cpu_s") for name, c in counts.items()},  # each service's CPU time, as it stopped
+        # the same without its start-up (imports, session, subscriptions): what flying cost
+        "cpu_flight_s": {name: round(c["cpu_s"] - c["cpu_ready_s"], 3) for name, c in counts.items()
+                         if c.get("cpu_s") is not None and c.get("cpu_ready_s") is not None},
         "params": _final_params(run_dir),
         "events": [f"[{e.source}] {e.text}" for e in tm.events],
         "pids": {name: p.pid for name, p in group.procs.items()},
@@ -548,3 +559,73 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "sim_s": len(record["t"]) * s.dt,  # the steps flown
         "run_dir": str(run_dir),
     }
+
+
+def latency_figures(record_path: Path) -> dict[str, Any]:
+    """A run's measurement → command latency per step (the plant's record; NaN where a deadline was missed)."""
+    lat = np.load(record_path)["latency"]
+    return latency_stats(lat)
+
+
+def latency_stats(lat: np.ndarray) -> dict[str, Any]:
+    ok = lat[np.isfinite(lat)]
+    stats: dict[str, Any] = {"steps": int(lat.size), "deadline_misses": int(lat.size - ok.size)}
+    if ok.size:
+        stats.update(latency_ms_p50=1e3 * float(np.percentile(ok, 50)),
+                     latency_ms_p99=1e3 * float(np.percentile(ok, 99)), latency_ms_max=1e3 * float(ok.max()))
+    return stats
+
+
+def fleet_ids(prefix: str, n: int) -> list[str]:
+    """Vehicle ids of a fleet of n: the prefix alone for one vehicle, else <prefix>-1 … <prefix>-n."""
+    return [prefix] if n == 1 else [f"{prefix}-{i + 1}" for i in range(n)]
+
+
+def run_fleet(s: Scenario, n: int, *, vehicle: str = "deputy", runs_dir: Path = Path("runs"),
+              on_progress: Callable[[str], None] | None = None, start_timeout_s: float = 180.0,
+              **kwargs: Any) -> dict[str, Any]:
+    """``n`` vehicles flying ``s`` at once on one bus, each under its own key namespace adpdock/<vehicle>/ and
+    each with its own processes, run folder and summary. Every plant starts once every vehicle's services are
+    live, so the vehicles fly together, not during each other's start-up. The bus is one Zenoh hub session
+    opened here for the whole fleet; every process meets it, and gossip meshes them. Returns the fleet's
+    summary: each vehicle's, and latency, deadline misses and CPU per vehicle over all of them."""
+    ids = fleet_ids(vehicle, n)
+    gate = threading.Barrier(n)
+    results: dict[str, dict[str, Any]] = {}
+    errors: dict[str, str] = {}
+    status: dict[str, str] = {}
+    say = on_progress or (lambda _text: None)
+    hub = f"tcp/127.0.0.1:{free_port()}"
+
+    def fly_one(vid: str) -> None:
+        def progress(text: str) -> None:
+            status[vid] = text
+            say(f"{n} vehicles: {sum('t =' in x for x in status.values())} flying; {vid}: {text}")
+
+        try:
+            results[vid] = run_mission(s, vehicle=vid, runs_dir=runs_dir, on_progress=progress, join=hub, gate=gate,
+                                       start_timeout_s=start_timeout_s, **kwargs)
+        except threading.BrokenBarrierError:
+            errors[vid] = "stopped: another vehicle could not start"
+        except LaunchError as exc:
+            errors[vid] = str(exc)
+            gate.abort()  # the others stop waiting for this one
+    started = time.monotonic()
+    with BusConfig(listen=(hub,)).open():
+        threads = [threading.Thread(target=fly_one, args=(vid,), name=f"fleet-{vid}") for vid in ids]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    if errors:
+        first = next(vid for vid in ids if vid in errors and not errors[vid].startswith("stopped:"))
+        raise LaunchError(f"vehicle {first}: {errors[first]}")
+    runs = [results[vid] for vid in ids]
+    lat = np.concatenate([np.load(Path(r["run_dir"]) / "record.npz")["latency"] for r in runs])
+    cpu = [sum(r["cpu_flight_s"].values()) for r in runs]
+    return {"scenario": s.name, "vehicles": n, "ids": ids, **latency_stats(lat),
+            "cpu_s_per_vehicle": float(np.mean(cpu)),
+            # CPU seconds of flight (start-up left out) per simulated second: in real time, the share of one core
+            # each vehicle takes
+            "cpu_per_sim_s_per_vehicle": float(np.mean([c / r["sim_s"] for c, r in zip(cpu, runs, strict=True)])),
+            "docked": [r["docked"] for r in runs], "wall_s": time.monotonic() - started, "runs": runs}

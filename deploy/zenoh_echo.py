@@ -1,4 +1,6 @@
-"""Raw Zenoh echo for the pipeline benchmark's baseline: bytes in, the same bytes out, no decoding."""
+"""`python -m deploy.zenoh_echo ENDPOINT`: the raw Zenoh echo under adpdock bench's latency baseline.
+
+Bytes in, the same bytes out, no decoding: what a hop costs without the codec and the services."""
 
 import json
 import sys
