@@ -389,10 +389,10 @@ def scale_learner(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
     return {"rows": rows}
 
 
-def run_bench(quick: bool, sections: tuple[str, ...] = SECTIONS,
-              on_progress: Callable[[str], None] | None = None, runs_dir: Path | None = None) -> dict[str, Any]:
-    """Every asked section, in order; the JSON ``adpdock bench --json`` prints."""
-    sz = QUICK if quick else FULL
+def run_bench(quick: bool, sections: tuple[str, ...] = SECTIONS, on_progress: Callable[[str], None] | None = None,
+              runs_dir: Path | None = None, sizes: Sizes | None = None) -> dict[str, Any]:
+    """Every asked section, in order; the JSON ``adpdock bench --json`` prints. ``sizes`` overrides QUICK/FULL."""
+    sz = sizes or (QUICK if quick else FULL)
     say = on_progress or (lambda _text: None)
     report: dict[str, Any] = {"machine": machine(), "quick": quick, "sizes": asdict(sz)}
     with tempfile.TemporaryDirectory(prefix="adpdock-bench-") as tmp:
@@ -561,7 +561,7 @@ def plots(report: dict[str, Any], folder: Path) -> dict[str, Path]:
         ax.set(xlabel="sensor σ [m]", ylabel="max relative gain error (K, L)",
                title="Learned gains against the oracle, by sensor noise")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize="small")
+        ax.legend(fontsize="small", loc="center right")  # the empty band between the curves
         save("learning_vs_noise", fig)
     if "latency_ms" in report:
         rates = report["latency_ms"]["rates_hz"]

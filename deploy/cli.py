@@ -506,8 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
     faults.set_defaults(func=_cmd_faults)
     bench = sub.add_parser("bench", help="measure every performance figure beside its baseline (ratios); "
                                          "--render writes BENCHMARKS.md from a saved --json")
-    bench.add_argument("--quick", action="store_true", help="fewer points and shorter flights (~3 min instead of "
-                                                            "~10)")
+    bench.add_argument("--quick", action="store_true", help="fewer points and shorter flights (about half the "
+                                                            "full run's 4–5 min here)")
     bench.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
     bench.add_argument("--only", nargs="+", metavar="SECTION", help="measure only these sections")
     bench.add_argument("--render", metavar="JSON", help="measure nothing: write BENCHMARKS.md and its plots from "
