@@ -115,3 +115,39 @@ def test_render_refuses_json_that_is_no_bench_report(tmp_path):
     path.write_text(json.dumps({"scenario": "docking"}))
     proc = run_cli("bench", "--render", str(path))
     assert proc.returncode == 2 and "is not the output of adpdock bench --json" in proc.stderr
+
+
+def _stderr_on_a_terminal(*args: str) -> tuple[int, str]:
+    """Run adpdock with stderr on a pseudo-terminal (stdout piped); returns its exit code and what the terminal
+    showed."""
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    leader, follower = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=subprocess.PIPE, stderr=follower,
+                            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    os.close(follower)
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        shown += chunk
+    proc.stdout.read()
+    code = proc.wait(timeout=120)
+    os.close(leader)
+    return code, shown.decode(errors="replace")
+
+
+def test_long_commands_show_a_live_line_on_a_terminal_and_nothing_when_piped():
+    code, shown = _stderr_on_a_terminal("bench", "--only", "vi")
+    assert code == 0
+    assert "[1/1] vi: " in shown and "\r\x1b[K" in shown  # the live line, redrawn in place and cleared
+    piped = run_cli("bench", "--only", "vi", "--json")
+    assert piped.returncode == 0 and piped.stderr == ""
+    assert set(json.loads(piped.stdout)) >= {"machine", "vi"}
