@@ -380,6 +380,54 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_montecarlo(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from deploy.montecarlo import STATISTICS, campaign, default_spread
+
+    scenario = load_scenario(args.scenario)
+    if args.runs < 1:
+        raise ScenarioError("--runs must be a positive whole number")
+    if args.run is not None and not args.run >= 0:
+        raise ScenarioError("--run must be a run's index (0, 1, …) from campaign.json")
+    if args.workers is not None and args.workers < 1:
+        raise ScenarioError("--workers must be a positive whole number")
+    spread = default_spread(scenario)
+    if args.position_sigma is not None:
+        spread = replace(spread, position_sigma=args.position_sigma)
+    if args.velocity_sigma is not None:
+        spread = replace(spread, velocity_sigma=args.velocity_sigma)
+    if args.noise_scale is not None:
+        lo, hi = args.noise_scale
+        if not 0 <= lo <= hi:
+            raise ScenarioError("--noise-scale LO HI needs 0 <= LO <= HI")
+        spread = replace(spread, noise_scale=(lo, hi))
+    if spread.position_sigma < 0 or spread.velocity_sigma < 0:
+        raise ScenarioError("--position-sigma and --velocity-sigma must not be negative")
+    stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
+    try:
+        report = campaign(scenario, args.runs, args.seed, spread, only=args.run, workers=args.workers,
+                          out_dir=Path(args.runs_dir) / f"montecarlo-{scenario.name}-{stamp}", on_progress=line.update)
+    finally:
+        line.close()
+    if args.json:
+        _print_json(report)
+        return 0
+    ok = sum(r["success"] for r in report["runs"])
+    print(f"adpdock montecarlo {scenario.name}: {report['count']} run{'s' if report['count'] > 1 else ''} over "
+          f"{report['workers']} workers in {report['wall_s']:.1f} s, seed {report['seed']}")
+    print(f"  success (docked, expectations met): {100 * report['success_rate']:.0f} % ({ok} of {report['count']})")
+    print(f"  {'statistic':<12} {'median':>10} {'p95':>10}")
+    for name in STATISTICS:
+        st = report[name]
+        cells = ["—" if st[k] is None else f"{st[k]:.3g}" for k in ("median", "p95")]
+        print(f"  {name:<12} {cells[0]:>10} {cells[1]:>10}   (of {st['defined_in']} runs)")
+    print(f"  every run's seed and dispersion: {report['folder']}/campaign.json; fly run I alone again with "
+          f"adpdock montecarlo {args.scenario} --seed {report['seed']} --run I")
+    return 0
+
+
 def _cmd_keys_init(args: argparse.Namespace) -> int:
     from deploy.keys import KeysError, init
 
@@ -515,6 +563,22 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="BENCHMARKS.md", help="with --render: the Markdown file to write (plots go "
                                                               "to benchmarks/ beside it; default BENCHMARKS.md)")
     bench.set_defaults(func=_cmd_bench)
+    mc = sub.add_parser("montecarlo", help="fly a scenario many times, dispersed (seeds, initial state, sensor "
+                                           "noise), in-process over every core; statistics and every run saved")
+    mc.add_argument("scenario", help=f"a built-in scenario ({', '.join(builtin_names())}) or a .toml path")
+    mc.add_argument("--runs", type=int, default=20, help="how many runs (default 20)")
+    mc.add_argument("--seed", type=int, default=1, help="the campaign seed: run i's dispersion comes from it and i")
+    mc.add_argument("--run", type=int, metavar="I", help="fly only run I of the campaign again (with --seed)")
+    mc.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    mc.add_argument("--position-sigma", type=float, help="1σ per initial position axis, scenario units (default "
+                                                         "5 %% of the initial range)")
+    mc.add_argument("--velocity-sigma", type=float, help="1σ per initial velocity axis (default: 5 %% of the range "
+                                                         "over the learning window)")
+    mc.add_argument("--noise-scale", type=float, nargs=2, metavar=("LO", "HI"),
+                    help="sensor σ is scaled by a uniform factor in [LO, HI] (default 0.5 2)")
+    mc.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
+    mc.add_argument("--runs-dir", default="runs", help="where the campaign folder is written (default: runs)")
+    mc.set_defaults(func=_cmd_montecarlo)
     schema = sub.add_parser("schema", help="print the JSON Schema of every bus message")
     schema.set_defaults(func=_cmd_schema)
     return parser

@@ -20,7 +20,7 @@ import numpy as np
 from bus_schema.messages import SmoothedTrajectory
 from deploy.configs import service_configs
 from deploy.expectations import RunFacts, evaluate
-from deploy.scenario import Scenario
+from deploy.scenario import Scenario, changed_model
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
 from services.controller.core import Mode
@@ -31,8 +31,9 @@ from services.learner.core import LearnedController, LearningError
 from services.learner.node import gains_message
 from services.learner.node import learn as learn_window
 from sim_bridge.faults import FaultSpec
-from sim_bridge.oracle import Optimum, optimum
+from sim_bridge.oracle import Optimum, gain_cost, optimum
 from sim_bridge.plant.node import build as build_plant
+from sim_bridge.plant.node import change_dynamics
 
 
 @dataclass
@@ -97,6 +98,29 @@ def gains_report(K: Array | None, L: Array | None, best: Optimum) -> dict[str, A
             "relative_errors": {"K": relative_error(K, best.K), "L": relative_error(L, best.L)}}
 
 
+def relearn_report(s: Scenario, releases: list[tuple[int, Array, Array]], detected_at_s: float | None,
+                   swapped_at_s: float | None) -> dict[str, Any]:
+    """The last release against the oracle of the plant as the faults left it (scenario.changed_model), and what
+    each controller costs on that plant: the first release (learned before the change), the last, the oracle's,
+    and the model-based gains of the nominal model (gain_cost: LQR cost and steady tracking error)."""
+    changed = changed_model(s)
+    best = optimum(changed, s.Q, s.R, s.Qbar, s.Rbar)
+    nominal = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
+    out: dict[str, Any] = {"reference": {"K": best.K.tolist(), "L": best.L.tolist()}, "detected_at_s": detected_at_s,
+                           "swapped_at_s": swapped_at_s, "versions": [v for v, _K, _L in releases]}
+    costs = {"oracle": gain_cost(changed, s.Q, s.R, best.K, best.L),
+             "nominal_model": gain_cost(changed, s.Q, s.R, nominal.K, nominal.L)}
+    if releases:
+        (_, K0, L0), (_, K, L) = releases[0], releases[-1]
+        out.update(K=K.tolist(), L=L.tolist(), relative_errors={"K": relative_error(K, best.K),
+                                                                  "L": relative_error(L, best.L)})
+        costs.update(old=gain_cost(changed, s.Q, s.R, K0, L0), new=gain_cost(changed, s.Q, s.R, K, L))
+    else:
+        out.update(K=None, L=None, relative_errors=None)
+    out["costs"] = costs
+    return out
+
+
 def needs_bus(s: Scenario) -> str | None:
     """The first fault the in-process run cannot fly: bus and process faults need the bus and its processes,
     a clock stall real time. None if there is none."""
@@ -153,6 +177,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         applied = faults.actuate(t, command)
         log.u_applied.append(applied)
         log.mode.append(int(controller.mode))
+        change_dynamics(plant, cfg.plant.dynamics_changes)
         plant.step(applied)
         u_prev = command
     arrays = log.arrays()

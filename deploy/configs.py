@@ -21,7 +21,7 @@ from services.learner.node import LearnerConfig
 from services.mavlink_bridge.config import BridgeConfig
 from services.params.node import ParamsConfig
 from services.recorder.node import RecorderConfig
-from sim_bridge.faults import FaultSpec
+from sim_bridge.faults import DYNAMICS_FAULTS, FaultSpec
 from sim_bridge.oracle import optimum
 from sim_bridge.plant.node import PlantConfig
 
@@ -60,7 +60,7 @@ def parameter_specs(s: Scenario) -> list[ParamSpec]:
         spec("SAFE_POS_SIGMA", s.max_position_sigma, 1e-3 * s.max_position_sigma, 1e3 * s.max_position_sigma),
         spec("SAFE_RECOVER_S", s.recover_s, 0.0, 600.0),
         spec("CTL_GAIN_MAX", s.max_gain, 1e-3 * s.max_gain, 1e3 * s.max_gain),
-        spec("LRN_WIN_S", s.duration_s, 0.25 * s.duration_s, RELEARN_WINDOW_MAX * s.duration_s),
+        spec("LRN_WIN_S", s.relearn_duration_s, 0.25 * s.duration_s, RELEARN_WINDOW_MAX * s.duration_s),
         spec("LRN_THRESHOLD", s.threshold, 1e-3 * s.threshold, 1e3 * s.threshold),
         spec("MAV_POS_HZ", s.mavlink_position_rate_hz, 0.1, 50.0),
     ]
@@ -92,23 +92,27 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor_sigma,
         sensor_every=s.sensor_every, sensor_seed=s.sensor_seed, steps=steps, realtime=realtime,
         faults=[f for f in s.faults if isinstance(f, FaultSpec)], fault_seed=s.sensor_seed + 1,
+        dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),
                   *(["recorder"] if recording_path else [])])
     estimator = EstimatorConfig(
         dt=s.dt, model=s.estimator_model, mean_motion=s.mean_motion, sigma=s.sensor_sigma, accel_noise=s.accel_noise,
         initial_position_sigma=s.initial_position_sigma, initial_velocity_sigma=s.initial_velocity_sigma,
-        history=history, gate=s.innovation_gate, max_rejections=s.max_rejections)
+        history=history, gate=s.innovation_gate, max_rejections=s.max_rejections,
+        efficiency_sigma=s.efficiency_sigma, efficiency_noise=s.efficiency_noise)
     controller = ControllerConfig(
         dt=s.dt, hold=s.samples_per_command, q=model.E.shape[0], thrust_limit=s.thrust_limit, stale_s=s.stale_s,
         max_position_sigma=s.max_position_sigma, recover_s=s.recover_s, max_gain=s.max_gain,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),
         exploration_frequencies=eta.frequencies.tolist(), exploration_phases=eta.phases.tolist(),
-        barrier_k=k1, lockstep=not realtime, relearn_window_s=s.duration_s)
+        barrier_k=k1, lockstep=not realtime, relearn_window_s=s.relearn_duration_s, transfer_s=s.transfer_s)
     learner = LearnerConfig(
         dt=s.dt, hold=s.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),
         R=s.R.tolist(), Qbar=s.Qbar.tolist(), Rbar=s.Rbar.tolist(), P0=s.P0.tolist(), interval_steps=s.interval_steps,
         threshold=s.threshold, step=s.step, reset_bound=s.reset_bound, max_evaluations=s.max_evaluations,
-        algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations, history=history)
+        algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations, history=history,
+        monitor_steps=round(s.monitor_s * s.sample_rate_hz) // s.samples_per_command * s.samples_per_command,
+        relearn_residual=s.relearn_residual)
     params = ParamsConfig(params=[(p.name, p.value, p.minimum, p.maximum) for p in parameter_specs(s)])
     bridge = None
     if mavlink_url:

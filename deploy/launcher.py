@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -45,7 +46,7 @@ from bus_schema.messages import (
     ViTrace,
 )
 from bus_schema.runtime import BusConfig, BusUnavailableError, Node
-from deploy.closed_loop import docking_summary, expectations_report, gains_report
+from deploy.closed_loop import docking_summary, expectations_report, gains_report, relearn_report
 from deploy.configs import bus_fault_plan, service_configs
 from deploy.expectations import RunFacts
 from deploy.keys import write_private
@@ -87,6 +88,7 @@ class Telemetry:
     events: list[Event] = field(default_factory=list)
     beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, when it last advanced)
     estimates: dict[int, StateEstimate] = field(default_factory=dict)  # by step: a step sent again is kept once
+    releases: dict[int, GainSet] = field(default_factory=dict)  # every gains release, by version
     traces: list[ViTrace] = field(default_factory=list)
 
     def sim_t(self) -> float:
@@ -119,6 +121,9 @@ class Telemetry:
                     self.traces.append(msg)
                 elif attr == "estimates":
                     self.estimates[msg.k] = msg
+                elif attr == "gains":
+                    self.gains = msg
+                    self.releases[msg.version] = msg
                 elif attr == "mode":
                     self.mode = msg.mode
                 else:
@@ -404,6 +409,9 @@ def save_telemetry(run_dir: Path, tm: Telemetry) -> None:
              x=np.array([e.x for e in est], dtype=float).reshape(-1, 6),
              sigma=np.sqrt(np.array([np.diag(np.reshape(e.P, (6, 6))) for e in est], dtype=float).reshape(-1, 6)))
     (run_dir / "vi_trace.json").write_bytes(msgspec.json.encode(traces))
+    with tm.lock:
+        releases = [tm.releases[v] for v in sorted(tm.releases)]
+    (run_dir / "releases.json").write_bytes(msgspec.json.encode(releases))
 
 
 def _recording(run_dir: Path) -> dict[str, Any] | None:
@@ -512,6 +520,15 @@ def _progress_line(tm: Telemetry, s: Scenario, steps: int) -> str:
     return line
 
 
+def _relearn(s: Scenario, tm: Telemetry) -> dict[str, Any]:
+    """The re-learning a watching learner did: when it saw the plant change, when the controller took new gains."""
+    detected = next((e.t for e in tm.events if e.source == "learner" and "plant change detected" in e.text), None)
+    accepted = [(e.t, re.match(r"gains v(\d+) accepted", e.text)) for e in tm.events if e.source == "controller"]
+    swapped = next((t for t, m in accepted if m and int(m.group(1)) > 1), None)
+    releases = [(r.version, np.reshape(r.K, (3, 6)), np.reshape(r.L, (3, r.q))) for r in tm.releases.values()]
+    return relearn_report(s, releases, detected_at_s=detected, swapped_at_s=swapped)
+
+
 def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, codes: dict[str, int], *,
              wall_s: float, live_s: float, restarts: dict[str, list[dict[str, Any]]],
              injected: list[dict[str, Any]]) -> dict[str, Any]:
@@ -526,6 +543,7 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
     return {
         "scenario": s.name,
         **gains_report(K, L, best),
+        **({"relearn": _relearn(s, tm)} if s.monitor_s > 0 else {}),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
         **docking,
         **expectations_report(s, record, docking["docked_at_s"], facts),

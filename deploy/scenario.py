@@ -26,7 +26,7 @@ from bus_schema.messages import MODES, STREAMS
 from deploy.expectations import Expectation
 from deploy.process_faults import RESTARTABLE, ProcessFault
 from numerics.kron import Array
-from sim_bridge.faults import FaultSpec
+from sim_bridge.faults import DYNAMICS_FAULTS, FaultSpec
 from sim_bridge.model import (
     ModelError,
     OutputRegulationModel,
@@ -78,6 +78,12 @@ KEYS: dict[str, str] = {
     "learning.max_evaluations": "cap on evaluations of the VI map; reaching it is reported",
     "learning.pi_max_iterations": "cap on policy-iteration steps for algorithm = \"pi\"",
     "learning.start_s": "adpdock run: the learning window starts this long into the run (the filter settles)",
+    "learning.relearn_duration_s": "length of a re-learning window (operator's or the learner's own), s: the "
+                                   "LRN_WIN_S parameter's starting value, 0.25 to 2 times learning.duration_s",
+    "learning.monitor_s": "after a release the learner checks its value function on each this many seconds of fresh "
+                          "data (the Bellman residual); 0: never",
+    "learning.relearn_residual": "relative Bellman residual on fresh data beyond which (twice in a row) the learner "
+                                 "asks the controller to re-learn",
     "sensor.sigma": "position noise σ per axis, scenario length units",
     "sensor.rate_hz": "position measurements per second; must divide learning.sample_rate_hz",
     "sensor.seed": "seed of the measurement noise",
@@ -87,11 +93,16 @@ KEYS: dict[str, str] = {
     "estimator.initial_velocity_sigma": "prior σ of the velocity at the first measurement",
     "estimator.innovation_gate": "a measurement with χ² innovation d² (3 dof) beyond this is an outlier, not fused",
     "estimator.max_rejections": "outliers in a row after which the filter re-initialises at the measurement",
+    "estimator.efficiency_sigma": "prior σ of each thruster axis's efficiency (delivered / commanded thrust), "
+                                  "estimated by the filter; 0: assumed 1, not estimated",
+    "estimator.efficiency_noise": "how fast the efficiencies may change: random-walk density, 1/√s",
     "controller.thrust_limit": "per-axis saturation of the thrust acceleration",
     "controller.stale_s": "SAFE when the estimate has fused no measurement for this long, s",
     "controller.max_position_sigma": "SAFE when the estimate's position σ exceeds this",
     "controller.recover_s": "healthy this long before SAFE hands back, s",
     "controller.max_gain": "gains with any entry larger than this are refused",
+    "controller.transfer_s": "bumpless transfer: when new gains replace held ones, the command's jump fades out "
+                             "linearly over this long, s (0: at once)",
     "units.length_m": "metres per scenario length unit (1000 for km); ground tools are given metres",
     "mavlink.system_id": "the vehicle's MAVLink system id, 1…255 (its component id is 1)",
     "mavlink.position_rate_hz": "LOCAL_POSITION_NED and telemetry messages per wall-clock second",
@@ -110,7 +121,8 @@ OPTIONAL = {"description", "extends", "exosystem.E", "faults", "expect"}
 FAULT_PARAMS: dict[str, tuple[str, ...]] = {
     "sensor_dropout": (), "sensor_bias": ("bias",), "sensor_outliers": ("rate", "magnitude"),
     "sensor_noise": ("factor",), "thruster_stuck": ("axis", "value"), "thruster_dead": ("axis",),
-    "thrust_efficiency": ("axis", "efficiency"), "clock_stall": ("duration",),
+    "thrust_efficiency": ("axis", "efficiency"), "mass_change": ("ratio",), "mean_motion_error": ("ratio",),
+    "clock_stall": ("duration",),
     "message_loss": ("key", "fraction"), "message_delay": ("key", "delay_s", "jitter_s"),
     "message_garbage": ("key", "fraction"), "service_kill": ("service",), "service_hang": ("service",),
 }
@@ -162,6 +174,9 @@ class Scenario:
     reset_bound: float
     max_evaluations: int
     pi_max_iterations: int
+    relearn_duration_s: float
+    monitor_s: float
+    relearn_residual: float
     learning_start_s: float
     sensor_sigma: float
     sensor_every: int
@@ -172,11 +187,14 @@ class Scenario:
     initial_velocity_sigma: float
     innovation_gate: float
     max_rejections: int
+    efficiency_sigma: float
+    efficiency_noise: float
     thrust_limit: float
     stale_s: float
     max_position_sigma: float
     recover_s: float
     max_gain: float
+    transfer_s: float
     length_m: float
     mavlink_system_id: int
     mavlink_position_rate_hz: float
@@ -209,14 +227,29 @@ class Scenario:
         total = round(self.duration_s * self.sample_rate_hz)
         return total - total % self.samples_per_command
 
-    def model(self) -> OutputRegulationModel:
-        """The plant of this scenario (the oracle's and the simulator's; never the learner's)."""
-        A, B = cw_j2_matrices(self.mean_motion, self.reference_radius_km, self.inclination_deg,
+    def model(self, mean_motion_ratio: float = 1.0) -> OutputRegulationModel:
+        """The plant of this scenario (the oracle's and the simulator's; never the learner's); with a ratio, the
+        plant whose true mean motion is that multiple of the nominal one (a mean_motion_error fault)."""
+        A, B = cw_j2_matrices(self.mean_motion * mean_motion_ratio, self.reference_radius_km, self.inclination_deg,
                               j2=self.j2, earth_radius=self.earth_radius_km)
         try:
             return OutputRegulationModel(A=A, B=B, C=position_output_matrix(), D=self.D, E=self.E, F=self.F)
         except ModelError as exc:
             raise ScenarioError(f"the scenario's matrices do not fit together: {exc}") from exc
+
+
+def changed_model(s: Scenario) -> OutputRegulationModel:
+    """The plant at the end of the run: the scenario's, changed by every plant-changing fault that lasts to the
+    end (thrust_efficiency, mass_change, mean_motion_error): what re-learned gains are judged against."""
+    ratio = math.prod(f.ratio for f in s.faults if f.kind == "mean_motion_error")
+    m = s.model(ratio)
+    gain = np.ones(M)
+    for f in s.faults:
+        if f.kind == "thrust_efficiency" and f.duration is None:
+            gain[f.axis] *= f.efficiency
+        elif f.kind == "mass_change" and f.duration is None:
+            gain /= f.ratio
+    return OutputRegulationModel(A=m.A, B=m.B * gain, C=m.C, D=m.D, E=m.E, F=m.F)
 
 
 def builtin_names() -> list[str]:
@@ -393,6 +426,9 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         reset_bound=r.number("learning.reset_bound", exclusive_minimum=0.0),
         max_evaluations=r.integer("learning.max_evaluations", minimum=1),
         pi_max_iterations=r.integer("learning.pi_max_iterations", minimum=1),
+        relearn_duration_s=r.number("learning.relearn_duration_s", exclusive_minimum=0.0),
+        monitor_s=r.number("learning.monitor_s", minimum=0.0),
+        relearn_residual=r.number("learning.relearn_residual", exclusive_minimum=0.0),
         learning_start_s=r.number("learning.start_s", minimum=0.0),
         sensor_sigma=r.number("sensor.sigma", minimum=0.0),
         sensor_every=round(sensor_every),
@@ -403,11 +439,14 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         initial_velocity_sigma=r.number("estimator.initial_velocity_sigma", exclusive_minimum=0.0),
         innovation_gate=r.number("estimator.innovation_gate", exclusive_minimum=0.0),
         max_rejections=r.integer("estimator.max_rejections", minimum=0),
+        efficiency_sigma=r.number("estimator.efficiency_sigma", minimum=0.0),
+        efficiency_noise=r.number("estimator.efficiency_noise", minimum=0.0),
         thrust_limit=r.number("controller.thrust_limit", exclusive_minimum=0.0),
         stale_s=r.number("controller.stale_s", exclusive_minimum=0.0),
         max_position_sigma=r.number("controller.max_position_sigma", exclusive_minimum=0.0),
         recover_s=r.number("controller.recover_s", minimum=0.0),
         max_gain=r.number("controller.max_gain", exclusive_minimum=0.0),
+        transfer_s=r.number("controller.transfer_s", minimum=0.0),
         length_m=r.number("units.length_m", exclusive_minimum=0.0),
         mavlink_system_id=r.integer("mavlink.system_id", minimum=1, maximum=255),
         mavlink_position_rate_hz=r.number("mavlink.position_rate_hz", minimum=0.1, maximum=50.0),
@@ -426,6 +465,9 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
     if scenario.window_steps()[1] * scenario.dt > scenario.run_duration_s:
         raise ScenarioError(f"run.duration_s = {scenario.run_duration_s:g} s ends before the learning window "
                             f"(learning.start_s + learning.duration_s); lengthen the run")
+    if not 0.25 * scenario.duration_s <= scenario.relearn_duration_s <= 2.0 * scenario.duration_s:
+        raise ScenarioError(f"learning.relearn_duration_s = {scenario.relearn_duration_s:g} s must lie within 0.25 to "
+                            f"2 times learning.duration_s = {scenario.duration_s:g} s")
     if any(f.kind == "clock_stall" for f in scenario.faults) and not scenario.realtime:
         raise ScenarioError("a clock_stall fault stalls the real-time clock; set run.realtime = true")
     if float(np.linalg.norm(scenario.P0, 2)) > scenario.reset_bound:
@@ -463,6 +505,7 @@ FAULT_READERS: dict[str, Callable[[_Reader, str], Any]] = {
     "axis": lambda r, k: r.integer(k, minimum=0, maximum=2),
     "value": lambda r, k: r.number(k),
     "efficiency": lambda r, k: r.number(k, minimum=0.0, maximum=1.0),
+    "ratio": lambda r, k: r.number(k, minimum=0.1, maximum=10.0),
     "key": lambda r, k: r.choice(k, tuple(s for s in STREAMS if "<" not in s)),
     "fraction": lambda r, k: r.number(k, minimum=0.0, maximum=1.0),
     "delay_s": lambda r, k: r.number(k, minimum=0.0, maximum=10.0),
@@ -482,6 +525,8 @@ def _faults(value: Any) -> tuple[FaultSpec | BusFault | ProcessFault, ...]:
         fields: dict[str, Any] = {"kind": kind}
         for param in (p for p in entry if p != "kind"):  # in the order written
             fields[param] = FAULT_READERS[param](r, f"faults[{i}].{param}")
+        if kind in DYNAMICS_FAULTS and "duration" in entry:
+            raise ScenarioError(f"faults[{i}]: {kind} changes the spacecraft from at on; remove duration")
         spec = BusFault if kind in BUS_KINDS else ProcessFault if kind in PROCESS_KINDS else FaultSpec
         faults.append(spec(**fields))
     return tuple(faults)

@@ -40,7 +40,7 @@ ROLES: dict[str, Role] = {
                        serves=("controller/command",), asks=("params/get",)),
     "learner": Role(publishes=("gains", "learner/status", "learner/trace"),
                     subscribes=("exostate", "learner/request", "params"),
-                    asks=("estimator/smoothed", "params/get")),
+                    asks=("estimator/smoothed", "params/get", "controller/command")),
     "mavlink_bridge": Role(subscribes=("telemetry", "controller/mode", "learner/status", "gains", "events",
                                        "heartbeat/*", "params"),
                            asks=("params/get", "params/set", "controller/command")),

@@ -11,6 +11,11 @@ Thruster faults change the thrust the plant applies; the flight software still r
     thruster_stuck      axis ``axis`` delivers ``value`` whatever is commanded
     thruster_dead       axis ``axis`` delivers nothing
     thrust_efficiency   axis ``axis`` delivers ``efficiency`` (0…1) of the command
+    mass_change         the vehicle's mass is ``ratio`` times what it was (docked cargo, fuel burnt): every axis
+                        delivers 1/ratio of the acceleration commanded
+The spacecraft's own dynamics (the plant propagates a changed model from ``at`` on):
+    mean_motion_error   the true orbit's mean motion is ``ratio`` times the nominal one the scenario names
+                        (configs.py hands the plant the changed A)
 The rig's timing (real-time runs only):
     clock_stall         at ``at`` the plant's clock stops for ``duration`` wall seconds, then runs on from where it
                         stopped: no step is skipped and none is hurried to catch up
@@ -26,9 +31,10 @@ import numpy as np
 from numerics.kron import Array
 
 SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_outliers", "sensor_noise")
-THRUSTER_FAULTS = ("thruster_stuck", "thruster_dead", "thrust_efficiency")
+THRUSTER_FAULTS = ("thruster_stuck", "thruster_dead", "thrust_efficiency", "mass_change")
+DYNAMICS_FAULTS = ("mean_motion_error",)
 TIMING_FAULTS = ("clock_stall",)
-WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS + TIMING_FAULTS
+WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS + DYNAMICS_FAULTS + TIMING_FAULTS
 
 
 class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -44,6 +50,7 @@ class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     axis: int = 0
     value: float = 0.0
     efficiency: float = 1.0
+    ratio: float = 1.0
 
     def active(self, t: float) -> bool:
         return self.at <= t and (self.duration is None or t < self.at + self.duration)
@@ -98,4 +105,6 @@ class WorldFaults:
                 u[f.axis] = 0.0
             elif f.kind == "thrust_efficiency":
                 u[f.axis] *= f.efficiency
+            elif f.kind == "mass_change":
+                u /= f.ratio
         return u

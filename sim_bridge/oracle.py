@@ -7,6 +7,7 @@ P* solves the ARE AᵀP + PA + Q − PBR⁻¹BᵀP = 0 (paper eq. ARE), K* = R�
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,3 +96,17 @@ def model_based_vi(model: OutputRegulationModel, Q: Array, R: Array, P0: Array, 
 
     return value_iteration(vi_map, P0, threshold=threshold, step=step, reset_bound=reset_bound,
                            max_evaluations=max_evaluations, callback=callback)
+
+
+def gain_cost(model: OutputRegulationModel, Q: Array, R: Array, K: Array, L: Array) -> dict[str, float]:
+    """What u = −Kx + Lv costs on ``model``: the LQR cost trace P_K (P_K solves the closed loop's Lyapunov equation
+    with Q + KᵀRK; the expected cost from x̄0 ~ N(0, I)), and the steady tracking error per unit exostate,
+    ‖C X_K + F‖₂ with X_K the steady state x = X_K v of the closed loop (0 for the optimal L). Infinite when
+    A − BK is not Hurwitz."""
+    Acl = model.A - model.B @ K
+    if np.max(np.linalg.eigvals(Acl).real) >= 0:
+        return {"cost": math.inf, "tracking_error_gain": math.inf}
+    P_K = scipy.linalg.solve_continuous_lyapunov(Acl.T, -(Q + K.T @ R @ K))
+    # steady state: X E = Acl X + B L + D
+    X_K = scipy.linalg.solve_sylvester(Acl, -model.E, -(model.B @ L + model.D))
+    return {"cost": float(np.trace(P_K)), "tracking_error_gain": float(np.linalg.norm(model.C @ X_K + model.F, 2))}

@@ -159,7 +159,7 @@ def test_relearn_explores_around_the_held_gains_until_new_ones_arrive():
     eta = np.array([0.001, -0.002, 0.003])
     m = tracking(machine(explore=lambda t: eta))
     outcome = m.command("relearn", 140.0)
-    assert outcome.result == "accepted" and outcome.events[-1].endswith("operator re-learn")
+    assert outcome.result == "accepted" and outcome.events[-1].endswith(": re-learn")
     g = good_gains()
     np.testing.assert_allclose(healthy(m, 140.0).u, np.clip(-g.K @ X + g.L @ V + eta, -0.05, 0.05))
     assert m.command("relearn", 141.0).result == "temporarily_rejected"  # one window at a time
@@ -193,3 +193,43 @@ def test_exploration_peak_can_be_retuned():
     t = np.linspace(0, 100, 1001)
     np.testing.assert_allclose([half(x) for x in t], [0.5 * eta(x) for x in t], rtol=1e-12)
     assert not eta.with_peak(0.0)(1.0).any()
+
+
+def test_a_relearn_and_its_new_gains_come_in_without_a_jump_in_thrust():
+    """Bumpless transfer: the re-learn's exploration fades in over transfer_s, and when its gains replace the held
+    ones the difference to the last command fades out over the same time."""
+    from dataclasses import replace
+
+    eta = np.array([0.004, -0.002, 0.001])
+    m = ModeMachine(replace(LIMITS, transfer_s=5.0), np.zeros((3, 6)), lambda t: eta, q=3)
+    x = np.array([0.1, -0.2, 0.05, 0.0, 0.0, 0.0])  # small enough that nothing saturates
+
+    def step(t):
+        return m.step(t, x, P_OK, t, V).u
+
+    healthy(m, 0.0)
+    m.offer_gains(good_gains(), 130.0)
+    g1, g2 = good_gains(), good_gains(version=2, K=0.02 * np.ones((3, 6)), L=0.01 * np.ones((3, 3)))
+    old, new = -g1.K @ x + g1.L @ V, -g2.K @ x + g2.L @ V
+    np.testing.assert_allclose(step(139.98), old)
+    m.command("relearn", 140.0)
+    np.testing.assert_allclose(step(140.0), old)  # the exploration starts from nothing ...
+    np.testing.assert_allclose(step(142.5), old + 0.5 * eta)  # ... and is whole after 5 s
+    np.testing.assert_allclose(step(199.98), old + eta)
+    m.offer_gains(g2, 200.0)
+    np.testing.assert_allclose(step(200.0), old + eta)  # the new gains' first command is the last one given
+    np.testing.assert_allclose(step(202.5), new + 0.5 * (old + eta - new))
+    np.testing.assert_allclose(step(205.0), new)
+    np.testing.assert_allclose(step(205.02), new)
+
+
+def test_the_first_gains_take_over_at_once():
+    """No held gains, nothing to transfer from: the nominal EXPLORE → TRACK is the run it always was."""
+    from dataclasses import replace
+
+    m = ModeMachine(replace(LIMITS, transfer_s=5.0), np.zeros((3, 6)), lambda t: np.full(3, 0.004), q=3)
+    x = np.array([0.1, -0.2, 0.05, 0.0, 0.0, 0.0])
+    m.step(0.0, x, P_OK, 0.0, V)
+    m.offer_gains(good_gains(), 130.0)
+    g = good_gains()
+    np.testing.assert_allclose(m.step(130.0, x, P_OK, 130.0, V).u, -g.K @ x + g.L @ V)

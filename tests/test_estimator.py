@@ -80,3 +80,35 @@ def test_kinematic_model_runs_without_orbital_knowledge():
     np.testing.assert_allclose(e.x[:3], [1.0, 2.0, 3.0], atol=0.01)
     with pytest.raises(ValueError, match="expected step 1"):
         est.step(5, np.zeros(3), None)
+
+
+def test_the_filter_finds_a_thruster_that_lost_thrust_when_asked_to_estimate_efficiency():
+    """A vehicle whose model the filter knows exactly (a double integrator per axis) loses 30 % of its radial thrust
+    at 20 s. With efficiency_sigma the first gated measurement reopens the efficiencies and the filter finds 0.7
+    there and 1 elsewhere, and tracks again; without it, the model stays wrong and so does the estimate."""
+    from services.estimator.core import RelativeStateEstimator
+
+    def fly(efficiency_sigma):
+        est = RelativeStateEstimator(dt=0.01, model="kinematic", mean_motion=0.0, sigma=0.01, accel_noise=1e-6,
+                                     initial_position_sigma=0.05, initial_velocity_sigma=0.05, history=10,
+                                     gate=30.7, max_rejections=10, efficiency_sigma=efficiency_sigma)
+        rng = np.random.default_rng(3)
+        x, u, gated, errors, last = np.zeros(6), np.zeros(3), 0, [], None
+        for k in range(9000):
+            t = k * 0.01
+            z = x[:3] + 0.01 * rng.standard_normal(3) if k % 10 == 0 else None
+            last = est.step(k, u, z)
+            gated += bool(last.rejected)
+            if t >= 60.0:
+                errors.append(np.linalg.norm(last.x[:3] - x[:3]))
+            u = 0.02 * np.sin([0.5 * t, 0.9 * t + 1.0, 1.3 * t + 2.0])
+            applied = u * np.array([0.7, 1.0, 1.0]) if t >= 20.0 else u
+            x = est.F @ x + est.G @ applied
+        return last, gated, max(errors)
+
+    found, gated, err = fly(0.1)
+    np.testing.assert_allclose(found.efficiency, [0.7, 1.0, 1.0], atol=0.05)  # σ_η ≈ 0.02 at this thrust
+    assert err < 0.01 and gated < 20
+    blind, gated_blind, err_blind = fly(0.0)
+    assert blind.efficiency is None, (gated, err, gated_blind, err_blind)
+    assert err_blind > 2 * err, (gated, err, gated_blind, err_blind)

@@ -62,6 +62,32 @@ def test_thruster_faults_change_what_is_applied():
     np.testing.assert_allclose(w.actuate(2.5, u), [0.01, -0.02, 0.0])
     np.testing.assert_allclose(w.actuate(4.5, u), [0.007, -0.02, 0.03])
     np.testing.assert_array_equal(w.actuate(1.5, u), u)
+    heavier = WorldFaults([FaultSpec("mass_change", at=1.0, ratio=1.25)], sigma=0.0, seed=0)
+    np.testing.assert_array_equal(heavier.actuate(0.5, u), u)
+    np.testing.assert_allclose(heavier.actuate(1.5, u), u / 1.25)
+
+
+def test_a_mean_motion_error_changes_the_plant_s_dynamics_from_its_time_on():
+    """The plant propagates the true orbit's A from ``at`` on; what came before is the nominal plant's, exactly."""
+    from dataclasses import replace
+
+    from deploy.configs import service_configs
+    from sim_bridge.plant.node import build as build_plant
+    from sim_bridge.plant.node import change_dynamics
+
+    s = load_scenario("docking")
+    shifted = replace(s, faults=(FaultSpec("mean_motion_error", at=1.0, ratio=1.2),))
+    cfg = service_configs(shifted, steps=300).plant
+    assert cfg.dynamics_changes == [(1.0, s.model(1.2).A.tolist())]
+    nominal, _, _ = build_plant(service_configs(s, steps=300).plant)
+    changed, _, _ = build_plant(cfg)
+    for _ in range(300):
+        change_dynamics(changed, cfg.dynamics_changes)
+        nominal.step(np.full(3, 0.01))
+        changed.step(np.full(3, 0.01))
+        if changed.k == 100:
+            np.testing.assert_array_equal(changed.x, nominal.x)  # t = 1 s: not yet changed
+    assert not np.allclose(changed.x, nominal.x, rtol=0, atol=1e-9)
 
 
 def estimator(max_rejections: int = 3) -> RelativeStateEstimator:
@@ -122,6 +148,8 @@ NEGATIVE = {
     "fault-thruster-dead": ('[[faults]]\nkind = "thruster_dead"\nat = 140.0\naxis = 2\n', "docked by the end"),
     "fault-thrust-efficiency": ('[[faults]]\nkind = "thrust_efficiency"\nat = 140.0\naxis = 0\nefficiency = 0.0\n',
                                 "docked by the end"),
+    "fault-mass-change": ('[[faults]]\nkind = "mass_change"\nat = 140.0\nratio = 10.0\n', "docked by the end"),
+    "fault-mean-motion-error": ('[[faults]]\nkind = "mean_motion_error"\nat = 0.0\nratio = 8.0\n', "docked by the end"),
 }
 
 

@@ -145,3 +145,33 @@ def test_trajectory_validation():
         Trajectory(t, np.full((5, 6), np.nan), np.zeros((4, 3)), np.zeros((5, 8)))
     with pytest.raises(LearningError, match="uniform"):
         Trajectory(np.array([0, 1, 3, 4, 5.0]), np.zeros((5, 6)), np.zeros((4, 3)), np.zeros((5, 8)))
+
+
+def test_fresh_data_miss_the_value_function_only_when_the_plant_changed():
+    """The Bellman residual of learned P on 10 s of fresh flight: ~0 on the plant it was learned on, large once
+    the radial thruster delivers 70 %; no rank condition needed, the same inputs fly both."""
+    from deploy.learn import fly_learning_window, learn_from
+    from deploy.scenario import load_scenario
+    from services.learner.core import Trajectory, bellman_residual
+    from sim_bridge.model import OutputRegulationModel
+    from sim_bridge.plant.core import Plant
+
+    s = load_scenario("docking")
+    lc = learn_from(s, fly_learning_window(s))
+    m = s.model()
+    weak = OutputRegulationModel(A=m.A, B=m.B @ np.diag([0.7, 1.0, 1.0]), C=m.C, D=m.D, E=m.E, F=m.F)
+
+    def residual(model):
+        plant = Plant(model, s.dt, np.array([0.5, -10.0, 0.2, 0.0, 0.01, 0.0]), s.v0)
+        x, v, u = [plant.x], [plant.v], []
+        for k in range(1000):
+            command = -lc.K @ plant.x + lc.L @ plant.v + 0.01 * np.sin([0.3 * k * s.dt, 0.7 * k * s.dt, 1.1 * k * s.dt])
+            u.append(command if k % 2 == 0 else u[-1])
+            plant.step(u[-1])
+            x.append(plant.x)
+            v.append(plant.v)
+        traj = Trajectory(t=np.arange(1001) * s.dt, x=np.array(x), u=np.array(u), v=np.array(v), hold=2)
+        return bellman_residual(traj, lc.P, lc.prediction, s.R, s.interval_steps)
+
+    same, changed = residual(m), residual(weak)
+    assert same < 1e-8 and changed > 1e-4 and changed > 1e5 * same, (same, changed)

@@ -50,6 +50,7 @@ class ControllerLimits:
     max_position_sigma: float  # SAFE when the estimate's position σ (largest axis) exceeds this
     recover_s: float  # healthy this long before leaving SAFE
     max_gain: float  # gains with any |entry| above this are refused
+    transfer_s: float = 0.0  # new gains replacing held ones: the command's jump fades out over this long
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,9 @@ class ModeMachine:
         self.healthy_since: float | None = None
         self.operator_hold = False  # an abort holds SAFE until resume
         self.awaiting_gains = True  # a learning window is open: the first one from the start
+        self.last_u: Array | None = None  # the last command given (the bumpless transfer starts from it)
+        self.explore_from = 0.0  # when the open re-learn began: its exploration fades in from there
+        self.transfer: tuple[float | None, Array | None] | None = None  # (start t, u_old − u_new) of a swap
 
     def command(self, name: str, t: float) -> CommandOutcome:
         """An operator command at time t: "abort", "resume" or "relearn"."""
@@ -122,7 +126,8 @@ class ModeMachine:
             if self.awaiting_gains:
                 return CommandOutcome("temporarily_rejected", "a learning window is already open")
             self.awaiting_gains = True
-            events = self._enter(Mode.EXPLORE, "operator re-learn", t)
+            self.explore_from = t
+            events = self._enter(Mode.EXPLORE, "re-learn", t)
             return CommandOutcome("accepted", "exploring on the held gains until new ones are validated", events)
         raise ValueError(f"unknown operator command {name!r}")
 
@@ -142,6 +147,8 @@ class ModeMachine:
             return events
         if self.gains is not None and g.version <= self.gains.version:
             return [f"gains v{g.version} ignored: not newer than v{self.gains.version}"]
+        if self.gains is not None and self.limits.transfer_s > 0:
+            self.transfer = (None, None)  # the next command starts the fade from the last one given
         self.gains = g
         events = [f"gains v{g.version} accepted"]
         if self.mode is Mode.EXPLORE:
@@ -171,14 +178,35 @@ class ModeMachine:
                 events += self._enter(target, f"healthy for {self.limits.recover_s:g} s", t)
         u = np.zeros(3)
         if self.mode is Mode.EXPLORE and self.gains is not None:  # re-learning: explore around the held gains
-            u = -self.gains.K @ x_hat + self.gains.L @ v + self.exploration(t)
+            # bumpless too: the exploration fades in over transfer_s instead of starting at its full value
+            ramp = min(1.0, (t - self.explore_from) / self.limits.transfer_s) if self.limits.transfer_s > 0 else 1.0
+            u = -self.gains.K @ x_hat + self.gains.L @ v + ramp * self.exploration(t)
         elif self.mode is Mode.EXPLORE:
             u = -self.K0 @ x_hat + self.exploration(t)
         elif self.mode is Mode.TRACK:
             assert self.gains is not None  # TRACK is entered only with validated gains
             u = -self.gains.K @ x_hat + self.gains.L @ v
-        return StepResult(u=np.clip(u, -self.limits.thrust_limit, self.limits.thrust_limit), mode=self.mode,
-                          events=events)
+            u = self._bumpless(t, u)
+        if self.mode is not Mode.TRACK:
+            self.transfer = None  # SAFE or exploring again: nothing left to fade
+        u = np.clip(u, -self.limits.thrust_limit, self.limits.thrust_limit)
+        self.last_u = u
+        return StepResult(u=u, mode=self.mode, events=events)
+
+    def _bumpless(self, t: float, u: Array) -> Array:
+        """Bumpless transfer: at the first command of new gains, the difference to the last command (the old
+        gains', exploration included) is added and then faded out linearly over transfer_s."""
+        if self.transfer is None:
+            return u
+        start, offset = self.transfer
+        if start is None:
+            start, offset = t, (np.zeros_like(u) if self.last_u is None else self.last_u - u)
+            self.transfer = (start, offset)
+        fade = 1.0 - (t - start) / self.limits.transfer_s
+        if fade <= 0:
+            self.transfer = None
+            return u
+        return u + fade * offset
 
     def _health_problem(self, t, x_hat, P, estimate_t, v) -> str | None:
         if x_hat is None or estimate_t is None:

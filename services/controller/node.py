@@ -60,6 +60,7 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     barrier_k: int  # the learning window's last step: lockstep waits here for the learner
     lockstep: bool
     relearn_window_s: float  # length of a window opened by an operator's re-learn
+    transfer_s: float = 0.0  # bumpless transfer when new gains replace held ones
     barrier_timeout_s: float = 120.0
     gains_path: str = ""  # the learner's last release: a restarted controller flies it instead of exploring
 
@@ -67,7 +68,7 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
 def build(cfg: ControllerConfig) -> ModeMachine:
     limits = ControllerLimits(thrust_limit=cfg.thrust_limit, stale_s=cfg.stale_s,
                               max_position_sigma=cfg.max_position_sigma, recover_s=cfg.recover_s,
-                              max_gain=cfg.max_gain)
+                              max_gain=cfg.max_gain, transfer_s=cfg.transfer_s)
     eta = ExplorationSignal(np.array(cfg.exploration_amplitudes), np.array(cfg.exploration_frequencies),
                             np.array(cfg.exploration_phases))
     return ModeMachine(limits, np.array(cfg.K0), eta, cfg.q)

@@ -7,6 +7,12 @@ on one of two process models:
 * ``"cw"``: the nominal Clohessy–Wiltshire model for a given mean motion (no J2): flight software may know
   its nominal orbit; the learner still never sees a model.
 
+With ``efficiency_sigma`` > 0 the filter also estimates each thruster axis's efficiency η (the acceleration
+delivered per unit commanded, nominally 1) as a random walk: x_{k+1} = F x_k + G diag(u_k) η_k. The input is
+known, so the model stays linear, with a transition matrix that changes with u. A thruster that loses thrust
+then shows as η drifting from 1, instead of as a model error that gates every measurement; the learner, which
+sees only commanded thrust, learns the changed B from the states this filter reconstructs.
+
 The smoother is the Rauch–Tung–Striebel backward pass *with the input* in the prediction,
 x_{k+1|k} = F x_{k|k} + G u_k. filterpy 2.0's ``rts_smoother`` predicts with F x alone; on a thrusting
 vehicle that made its output two orders of magnitude worse than the filter's (shared/NOTES.md).
@@ -59,6 +65,7 @@ class Estimate:
     P: Array  # (6, 6) its covariance
     measured: bool  # a measurement was fused at this step
     rejected: str = ""  # why this step's measurement was not fused (the innovation gate), or ""
+    efficiency: Array | None = None  # (3,) estimated thrust efficiency per axis (None: not estimated)
 
 
 @dataclass(frozen=True)
@@ -79,15 +86,22 @@ class RelativeStateEstimator:
 
     def __init__(self, *, dt: float, model: str, mean_motion: float, sigma: float, accel_noise: float,
                  initial_position_sigma: float, initial_velocity_sigma: float, history: int,
-                 gate: float = math.inf, max_rejections: int = 10) -> None:
+                 gate: float = math.inf, max_rejections: int = 10, efficiency_sigma: float = 0.0,
+                 efficiency_noise: float = 0.0) -> None:
         A, B = process_model(model, mean_motion)
         self.F, self.G = zoh(A, B, dt)
-        self.kf = KalmanFilter(dim_x=6, dim_z=3, dim_u=3)
-        self.kf.F, self.kf.B = self.F, self.G
-        self.kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        self.efficiency = efficiency_sigma > 0  # the augmented filter: [x; η]
+        dim = 9 if self.efficiency else 6
+        self.kf = KalmanFilter(dim_x=dim, dim_z=3, dim_u=3)
+        self.kf.F, self.kf.B = self._transition(np.zeros(3)), np.zeros((dim, 3))
+        if not self.efficiency:
+            self.kf.B = self.G
+        self.kf.H = np.hstack([np.eye(3), np.zeros((3, dim - 3))])
         self.kf.R = sigma**2 * np.eye(3)
-        self.kf.Q = white_acceleration_noise(A, B, dt, accel_noise**2)
-        self.P_initial = np.diag([initial_position_sigma**2] * 3 + [initial_velocity_sigma**2] * 3)
+        Q = white_acceleration_noise(A, B, dt, accel_noise**2)
+        self.kf.Q = scipy.linalg.block_diag(Q, efficiency_noise**2 * dt * np.eye(3)) if self.efficiency else Q
+        self.P_initial = np.diag([initial_position_sigma**2] * 3 + [initial_velocity_sigma**2] * 3
+                                 + [efficiency_sigma**2] * (dim - 6))
         self.k = -1  # the last step filtered; −1 before the first measurement
         # Innovation gate: a measurement whose squared Mahalanobis distance d² = yᵀS⁻¹y exceeds ``gate`` (χ², 3
         # degrees of freedom) is an outlier and not fused. After ``max_rejections`` in a row the filter, not the
@@ -101,6 +115,12 @@ class RelativeStateEstimator:
     def started(self) -> bool:
         return self.k >= 0
 
+    def _transition(self, u: Array) -> Array:
+        """The step's transition matrix: F, or with the efficiencies [[F, G diag(u)], [0, I]] (η held)."""
+        if not self.efficiency:
+            return self.F
+        return np.block([[self.F, self.G * np.asarray(u, dtype=float)], [np.zeros((3, 6)), np.eye(3)]])
+
     def step(self, k: int, u_prev: Array, z: Array | None) -> Estimate:
         """Advance to step k: predict with ``u_prev`` (held over [t_{k−1}, t_k)), then fuse ``z`` if given.
 
@@ -112,9 +132,12 @@ class RelativeStateEstimator:
         if not self.started:
             if z is None:
                 raise ValueError("the estimator starts at its first measurement")
-            self.kf.x = np.concatenate([z, np.zeros(3)])
+            self.kf.x = np.concatenate([z, np.zeros(3), np.ones(3) if self.efficiency else []])
             self.kf.P = self.P_initial.copy()
             u_prev = np.zeros(3)
+        elif self.efficiency:
+            self.kf.F = self._transition(u_prev)  # the thrust enters through F: x += G diag(u) η
+            self.kf.predict()
         else:
             self.kf.predict(u=u_prev)
         prior = (np.asarray(u_prev, dtype=float).copy(), self.kf.x.copy(), self.kf.P.copy())
@@ -124,12 +147,21 @@ class RelativeStateEstimator:
             d2 = float(y @ np.linalg.solve(self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R, y))
             if d2 > self.gate:
                 self.rejections += 1
+                if self.efficiency:
+                    # The model, not the sensor, may be what went wrong: a thruster that lost thrust looks like
+                    # this. Reopen the efficiencies' uncertainty so the next measurements can move them. (Reopening
+                    # the velocity's too was tried: on thrust-loss it re-learned K to 5e-3 instead of 4e-4.)
+                    self.kf.P[6:, :6] = self.kf.P[:6, 6:] = 0.0
+                    self.kf.P[6:, 6:] = self.P_initial[6:, 6:]
+                P_eta = self.kf.P[6:, 6:].copy()
                 if self.rejections <= self.max_rejections:
                     rejected = f"innovation d² = {d2:.3g} beyond the gate {self.gate:g} ({self.rejections} in a row)"
                     z = None
                 else:  # the filter is lost, not the sensor: start again from the measurement
                     self.kf.x = np.concatenate([z, self.kf.x[3:]])
                     self.kf.P = self.P_initial.copy()
+                    if self.efficiency:  # what was learned of the thrusters is not what went wrong
+                        self.kf.P[6:, 6:] = P_eta
                     rejected = f"re-initialised at the measurement after {self.max_rejections} gated in a row"
                     self.rejections = 0
             else:
@@ -139,7 +171,8 @@ class RelativeStateEstimator:
         self.k = k
         x, P = self.kf.x.copy(), self.kf.P.copy()
         self._history.append((*prior, x, P))
-        return Estimate(k=k, x=x, P=P, measured=z is not None, rejected=rejected)
+        return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
+                        efficiency=x[6:] if self.efficiency else None)
 
     def smooth(self, k0: int, k1: int) -> SmoothedWindow:
         """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring)."""
@@ -151,8 +184,9 @@ class RelativeStateEstimator:
         u, xp, Pp = u[1:], xp[1:], Pp[1:]  # the prediction into step i+1, with the input held before it
         xs, Ps = xf.copy(), Pf.copy()
         for i in range(len(xf) - 2, -1, -1):
-            # x_{i+1|i} = F x_{i|i} + G u_i is what the filter predicted; the gain C_i = P_i|i Fᵀ P_{i+1|i}⁻¹.
-            C = np.linalg.solve(Pp[i].T, (Pf[i] @ self.F.T).T).T
+            # x_{i+1|i} = F x_{i|i} + G u_i is what the filter predicted; the gain C_i = P_i|i F_iᵀ P_{i+1|i}⁻¹.
+            F = self._transition(u[i])
+            C = np.linalg.solve(Pp[i].T, (Pf[i] @ F.T).T).T
             xs[i] = xf[i] + C @ (xs[i + 1] - xp[i])
             Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i]) @ C.T
-        return SmoothedWindow(k0=k0, x=xs, P=Ps, u=u)
+        return SmoothedWindow(k0=k0, x=xs[:, :6], P=Ps[:, :6, :6], u=u)

@@ -36,13 +36,16 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     history: int
     gate: float  # χ² (3 degrees of freedom) beyond which a measurement is an outlier
     max_rejections: int  # gated in a row before the filter re-initialises at the measurement
+    efficiency_sigma: float = 0.0  # > 0: the thrust efficiency per axis is estimated too
+    efficiency_noise: float = 0.0
 
 
 def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
     return RelativeStateEstimator(dt=cfg.dt, model=cfg.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
                                   accel_noise=cfg.accel_noise, initial_position_sigma=cfg.initial_position_sigma,
                                   initial_velocity_sigma=cfg.initial_velocity_sigma, history=cfg.history,
-                                  gate=cfg.gate, max_rejections=cfg.max_rejections)
+                                  gate=cfg.gate, max_rejections=cfg.max_rejections,
+                                  efficiency_sigma=cfg.efficiency_sigma, efficiency_noise=cfg.efficiency_noise)
 
 
 def run(args) -> int:

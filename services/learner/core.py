@@ -234,6 +234,9 @@ class LearnedController:
     rank: int  # min over j of rank Θ_j
     rank_required: int
     intervals: int
+    # Θ_0⁺ δ_0 vecs(P): [vecs(AᵀP + PA); vec(K); vec(DᵀP)] as the window's data fit them, what the learned value
+    # function predicts of any fresh data (see bellman_residual)
+    prediction: Array | None = None
     pi_iterations: int | None = None  # set when algorithm = "pi"
 
 
@@ -319,7 +322,21 @@ def value_iteration_from_data(
     X, U = regulator_equations_from_data(basis, S, B_hat, D_hat, Qbar, Rbar)
     return LearnedController(K=K, L=U + K @ X, P=P, X=X, U=U, B_hat=B_hat, D_hat=D_hat, vi=vi, rank=rank,
                              rank_required=rank_required(n, m, q), intervals=ints.intervals,
-                             pi_iterations=pi_iterations)
+                             pi_iterations=pi_iterations, prediction=solvers[0].solve(dms[0].delta @ vecs(P)))
+
+
+def bellman_residual(traj: Trajectory, P: Array, prediction: Array, R: Array, interval_steps: int) -> float:
+    """How far fresh data miss a learned value function: ‖Θ y − δ vecs(P)‖ / ‖δ vecs(P)‖ over the intervals of
+    ``traj``, with y the learning window's ``prediction`` for P.
+
+    Along any trajectory of the plant the data were learned on, x(t_l+1)ᵀPx(t_l+1) − x(t_l)ᵀPx(t_l) equals Θ y
+    interval by interval (whatever the input, exploring or not), so this is small up to noise; when the plant
+    changes (B, A or D) it is not. No rank condition: a few seconds of tracking are enough."""
+    ints = interval_integrals(traj, interval_steps)
+    dm = data_matrices(ints, np.zeros((traj.x.shape[1], traj.v.shape[1])))
+    observed = dm.delta @ vecs(P)
+    scale = float(np.linalg.norm(observed))
+    return float(np.linalg.norm(theta(dm, R) @ prediction - observed)) / scale if scale > 0 else 0.0
 
 
 def _disturbance_block(ls: LeastSquares, delta: Array, P: Array, n: int, m: int, q: int) -> Array:

@@ -9,6 +9,13 @@ the controller) opens a new window; the exostates of the last ``history`` steps 
 
 Each release is written atomically to ``gains_path``: a restarted learner reads it back and does not learn the
 answered window again (the controller, restarted, reads the same file).
+
+With ``monitor_steps`` it watches its own prediction after each release: every ``monitor_steps`` it asks for
+the smoothed window just flown and measures how far it misses the learned value function (the Bellman
+residual, :func:`services.learner.core.bellman_residual`). Twice beyond ``relearn_residual`` in a row means the
+spacecraft is no longer the one the gains were learned on: it says so in an event and asks the controller to
+re-learn (``controller/command`` relearn), which explores around the held gains over a new window and swaps
+the next release in without a jump in thrust.
 """
 
 from __future__ import annotations
@@ -24,16 +31,18 @@ import numpy as np
 
 from bus_schema.messages import (
     TRACE_MAX,
+    CommandResult,
     Exostate,
     GainSet,
     InvalidMessageError,
     LearnerStatus,
+    OperatorCommand,
     RelearnRequest,
     SmoothedTrajectory,
     SmoothRequest,
     ViTrace,
 )
-from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, log, service_main
+from bus_schema.runtime import NoAnswerError, Node, QueryRefusedError, bus_config, load_config, log, service_main
 from numerics.value_iteration import ViCallback
 from services.common.params import ParamsFollower
 from services.common.persist import reload_gains, save_gains
@@ -42,6 +51,7 @@ from services.learner.core import (
     LearningError,
     Trajectory,
     ValueTrace,
+    bellman_residual,
     value_iteration_from_data,
 )
 
@@ -70,6 +80,8 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     history: int  # exostate steps kept for windows an operator may still open (the estimator keeps as many)
     query_timeout_s: float = 30.0
     gains_path: str = ""  # the last release, kept across a restart ("" keeps nothing)
+    monitor_steps: int = 0  # after a release, check the value function on each this many fresh steps (0: never)
+    relearn_residual: float = 0.05  # the relative Bellman residual beyond which (twice running) it asks to re-learn
 
 
 def learn_trajectory(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
@@ -126,6 +138,9 @@ class Learner:
         self.v: dict[int, list[float]] = {}
         self.latest_k = -1
         self.last_report = -1.0
+        self.watch: tuple[np.ndarray, np.ndarray] | None = None  # (P, its prediction) of the release in flight
+        self.next_check = 0  # the step at which the next fresh window closes
+        self.beyond = 0  # checks in a row beyond relearn_residual
 
     def reload(self) -> str | None:
         """A restart: the persisted release answers the window it was learned on; nothing is learned again.
@@ -158,6 +173,8 @@ class Learner:
             self.v = {k: x for k, x in self.v.items() if k > msg.k - self.cfg.history}
         k0, k1 = self.window
         if self.done:
+            if self.watch is not None and msg.k >= self.next_check:
+                self.check(msg.k, msg.t)
             return
         if msg.t - self.last_report >= 1.0:
             self.last_report = msg.t
@@ -217,6 +234,47 @@ class Learner:
         self.status(k, t, "published", evaluations=lc.vi.evaluations, residual=lc.vi.residual,
                     message=lc.vi.stop_reason)
         self.node.event(0 if lc.vi.converged else 1, f"gains v{self.version} published: {lc.vi.stop_reason}")
+        if self.cfg.monitor_steps > 0 and lc.prediction is not None:
+            self.watch, self.beyond = (lc.P, lc.prediction), 0
+            self.next_check = k + self.cfg.monitor_steps
+
+    def check(self, k: int, t: float) -> None:
+        """The Bellman residual of the release in flight on the last monitor_steps steps; past the threshold twice
+        in a row, ask to re-learn."""
+        assert self.watch is not None
+        hold, n = self.cfg.hold, self.cfg.monitor_steps
+        k1 = k - k % hold
+        k0 = k1 - n
+        self.next_check = k + n
+        try:
+            window = fetch_window(self.node, self.cfg, (k0, k1))
+        except (LearningError, InvalidMessageError) as exc:
+            self.node.event(1, f"value function not checked at t = {t:.2f} s: {exc}")
+            return
+        steps = k1 - k0
+        traj = Trajectory(t=(k0 + np.arange(steps + 1)) * self.cfg.dt, x=np.array(window.x).reshape(steps + 1, 6),
+                          u=np.array(window.u).reshape(steps, 3), v=np.array([self.v[j] for j in range(k0, k1 + 1)]),
+                          hold=hold)
+        P, prediction = self.watch
+        residual = bellman_residual(traj, P, prediction, np.array(self.cfg.R), self.cfg.interval_steps)
+        self.node.note("value checks", "beyond" if residual > self.cfg.relearn_residual else "within")
+        log(SERVICE, "info", "value function checked", k=k, t=round(t, 3), residual=residual)
+        self.beyond = self.beyond + 1 if residual > self.cfg.relearn_residual else 0
+        if self.beyond < 2:
+            return
+        self.node.event(1, f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains "
+                           f"v{self.version} by {100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} %) "
+                           "twice in a row; asking to re-learn")
+        try:
+            answer: CommandResult = self.node.query("controller/command",
+                                                    OperatorCommand(command="relearn", source=SERVICE), timeout_s=5.0)
+        except (QueryRefusedError, NoAnswerError, InvalidMessageError) as exc:
+            self.node.event(1, f"re-learn not asked: {exc}")
+            return
+        if answer.result == "accepted":
+            self.watch = None  # the next release is watched instead
+        else:
+            self.node.event(1, f"re-learn {answer.result}: {answer.reason}")
 
 
 def run(args) -> int:

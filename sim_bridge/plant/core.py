@@ -41,6 +41,12 @@ class Plant:
     def t(self) -> float:
         return self.k * self.dt
 
+    def change_dynamics(self, A: Array) -> None:
+        """The spacecraft's own dynamics change (a dynamics fault): propagate with A from the next step on."""
+        m = self.model
+        self.model = OutputRegulationModel(A=np.asarray(A, dtype=float), B=m.B, C=m.C, D=m.D, E=m.E, F=m.F)
+        self.Phi, self.Gamma = zoh_discretise(self.model, self.dt)
+
     def step(self, u: Array) -> None:
         """Hold ``u`` over [t_k, t_{k+1}) and advance to step k+1."""
         u = np.asarray(u, dtype=float)

@@ -54,6 +54,15 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     start_timeout_s: float = 60.0
     command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
     resend_s: float = 0.05  # lockstep: wall seconds without command k before step k's messages are sent again
+    # dynamics faults: from simulated time at_s the plant propagates with this A (row-major n×n)
+    dynamics_changes: list[tuple[float, list[list[float]]]] = msgspec.field(default_factory=list)
+
+
+def change_dynamics(plant: Plant, changes: list[tuple[float, list[list[float]]]]) -> None:
+    """Apply the dynamics change due at the plant's time, if any (each once: it comes due on one step)."""
+    for at, A in changes:
+        if at <= plant.t < at + plant.dt:
+            plant.change_dynamics(np.array(A))
 
 
 def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor, WorldFaults]:
@@ -154,6 +163,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
             wait = start + (k + 1) * cfg.dt - time.monotonic()
             if wait > 0:
                 time.sleep(wait)  # pacing to the wall clock is this mode's purpose
+        change_dynamics(plant, cfg.dynamics_changes)
         plant.step(applied)
     log(SERVICE, "info", "finished", steps=plant.k, deadline_misses=misses, resent_steps=resent)
     node.event(0, f"plant finished after {plant.k} steps, {misses} deadline misses, {resent} steps sent again")
