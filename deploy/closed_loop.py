@@ -12,6 +12,7 @@ per step is the bus protocol's, so the two agree bit for bit on a lockstep run:
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,6 +97,29 @@ def gains_report(K: Array | None, L: Array | None, best: Optimum) -> dict[str, A
     return {"K": K.tolist(), "L": L.tolist(),
             "errors": {"K": max_abs(K, best.K), "L": max_abs(L, best.L)},
             "relative_errors": {"K": relative_error(K, best.K), "L": relative_error(L, best.L)}}
+
+
+PLANT_CHANGES = ("thrust_efficiency", "mass_change", "mean_motion_error")  # world faults that change the plant itself
+
+
+def truth_report(s: Scenario, K: Array | None, L: Array | None) -> dict[str, Any]:
+    """On the nonlinear truth: the learned gains against the linear oracle's, and what each costs on the linear
+    model (gain_cost), the only plant with matrices to judge a gain by."""
+    model = s.model()
+    best = optimum(model, s.Q, s.R, s.Qbar, s.Rbar)
+    costs = {"linear_oracle": gain_cost(model, s.Q, s.R, best.K, best.L)}
+    if K is not None and L is not None:
+        costs["learned"] = gain_cost(model, s.Q, s.R, K, L)
+    return {"truth": s.truth, **gains_report(K, L, best), "costs": costs}
+
+
+def relearn_times(events: list[tuple[float, str, str]]) -> tuple[float | None, float | None]:
+    """(when the learner saw the plant change, when the controller took gains after the first) from the run's
+    events (t, source, text); None where it did not happen."""
+    detected = next((t for t, src, text in events if src == "learner" and "plant change detected" in text), None)
+    accepted = [(t, re.match(r"gains v(\d+) accepted", text)) for t, src, text in events if src == "controller"]
+    swapped = next((t for t, m in accepted if m and int(m.group(1)) > 1), None)
+    return detected, swapped
 
 
 def relearn_report(s: Scenario, releases: list[tuple[int, Array, Array]], detected_at_s: float | None,
@@ -186,6 +210,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     docking = docking_summary(s, arrays)
     return {"scenario": s.name, **gains_report(K, L, best),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
+            **({"nonlinear": truth_report(s, K, L)} if s.truth == "nonlinear" else {}),
             **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
             "mode": Mode(controller.mode).name,
             "events": log.events, "sim_s": steps * s.dt, "log": arrays}

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import msgspec
 
 from bus_schema.faults import BusFault, BusFaultPlan
-from deploy.scenario import Scenario, scenario_json
+from deploy.scenario import Scenario, orbit_of, scenario_json
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamSpec
 from services.controller.node import ControllerConfig
@@ -93,6 +93,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         sensor_every=s.sensor_every, sensor_seed=s.sensor_seed, steps=steps, realtime=realtime,
         faults=[f for f in s.faults if isinstance(f, FaultSpec)], fault_seed=s.sensor_seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
+        orbit=list(orbit_of(s)) if s.truth == "nonlinear" else [],
         wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),
                   *(["recorder"] if recording_path else [])])
     estimator = EstimatorConfig(

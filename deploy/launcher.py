@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -46,7 +45,14 @@ from bus_schema.messages import (
     ViTrace,
 )
 from bus_schema.runtime import BusConfig, BusUnavailableError, Node
-from deploy.closed_loop import docking_summary, expectations_report, gains_report, relearn_report
+from deploy.closed_loop import (
+    docking_summary,
+    expectations_report,
+    gains_report,
+    relearn_report,
+    relearn_times,
+    truth_report,
+)
 from deploy.configs import bus_fault_plan, service_configs
 from deploy.expectations import RunFacts
 from deploy.keys import write_private
@@ -412,6 +418,9 @@ def save_telemetry(run_dir: Path, tm: Telemetry) -> None:
     with tm.lock:
         releases = [tm.releases[v] for v in sorted(tm.releases)]
     (run_dir / "releases.json").write_bytes(msgspec.json.encode(releases))
+    with tm.lock:
+        events = list(tm.events)
+    (run_dir / "events.json").write_bytes(msgspec.json.encode(events))
 
 
 def _recording(run_dir: Path) -> dict[str, Any] | None:
@@ -521,10 +530,9 @@ def _progress_line(tm: Telemetry, s: Scenario, steps: int) -> str:
 
 
 def _relearn(s: Scenario, tm: Telemetry) -> dict[str, Any]:
-    """The re-learning a watching learner did: when it saw the plant change, when the controller took new gains."""
-    detected = next((e.t for e in tm.events if e.source == "learner" and "plant change detected" in e.text), None)
-    accepted = [(e.t, re.match(r"gains v(\d+) accepted", e.text)) for e in tm.events if e.source == "controller"]
-    swapped = next((t for t, m in accepted if m and int(m.group(1)) > 1), None)
+    """The re-learning a watching learner did: every release, when it saw the plant change, when the controller
+    took new gains."""
+    detected, swapped = relearn_times([(e.t, e.source, e.text) for e in tm.events])
     releases = [(r.version, np.reshape(r.K, (3, 6)), np.reshape(r.L, (3, r.q))) for r in tm.releases.values()]
     return relearn_report(s, releases, detected_at_s=detected, swapped_at_s=swapped)
 
@@ -544,6 +552,7 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
         "scenario": s.name,
         **gains_report(K, L, best),
         **({"relearn": _relearn(s, tm)} if s.monitor_s > 0 else {}),
+        **({"nonlinear": truth_report(s, K, L)} if s.truth == "nonlinear" else {}),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
         **docking,
         **expectations_report(s, record, docking["docked_at_s"], facts),

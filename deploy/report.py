@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from bus_schema.messages import MODES
-from deploy.closed_loop import docking_summary
+from deploy.closed_loop import PLANT_CHANGES, docking_summary, relearn_report, relearn_times
 from deploy.scenario import Scenario, ScenarioError, scenario_from_json
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
@@ -62,6 +62,8 @@ class RunData:
     traces: list[Trace] = field(default_factory=list)
     K: Array | None = None  # the last gains release (None: nothing learned)
     L: Array | None = None
+    releases: list[tuple[int, Array, Array]] = field(default_factory=list)  # every release: (version, K, L)
+    events: list[tuple[float, str, str]] = field(default_factory=list)  # (t, source, text)
 
 
 class ReportError(ScenarioError):
@@ -95,7 +97,15 @@ def load_run_dir(folder: Path) -> RunData:
     gains, _ignored = reload_gains(str(folder / "gains.json"))
     if gains is not None:
         data.K, data.L = np.reshape(gains.K, (3, 6)), np.reshape(gains.L, (3, gains.q))
+    if (folder / "releases.json").is_file():
+        data.releases = [_release(g) for g in json.loads((folder / "releases.json").read_text())]
+    if (folder / "events.json").is_file():
+        data.events = [(e["t"], e["source"], e["text"]) for e in json.loads((folder / "events.json").read_text())]
     return data
+
+
+def _release(g: dict[str, Any]) -> tuple[int, Array, Array]:
+    return int(g["version"]), np.reshape(g["K"], (3, 6)), np.reshape(g["L"], (3, g["q"]))
 
 
 def _trace(msg: dict[str, Any]) -> Trace:
@@ -120,6 +130,8 @@ def load_recording(path: Path) -> RunData:
     by_stream: dict[str, dict[int, dict]] = {}
     traces: list[Trace] = []
     gains = None
+    releases: dict[int, tuple[int, Array, Array]] = {}
+    events: list[tuple[float, str, str]] = []
     prefix = f"adpdock/{metadata.get('vehicle', '')}/"
     for key, _kind, msg in messages:
         stream = key.removeprefix(prefix)
@@ -127,6 +139,9 @@ def load_recording(path: Path) -> RunData:
             traces.append(_trace(msg))
         elif stream == "gains":
             gains = msg
+            releases[msg["version"]] = _release(msg)
+        elif stream == "events":
+            events.append((msg["t"], msg["source"], msg["text"]))
         elif stream in ("truth", "exostate", "cmd/thrust", "estimate"):
             by_stream.setdefault(stream, {})[msg["k"]] = msg  # a step sent again is the same step
     truth = by_stream.get("truth", {})
@@ -144,7 +159,7 @@ def load_recording(path: Path) -> RunData:
                    est_k=est_k, est_x=np.array([est[k]["x"] for k in est_k]).reshape(-1, 6),
                    est_sigma=np.sqrt(np.array([np.diag(np.reshape(est[k]["P"], (6, 6))) for k in est_k])
                                      ).reshape(-1, 6),
-                   traces=traces)
+                   traces=traces, releases=[releases[v] for v in sorted(releases)], events=events)
     if gains is not None:
         data.K, data.L = np.reshape(gains["K"], (3, 6)), np.reshape(gains["L"], (3, gains["q"]))
     return data
@@ -343,6 +358,21 @@ def write_report(data: RunData, out_dir: Path) -> Path:
         f"<tr><th>{name}</th><td>{_matrix_html(r['learned'])}</td><td>{_matrix_html(r['oracle'])}</td>"
         f"<td>{_number(r['max_abs_error'])}</td><td>{_number(r['relative_error'])}</td></tr>"
         for name, r in table.items())
+    relearn = ""
+    if len(data.releases) > 1 or any(f.kind in PLANT_CHANGES for f in s.faults):
+        rl = relearn_report(s, data.releases, *relearn_times(data.events))
+        names = {"old": f"first release (v{data.releases[0][0]})" if data.releases else "first release",
+                 "new": f"last release (v{data.releases[-1][0]})" if data.releases else "last release",
+                 "oracle": "oracle of the changed plant", "nominal_model": "model-based gains of the nominal model"}
+        rows = "".join(f"<tr><th>{names[k]}</th><td>{c['cost']:.6g}</td><td>{c['tracking_error_gain']:.3e}</td></tr>"
+                       for k, c in rl["costs"].items())
+        when = (f"plant change detected at t = {_number(rl['detected_at_s'])} s, new gains taken at t = "
+                f"{_number(rl['swapped_at_s'])} s; last release against the changed plant's oracle: K "
+                f"{_number(rl['relative_errors'] and rl['relative_errors']['K'])}, L "
+                f"{_number(rl['relative_errors'] and rl['relative_errors']['L'])} relative")
+        relearn = (f"<h2>Re-learning: what each controller costs on the changed plant</h2><p>{html.escape(when)}</p>"
+                   "<table><tr><th></th><th>LQR cost trace P<sub>K</sub></th><th>steady tracking error per unit "
+                   f"exostate ‖C X<sub>K</sub> + F‖</th></tr>{rows}</table>")
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>adpdock report: {html.escape(s.name)}</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}} img{{max-width:100%}}
@@ -353,6 +383,7 @@ table.m td{{border:none;font-family:monospace}} figcaption{{color:#444;margin-bo
 <h2>Learned gains against the oracle (model-based optimum)</h2>
 <table><tr><th></th><th>learned</th><th>oracle</th><th>max |learned − oracle|</th><th>relative error</th></tr>
 {gain_rows}</table>
+{relearn}
 <h2>Figures</h2>
 {''.join(sections)}
 </body></html>

@@ -57,6 +57,8 @@ KEYS: dict[str, str] = {
     "model.D": "\"paper\" (the paper's J2 columns, needs q = 8) or a 6×q matrix",
     "model.F": "\"paper\" (F = [I3 0]) or a 3×q matrix; the tracking error is e = Cx + Fv",
     "plant.initial_state": "x(0) = [x, y, z, ẋ, ẏ, ż] in the Hill frame, scenario units",
+    "plant.truth": "\"linear\" (the CW+J2 model, exactly) or \"nonlinear\" (chief and deputy as two bodies with J2, "
+                   "sim_bridge/nonlinear.py)",
     "cost.Q": "state weight: a number (that multiple of I6) or a 6×6 matrix",
     "cost.R": "input weight: a number (that multiple of I3) or a 3×3 matrix",
     "cost.Qbar": "Problem 1 weight on X: a number or a 6×6 matrix",
@@ -79,7 +81,8 @@ KEYS: dict[str, str] = {
     "learning.pi_max_iterations": "cap on policy-iteration steps for algorithm = \"pi\"",
     "learning.start_s": "adpdock run: the learning window starts this long into the run (the filter settles)",
     "learning.relearn_duration_s": "length of a re-learning window (operator's or the learner's own), s: the "
-                                   "LRN_WIN_S parameter's starting value, 0.25 to 2 times learning.duration_s",
+                                   "LRN_WIN_S parameter's starting value, 0.25 to 2 times learning.duration_s "
+                                   "(default: learning.duration_s)",
     "learning.monitor_s": "after a release the learner checks its value function on each this many seconds of fresh "
                           "data (the Bellman residual); 0: never",
     "learning.relearn_residual": "relative Bellman residual on fresh data beyond which (twice in a row) the learner "
@@ -115,7 +118,7 @@ KEYS: dict[str, str] = {
               "deploy/process_faults.py), at (s), duration (s, default: to the end), and the kind's parameters",
     "expect": "[[expect]] tables: kind (see deploy/expectations.py), an optional name, and the kind's parameters",
 }
-OPTIONAL = {"description", "extends", "exosystem.E", "faults", "expect"}
+OPTIONAL = {"description", "extends", "exosystem.E", "faults", "expect", "learning.relearn_duration_s"}
 
 # [[faults]] and [[expect]]: the parameters each kind takes (beyond kind, at, duration / name)
 FAULT_PARAMS: dict[str, tuple[str, ...]] = {
@@ -126,6 +129,7 @@ FAULT_PARAMS: dict[str, tuple[str, ...]] = {
     "message_loss": ("key", "fraction"), "message_delay": ("key", "delay_s", "jitter_s"),
     "message_garbage": ("key", "fraction"), "service_kill": ("service",), "service_hang": ("service",),
 }
+TRUTHS = ("linear", "nonlinear")
 BUS_KINDS = ("message_loss", "message_delay", "message_garbage")
 PROCESS_KINDS = ("service_kill", "service_hang")
 EXPECT_PARAMS: dict[str, tuple[str, ...]] = {
@@ -154,6 +158,7 @@ class Scenario:
     D: Array
     F: Array
     x0: Array
+    truth: str
     Q: Array
     R: Array
     Qbar: Array
@@ -250,6 +255,13 @@ def changed_model(s: Scenario) -> OutputRegulationModel:
         elif f.kind == "mass_change" and f.duration is None:
             gain /= f.ratio
     return OutputRegulationModel(A=m.A, B=m.B * gain, C=m.C, D=m.D, E=m.E, F=m.F)
+
+
+def orbit_of(s: Scenario) -> tuple[float, float, float, float, float]:
+    """The nonlinear truth's orbit in scenario length units: (radius, inclination rad, μ = n²r³, J2, Earth radius)."""
+    per_km = 1000.0 / s.length_m
+    r = s.reference_radius_km * per_km
+    return (r, math.radians(s.inclination_deg), s.mean_motion**2 * r**3, s.j2, s.earth_radius_km * per_km)
 
 
 def builtin_names() -> list[str]:
@@ -406,6 +418,7 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         D=D,
         F=F,
         x0=r.vector("plant.initial_state", length=N),
+        truth=r.choice("plant.truth", TRUTHS),
         Q=r.weight("cost.Q", N, definite=False),
         R=r.weight("cost.R", M),
         Qbar=r.weight("cost.Qbar", N),
@@ -426,7 +439,8 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         reset_bound=r.number("learning.reset_bound", exclusive_minimum=0.0),
         max_evaluations=r.integer("learning.max_evaluations", minimum=1),
         pi_max_iterations=r.integer("learning.pi_max_iterations", minimum=1),
-        relearn_duration_s=r.number("learning.relearn_duration_s", exclusive_minimum=0.0),
+        relearn_duration_s=(r.number("learning.relearn_duration_s", exclusive_minimum=0.0)
+                            if "learning.relearn_duration_s" in flat else r.number("learning.duration_s")),
         monitor_s=r.number("learning.monitor_s", minimum=0.0),
         relearn_residual=r.number("learning.relearn_residual", exclusive_minimum=0.0),
         learning_start_s=r.number("learning.start_s", minimum=0.0),
@@ -468,6 +482,9 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
     if not 0.25 * scenario.duration_s <= scenario.relearn_duration_s <= 2.0 * scenario.duration_s:
         raise ScenarioError(f"learning.relearn_duration_s = {scenario.relearn_duration_s:g} s must lie within 0.25 to "
                             f"2 times learning.duration_s = {scenario.duration_s:g} s")
+    if scenario.truth == "nonlinear" and any(f.kind in DYNAMICS_FAULTS for f in scenario.faults):
+        raise ScenarioError("a mean_motion_error changes the linear plant's A; the nonlinear truth's dynamics are its "
+                            "orbit's: set plant.truth = \"linear\" or drop the fault")
     if any(f.kind == "clock_stall" for f in scenario.faults) and not scenario.realtime:
         raise ScenarioError("a clock_stall fault stalls the real-time clock; set run.realtime = true")
     if float(np.linalg.norm(scenario.P0, 2)) > scenario.reset_bound:

@@ -145,9 +145,9 @@ def _stderr_on_a_terminal(*args: str) -> tuple[int, str]:
 
 
 def test_long_commands_show_a_live_line_on_a_terminal_and_nothing_when_piped():
-    code, shown = _stderr_on_a_terminal("bench", "--only", "vi")
+    code, shown = _stderr_on_a_terminal("bench", "--quick", "--only", "vi")
     assert code == 0
     assert "[1/1] vi: " in shown and "\r\x1b[K" in shown  # the live line, redrawn in place and cleared
-    piped = run_cli("bench", "--only", "vi", "--json")
+    piped = run_cli("bench", "--quick", "--only", "vi", "--json")
     assert piped.returncode == 0 and piped.stderr == ""
     assert set(json.loads(piped.stdout)) >= {"machine", "vi"}

@@ -27,6 +27,7 @@ from bus_schema.messages import Exostate, Measurement, ThrustCommand, Truth
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from sim_bridge.faults import FaultSpec, WorldFaults
 from sim_bridge.model import OutputRegulationModel
+from sim_bridge.nonlinear import Orbit, TwoBodyPlant
 from sim_bridge.plant.core import Plant, PositionSensor
 
 SERVICE = "plant"
@@ -56,6 +57,8 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     resend_s: float = 0.05  # lockstep: wall seconds without command k before step k's messages are sent again
     # dynamics faults: from simulated time at_s the plant propagates with this A (row-major n×n)
     dynamics_changes: list[tuple[float, list[list[float]]]] = msgspec.field(default_factory=list)
+    # the nonlinear truth (sim_bridge/nonlinear.py): (radius, inclination rad, μ, J2, Earth radius); empty: linear
+    orbit: list[float] = msgspec.field(default_factory=list)
 
 
 def change_dynamics(plant: Plant, changes: list[tuple[float, list[list[float]]]]) -> None:
@@ -65,9 +68,11 @@ def change_dynamics(plant: Plant, changes: list[tuple[float, list[list[float]]]]
             plant.change_dynamics(np.array(A))
 
 
-def build(cfg: PlantConfig) -> tuple[Plant, PositionSensor, WorldFaults]:
+def build(cfg: PlantConfig) -> tuple[Plant | TwoBodyPlant, PositionSensor, WorldFaults]:
     model = OutputRegulationModel(**{name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"})
-    return (Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)),
+    plant = (TwoBodyPlant(model, Orbit(*cfg.orbit), cfg.dt, np.array(cfg.x0), np.array(cfg.v0)) if cfg.orbit
+             else Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)))
+    return (plant,
             PositionSensor(cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed),
             WorldFaults(cfg.faults, cfg.sensor_sigma, cfg.fault_seed))
 

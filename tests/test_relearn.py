@@ -1,0 +1,56 @@
+"""Adaptive for real: the thrust-loss scenario on real processes over Zenoh. The learner sees the plant change in its
+own prediction, asks to re-learn, and the new gains, learned without the changed model, match the changed plant's
+oracle and come in without a jump in thrust."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.launcher import run_mission
+from deploy.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def thrust_loss(tmp_path_factory):
+    s = load_scenario("thrust-loss")
+    return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"))
+
+
+def test_the_change_is_detected_and_the_relearned_gains_are_the_changed_plant_s(thrust_loss):
+    s, r = thrust_loss
+    fault = s.faults[0].at
+    rl = r["relearn"]
+    assert set(rl) >= {"K", "L", "reference", "detected_at_s", "swapped_at_s"}
+    assert fault < rl["detected_at_s"] < fault + 30.0  # within 30 s of the loss, from 5 s checks
+    assert rl["swapped_at_s"] >= rl["detected_at_s"] + s.relearn_duration_s - 0.1
+    assert rl["relative_errors"]["K"] < 0.01 and rl["relative_errors"]["L"] < 0.01  # the issue's 1 %
+    assert rl["versions"] == [1, 2] and r["passed"], r["expectations"]
+    # the change matters: the changed plant's optimum is far more than 1 % from the healthy one's
+    changed, healthy = np.array(rl["reference"]["K"]), np.array(r["reference"]["K"])
+    assert np.linalg.norm(changed - healthy) / np.linalg.norm(healthy) > 0.05
+
+
+def test_the_new_gains_cost_what_the_oracle_costs_and_the_old_ones_more(thrust_loss):
+    costs = thrust_loss[1]["relearn"]["costs"]
+    assert costs["new"]["cost"] == pytest.approx(costs["oracle"]["cost"], rel=1e-4)
+    assert costs["old"]["cost"] > costs["new"]["cost"] and costs["nominal_model"]["cost"] > costs["new"]["cost"]
+    # the old L tracks the port with a steady error; the new one almost not
+    assert costs["old"]["tracking_error_gain"] > 20 * costs["new"]["tracking_error_gain"]
+
+
+def test_no_jump_in_thrust_when_the_relearn_starts_or_its_gains_come_in(thrust_loss):
+    s, r = thrust_loss
+    rec = np.load(Path(r["run_dir"]) / "record.npz")
+    t, du = rec["t"], np.abs(np.diff(rec["u"], axis=0)).max(axis=1)
+
+    def largest_step_near(when):
+        near = np.abs(t[1:] - when) < 0.1
+        return du[near].max()
+
+    rl = r["relearn"]
+    assert largest_step_near(rl["detected_at_s"]) < 2e-3 and largest_step_near(rl["swapped_at_s"]) < 2e-3
+    # the teeth: the first gains (nothing held before them) take over at once, a jump of most of the limit
+    assert largest_step_near(s.window_steps()[1] * s.dt) > 10 * 2e-3
