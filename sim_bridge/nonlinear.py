@@ -133,8 +133,9 @@ class TwoBodyPlant:
             raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
         y0 = np.concatenate([self.chief, self.offset])
         scale = np.concatenate([np.full(6, self.orbit.radius * 1e-12), np.full(6, 1e-12)])
+        # first_step: one step per sample is within the tolerances here, and skips the step-size guess's evaluations
         sol = scipy.integrate.solve_ivp(self.rhs, (0.0, self.dt), y0, method="DOP853", rtol=RTOL, atol=scale,
-                                        args=(u, self._v))
+                                        args=(u, self._v), first_step=self.dt)
         if not sol.success:
             raise RuntimeError(f"the nonlinear plant failed to propagate step {self.k}: {sol.message}")
         y = sol.y[:, -1]

@@ -214,12 +214,14 @@ def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
     code is 1."""
     bad = tmp_path / "no-safe.toml"
     bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n[run]\nduration_s = 170.0\n')
-    proc = run_cli("faults", "fault-sensor-bias", str(bad), "--json", "--runs-dir", str(tmp_path / "runs"))
+    bias = tmp_path / "bias-240.toml"  # 20 s past where its last expectation starts (CI time)
+    bias.write_text('extends = "fault-sensor-bias"\n[run]\nduration_s = 240.0\n')
+    proc = run_cli("faults", str(bias), str(bad), "--json", "--runs-dir", str(tmp_path / "runs"))
     assert proc.returncode == 1, proc.stderr
     results = json.loads(proc.stdout)
-    assert [r["scenario"] for r in results] == ["fault-sensor-bias", "no-safe"]
+    assert [r["scenario"] for r in results] == ["bias-240", "no-safe"]
     assert results[0]["passed"] and results[0]["kind"] == "sensor_bias", results[0]
-    assert results[0]["published"]["plant"]["sensor"] >= 30000 and results[0]["recorded"] is None
+    assert results[0]["published"]["plant"]["sensor"] >= 24000 and results[0]["recorded"] is None
     assert not results[1]["passed"]
     failed = [e for e in results[1]["expectations"] if not e["passed"]]
     assert failed[0]["name"] == "SAFE within 0.6 s of the dropout" and "never SAFE" in failed[0]["observed"]

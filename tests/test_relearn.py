@@ -9,18 +9,36 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.launcher import run_mission
+from bus_schema.messages import Event, GainSet, OperatorCommand
+from bus_schema.runtime import BusConfig, Node
+from deploy.launcher import free_port
 from deploy.scenario import load_scenario
+from tests.support import fly, wait_until
 
 
 @pytest.fixture(scope="module")
 def thrust_loss(tmp_path_factory):
+    """The thrust-loss run, with an operator on the bus asking the controller what an operator may (the same
+    controller/command the learner asks to re-learn): (scenario, summary, the operator's answers)."""
     s = load_scenario("thrust-loss")
-    return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"))
+    port = free_port()
+    thread, result = fly(s, runs_dir=tmp_path_factory.mktemp("runs"), hub_port=port)
+    releases: list[GainSet] = []
+    detected: list[Event] = []
+    with Node("operator", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as operator:
+        operator.subscribe("gains", GainSet, releases.append)
+        operator.subscribe("events", Event, lambda e: detected.append(e) if "plant change" in e.text else None)
+        wait_until(lambda: releases or not thread.is_alive(), 120, "gains v1")
+        resume = operator.query("controller/command", OperatorCommand(command="resume", source="test"), 5.0)
+        wait_until(lambda: detected or not thread.is_alive(), 120, "the learner to see the change")
+        relearn = operator.query("controller/command", OperatorCommand(command="relearn", source="test"), 5.0)
+    thread.join(timeout=180)
+    assert not thread.is_alive() and "error" not in result, result.get("error")
+    return s, result, {"resume": resume, "relearn": relearn}
 
 
 def test_the_change_is_detected_and_the_relearned_gains_are_the_changed_plant_s(thrust_loss):
-    s, r = thrust_loss
+    s, r, _ = thrust_loss
     fault = s.faults[0].at
     rl = r["relearn"]
     assert set(rl) >= {"K", "L", "reference", "detected_at_s", "swapped_at_s"}
@@ -42,7 +60,7 @@ def test_the_new_gains_cost_what_the_oracle_costs_and_the_old_ones_more(thrust_l
 
 
 def test_no_jump_in_thrust_when_the_relearn_starts_or_its_gains_come_in(thrust_loss):
-    s, r = thrust_loss
+    s, r, _ = thrust_loss
     rec = np.load(Path(r["run_dir"]) / "record.npz")
     t, du = rec["t"], np.abs(np.diff(rec["u"], axis=0)).max(axis=1)
 
@@ -54,3 +72,10 @@ def test_no_jump_in_thrust_when_the_relearn_starts_or_its_gains_come_in(thrust_l
     assert largest_step_near(rl["detected_at_s"]) < 2e-3 and largest_step_near(rl["swapped_at_s"]) < 2e-3
     # the teeth: the first gains (nothing held before them) take over at once, a jump of most of the limit
     assert largest_step_near(s.window_steps()[1] * s.dt) > 10 * 2e-3
+
+
+def test_an_operator_on_the_bus_is_answered_by_the_same_mode_machine(thrust_loss):
+    """resume with nothing aborted is denied; a re-learn while the learner's window is open is turned away."""
+    answers = thrust_loss[2]
+    assert answers["resume"].result == "denied", answers["resume"]
+    assert answers["relearn"].result == "temporarily_rejected" and "already open" in answers["relearn"].reason
