@@ -321,6 +321,10 @@ def gains_table(data: RunData) -> dict[str, Any]:
     return rows
 
 
+def _seconds(x: float | None) -> str:
+    return "— (never)" if x is None else f"{x:.2f} s"
+
+
 def _number(x: float | None) -> str:
     return "—" if x is None else f"{x:.3e}"
 
@@ -366,8 +370,8 @@ def write_report(data: RunData, out_dir: Path) -> Path:
                  "oracle": "oracle of the changed plant", "nominal_model": "model-based gains of the nominal model"}
         rows = "".join(f"<tr><th>{names[k]}</th><td>{c['cost']:.6g}</td><td>{c['tracking_error_gain']:.3e}</td></tr>"
                        for k, c in rl["costs"].items())
-        when = (f"plant change detected at t = {_number(rl['detected_at_s'])} s, new gains taken at t = "
-                f"{_number(rl['swapped_at_s'])} s; last release against the changed plant's oracle: K "
+        when = (f"plant change detected at t = {_seconds(rl['detected_at_s'])}, new gains taken at t = "
+                f"{_seconds(rl['swapped_at_s'])}; last release against the changed plant's oracle: K "
                 f"{_number(rl['relative_errors'] and rl['relative_errors']['K'])}, L "
                 f"{_number(rl['relative_errors'] and rl['relative_errors']['L'])} relative")
         relearn = (f"<h2>Re-learning: what each controller costs on the changed plant</h2><p>{html.escape(when)}</p>"
