@@ -419,6 +419,11 @@ def _target(t: dict[str, Any]) -> str:
     return f"**target**: {t['what']}: {_f(t['value'])} against {_f(t['limit'])} — {verdict}"
 
 
+def _table(head: list[str], rows: list[list[str]]) -> list[str]:
+    """A Markdown table: the header, the rule, one line per row of cells."""
+    return [f"| {' | '.join(head)} |", "|" + "---|" * len(head), *(f"| {' | '.join(cells)} |" for cells in rows)]
+
+
 def markdown(report: dict[str, Any], figures: dict[str, str] | None = None) -> str:
     """The report as Markdown tables (what ``adpdock bench`` prints and BENCHMARKS.md holds); ``figures`` maps a
     section to the image shown under its table."""
@@ -428,107 +433,100 @@ def markdown(report: dict[str, Any], figures: dict[str, str] | None = None) -> s
            f"scipy {m['scipy']}; {m['date']}; {'--quick' if report['quick'] else 'full'} run. Every ratio's "
            "baseline was measured in the same run on the same machine.", ""]
 
-    def image(name: str) -> None:
+    def section(name: str, text: str, table: list[str], after: list[str]) -> None:
+        out.extend([*([""] if len(out) > 2 else []), f"## {name}", "", text, "", *table, *after])
         if name in figures:
             out.extend(["", f"![{name}]({figures[name]})"])
 
     if "learning_vs_noise" in report:
         r = report["learning_vs_noise"]
-        out += ["## learning_vs_noise", "",
+        section("learning_vs_noise",
                 "Max relative gain error (K and L) of the docking scenario's learned controller against the oracle, "
                 "learning from the window's filtered estimates and from its RTS-smoothed ones; the baseline learns "
-                "from the same window's true states.", "",
-                "| sensor σ [m] | filtered K | filtered L | smoothed K | smoothed L | exact (baseline) | "
-                "smoothed ÷ exact |", "|---|---|---|---|---|---|---|"]
-        for row in r["rows"]:
-            f, s, e = row["filtered"], row["smoothed"], row["exact"]
-            out.append(f"| {row['sigma']:g} | {_f(f['K'])} | {_f(f['L'])} | {_f(s['K'])} | {_f(s['L'])} | "
-                       f"{_f(e['max'])} | {_f(row['smoothed_over_exact'], '.2g')} |")
-        out += ["", _target(r["target"])]
-        image("learning_vs_noise")
+                "from the same window's true states.",
+                _table(["sensor σ [m]", "filtered K", "filtered L", "smoothed K", "smoothed L", "exact (baseline)",
+                        "smoothed ÷ exact"],
+                       [[f"{row['sigma']:g}", _f(row["filtered"]["K"]), _f(row["filtered"]["L"]),
+                         _f(row["smoothed"]["K"]), _f(row["smoothed"]["L"]), _f(row["exact"]["max"]),
+                         _f(row["smoothed_over_exact"], ".2g")] for row in r["rows"]]),
+                ["", _target(r["target"])])
     if "vi" in report:
         r = report["vi"]
         p, f = r["paper"], r["fast"]
-        out += ["", "## vi", "",
+        same_ms = f["wall_s_to_same_accuracy"] and f["wall_s_to_same_accuracy"] * 1e3
+        section("vi",
                 f"Data-driven VI on the `{r['scenario']}` scenario: the paper's ε_k = 1/k against the adaptive step, "
-                "to the same accuracy (relative ‖P − P*‖).", "",
-                "| step | evaluations | wall | relative ‖P − P*‖ |", "|---|---|---|---|",
-                f"| paper ε_k = 1/k (cap) | {p['evaluations']} | {p['wall_s'] * 1e3:.1f} ms | "
-                f"{p['relative_P_error']:.2e} |",
-                f"| adaptive, to the same accuracy | {_f(f['evaluations_to_same_accuracy'])} | "
-                f"{_f(f['wall_s_to_same_accuracy'] and f['wall_s_to_same_accuracy'] * 1e3, '.2f')} ms | "
-                f"≤ {p['relative_P_error']:.2e} |",
-                f"| adaptive, to its threshold | {f['evaluations_to_threshold']} | "
-                f"{f['wall_s_to_threshold'] * 1e3:.2f} ms | {f['relative_P_error_at_threshold']:.2e} |", "",
-                f"Paper step ÷ adaptive step to the same accuracy: {_f(r['ratio_evaluations'], '.0f')}× the "
-                f"evaluations, {_f(r['ratio_wall'], '.0f')}× the wall time."]
+                "to the same accuracy (relative ‖P − P*‖).",
+                _table(["step", "evaluations", "wall", "relative ‖P − P*‖"],
+                       [["paper ε_k = 1/k (cap)", str(p["evaluations"]), f"{p['wall_s'] * 1e3:.1f} ms",
+                         f"{p['relative_P_error']:.2e}"],
+                        ["adaptive, to the same accuracy", _f(f["evaluations_to_same_accuracy"]),
+                         f"{_f(same_ms, '.2f')} ms", f"≤ {p['relative_P_error']:.2e}"],
+                        ["adaptive, to its threshold", str(f["evaluations_to_threshold"]),
+                         f"{f['wall_s_to_threshold'] * 1e3:.2f} ms", f"{f['relative_P_error_at_threshold']:.2e}"]]),
+                ["", f"Paper step ÷ adaptive step to the same accuracy: {_f(r['ratio_evaluations'], '.0f')}× the "
+                     f"evaluations, {_f(r['ratio_wall'], '.0f')}× the wall time."])
     if "learner_vs_are" in report:
         r = report["learner_vs_are"]
-        out += ["", "## learner_vs_are", "",
+        section("learner_vs_are",
                 "The data-driven VI solve (what replaces the ARE) and the whole learning step (interval integrals, "
                 "a least-squares factorisation per basis matrix X_j, Problem 1 from data), over scipy's "
-                "`solve_continuous_are` on the same model (medians).", "",
-                "| scenario | ARE | VI solve | ÷ ARE | learning step | ÷ ARE | intervals | rel K err | rel L err |",
-                "|---|---|---|---|---|---|---|---|---|"]
-        for row in r["rows"]:
-            out.append(f"| {row['scenario']} | {row['are_s'] * 1e3:.3f} ms | {row['vi_solve_s'] * 1e3:.2f} ms | "
-                       f"{row['vi_solve_over_are']:.1f}× | {row['learn_total_s'] * 1e3:.0f} ms | "
-                       f"{row['learn_total_over_are']:.0f}× | {row['intervals']} | {row['relative_K_error']:.1e} | "
-                       f"{row['relative_L_error']:.1e} |")
-        out += ["", _target(r["target"])]
+                "`solve_continuous_are` on the same model (medians).",
+                _table(["scenario", "ARE", "VI solve", "÷ ARE", "learning step", "÷ ARE", "intervals", "rel K err",
+                        "rel L err"],
+                       [[row["scenario"], f"{row['are_s'] * 1e3:.3f} ms", f"{row['vi_solve_s'] * 1e3:.2f} ms",
+                         f"{row['vi_solve_over_are']:.1f}×", f"{row['learn_total_s'] * 1e3:.0f} ms",
+                         f"{row['learn_total_over_are']:.0f}×", str(row["intervals"]),
+                         f"{row['relative_K_error']:.1e}", f"{row['relative_L_error']:.1e}"] for row in r["rows"]]),
+                ["", _target(r["target"])])
     if "latency_ms" in report:
         r = report["latency_ms"]
         z = r["raw_zenoh_round_trip_ms"]
-        out += ["", "## latency_ms", "",
+        section("latency_ms",
                 "Real time: wall time from the plant publishing step k's measurement to holding command k "
                 "(plant → estimator → controller → plant, three hops). Baseline: the raw Zenoh round trip "
-                f"(two hops, 120 B, no codec): p50 {z['p50']:.3f} ms, p99 {z['p99']:.3f} ms.", "",
-                "| rate | steps | p50 | p99 | max | deadline misses | p50 ÷ raw 3-hop floor |",
-                "|---|---|---|---|---|---|---|"]
-        for hz, row in r["rates_hz"].items():
-            out.append(f"| {hz} Hz | {row['steps']} | {_f(row.get('latency_ms_p50'))} ms | "
-                       f"{_f(row.get('latency_ms_p99'))} ms | {_f(row.get('latency_ms_max'))} ms | "
-                       f"{row['deadline_misses']} | {_f(row['p50_over_raw_floor'], '.1f')}× |")
-        out += ["", _target(r["target"])]
-        image("latency_ms")
+                f"(two hops, 120 B, no codec): p50 {z['p50']:.3f} ms, p99 {z['p99']:.3f} ms.",
+                _table(["rate", "steps", "p50", "p99", "max", "deadline misses", "p50 ÷ raw 3-hop floor"],
+                       [[f"{hz} Hz", str(row["steps"]), f"{_f(row.get('latency_ms_p50'))} ms",
+                         f"{_f(row.get('latency_ms_p99'))} ms", f"{_f(row.get('latency_ms_max'))} ms",
+                         str(row["deadline_misses"]), f"{_f(row['p50_over_raw_floor'], '.1f')}×"]
+                        for hz, row in r["rates_hz"].items()]),
+                ["", _target(r["target"])])
     if "lockstep" in report:
         r = report["lockstep"]
-        out += ["", "## lockstep", "",
-                f"Docking at {r['rate_hz']:g} Hz, {r['simulated_s']:g} s simulated, as fast as the processes go.", "",
-                "| run | simulated s per wall s |", "|---|---|",
-                f"| every service its own process over Zenoh | {r['multi_process_x_realtime']:.1f}× |",
-                f"| the same cores in one process (baseline) | {r['in_process_x_realtime']:.0f}× |",
-                f"| ratio | {r['ratio_multi_to_in_process']:.3f} |", "",
-                f"Start-up (left out above): {r['startup_s']:.1f} s.", "", _target(r["target"])]
+        section("lockstep",
+                f"Docking at {r['rate_hz']:g} Hz, {r['simulated_s']:g} s simulated, as fast as the processes go.",
+                _table(["run", "simulated s per wall s"],
+                       [["every service its own process over Zenoh", f"{r['multi_process_x_realtime']:.1f}×"],
+                        ["the same cores in one process (baseline)", f"{r['in_process_x_realtime']:.0f}×"],
+                        ["ratio", f"{r['ratio_multi_to_in_process']:.3f}"]]),
+                ["", f"Start-up (left out above): {r['startup_s']:.1f} s.", "", _target(r["target"])])
     if "scale_vehicles" in report:
         r = report["scale_vehicles"]
-        out += ["", "## scale_vehicles", "",
+        section("scale_vehicles",
                 f"N vehicles on one bus in real time at {r['rate_hz']:g} Hz for {r['wall_s']:g} s "
                 "(`adpdock run --vehicles N`, each its own processes under adpdock/<vehicle>-i/). CPU is each "
-                "vehicle's processes' own, start-up left out; per simulated second it is the share of one core.", "",
-                "| vehicles | steps | p50 | p99 | p99 ÷ 1 vehicle | deadline misses | CPU per vehicle | "
-                "CPU s per sim s |", "|---|---|---|---|---|---|---|---|"]
-        for row in r["rows"]:
-            out.append(f"| {row['vehicles']} | {row['steps']} | {_f(row['latency_ms_p50'])} ms | "
-                       f"{_f(row['latency_ms_p99'])} ms | {_f(row['p99_over_one_vehicle'], '.2f')} | "
-                       f"{row['deadline_misses']} | {row['cpu_s_per_vehicle']:.2f} s | "
-                       f"{row['cpu_per_sim_s_per_vehicle']:.3f} |")
-        out += ["", _target(r["target"])]
-        image("scale_vehicles")
+                "vehicle's processes' own, start-up left out; per simulated second it is the share of one core.",
+                _table(["vehicles", "steps", "p50", "p99", "p99 ÷ 1 vehicle", "deadline misses", "CPU per vehicle",
+                        "CPU s per sim s"],
+                       [[str(row["vehicles"]), str(row["steps"]), f"{_f(row['latency_ms_p50'])} ms",
+                         f"{_f(row['latency_ms_p99'])} ms", _f(row["p99_over_one_vehicle"], ".2f"),
+                         str(row["deadline_misses"]), f"{row['cpu_s_per_vehicle']:.2f} s",
+                         f"{row['cpu_per_sim_s_per_vehicle']:.3f}"] for row in r["rows"]]),
+                ["", _target(r["target"])])
     if "scale_learner" in report:
         r = report["scale_learner"]
-        out += ["", "## scale_learner", "",
+        section("scale_learner",
                 "Algorithm 2 on synthetic plants (n/2 damped, coupled oscillators with a thruster each, position "
                 "outputs; q exosystem states), twice the intervals the rank condition needs, exact states. Peak "
-                "memory by tracemalloc; the baseline is scipy's ARE on the same plant.", "",
-                "| n | m | q | unknowns | intervals | evaluations | learning step | peak memory | ARE | ÷ ARE | "
-                "rel K err |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-        for row in r["rows"]:
-            out.append(f"| {row['n']} | {row['m']} | {row['q']} | {row['unknowns']} | {row['intervals']} | "
-                       f"{row['evaluations']} | {row['learn_s'] * 1e3:.0f} ms | {row['peak_mb']:.1f} MB | "
-                       f"{row['are_s'] * 1e3:.2f} ms | {row['learn_over_are']:.0f}× | "
-                       f"{row['relative_K_error']:.1e} |")
-        image("scale_learner")
+                "memory by tracemalloc; the baseline is scipy's ARE on the same plant.",
+                _table(["n", "m", "q", "unknowns", "intervals", "evaluations", "learning step", "peak memory", "ARE",
+                        "÷ ARE", "rel K err"],
+                       [[str(row["n"]), str(row["m"]), str(row["q"]), str(row["unknowns"]), str(row["intervals"]),
+                         str(row["evaluations"]), f"{row['learn_s'] * 1e3:.0f} ms", f"{row['peak_mb']:.1f} MB",
+                         f"{row['are_s'] * 1e3:.2f} ms", f"{row['learn_over_are']:.0f}×",
+                         f"{row['relative_K_error']:.1e}"] for row in r["rows"]]),
+                [])
     return "\n".join(out) + "\n"
 
 
