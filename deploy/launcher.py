@@ -407,20 +407,17 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
 
 def save_telemetry(run_dir: Path, tm: Telemetry) -> None:
     """What the report needs beside the plant's record, as the ground heard it: every step's estimate (x̂ and
-    √diag P) in estimates.npz, every learning's value iterates in vi_trace.json."""
+    √diag P) in estimates.npz, every learning's value iterates in vi_trace.json, every gains release in
+    releases.json and every event (with its time) in events.json."""
     with tm.lock:
         est = [tm.estimates[k] for k in sorted(tm.estimates)]
-        traces = list(tm.traces)
+        traces, events = list(tm.traces), list(tm.events)
+        releases = [tm.releases[v] for v in sorted(tm.releases)]
     np.savez(run_dir / "estimates.npz", k=np.array([e.k for e in est], dtype=int).reshape(-1),
              x=np.array([e.x for e in est], dtype=float).reshape(-1, 6),
              sigma=np.sqrt(np.array([np.diag(np.reshape(e.P, (6, 6))) for e in est], dtype=float).reshape(-1, 6)))
-    (run_dir / "vi_trace.json").write_bytes(msgspec.json.encode(traces))
-    with tm.lock:
-        releases = [tm.releases[v] for v in sorted(tm.releases)]
-    (run_dir / "releases.json").write_bytes(msgspec.json.encode(releases))
-    with tm.lock:
-        events = list(tm.events)
-    (run_dir / "events.json").write_bytes(msgspec.json.encode(events))
+    for name, items in (("vi_trace", traces), ("releases", releases), ("events", events)):
+        (run_dir / f"{name}.json").write_bytes(msgspec.json.encode(items))
 
 
 def _recording(run_dir: Path) -> dict[str, Any] | None:

@@ -8,10 +8,11 @@ on one of two process models:
   its nominal orbit; the learner still never sees a model.
 
 With ``efficiency_sigma`` > 0 the filter also estimates each thruster axis's efficiency η (the acceleration
-delivered per unit commanded, nominally 1) as a random walk: x_{k+1} = F x_k + G diag(u_k) η_k. The input is
-known, so the model stays linear, with a transition matrix that changes with u. A thruster that loses thrust
-then shows as η drifting from 1, instead of as a model error that gates every measurement; the learner, which
-sees only commanded thrust, learns the changed B from the states this filter reconstructs.
+delivered per unit commanded, nominally 1), a random walk of density ``efficiency_noise`` (0: constant):
+x_{k+1} = F x_k + G diag(u_k) η_k. The input is known, so the model stays linear, with a transition matrix that
+changes with u. A gated measurement reopens the efficiencies' uncertainty. A thruster that loses thrust then
+shows as η moving from 1, instead of as a model error that gates every measurement; the learner, which sees
+only commanded thrust, learns the changed B from the states this filter reconstructs.
 
 The smoother is the Rauch–Tung–Striebel backward pass *with the input* in the prediction,
 x_{k+1|k} = F x_{k|k} + G u_k. filterpy 2.0's ``rts_smoother`` predicts with F x alone; on a thrusting
@@ -93,9 +94,8 @@ class RelativeStateEstimator:
         self.efficiency = efficiency_sigma > 0  # the augmented filter: [x; η]
         dim = 9 if self.efficiency else 6
         self.kf = KalmanFilter(dim_x=dim, dim_z=3, dim_u=3)
-        self.kf.F, self.kf.B = self._transition(np.zeros(3)), np.zeros((dim, 3))
-        if not self.efficiency:
-            self.kf.B = self.G
+        # with the efficiencies the thrust enters through the transition matrix, set each step
+        self.kf.F, self.kf.B = self._transition(np.zeros(3)), np.zeros((dim, 3)) if self.efficiency else self.G
         self.kf.H = np.hstack([np.eye(3), np.zeros((3, dim - 3))])
         self.kf.R = sigma**2 * np.eye(3)
         Q = white_acceleration_noise(A, B, dt, accel_noise**2)

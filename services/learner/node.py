@@ -81,7 +81,7 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     query_timeout_s: float = 30.0
     gains_path: str = ""  # the last release, kept across a restart ("" keeps nothing)
     monitor_steps: int = 0  # after a release, check the value function on each this many fresh steps (0: never)
-    relearn_residual: float = 0.05  # the relative Bellman residual beyond which (twice running) it asks to re-learn
+    relearn_residual: float = 0.005  # the relative Bellman residual beyond which (twice running) it asks to re-learn
 
 
 def learn_trajectory(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
@@ -246,6 +246,10 @@ class Learner:
         k1 = k - k % hold
         k0 = k1 - n
         self.next_check = k + n
+        missing = [j for j in range(k0, k1 + 1) if j not in self.v]
+        if missing:  # a lost exostate: this window cannot be checked, the next one will be
+            self.node.note("value checks", "skipped")
+            return
         try:
             window = fetch_window(self.node, self.cfg, (k0, k1))
         except (LearningError, InvalidMessageError) as exc:
