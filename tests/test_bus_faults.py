@@ -69,7 +69,9 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
         np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
         np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
     elif fault.kind == "message_delay":
-        assert r["bus_faults"]["estimator"]["delayed"]["estimate"] == 500  # 5 s at 100 Hz, every one
+        # 5 s at 100 Hz, every one, and any estimate answered again in those 5 s (a step the plant sent again)
+        delayed = r["bus_faults"]["estimator"]["delayed"]["estimate"]
+        assert 500 <= delayed <= 500 + r["duplicates"].get("estimator", {}).get("sensor", 0), delayed
     elif fault.kind == "message_garbage":
         garbled = r["bus_faults"]["plant"]["garbled"]["sensor"]
         assert garbled > 0 and r["invalid"]["estimator"]["sensor"] == garbled

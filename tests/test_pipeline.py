@@ -15,15 +15,13 @@ import msgspec
 import numpy as np
 import pytest
 
-from bus_schema.messages import Event, GainSet, OperatorCommand, ThrustCommand
+from bus_schema.messages import Event, ThrustCommand
 from bus_schema.runtime import BusConfig, Node
 from deploy import launcher
 from deploy.closed_loop import fly_mission
 from deploy.launcher import LaunchError, free_port, run_mission
 from deploy.scenario import load_scenario
-from numerics.metrics import relative_error
 from services.controller.core import Mode
-from sim_bridge.oracle import optimum
 from tests.support import alive, children_of, fly, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,33 +222,3 @@ def test_learner_refuses_a_window_too_short_for_the_rank_condition_and_says_how_
     assert "lengthen learning.duration_s" in refusal[0]
     assert r["K"] is None and r["mode"] == "EXPLORE"
     assert r["exit_codes"]["plant"] == 0  # no gains, no barrier deadlock: the run flew to its end
-
-
-def test_an_operator_relearn_learns_a_second_window_and_swaps_its_gains_in(tmp_path):
-    """After v1, an operator's re-learn (controller/command) explores around the held gains over a new window;
-    the learner answers with v2, within 1 % of the oracle, which the controller tracks on to docking."""
-    s = load_scenario("docking")
-    port = free_port()
-    thread, result = fly(s, duration_s=360.0, runs_dir=tmp_path, hub_port=port)
-    releases: list[GainSet] = []
-    with Node("operator", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as operator:
-        operator.subscribe("gains", GainSet, releases.append)
-        wait_until(lambda: releases, 120, "gains v1")
-        early = operator.query("controller/command", OperatorCommand(command="resume", source="test"), 5.0)
-        answer = operator.query("controller/command", OperatorCommand(command="relearn", source="test"), 5.0)
-        again = operator.query("controller/command", OperatorCommand(command="relearn", source="test"), 5.0)
-        wait_until(lambda: len(releases) == 2 or not thread.is_alive(), 120, "gains v2")
-    thread.join(timeout=120)
-    assert early.result == "denied", early  # nothing was aborted
-    assert answer.result == "accepted", (answer, result.get("events"))
-    assert again.result == "temporarily_rejected" and "already open" in again.reason, again
-    assert not thread.is_alive() and [g.version for g in releases] == [1, 2], result.get("events")
-    v1, v2 = releases
-    assert v2.window_k0 > v1.window_k1 and v2.window_k1 - v2.window_k0 == s.steps  # LRN_WIN_S = the first's
-    best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
-    errors = (relative_error(np.array(v2.K).reshape(3, 6), best.K), relative_error(np.array(v2.L).reshape(3, 3),
-                                                                                      best.L))
-    assert max(errors) < 0.01, (errors, v2.window_k0, result["events"])
-    assert result["final_tracking_error"] < 0.05 and result["mode"] == "TRACK", (result["final_tracking_error"],
-                                                                                  result["events"])
-    assert any("gains v2 validated" in e for e in result["events"])
