@@ -37,11 +37,12 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from deploy.closed_loop import fly_mission
+from deploy.closed_loop import fly_mission, gains_report
 from deploy.configs import service_configs
 from deploy.launcher import free_port, latency_figures, run_fleet, run_mission
 from deploy.learn import fly_learning_window, learn_from
 from deploy.scenario import Scenario, derive, load_scenario
+from numerics.discretise import zoh
 from numerics.kron import Array
 from numerics.metrics import relative_error
 from numerics.value_iteration import value_iteration
@@ -56,7 +57,7 @@ from services.learner.core import (
     vi_map_from_data,
 )
 from services.learner.node import learn_trajectory
-from sim_bridge.oracle import optimum, solve_are
+from sim_bridge.oracle import Optimum, optimum, solve_are
 
 SECTIONS = ("learning_vs_noise", "vi", "learner_vs_are", "latency_ms", "lockstep", "scale_vehicles", "scale_learner")
 
@@ -109,19 +110,18 @@ def median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
     return statistics.median(times), result
 
 
-def _errors(K: Array | None, L: Array | None, s: Scenario) -> dict[str, Any]:
-    best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
-    if K is None or L is None:
-        return {"K": None, "L": None, "max": None}
-    k, l_ = relative_error(K, best.K), relative_error(L, best.L)
-    return {"K": k, "L": l_, "max": max(k, l_)}
+def _errors(K: Array | None, L: Array | None, best: Optimum) -> dict[str, Any]:
+    """The relative K and L errors of closed_loop.gains_report, and the larger of the two (None: not learned)."""
+    rel = gains_report(K, L, best)["relative_errors"]
+    return {"K": None, "L": None, "max": None} if rel is None else {**rel, "max": max(rel.values())}
 
 
-def learning_vs_noise(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
+def learning_vs_noise(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) -> dict[str, Any]:
     """The docking mission flown in-process to the end of its window at each σ; learned from the window's filtered
     estimates, from its smoothed ones (what the flight software does) and, as the baseline, from its true states.
     The exploration uses no feedback (K0 = 0), so the flown trajectory is the same at every σ."""
     base = load_scenario("docking")
+    best = optimum(base.model(), base.Q, base.R, base.Qbar, base.Rbar)  # σ changes the sensor, not the plant
     k0, k1 = base.window_steps()
     rows = []
     for i, sigma in enumerate(sz.sigmas):
@@ -138,10 +138,10 @@ def learning_vs_noise(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
                 lc = learn_trajectory(cfg, traj)
             except LearningError as exc:
                 return {"K": None, "L": None, "max": None, "refused": str(exc)}
-            return _errors(lc.K, lc.L, s)
+            return _errors(lc.K, lc.L, best)
 
         smoothed = _errors(None if r["K"] is None else np.array(r["K"]),
-                           None if r["L"] is None else np.array(r["L"]), s)
+                           None if r["L"] is None else np.array(r["L"]), best)
         exact = from_states(log["x"])
         rows.append({"sigma": sigma, "filtered": from_states(log["x_hat"]), "smoothed": smoothed, "exact": exact,
                      "smoothed_over_exact": None if smoothed["max"] is None else smoothed["max"] / exact["max"]})
@@ -161,7 +161,7 @@ def _window(s: Scenario) -> tuple[Any, Any, Any]:
     return traj, ints, vi_map_from_data(ls0, dm0.delta, 6, 3, s.Q, s.R)
 
 
-def vi(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
+def vi(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) -> dict[str, Any]:
     """On the paper's scenario: the paper's ε_k = 1/k run to its cap, then the adaptive step to the accuracy the
     paper's step reached (relative ‖P − P*‖), and to the learner's own threshold."""
     s = load_scenario("paper")
@@ -197,7 +197,7 @@ def vi(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
             "ratio_wall": None if same_s is None else paper_s / same_s}
 
 
-def learner_vs_are(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
+def learner_vs_are(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) -> dict[str, Any]:
     """The data-driven VI solve (what replaces the ARE) and the whole learning step (integrals, one least-squares
     factorisation per basis matrix X_j, Problem 1 from data), each over scipy's ARE on the same model."""
     rows = []
@@ -214,7 +214,9 @@ def learner_vs_are(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
         rows.append({"scenario": name, "are_s": are_s, "vi_solve_s": vi_s, "learn_total_s": total_s,
                      "vi_solve_over_are": vi_s / are_s, "learn_total_over_are": total_s / are_s,
                      "intervals": ints.intervals, "evaluations": lc.vi.evaluations, **{
-                         f"relative_{k}_error": v for k, v in _errors(lc.K, lc.L, s).items() if k != "max"}})
+                         f"relative_{k}_error": v
+                         for k, v in gains_report(lc.K, lc.L, optimum(model, s.Q, s.R, s.Qbar, s.Rbar))[
+                             "relative_errors"].items()}})
     worst = max(r["vi_solve_over_are"] for r in rows)
     return {"rows": rows, "target": {"what": "the learner's VI solve within 10× of the ARE solve", "value": worst,
                                      "limit": 10.0, "met": worst <= 10.0}}
@@ -343,10 +345,7 @@ def synthetic_problem(n: int, q: int, seed: int = 0) -> tuple[Trajectory, dict[s
     dt, hold, interval_steps = 0.05, 2, 10
     intervals = 2 * (n * (n + 1) // 2 + (m + q) * n)
     steps = intervals * interval_steps
-    Az = np.block([[A, np.zeros((n, q))], [np.zeros((q, n)), E]])
-    Bz = np.vstack([B, np.zeros((q, m))])
-    M = scipy.linalg.expm(np.block([[Az, Bz], [np.zeros((m, n + q + m))]]) * dt)
-    Phi, Gamma = M[:n + q, :n + q], M[:n + q, n + q:]
+    Phi, Gamma = zoh(np.block([[A, np.zeros((n, q))], [np.zeros((q, n)), E]]), np.vstack([B, np.zeros((q, m))]), dt)
     freqs = rng.uniform(0.1, 3.0, (12, m))
     phases = rng.uniform(0, 2 * np.pi, (12, m))
     z = np.empty((steps + 1, n + q))
@@ -363,7 +362,7 @@ def synthetic_problem(n: int, q: int, seed: int = 0) -> tuple[Trajectory, dict[s
                   "interval_steps": interval_steps}, A, B
 
 
-def scale_learner(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
+def scale_learner(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) -> dict[str, Any]:
     """Algorithm 2 on synthetic plants as n grows (q = 2) and as q grows (n = 6): the whole learning step's wall
     time and peak memory (tracemalloc, a second run), the gains' error against the ARE's, and the ARE's time."""
     rows = []
@@ -389,6 +388,13 @@ def scale_learner(sz: Sizes, say: Callable[[str], None]) -> dict[str, Any]:
     return {"rows": rows}
 
 
+# section -> what measures it: (sizes, progress, folder for run folders) -> its figures
+MEASURE: dict[str, Callable[[Sizes, Callable[[str], None], Path], dict[str, Any]]] = {
+    "learning_vs_noise": learning_vs_noise, "vi": vi, "learner_vs_are": learner_vs_are, "latency_ms": latency_ms,
+    "lockstep": lockstep, "scale_vehicles": scale_vehicles, "scale_learner": scale_learner}
+assert tuple(MEASURE) == SECTIONS
+
+
 def run_bench(quick: bool, sections: tuple[str, ...] = SECTIONS, on_progress: Callable[[str], None] | None = None,
               runs_dir: Path | None = None, sizes: Sizes | None = None) -> dict[str, Any]:
     """Every asked section, in order; the JSON ``adpdock bench --json`` prints. ``sizes`` overrides QUICK/FULL."""
@@ -402,9 +408,7 @@ def run_bench(quick: bool, sections: tuple[str, ...] = SECTIONS, on_progress: Ca
                 say(f"[{i + 1}/{len(sections)}] {name}: {text}")
 
             start = time.perf_counter()
-            fn = globals()[name]
-            result = fn(sz, progress, folder) if name in ("latency_ms", "lockstep", "scale_vehicles") \
-                else fn(sz, progress)
+            result = MEASURE[name](sz, progress, folder)
             report[name] = {**result, "section_s": time.perf_counter() - start}
     return report
 

@@ -12,7 +12,7 @@ import re
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
@@ -118,7 +118,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from bus_schema.messages import check_vehicle
-    from deploy.launcher import LaunchError, run_mission
+    from deploy.launcher import run_mission
 
     scenario = load_scenario(args.scenario)
     try:
@@ -137,31 +137,43 @@ def _cmd_run(args: argparse.Namespace) -> int:
         check_passphrase_file(args.mavlink_passphrase_file, args.mavlink)
     args.secure = args.secure or args.netns
     keys = secure_keys(args, Path(args.runs_dir) / f"keys-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
-    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
-    try:
-        summary = run_mission(scenario, duration_s=args.duration, realtime=args.realtime or None, vehicle=args.vehicle,
-                              runs_dir=Path(args.runs_dir), on_progress=line.update, mavlink=args.mavlink,
-                              record=args.record, secure=keys, router=args.router, netns=args.netns,
-                              signing_passphrase_file=str(Path(args.mavlink_passphrase_file or "").resolve())
-                              if args.mavlink_passphrase_file else "")
-    except LaunchError as exc:
-        line.close()  # before the message, so the live line does not overwrite it
-        sys.stderr.write(f"adpdock run: {exc}\n")
+    summary = _launch(args, lambda progress: run_mission(
+        scenario, duration_s=args.duration, realtime=args.realtime or None, vehicle=args.vehicle,
+        runs_dir=Path(args.runs_dir), on_progress=progress, mavlink=args.mavlink, record=args.record, secure=keys,
+        router=args.router, netns=args.netns,
+        signing_passphrase_file=str(Path(args.mavlink_passphrase_file).resolve())
+        if args.mavlink_passphrase_file else ""))
+    if summary is None:
         return 1
-    finally:
-        line.close()
-    if not args.no_report:
-        from deploy.report import load_run_dir, write_report
-
-        line.update("writing the report")
-        summary["report"] = str(write_report(load_run_dir(Path(summary["run_dir"])),
-                                             Path(summary["run_dir"]) / "report"))
-        line.close()
     if args.json:
         _print_json(summary)
     else:
         _print_run_summary(summary)
     return 0
+
+
+def _launch(args: argparse.Namespace, fly: Callable[[Callable[[str], None]], dict]) -> dict | None:
+    """Fly (a run or a fleet) with a live line, then write each run's report unless --no-report. A run that could
+    not be carried out is one line on stderr and None."""
+    from deploy.launcher import LaunchError
+
+    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
+    try:
+        result = fly(line.update)
+    except LaunchError as exc:
+        line.close()  # before the message, so the live line does not overwrite it
+        sys.stderr.write(f"adpdock run: {exc}\n")
+        return None
+    finally:
+        line.close()
+    if not args.no_report:
+        from deploy.report import report_run
+
+        for r in result.get("runs", [result]):  # a fleet's runs, or the one run
+            line.update(f"writing the report of {Path(r['run_dir']).name}")
+            r["report"] = str(report_run(Path(r["run_dir"])))
+        line.close()
+    return result
 
 
 MAX_VEHICLES = 16  # five processes each: 80 processes is more than a small flight computer runs
@@ -170,7 +182,7 @@ MAX_VEHICLES = 16  # five processes each: 80 processes is more than a small flig
 def _run_fleet(args: argparse.Namespace, scenario) -> int:
     """``adpdock run --vehicles N``: N vehicles on one bus, each its own namespace (adpdock/<vehicle>-i/)."""
     from bus_schema.messages import check_vehicle
-    from deploy.launcher import LaunchError, fleet_ids, run_fleet
+    from deploy.launcher import fleet_ids, run_fleet
 
     alone = [flag for flag, on in (("--mavlink", args.mavlink is not None), ("--secure", args.secure),
                                    ("--netns", args.netns), ("--router", args.router)) if on]
@@ -181,24 +193,11 @@ def _run_fleet(args: argparse.Namespace, scenario) -> int:
     except ValueError as exc:
         raise ScenarioError(f"--vehicle {args.vehicle!r} is too long a prefix for {args.vehicles} vehicles ({exc})") \
             from None
-    line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
-    try:
-        fleet = run_fleet(scenario, args.vehicles, vehicle=args.vehicle, runs_dir=Path(args.runs_dir),
-                          duration_s=args.duration, realtime=args.realtime or None, record=args.record,
-                          on_progress=line.update)
-    except LaunchError as exc:
-        line.close()
-        sys.stderr.write(f"adpdock run: {exc}\n")
+    fleet = _launch(args, lambda progress: run_fleet(
+        scenario, args.vehicles, vehicle=args.vehicle, runs_dir=Path(args.runs_dir), duration_s=args.duration,
+        realtime=args.realtime or None, record=args.record, on_progress=progress))
+    if fleet is None:
         return 1
-    finally:
-        line.close()
-    if not args.no_report:
-        from deploy.report import load_run_dir, write_report
-
-        for r in fleet["runs"]:
-            line.update(f"writing the report of {Path(r['run_dir']).name}")
-            r["report"] = str(write_report(load_run_dir(Path(r["run_dir"])), Path(r["run_dir"]) / "report"))
-        line.close()
     if args.json:
         _print_json(fleet)
         return 0

@@ -99,9 +99,6 @@ def gains_report(K: Array | None, L: Array | None, best: Optimum) -> dict[str, A
             "relative_errors": {"K": relative_error(K, best.K), "L": relative_error(L, best.L)}}
 
 
-PLANT_CHANGES = ("thrust_efficiency", "mass_change", "mean_motion_error")  # world faults that change the plant itself
-
-
 def truth_report(s: Scenario, K: Array | None, L: Array | None) -> dict[str, Any]:
     """On the nonlinear truth: the learned gains against the linear oracle's, and what each costs on the linear
     model (gain_cost), the only plant with matrices to judge a gain by."""
@@ -130,19 +127,15 @@ def relearn_report(s: Scenario, releases: list[tuple[int, Array, Array]], detect
     changed = changed_model(s)
     best = optimum(changed, s.Q, s.R, s.Qbar, s.Rbar)
     nominal = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
-    out: dict[str, Any] = {"reference": {"K": best.K.tolist(), "L": best.L.tolist()}, "detected_at_s": detected_at_s,
-                           "swapped_at_s": swapped_at_s, "versions": [v for v, _K, _L in releases]}
     costs = {"oracle": gain_cost(changed, s.Q, s.R, best.K, best.L),
              "nominal_model": gain_cost(changed, s.Q, s.R, nominal.K, nominal.L)}
+    last = releases[-1] if releases else (None, None, None)
     if releases:
-        (_, K0, L0), (_, K, L) = releases[0], releases[-1]
-        out.update(K=K.tolist(), L=L.tolist(), relative_errors={"K": relative_error(K, best.K),
-                                                                  "L": relative_error(L, best.L)})
+        (_, K0, L0), (_, K, L) = releases[0], last
         costs.update(old=gain_cost(changed, s.Q, s.R, K0, L0), new=gain_cost(changed, s.Q, s.R, K, L))
-    else:
-        out.update(K=None, L=None, relative_errors=None)
-    out["costs"] = costs
-    return out
+    return {**gains_report(last[1], last[2], best), "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
+            "detected_at_s": detected_at_s, "swapped_at_s": swapped_at_s,
+            "versions": [v for v, _K, _L in releases], "costs": costs}
 
 
 def needs_bus(s: Scenario) -> str | None:

@@ -21,14 +21,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from bus_schema.messages import MODES
-from deploy.closed_loop import PLANT_CHANGES, docking_summary, relearn_report, relearn_times
+from deploy.closed_loop import docking_summary, relearn_report, relearn_times
 from deploy.scenario import Scenario, ScenarioError, scenario_from_json
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
 from services.common.persist import reload_gains
+from sim_bridge.faults import PLANT_CHANGES
 from sim_bridge.oracle import optimum
 
 UNKNOWN_SIGMA = 1e5  # σ at or above this is the estimator's "nothing known yet" (√1e12): left out of the figures
@@ -60,10 +62,17 @@ class RunData:
     est_x: Array = field(default_factory=lambda: np.zeros((0, 6)))
     est_sigma: Array = field(default_factory=lambda: np.zeros((0, 6)))  # √diag P
     traces: list[Trace] = field(default_factory=list)
-    K: Array | None = None  # the last gains release (None: nothing learned)
-    L: Array | None = None
     releases: list[tuple[int, Array, Array]] = field(default_factory=list)  # every release: (version, K, L)
     events: list[tuple[float, str, str]] = field(default_factory=list)  # (t, source, text)
+
+    @property
+    def K(self) -> Array | None:
+        """The last release's K (None: nothing learned)."""
+        return self.releases[-1][1] if self.releases else None
+
+    @property
+    def L(self) -> Array | None:
+        return self.releases[-1][2] if self.releases else None
 
 
 class ReportError(ScenarioError):
@@ -94,11 +103,11 @@ def load_run_dir(folder: Path) -> RunData:
         data.est_k, data.est_x, data.est_sigma = est["k"], est["x"], est["sigma"]
     if (folder / "vi_trace.json").is_file():
         data.traces = [_trace(tr) for tr in json.loads((folder / "vi_trace.json").read_text())]
-    gains, _ignored = reload_gains(str(folder / "gains.json"))
-    if gains is not None:
-        data.K, data.L = np.reshape(gains.K, (3, 6)), np.reshape(gains.L, (3, gains.q))
     if (folder / "releases.json").is_file():
         data.releases = [_release(g) for g in json.loads((folder / "releases.json").read_text())]
+    else:  # a folder from before the ground kept every release: the persisted last one
+        gains, _ignored = reload_gains(str(folder / "gains.json"))
+        data.releases = [] if gains is None else [_release(msgspec.to_builtins(gains))]
     if (folder / "events.json").is_file():
         data.events = [(e["t"], e["source"], e["text"]) for e in json.loads((folder / "events.json").read_text())]
     return data
@@ -129,7 +138,6 @@ def load_recording(path: Path) -> RunData:
     s = scenario_from_json(metadata["scenario"], f"the metadata of {path}")
     by_stream: dict[str, dict[int, dict]] = {}
     traces: list[Trace] = []
-    gains = None
     releases: dict[int, tuple[int, Array, Array]] = {}
     events: list[tuple[float, str, str]] = []
     prefix = f"adpdock/{metadata.get('vehicle', '')}/"
@@ -138,7 +146,6 @@ def load_recording(path: Path) -> RunData:
         if stream == "learner/trace":
             traces.append(_trace(msg))
         elif stream == "gains":
-            gains = msg
             releases[msg["version"]] = _release(msg)
         elif stream == "events":
             events.append((msg["t"], msg["source"], msg["text"]))
@@ -160,8 +167,6 @@ def load_recording(path: Path) -> RunData:
                    est_sigma=np.sqrt(np.array([np.diag(np.reshape(est[k]["P"], (6, 6))) for k in est_k])
                                      ).reshape(-1, 6),
                    traces=traces, releases=[releases[v] for v in sorted(releases)], events=events)
-    if gains is not None:
-        data.K, data.L = np.reshape(gains["K"], (3, 6)), np.reshape(gains["L"], (3, gains["q"]))
     return data
 
 
@@ -395,6 +400,11 @@ table.m td{{border:none;font-family:monospace}} figcaption{{color:#444;margin-bo
     path = out_dir / "report.html"
     path.write_text(page, encoding="utf-8")
     return path
+
+
+def report_run(folder: Path) -> Path:
+    """The report of a run folder, into its report/ (what adpdock run writes after each run)."""
+    return write_report(load_run_dir(folder), default_out(folder))
 
 
 def default_out(path: Path) -> Path:

@@ -33,6 +33,7 @@ from numerics.kron import Array
 SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_outliers", "sensor_noise")
 THRUSTER_FAULTS = ("thruster_stuck", "thruster_dead", "thrust_efficiency", "mass_change")
 DYNAMICS_FAULTS = ("mean_motion_error",)
+PLANT_CHANGES = ("thrust_efficiency", "mass_change", *DYNAMICS_FAULTS)  # faults that change the plant itself
 TIMING_FAULTS = ("clock_stall",)
 WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS + DYNAMICS_FAULTS + TIMING_FAULTS
 
