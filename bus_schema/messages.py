@@ -9,6 +9,7 @@ failure into :class:`InvalidMessageError` with a sentence naming what was wrong.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 import msgspec
@@ -311,6 +312,20 @@ QUERIES: dict[str, tuple[type[Message] | None, type[Message]]] = {
     "params/set": (ParamSet, ParamSetResult),
     "controller/command": (OperatorCommand, CommandResult),
 }
+
+
+
+@dataclass(frozen=True)
+class Role:
+    """What one process does on the bus, by stream name (relative to adpdock/<vehicle>/): declared once in the
+    service's ``spec.py``; its node subscribes and serves from it, and the router's access-control list is built
+    from it (``deploy/security.py``)."""
+
+    publishes: tuple[str, ...] = ()
+    subscribes: tuple[str, ...] = ()
+    serves: tuple[str, ...] = ()  # queryables
+    asks: tuple[str, ...] = ()  # queries
+
 
 _VEHICLE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 

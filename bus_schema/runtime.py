@@ -40,6 +40,7 @@ from bus_schema.messages import (
     Heartbeat,
     InvalidMessageError,
     Message,
+    Role,
     decode,
     encode,
     key,
@@ -91,6 +92,15 @@ class BusConfig:
                                       "credentials this process was given on its list?") from None
 
 
+COMMON_PUBLISHES = ("events",)  # every node reports; its heartbeat and liveliness token are added per name
+
+
+def covers(pattern: str, stream: str) -> bool:
+    """Whether a ROLE's stream pattern (a name, ``prefix/*`` or ``**``) covers a stream."""
+    return pattern in (stream, "**") or (pattern.endswith("/*") and stream.startswith(pattern[:-1])
+                                          and "/" not in stream[len(pattern) - 1:])
+
+
 def log(service: str, level: str, message: str, **fields: Any) -> None:
     """One structured log line (JSON) on stderr."""
     record = {"ts": round(time.time(), 6), "service": service, "level": level, "msg": message, **fields}
@@ -124,8 +134,10 @@ class NoAnswerError(QueryRefusedError):
 class Node:
     """A service's presence on the bus. Use as a context manager so the session is always closed."""
 
-    def __init__(self, service: str, vehicle: str, bus: BusConfig, *, quiet: bool = False) -> None:
+    def __init__(self, service: str, vehicle: str, bus: BusConfig, *, role: Role | None = None,
+                 quiet: bool = False) -> None:
         self.service = service
+        self.role = role  # what the service's spec.py declares it does on the bus; None: anything (tests, ground)
         self.quiet = quiet  # embedded (the launcher's ground session, tests): no logs, no signal handlers
         self.ready_cpu_s = 0.0  # CPU time when it declared itself ready (0: never)
         self.vehicle = vehicle
@@ -207,6 +219,7 @@ class Node:
         """
         where = self._keys.get(stream)
         if where is None:
+            self._declared(stream, "publishes", *COMMON_PUBLISHES, f"heartbeat/{self.service}")
             where = self._keys.setdefault(stream, zenoh.KeyExpr(self.key(stream)))
         block = stream in RELIABLE_STREAMS
         self.session.put(where, payload, express=True,
@@ -236,6 +249,7 @@ class Node:
 
     def subscribe(self, stream: str, kind: type[Message], handler: Callable[[Message], None]) -> None:
         """Call ``handler`` with each valid message on the stream; invalid ones are dropped and reported."""
+        self._declared(stream, "subscribes")
         where = self.key(stream)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -256,6 +270,7 @@ class Node:
         A request that does not decode, or that the handler finds invalid (ValueError), is rejected like any
         garbage input; a handler raising QueryRefusedError answers with that reason without counting it as invalid.
         """
+        self._declared(stream, "serves")
         request_kind, _reply_kind = QUERIES[stream]
         where = self.key(stream)
 
@@ -281,6 +296,7 @@ class Node:
         Raises QueryRefusedError with the server's reason, NoAnswerError when nobody answered within ``timeout_s``,
         InvalidMessageError when the answer does not decode.
         """
+        self._declared(stream, "asks")
         _request_kind, reply_kind = QUERIES[stream]
         where = self.key(stream)
         payload = None if request is None else encode(request)
@@ -289,6 +305,14 @@ class Node:
                 return decode(reply.ok.payload.to_bytes(), reply_kind, where)
             raise QueryRefusedError(reply.err.payload.to_bytes().decode(errors="replace"))
         raise NoAnswerError(f"no answer on {where} within {timeout_s:g} s")
+
+    def _declared(self, stream: str, what: str, *also: str) -> None:
+        """A stream the service's ROLE does not name under ``what`` is a programming error: the router's
+        access-control list, built from the same ROLE, would deny it."""
+        if self.role is None:
+            return
+        if not any(covers(pattern, stream) for pattern in (*getattr(self.role, what), *also)):
+            raise ValueError(f"{self.service} {what} {stream!r}, which its ROLE (spec.py) does not declare")
 
     def subscribe_queue(self, stream: str, kind: type[Message], inbox: queue.Queue) -> None:
         """Valid messages of a stream, tagged with the stream name, into ``inbox`` for the main thread."""

@@ -56,7 +56,7 @@ from services.learner.core import (
     value_iteration_from_data,
     vi_map_from_data,
 )
-from services.learner.node import learn_trajectory
+from services.learner.spec import learn_trajectory
 from sim_bridge.oracle import Optimum, optimum, solve_are
 
 SECTIONS = ("learning_vs_noise", "vi", "learner_vs_are", "latency_ms", "lockstep", "scale_vehicles", "scale_learner")

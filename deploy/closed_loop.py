@@ -25,16 +25,16 @@ from deploy.scenario import Scenario, changed_model
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
 from services.controller.core import Mode
-from services.controller.node import build as build_controller
-from services.controller.node import to_gains
-from services.estimator.node import build as build_estimator
+from services.controller.spec import build as build_controller
+from services.controller.spec import to_gains
+from services.estimator.spec import build as build_estimator
 from services.learner.core import LearnedController, LearningError
-from services.learner.node import gains_message
-from services.learner.node import learn as learn_window
+from services.learner.spec import gains_message
+from services.learner.spec import learn as learn_window
 from sim_bridge.faults import FaultSpec
 from sim_bridge.oracle import Optimum, gain_cost, optimum
-from sim_bridge.plant.node import build as build_plant
-from sim_bridge.plant.node import change_dynamics
+from sim_bridge.plant.spec import build as build_plant
+from sim_bridge.plant.spec import change_dynamics
 
 
 @dataclass

@@ -15,15 +15,14 @@ from bus_schema.faults import BusFault, BusFaultPlan
 from deploy.scenario import Scenario, orbit_of, scenario_json
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamSpec
-from services.controller.node import ControllerConfig
-from services.estimator.node import EstimatorConfig
-from services.learner.node import LearnerConfig
-from services.mavlink_bridge.config import BridgeConfig
-from services.params.node import ParamsConfig
-from services.recorder.node import RecorderConfig
+from services.controller.spec import ControllerConfig
+from services.estimator.spec import EstimatorConfig
+from services.learner.spec import LearnerConfig
+from services.mavlink_bridge.spec import BridgeConfig
+from services.params.spec import ParamsConfig
+from services.recorder.spec import RecorderConfig
 from sim_bridge.faults import DYNAMICS_FAULTS, FaultSpec
-from sim_bridge.oracle import optimum
-from sim_bridge.plant.node import PlantConfig
+from sim_bridge.plant.spec import PlantConfig
 
 FLIGHT_SERVICES = ("params", "estimator", "controller", "learner")
 RELEARN_WINDOW_MAX = 2.0  # LRN_WIN_S may reach this multiple of learning.duration_s
@@ -117,11 +116,9 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     params = ParamsConfig(params=[(p.name, p.value, p.minimum, p.maximum) for p in parameter_specs(s)])
     bridge = None
     if mavlink_url:
-        best = optimum(model, s.Q, s.R, s.Qbar, s.Rbar)  # simulation knows the optimum: gain_err is reported
         bridge = BridgeConfig(url=mavlink_url, system_id=s.mavlink_system_id, length_m=s.length_m,
                               C=model.C.tolist(), F=model.F.tolist(), services=["plant", *FLIGHT_SERVICES],
                               position_rate_hz=s.mavlink_position_rate_hz, tlog_path="",
-                              signing_passphrase_file=signing_passphrase_file, reference_K=best.K.tolist(),
-                              reference_L=best.L.tolist())
+                              signing_passphrase_file=signing_passphrase_file)
     recorder = RecorderConfig(path=recording_path, scenario=scenario_json(s)) if recording_path else None
     return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder)

@@ -60,7 +60,7 @@ from deploy.netns import Hosts, NamespaceError
 from deploy.process_faults import ProcessFault
 from deploy.scenario import Scenario, scenario_json
 from deploy.security import Keys, client_settings, router_settings, zenoh_file
-from services.recorder.node import recording_files
+from services.recorder.spec import recording_files
 from sim_bridge.oracle import optimum
 
 MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",

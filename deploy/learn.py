@@ -19,7 +19,7 @@ from deploy.scenario import Scenario, ScenarioError
 from numerics.metrics import max_abs, relative_error
 from numerics.value_iteration import ViCallback, ViResult
 from services.learner.core import LearnedController, LearningError, Trajectory
-from services.learner.node import learn_trajectory
+from services.learner.spec import learn_trajectory
 from sim_bridge.oracle import Optimum, OracleError, model_based_vi, optimum
 from sim_bridge.plant.core import Plant
 

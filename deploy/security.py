@@ -17,37 +17,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bus_schema.messages import key
+from bus_schema.messages import Role, key
+from bus_schema.runtime import COMMON_PUBLISHES
+from services.controller import spec as controller_spec
+from services.estimator import spec as estimator_spec
+from services.learner import spec as learner_spec
+from services.mavlink_bridge import spec as bridge_spec
+from services.params import spec as params_spec
+from services.recorder import spec as recorder_spec
+from sim_bridge.plant import spec as plant_spec
 
-
-@dataclass(frozen=True)
-class Role:
-    """What one process does on the bus, by stream name (relative to adpdock/<vehicle>/)."""
-
-    publishes: tuple[str, ...] = ()
-    subscribes: tuple[str, ...] = ()
-    serves: tuple[str, ...] = ()  # queryables
-    asks: tuple[str, ...] = ()  # queries
-
-
-COMMON_PUBLISHES = ("events",)  # every node reports; its heartbeat and liveliness token are added per name
+# Each process's role is declared in its spec.py; the launcher's ground session only watches the run.
+GROUND = Role(subscribes=("truth", "estimate", "controller/mode", "gains", "learner/status", "learner/trace", "events",
+                          "heartbeat/*"))
 ROLES: dict[str, Role] = {
-    "plant": Role(publishes=("sensor", "exostate", "truth"), subscribes=("cmd/thrust",)),
-    "params": Role(publishes=("params",), serves=("params/get", "params/set")),
-    "estimator": Role(publishes=("estimate",), subscribes=("sensor",), serves=("estimator/smoothed",)),
-    "controller": Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
-                       subscribes=("estimate", "exostate", "gains", "learner/status", "params"),
-                       serves=("controller/command",), asks=("params/get",)),
-    "learner": Role(publishes=("gains", "learner/status", "learner/trace"),
-                    subscribes=("exostate", "learner/request", "params"),
-                    asks=("estimator/smoothed", "params/get", "controller/command")),
-    "mavlink_bridge": Role(subscribes=("telemetry", "controller/mode", "learner/status", "gains", "events",
-                                       "heartbeat/*", "params"),
-                           asks=("params/get", "params/set", "controller/command")),
-    "recorder": Role(subscribes=("**",)),
-    # the launcher's ground session: watches the run
-    "ground": Role(subscribes=("truth", "estimate", "controller/mode", "gains", "learner/status", "learner/trace",
-                               "events", "heartbeat/*")),
+    "plant": plant_spec.ROLE, "params": params_spec.ROLE, "estimator": estimator_spec.ROLE,
+    "controller": controller_spec.ROLE, "learner": learner_spec.ROLE, "mavlink_bridge": bridge_spec.ROLE,
+    "recorder": recorder_spec.ROLE, "ground": GROUND,
 }
 
 

@@ -1,5 +1,7 @@
 """The layer rule: services never import sim_bridge (the learner must never see the model it learns
-without), sim_bridge never imports services, and the ground floor (numerics, bus_schema) imports nothing of ours."""
+without), sim_bridge never imports services, and the ground floor (numerics, bus_schema) imports nothing of ours.
+Inside a service: deploy reaches it only through its spec.py and core.py (never a node.py, the process's own
+wiring), and a core.py is pure: no Zenoh, no bus runtime, no clock, no threads."""
 
 from __future__ import annotations
 
@@ -15,6 +17,30 @@ ALLOWED = {
     "services": {"services", "numerics", "bus_schema"},
     "deploy": OURS,
 }
+
+
+IMPURE = {"zenoh", "bus_schema.runtime", "time", "threading", "queue", "asyncio", "subprocess", "socket"}
+
+
+def imported_modules(source: str) -> set[str]:
+    """Every module a source imports, by its full dotted name (absolute imports, anywhere in it)."""
+    found = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.add(node.module)
+            found |= {f"{node.module}.{alias.name}" for alias in node.names}
+    return found
+
+
+def node_imports(source: str) -> set[str]:
+    """The node modules (``<package>.node``) a source imports."""
+    return {m for m in imported_modules(source) if m.split(".")[-1] == "node" or ".node." in m}
+
+
+def impure_imports(source: str) -> set[str]:
+    return {m for m in imported_modules(source) if any(m == i or m.startswith(i + ".") for i in IMPURE)}
 
 
 def imported_packages(source: str) -> set[str]:
@@ -51,3 +77,27 @@ def test_checker_catches_a_forbidden_import():
 def test_every_package_is_checked():
     packages = {p.name for p in ROOT.iterdir() if (p / "__init__.py").exists()}
     assert packages - {"tests", "benchmarks"} == OURS
+
+
+def test_deploy_imports_no_node():
+    """The in-process runner, the bench and the launcher fly the services' cores through their specs."""
+    bad = [f"{p.relative_to(ROOT)} imports {', '.join(sorted(node_imports(p.read_text(encoding='utf-8'))))}"
+           for p in sorted((ROOT / "deploy").rglob("*.py")) if node_imports(p.read_text(encoding="utf-8"))]
+    assert bad == []
+
+
+def test_cores_are_pure():
+    cores = sorted([*(ROOT / "services").rglob("core.py"), *(ROOT / "sim_bridge").rglob("core.py")])
+    assert len(cores) >= 6
+    bad = [f"{p.relative_to(ROOT)} imports {', '.join(sorted(impure_imports(p.read_text(encoding='utf-8'))))}"
+           for p in cores if impure_imports(p.read_text(encoding="utf-8"))]
+    assert bad == []
+
+
+def test_purity_checkers_can_fail():
+    assert node_imports("from services.controller.node import Controller\n") == {
+        "services.controller.node", "services.controller.node.Controller"}
+    assert node_imports("from services.controller import node\n") == {"services.controller.node"}
+    assert node_imports("from services.controller.spec import build\n") == set()
+    assert impure_imports("import time\nfrom bus_schema.runtime import Node\nimport zenoh.handlers\n") == {
+        "time", "bus_schema.runtime", "bus_schema.runtime.Node", "zenoh.handlers"}

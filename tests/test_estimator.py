@@ -8,7 +8,7 @@ from filterpy.kalman import rts_smoother
 
 from deploy.configs import exploration_signal, service_configs
 from deploy.scenario import load_scenario
-from services.estimator.node import build
+from services.estimator.spec import build
 from sim_bridge.plant.core import Plant, PositionSensor
 
 

@@ -72,8 +72,8 @@ def test_a_mean_motion_error_changes_the_plant_s_dynamics_from_its_time_on():
     from dataclasses import replace
 
     from deploy.configs import service_configs
-    from sim_bridge.plant.node import build as build_plant
-    from sim_bridge.plant.node import change_dynamics
+    from sim_bridge.plant.spec import build as build_plant
+    from sim_bridge.plant.spec import change_dynamics
 
     s = load_scenario("docking")
     shifted = replace(s, faults=(FaultSpec("mean_motion_error", at=1.0, ratio=1.2),))

@@ -13,7 +13,7 @@ from deploy.configs import parameter_specs
 from deploy.launcher import free_port
 from deploy.scenario import builtin_names, load_scenario
 from services.common.params import PARAMETERS, ParameterStore, ParamSpec
-from services.params.node import ParamsConfig
+from services.params.spec import ParamsConfig
 from tests.support import ServiceProcess, wait_until
 
 

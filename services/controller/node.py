@@ -19,7 +19,6 @@ import threading
 import time
 from typing import NoReturn
 
-import msgspec
 import numpy as np
 
 from bus_schema.messages import (
@@ -35,53 +34,18 @@ from bus_schema.messages import (
     ThrustCommand,
 )
 from bus_schema.runtime import Node, bus_config, load_config, service_main
-from services.common.exploration import ExplorationSignal
 from services.common.params import ParamsFollower
 from services.common.persist import reload_gains
-from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
-
-SERVICE = "controller"
-TELEMETRY_PERIOD_S = 0.1  # simulated seconds between telemetry messages; the bridge paces the radio itself
-
-
-class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
-    dt: float
-    hold: int
-    q: int
-    thrust_limit: float
-    stale_s: float
-    max_position_sigma: float
-    recover_s: float
-    max_gain: float
-    K0: list[list[float]]
-    exploration_amplitudes: list[list[float]]
-    exploration_frequencies: list[list[float]]
-    exploration_phases: list[list[float]]
-    barrier_k: int  # the learning window's last step: lockstep waits here for the learner
-    lockstep: bool
-    relearn_window_s: float  # length of a window opened by an operator's re-learn
-    transfer_s: float = 0.0  # bumpless transfer when new gains replace held ones
-    barrier_timeout_s: float = 120.0
-    gains_path: str = ""  # the learner's last release: a restarted controller flies it instead of exploring
-
-
-def build(cfg: ControllerConfig) -> ModeMachine:
-    limits = ControllerLimits(thrust_limit=cfg.thrust_limit, stale_s=cfg.stale_s,
-                              max_position_sigma=cfg.max_position_sigma, recover_s=cfg.recover_s,
-                              max_gain=cfg.max_gain, transfer_s=cfg.transfer_s)
-    eta = ExplorationSignal(np.array(cfg.exploration_amplitudes), np.array(cfg.exploration_frequencies),
-                            np.array(cfg.exploration_phases))
-    return ModeMachine(limits, np.array(cfg.K0), eta, cfg.q)
-
-
-# parameter name -> the ControllerLimits field it sets
-LIMIT_PARAMS = {"CTL_THR_LIM": "thrust_limit", "SAFE_STALE_S": "stale_s", "SAFE_POS_SIGMA": "max_position_sigma",
-                "SAFE_RECOVER_S": "recover_s", "CTL_GAIN_MAX": "max_gain"}
-
-
-def to_gains(msg: GainSet) -> Gains:
-    return Gains(version=msg.version, K=np.array(msg.K).reshape(3, 6), L=np.array(msg.L).reshape(3, msg.q),
-                 converged=msg.converged, rank=msg.rank, rank_required=msg.rank_required)
+from services.controller.core import Mode
+from services.controller.spec import (
+    LIMIT_PARAMS,
+    ROLE,
+    SERVICE,
+    TELEMETRY_PERIOD_S,
+    ControllerConfig,
+    build,
+    to_gains,
+)
 
 
 class Controller:
@@ -258,7 +222,7 @@ class Controller:
 
 def run(args) -> int:
     cfg: ControllerConfig = load_config(args.config, ControllerConfig)
-    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+    with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         ctl = Controller(node, cfg)
         reloaded = ctl.reload()
         for stream, kind in (("estimate", StateEstimate), ("exostate", Exostate), ("gains", GainSet),

@@ -14,38 +14,13 @@ import sys
 import threading
 from typing import NoReturn
 
-import msgspec
 import numpy as np
 
 from bus_schema.messages import Measurement, SmoothedTrajectory, SmoothRequest, StateEstimate
 from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, service_main
-from services.estimator.core import RelativeStateEstimator
+from services.estimator.spec import ROLE, SERVICE, EstimatorConfig, build
 
-SERVICE = "estimator"
 UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
-
-
-class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
-    dt: float
-    model: str
-    mean_motion: float
-    sigma: float
-    accel_noise: float
-    initial_position_sigma: float
-    initial_velocity_sigma: float
-    history: int
-    gate: float  # χ² (3 degrees of freedom) beyond which a measurement is an outlier
-    max_rejections: int  # gated in a row before the filter re-initialises at the measurement
-    efficiency_sigma: float = 0.0  # > 0: the thrust efficiency per axis is estimated too
-    efficiency_noise: float = 0.0
-
-
-def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
-    return RelativeStateEstimator(dt=cfg.dt, model=cfg.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
-                                  accel_noise=cfg.accel_noise, initial_position_sigma=cfg.initial_position_sigma,
-                                  initial_velocity_sigma=cfg.initial_velocity_sigma, history=cfg.history,
-                                  gate=cfg.gate, max_rejections=cfg.max_rejections,
-                                  efficiency_sigma=cfg.efficiency_sigma, efficiency_noise=cfg.efficiency_noise)
 
 
 def run(args) -> int:
@@ -53,7 +28,7 @@ def run(args) -> int:
     estimator = build(cfg)
     lock = threading.Lock()  # measurements and queries arrive on Zenoh threads
     last: list[StateEstimate] = []  # the estimate of the step the filter is at
-    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+    with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         def on_query(req: SmoothRequest) -> SmoothedTrajectory:
             with lock:
                 if estimator.k < req.k1:  # a normal race with the learner, not an invalid request

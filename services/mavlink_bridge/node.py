@@ -1,6 +1,6 @@
 """The MAVLink bridge process: ``python -m services.mavlink_bridge``.
 
-Consumes telemetry, controller/mode, learner/status, gains, events, heartbeats and params; speaks MAVLink 2
+Consumes telemetry, controller/mode, learner/status, events, heartbeats and params; speaks MAVLink 2
 to ground tools on one link (``udpout:HOST:PORT`` by default, anything pymavlink's mavutil opens). It only
 listens to the bus and asks the parameter store and the controller's command queryable: it publishes nothing
 the control loop waits for, so a missing or slow ground station changes nothing on board.
@@ -37,19 +37,16 @@ from bus_schema.messages import (
     ControllerMode,
     ControllerTelemetry,
     Event,
-    GainSet,
     Heartbeat,
     LearnerStatus,
     OperatorCommand,
     ParamSet,
 )
 from bus_schema.runtime import ConfigError, Node, QueryRefusedError, bus_config, load_config, service_main
-from numerics.metrics import relative_error
 from services.common.params import ParamsFollower
 from services.mavlink_bridge import core
-from services.mavlink_bridge.config import BridgeConfig
+from services.mavlink_bridge.spec import ROLE, SERVICE, BridgeConfig
 
-SERVICE = "mavlink_bridge"
 HEALTH_STALE_S = 2.0  # a service whose heartbeat has not advanced for this long is unhealthy
 QUERY_TIMEOUT_S = 1.0
 MAX_EVENTS = 512  # events waiting for the link; beyond this the oldest are dropped and counted
@@ -75,7 +72,6 @@ class BusView:
         self.telemetry: ControllerTelemetry | None = None
         self.mode: str | None = None
         self.learner: LearnerStatus | None = None
-        self.gains: GainSet | None = None
         self.events: deque[Event] = deque()
         self.events_dropped = 0
         self.beats: dict[str, tuple[int, float, int]] = {}  # service -> (seq, when it advanced, invalid count)
@@ -201,7 +197,7 @@ class Bridge:
 
     def send_telemetry(self) -> None:
         with self.view.lock:
-            tm, learner, gains = self.view.telemetry, self.view.learner, self.view.gains
+            tm, learner = self.view.telemetry, self.view.learner
         if tm is not None:
             x, u, v = np.array(tm.x), np.array(tm.u), np.array(tm.v)
             e_hat = self.C @ x + self.F @ v
@@ -214,11 +210,6 @@ class Bridge:
         if learner is not None:
             self.send(core.named_value(learner.t, "lrn_evals", learner.evaluations))
             self.send(core.named_value(learner.t, "lrn_resid", learner.residual))
-        if gains is not None and self.cfg.reference_K is not None and self.cfg.reference_L is not None:
-            K, L = np.array(gains.K).reshape(3, 6), np.array(gains.L).reshape(3, gains.q)
-            err = max(relative_error(K, np.array(self.cfg.reference_K)),
-                      relative_error(L, np.array(self.cfg.reference_L)))
-            self.send(core.named_value(gains.t, "gain_err", err))
 
     # -- requests ----------------------------------------------------------------------------------------
     def handle(self, msg: Any) -> None:
@@ -326,10 +317,10 @@ def run(args) -> int:
     if not 1 <= cfg.system_id <= 255:
         raise ValueError(f"system_id {cfg.system_id} must be 1…255")
     view = BusView()
-    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+    with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         for stream, kind, attr in (("telemetry", ControllerTelemetry, "telemetry"),
                                    ("controller/mode", ControllerMode, "mode"),
-                                   ("learner/status", LearnerStatus, "learner"), ("gains", GainSet, "gains"),
+                                   ("learner/status", LearnerStatus, "learner"),
                                    ("events", Event, "events")):
             node.subscribe(stream, kind, view.on(attr))
         node.subscribe("heartbeat/*", Heartbeat, view.on_beat)

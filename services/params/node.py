@@ -19,13 +19,7 @@ from bus_schema.messages import ParamSet, ParamSetResult, ParamTable
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from services.common.params import ParameterStore, ParamSpec
 from services.common.persist import read_json, write_atomic
-
-SERVICE = "params"
-
-
-class ParamsConfig(msgspec.Struct, forbid_unknown_fields=True):
-    params: list[tuple[str, float, float, float]]  # name, value, minimum, maximum
-    persist_path: str = ""  # where the table is kept across restarts; "" keeps it in memory only
+from services.params.spec import ROLE, SERVICE, ParamsConfig
 
 
 def load_store(cfg: ParamsConfig) -> ParameterStore:
@@ -44,7 +38,7 @@ def run(args) -> int:
     cfg: ParamsConfig = load_config(args.config, ParamsConfig)
     store = load_store(cfg)
     lock = threading.Lock()  # queries arrive on Zenoh threads
-    with Node(SERVICE, args.vehicle, bus_config(args)) as node:
+    with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         def on_get(_request: None) -> ParamTable:
             with lock:
                 return store.table()

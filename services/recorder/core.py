@@ -8,7 +8,6 @@ readable prefix (the summary section is missing then; a streaming reader does no
 from __future__ import annotations
 
 import json
-import time
 from typing import IO
 
 import msgspec
@@ -61,12 +60,13 @@ class Recording:
             self.channels[key] = channel
         return channel
 
-    def add(self, key: str, stream: str, payload: bytes, when_ns: int | None = None) -> None:
-        """Record one message; raises InvalidMessageError for a payload that is not its stream's message."""
+    def add(self, key: str, stream: str, payload: bytes, when_ns: int) -> None:
+        """Record one message heard at wall time ``when_ns`` (ns since the epoch); raises InvalidMessageError for
+        a payload that is not its stream's message."""
         kind = STREAMS[stream]
         msg = decode(payload, kind, key)
         channel = self._channel(key, stream, kind)
-        now = when_ns or time.time_ns()
+        now = when_ns
         seq = self.sequence.get(key, 0)
         self.sequence[key] = seq + 1
         self.writer.add_message(channel, log_time=now, data=msgspec.json.encode(msg), publish_time=now, sequence=seq)

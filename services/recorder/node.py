@@ -11,52 +11,21 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 from typing import NoReturn
 
-import msgspec
 import zenoh
 
 from bus_schema.messages import InvalidMessageError
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from services.recorder.core import Recording, stream_of
+from services.recorder.spec import ROLE, SERVICE, RecorderConfig, next_free
 
-SERVICE = "recorder"
 QUEUE = 100_000  # samples waiting for the file; a full queue holds Zenoh's delivery back (nothing is dropped here)
-
-
-class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
-    path: str
-    flush_interval_s: float = 0.2
-    scenario: str = ""  # the scenario flown, {"name", "table"} as JSON: written into the recording's metadata
-
-
-def numbered(path: str, n: int) -> Path:
-    """The n-th file of a recording: ``path`` itself, then ``<stem>.<n><suffix>`` for each restart."""
-    p = Path(path)
-    return p if n == 0 else p.with_name(f"{p.stem}.{n}{p.suffix}")
-
-
-def next_free(path: str) -> str:
-    """The first file of the recording that is not written yet."""
-    n = 0
-    while numbered(path, n).exists():
-        n += 1
-    return str(numbered(path, n))
-
-
-def recording_files(path: str) -> list[str]:
-    """Every file a recording (with its restarts) wrote, in the order written."""
-    files: list[str] = []
-    while numbered(path, len(files)).exists():
-        files.append(str(numbered(path, len(files))))
-    return files
-
 
 def run(args) -> int:
     cfg: RecorderConfig = load_config(args.config, RecorderConfig)
     path = next_free(cfg.path)
-    with open(path, "xb") as fh, Node(SERVICE, args.vehicle, bus_config(args)) as node:
+    with open(path, "xb") as fh, Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         if path != cfg.path:
             log(SERVICE, "info", "restarted: recording to a new file", path=path)
         recording = Recording(fh, {"vehicle": node.vehicle, **({"scenario": cfg.scenario} if cfg.scenario else {})})
@@ -67,7 +36,7 @@ def run(args) -> int:
             if stream is None:
                 return  # not a stream of ours (query replies travel apart from subscriptions)
             try:
-                recording.add(key, stream, sample.payload.to_bytes())
+                recording.add(key, stream, sample.payload.to_bytes(), time.time_ns())
             except InvalidMessageError as exc:
                 node.reject(stream, str(exc))
 

@@ -1,8 +1,16 @@
-"""The bridge's configuration, apart from the node so that the launcher need not import pymavlink."""
+"""The bridge's face: its configuration and what it hears and asks on the bus, apart from the node so that the
+launcher need not import pymavlink. Flight configuration carries no simulator answer: the gain error against
+the model-based optimum is the ground's to compute (the run's summary)."""
 
 from __future__ import annotations
 
 import msgspec
+
+from bus_schema.messages import Role
+
+SERVICE = "mavlink_bridge"
+ROLE = Role(subscribes=("telemetry", "controller/mode", "learner/status", "events", "heartbeat/*", "params"),
+            asks=("params/get", "params/set", "controller/command"))
 
 
 class BridgeConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -15,5 +23,3 @@ class BridgeConfig(msgspec.Struct, forbid_unknown_fields=True):
     position_rate_hz: float
     tlog_path: str
     signing_passphrase_file: str = ""  # MAVProxy-compatible: the key is sha256(passphrase)
-    reference_K: list[list[float]] | None = None  # the model-based optimum when it is known (simulation)
-    reference_L: list[list[float]] | None = None

@@ -1,0 +1,61 @@
+"""The plant's face: its configuration, what it says and hears on the bus, and how the world is built from it."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+
+from bus_schema.messages import Role
+from sim_bridge.faults import FaultSpec, WorldFaults
+from sim_bridge.model import OutputRegulationModel
+from sim_bridge.nonlinear import Orbit, TwoBodyPlant
+from sim_bridge.plant.core import Plant, PositionSensor
+
+ROLE = Role(publishes=("sensor", "exostate", "truth"), subscribes=("cmd/thrust",))
+SERVICE = "plant"
+
+
+class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
+    A: list[list[float]]
+    B: list[list[float]]
+    C: list[list[float]]
+    D: list[list[float]]
+    E: list[list[float]]
+    F: list[list[float]]
+    dt: float
+    x0: list[float]
+    v0: list[float]
+    sensor_sigma: float
+    sensor_every: int
+    sensor_seed: int
+    steps: int
+    realtime: bool
+    wait_for: list[str]
+    record_path: str = ""  # where to write the exact per-step record (t, x, v, u, latency) when the run ends
+    faults: list[FaultSpec] = msgspec.field(default_factory=list)  # world faults, applied in simulated time
+    fault_seed: int = 0
+    start_timeout_s: float = 60.0
+    command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
+    resend_s: float = 0.05  # lockstep: wall seconds without command k before step k's messages are sent again
+    # dynamics faults: from simulated time at_s the plant propagates with this A (row-major n×n)
+    dynamics_changes: list[tuple[float, list[list[float]]]] = msgspec.field(default_factory=list)
+    # the nonlinear truth (sim_bridge/nonlinear.py): (radius, inclination rad, μ, J2, Earth radius); empty: linear
+    orbit: list[float] = msgspec.field(default_factory=list)
+
+
+def change_dynamics(plant: Plant, changes: list[tuple[float, list[list[float]]]]) -> None:
+    """Apply the dynamics change due at the plant's time, if any (each once: it comes due on one step)."""
+    for at, A in changes:
+        if at <= plant.t < at + plant.dt:
+            plant.change_dynamics(np.array(A))
+
+
+def build(cfg: PlantConfig) -> tuple[Plant | TwoBodyPlant, PositionSensor, WorldFaults]:
+    model = OutputRegulationModel(**{name: np.array(getattr(cfg, name), dtype=float) for name in "ABCDEF"})
+    plant = (TwoBodyPlant(model, Orbit(*cfg.orbit), cfg.dt, np.array(cfg.x0), np.array(cfg.v0)) if cfg.orbit
+             else Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)))
+    return (plant,
+            PositionSensor(cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed),
+            WorldFaults(cfg.faults, cfg.sensor_sigma, cfg.fault_seed))
+
+
