@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from enum import IntEnum, StrEnum
 from typing import Annotated, Any
 
 import msgspec
@@ -27,8 +28,46 @@ Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
 Text = Annotated[str, msgspec.Meta(max_length=2000)]
 ParamName = Annotated[str, msgspec.Meta(pattern=r"^[A-Z][A-Z0-9_]{0,15}$")]  # a MAVLink param_id: ≤ 16 chars
 
-MODES = ("STANDBY", "EXPLORE", "TRACK", "SAFE")
-SEVERITIES = ("info", "warning", "error")
+
+
+class Mode(IntEnum):
+    """The controller's mode (services/controller/core.py says when each is entered)."""
+
+    STANDBY = 0
+    EXPLORE = 1
+    TRACK = 2
+    SAFE = 3
+
+
+class Severity(IntEnum):
+    INFO = 0
+    WARNING = 1
+    ERROR = 2
+
+
+class EventCode(StrEnum):
+    """What an event is about, for programs (the summary, expectations); its text is for people."""
+
+    NONE = ""
+    MODE = "mode"  # the controller's mode changed
+    GAINS_ACCEPTED = "gains_accepted"  # the controller validated and took gains (version)
+    GAINS_REFUSED = "gains_refused"  # the controller refused gains (version)
+    LEARNER_REFUSED = "learner_refused"  # a learning window gave no gains
+    PLANT_CHANGE = "plant_change"  # the learner's value function no longer fits fresh data
+
+
+MODES = tuple(m.name for m in Mode)  # names by value: scenario keys and ground tools speak these
+SEVERITIES = tuple(s.name.lower() for s in Severity)
+
+
+@dataclass(frozen=True)
+class EventRecord:
+    """What a core has to tell the operator; its node publishes it as an :class:`Event` with its step and time."""
+
+    severity: Severity
+    text: str
+    code: EventCode = EventCode.NONE
+    version: int = 0  # the gains version it is about (0: none)
 
 
 class Message(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -86,7 +125,7 @@ class ThrustCommand(Message, frozen=True):
     k: Step
     t: Seconds
     u: Vec3  # length/s² per axis, already saturated
-    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]  # index into MODES
+    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]  # a Mode
     schema: int = SCHEMA_VERSION
 
 
@@ -193,8 +232,10 @@ class Event(Message, frozen=True):
     k: Step
     t: Seconds
     source: Name
-    severity: Annotated[int, msgspec.Meta(ge=0, le=2)]  # index into SEVERITIES
+    severity: Annotated[int, msgspec.Meta(ge=0, le=2)]  # a Severity
     text: Text
+    code: EventCode = EventCode.NONE  # what it is about, for programs
+    version: Annotated[int, msgspec.Meta(ge=0)] = 0  # the gains version it is about (0: none)
     schema: int = SCHEMA_VERSION
 
 

@@ -37,10 +37,13 @@ from bus_schema.faults import BusFaultPlan, BusFaults
 from bus_schema.messages import (
     QUERIES,
     Event,
+    EventCode,
+    EventRecord,
     Heartbeat,
     InvalidMessageError,
     Message,
     Role,
+    Severity,
     decode,
     encode,
     key,
@@ -329,18 +332,23 @@ class Node:
             self.counters.bump(self.counters.invalid, stream)
             count = self.counters.invalid[stream]
         self._log("warning", "dropped invalid message", key=self.key(stream), reason=reason, count=count)
-        self.event(1, f"dropped invalid message #{count} on {self.key(stream)}: {reason}")
+        self.event(Severity.WARNING, f"dropped invalid message #{count} on {self.key(stream)}: {reason}")
 
-    def event(self, severity: int, text: str) -> None:
-        self.publish("events", Event(k=self.last_k, t=self.sim_t, source=self.service, severity=severity,
-                                     text=text[:2000]))
+    def event(self, severity: Severity, text: str, code: EventCode = EventCode.NONE, version: int = 0) -> None:
+        self.publish("events", Event(k=self.last_k, t=self.sim_t, source=self.service, severity=int(severity),
+                                     text=text[:2000], code=code, version=version))
+
+    def report(self, records: list[EventRecord]) -> None:
+        """Publish what a core said, in order."""
+        for r in records:
+            self.event(r.severity, r.text, r.code, r.version)
 
     def announce(self, text: str, timeout_s: float = 5.0) -> None:
         """An event sent once the node has met the running plant on the bus: a restarted service's first
         words would otherwise go out before anyone's subscriptions have reached it."""
         self.wait_for(["plant"], timeout_s)
         self._log("info", text)
-        self.event(0, text)
+        self.event(Severity.INFO, text)
 
     def invalid_total(self) -> int:
         with self._lock:

@@ -12,21 +12,27 @@ per step is the bus protocol's, so the two agree bit for bit on a lockstep run:
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from bus_schema.messages import SmoothedTrajectory
+from bus_schema.messages import (
+    Event,
+    EventCode,
+    Exostate,
+    LearnerStatus,
+    Message,
+    Mode,
+    SmoothedTrajectory,
+    StateEstimate,
+)
 from deploy.configs import service_configs
 from deploy.expectations import RunFacts, evaluate
 from deploy.scenario import Scenario, changed_model
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
-from services.controller.core import Mode
 from services.controller.spec import build as build_controller
-from services.controller.spec import to_gains
 from services.estimator.spec import build as build_estimator
 from services.learner.core import LearnedController, LearningError
 from services.learner.spec import gains_message
@@ -110,12 +116,11 @@ def truth_report(s: Scenario, K: Array | None, L: Array | None) -> dict[str, Any
     return {"truth": s.truth, **gains_report(K, L, best), "costs": costs}
 
 
-def relearn_times(events: list[tuple[float, str, str]]) -> tuple[float | None, float | None]:
+def relearn_times(events: list[Event]) -> tuple[float | None, float | None]:
     """(when the learner saw the plant change, when the controller took gains after the first) from the run's
-    events (t, source, text); None where it did not happen."""
-    detected = next((t for t, src, text in events if src == "learner" and "plant change detected" in text), None)
-    accepted = [(t, re.match(r"gains v(\d+) accepted", text)) for t, src, text in events if src == "controller"]
-    swapped = next((t for t, m in accepted if m and int(m.group(1)) > 1), None)
+    events; None where it did not happen."""
+    detected = next((e.t for e in events if e.code is EventCode.PLANT_CHANGE), None)
+    swapped = next((e.t for e in events if e.code is EventCode.GAINS_ACCEPTED and e.version > 1), None)
     return detected, swapped
 
 
@@ -164,28 +169,36 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     learned: LearnedController | None = None
     u_prev = np.zeros(3)
     command = np.zeros(3)
-    measured_t = 0.0
+    mode = int(Mode.STANDBY)
+
+    def feed(stream: str, msg: Message) -> None:
+        """The controller core as its node feeds it (lockstep: wall time plays no part)."""
+        nonlocal command, mode
+        out = controller.on_message(stream, msg, 0.0)
+        log.events += [e.text for e in out.events]
+        for name, m in out.messages:
+            if name == "cmd/thrust":
+                command, mode = np.array(m.u), m.mode
+
     for k in range(steps):
         t = k * s.dt
         x, v = plant.x, plant.v
         est = estimator.step(k, u_prev, faults.measure(t, sensor.measure(k, x)))
-        if est.measured:
-            measured_t = t
         if k0 <= k <= k_end:
             window_v.append(v)
-        if k == k_end:
+        if k == k_end:  # the learner answers before the controller commands the window's last step (the barrier)
             w = estimator.smooth(k0, k_end)
             window = SmoothedTrajectory(k0=k0, k1=k_end, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())
             try:
                 learned = learn_window(cfg.learner, window, np.array(window_v))
-                release = gains_message(learned, cfg.learner, (k0, k_end), 1, k, t)
-                log.events += controller.offer_gains(to_gains(release), t)
+                feed("gains", gains_message(learned, cfg.learner, (k0, k_end), 1, k, t))
             except LearningError as exc:
-                log.events += controller.learner_refused(f"learning refused: {exc}")
-        if k % s.samples_per_command == 0:
-            result = controller.step(t, est.x, est.P, measured_t, v)
-            command = result.u
-            log.events += result.events
+                feed("learner/status", LearnerStatus(k=k, t=t, state="refused", progress=1.0, evaluations=0,
+                                                     message=f"learning refused: {exc}", window_k0=k0,
+                                                     window_k1=k_end))
+        feed("exostate", Exostate(k=k, t=t, v=v.tolist()))
+        feed("estimate", StateEstimate(k=k, t=t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),
+                                       measured=est.measured))
         log.t.append(t)
         log.x.append(x)
         log.x_hat.append(est.x)
@@ -193,7 +206,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         log.u.append(command)
         applied = faults.actuate(t, command)
         log.u_applied.append(applied)
-        log.mode.append(int(controller.mode))
+        log.mode.append(mode)
         change_dynamics(plant, cfg.plant.dynamics_changes)
         plant.step(applied)
         u_prev = command
@@ -205,5 +218,5 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
             **({"nonlinear": truth_report(s, K, L)} if s.truth == "nonlinear" else {}),
             **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
-            "mode": Mode(controller.mode).name,
+            "mode": Mode(mode).name,
             "events": log.events, "sim_s": steps * s.dt, "log": arrays}

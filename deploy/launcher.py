@@ -529,7 +529,7 @@ def _progress_line(tm: Telemetry, s: Scenario, steps: int) -> str:
 def _relearn(s: Scenario, tm: Telemetry) -> dict[str, Any]:
     """The re-learning a watching learner did: every release, when it saw the plant change, when the controller
     took new gains."""
-    detected, swapped = relearn_times([(e.t, e.source, e.text) for e in tm.events])
+    detected, swapped = relearn_times(tm.events)
     releases = [(r.version, np.reshape(r.K, (3, 6)), np.reshape(r.L, (3, r.q))) for r in tm.releases.values()]
     return relearn_report(s, releases, detected_at_s=detected, swapped_at_s=swapped)
 

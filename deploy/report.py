@@ -24,7 +24,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from bus_schema.messages import MODES
+from bus_schema.messages import MODES, Event
 from deploy.closed_loop import docking_summary, relearn_report, relearn_times
 from deploy.scenario import Scenario, ScenarioError, scenario_from_json
 from numerics.kron import Array
@@ -63,7 +63,7 @@ class RunData:
     est_sigma: Array = field(default_factory=lambda: np.zeros((0, 6)))  # √diag P
     traces: list[Trace] = field(default_factory=list)
     releases: list[tuple[int, Array, Array]] = field(default_factory=list)  # every release: (version, K, L)
-    events: list[tuple[float, str, str]] = field(default_factory=list)  # (t, source, text)
+    events: list[Event] = field(default_factory=list)
 
     @property
     def K(self) -> Array | None:
@@ -109,7 +109,7 @@ def load_run_dir(folder: Path) -> RunData:
         gains, _ignored = reload_gains(str(folder / "gains.json"))
         data.releases = [] if gains is None else [_release(msgspec.to_builtins(gains))]
     if (folder / "events.json").is_file():
-        data.events = [(e["t"], e["source"], e["text"]) for e in json.loads((folder / "events.json").read_text())]
+        data.events = msgspec.json.decode((folder / "events.json").read_bytes(), type=list[Event])
     return data
 
 
@@ -139,7 +139,7 @@ def load_recording(path: Path) -> RunData:
     by_stream: dict[str, dict[int, dict]] = {}
     traces: list[Trace] = []
     releases: dict[int, tuple[int, Array, Array]] = {}
-    events: list[tuple[float, str, str]] = []
+    events: list[Event] = []
     prefix = f"adpdock/{metadata.get('vehicle', '')}/"
     for key, _kind, msg in messages:
         stream = key.removeprefix(prefix)
@@ -148,7 +148,7 @@ def load_recording(path: Path) -> RunData:
         elif stream == "gains":
             releases[msg["version"]] = _release(msg)
         elif stream == "events":
-            events.append((msg["t"], msg["source"], msg["text"]))
+            events.append(msgspec.convert(msg, Event))
         elif stream in ("truth", "exostate", "cmd/thrust", "estimate"):
             by_stream.setdefault(stream, {})[msg["k"]] = msg  # a step sent again is the same step
     truth = by_stream.get("truth", {})

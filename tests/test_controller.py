@@ -8,7 +8,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from services.controller.core import ControllerLimits, Gains, Mode, ModeMachine
+from bus_schema.messages import EventCode, Exostate, Severity, StateEstimate
+from services.common.exploration import ExplorationSignal
+from services.controller.core import Controller, ControllerLimits, Gains, Mode, ModeMachine, Timing
+from services.controller.spec import LIMIT_PARAMS
 
 LIMITS = ControllerLimits(thrust_limit=0.05, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
 P_OK = 0.01 * np.eye(6)
@@ -27,6 +30,10 @@ def good_gains(version=1, **changes):
     return Gains(**g)
 
 
+def texts(events):
+    return [e.text for e in events]
+
+
 def healthy(m, t):
     return m.step(t, X, P_OK, t, V)
 
@@ -35,9 +42,9 @@ def test_nominal_sequence_standby_explore_track():
     m = machine()
     assert m.mode is Mode.STANDBY
     r = healthy(m, 0.0)
-    assert r.mode is Mode.EXPLORE and r.events == ["mode STANDBY -> EXPLORE at t = 0.00 s: estimate healthy"]
+    assert r.mode is Mode.EXPLORE and texts(r.events) == ["mode STANDBY -> EXPLORE at t = 0.00 s: estimate healthy"]
     np.testing.assert_allclose(r.u, [0.01, -0.01, 0.0])  # u = −K0 x + η with K0 = 0
-    events = m.offer_gains(good_gains(), 130.0)
+    events = texts(m.offer_gains(good_gains(), 130.0))
     assert events[-1].startswith("mode EXPLORE -> TRACK at t = 130.00 s")
     r = healthy(m, 130.0)
     g = good_gains()
@@ -54,7 +61,7 @@ def test_nominal_sequence_standby_explore_track():
 def test_never_track_on_unvalidated_gains(changes, why):
     m = machine()
     healthy(m, 0.0)
-    events = m.offer_gains(good_gains(**changes), 1.0)
+    events = texts(m.offer_gains(good_gains(**changes), 1.0))
     assert why in events[0] and "refused" in events[0]
     for t in np.arange(1.0, 5.0, 0.1):
         assert healthy(m, t).mode is Mode.EXPLORE
@@ -65,7 +72,7 @@ def test_invalid_gains_while_tracking_send_safe_and_keep_the_good_ones_out():
     m = machine()
     healthy(m, 0.0)
     m.offer_gains(good_gains(), 1.0)
-    events = m.offer_gains(good_gains(version=2, converged=False), 2.0)
+    events = texts(m.offer_gains(good_gains(version=2, converged=False), 2.0))
     assert m.mode is Mode.SAFE and any("invalid gains while tracking" in e for e in events)
     np.testing.assert_array_equal(healthy(m, 2.0).u, 0.0)  # SAFE fires no thrust
     assert m.gains.version == 1
@@ -76,19 +83,19 @@ def test_stale_estimate_enters_safe_and_recovers_after_recover_s():
     healthy(m, 0.0)
     m.offer_gains(good_gains(), 0.0)
     r = m.step(2.0, X, P_OK, 1.0, V)  # the last measurement fused 1 s ago
-    assert r.mode is Mode.SAFE and "no measurement for 1 s" in r.events[0]
+    assert r.mode is Mode.SAFE and "no measurement for 1 s" in r.events[0].text
     np.testing.assert_array_equal(r.u, 0.0)
     assert healthy(m, 2.5).mode is Mode.SAFE  # healthy again, but not yet for recover_s
     assert healthy(m, 3.2).mode is Mode.SAFE
     r = healthy(m, 3.5)
-    assert r.mode is Mode.TRACK and "healthy for 1 s" in r.events[0]
+    assert r.mode is Mode.TRACK and "healthy for 1 s" in r.events[0].text
 
 
 def test_uncertain_estimate_enters_safe_then_back_to_explore_without_gains():
     m = machine()
     healthy(m, 0.0)
     r = m.step(1.0, X, np.eye(6), 1.0, V)  # position σ = 1 > 0.5
-    assert r.mode is Mode.SAFE and "position σ 1 exceeds 0.5" in r.events[0]
+    assert r.mode is Mode.SAFE and "position σ 1 exceeds 0.5" in r.events[0].text
     healthy(m, 1.1)
     assert healthy(m, 2.2).mode is Mode.EXPLORE
 
@@ -105,7 +112,7 @@ def test_missing_inputs_enter_safe():
 def test_standby_waits_for_a_healthy_estimate():
     m = machine()
     assert m.step(0.0, None, None, None, V).mode is Mode.STANDBY
-    assert m.offer_gains(good_gains(), 0.0) == ["gains v1 accepted"]
+    assert texts(m.offer_gains(good_gains(), 0.0)) == ["gains v1 accepted"]
     assert m.mode is Mode.STANDBY  # gains alone do not start the mission
 
 
@@ -113,7 +120,7 @@ def test_older_gains_are_ignored():
     m = machine()
     healthy(m, 0.0)
     m.offer_gains(good_gains(version=2), 0.0)
-    assert "not newer" in m.offer_gains(good_gains(version=1), 1.0)[0]
+    assert "not newer" in m.offer_gains(good_gains(version=1), 1.0)[0].text
 
 
 @given(arrays(float, 6, elements=st.floats(-1e4, 1e4)), st.sampled_from(["explore", "track", "safe"]))
@@ -137,7 +144,8 @@ def tracking(m, t=130.0):
 def test_abort_holds_safe_until_resume_then_hands_back_after_recover_s():
     m = tracking(machine())
     outcome = m.command("abort", 131.0)
-    assert outcome.result == "accepted" and outcome.events == ["mode TRACK -> SAFE at t = 131.00 s: operator abort"]
+    assert outcome.result == "accepted"
+    assert texts(outcome.events) == ["mode TRACK -> SAFE at t = 131.00 s: operator abort"]
     for t in np.arange(131.0, 140.0, 0.1):  # healthy all along: an abort is never left by itself
         r = healthy(m, t)
         assert r.mode is Mode.SAFE and not r.u.any()
@@ -159,11 +167,11 @@ def test_relearn_explores_around_the_held_gains_until_new_ones_arrive():
     eta = np.array([0.001, -0.002, 0.003])
     m = tracking(machine(explore=lambda t: eta))
     outcome = m.command("relearn", 140.0)
-    assert outcome.result == "accepted" and outcome.events[-1].endswith(": re-learn")
+    assert outcome.result == "accepted" and outcome.events[-1].text.endswith(": re-learn")
     g = good_gains()
     np.testing.assert_allclose(healthy(m, 140.0).u, np.clip(-g.K @ X + g.L @ V + eta, -0.05, 0.05))
     assert m.command("relearn", 141.0).result == "temporarily_rejected"  # one window at a time
-    events = m.offer_gains(good_gains(version=2), 260.0)
+    events = texts(m.offer_gains(good_gains(version=2), 260.0))
     assert events[-1].startswith("mode EXPLORE -> TRACK") and m.gains.version == 2
     assert m.command("relearn", 261.0).result == "accepted"  # the window was answered: another may open
 
@@ -233,3 +241,70 @@ def test_the_first_gains_take_over_at_once():
     m.offer_gains(good_gains(), 130.0)
     g = good_gains()
     np.testing.assert_allclose(m.step(130.0, x, P_OK, 130.0, V).u, -g.K @ x + g.L @ V)
+
+
+def realtime_controller(stale_s=0.5):
+    limits = ControllerLimits(thrust_limit=0.05, stale_s=stale_s, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
+    timing = Timing(dt=0.01, hold=1, barrier_k=10_000, lockstep=False, relearn_window_s=10.0, barrier_timeout_s=1.0,
+                    telemetry_every=10)
+    eta = ExplorationSignal.sum_of_sines(axes=3, tones=2, band=(0.1, 1.0), peak=0.01, seed=1)
+    return Controller(ModeMachine(limits, np.zeros((3, 6)), eta, q=3), timing)
+
+
+def fly_to(ctl, k, now):
+    """Estimate and exostate of step k heard at wall time ``now``; the modes of the commands it gave."""
+    t = 0.01 * k
+    modes = []
+    for stream, msg in (("exostate", Exostate(k=k, t=t, v=V.tolist())),
+                        ("estimate", StateEstimate(k=k, t=t, x=X.tolist(), P=P_OK.reshape(-1).tolist(),
+                                                   measured=True))):
+        modes += [m.mode for name, m in ctl.on_message(stream, msg, now).messages if name == "cmd/thrust"]
+    return modes
+
+
+def exostate_only(ctl, k, now):
+    out = ctl.on_message("exostate", Exostate(k=k, t=0.01 * k, v=V.tolist()), now)
+    return [m.mode for name, m in out.messages if name == "cmd/thrust"], out
+
+
+def test_safe_stale_s_tuned_in_flight_decides_when_real_time_staleness_sends_safe():
+    """SAFE_STALE_S raised from 0.5 s to 2 s: estimates stopping for 1 s no longer send SAFE; 2.5 s still do.
+    (The node's wall-clock check used to read the configured value and ignore the tuned one.)"""
+    ctl = realtime_controller(stale_s=0.5)
+    assert fly_to(ctl, 0, now=100.0) == [Mode.EXPLORE]
+    out = ctl.apply_params({"SAFE_STALE_S": 2.0}, LIMIT_PARAMS)
+    assert ctl.machine.limits.stale_s == 2.0 and "SAFE_STALE_S 2" in out.events[0].text
+    modes, _ = exostate_only(ctl, 1, now=101.0)  # 1 s without an estimate: within the tuned limit
+    assert modes == [] and ctl.machine.mode is Mode.EXPLORE
+    modes, out = exostate_only(ctl, 2, now=102.5)  # 2.5 s: stale
+    assert modes == [Mode.SAFE]
+    safe = next(e for e in out.events if e.code is EventCode.MODE)
+    assert safe.severity is Severity.ERROR and "no estimate" in safe.text
+
+
+def test_untuned_stale_limit_still_applies():
+    """The negative case: with the configured 0.5 s, 1 s without an estimate is stale."""
+    ctl = realtime_controller(stale_s=0.5)
+    fly_to(ctl, 0, now=100.0)
+    modes, _ = exostate_only(ctl, 1, now=101.0)
+    assert modes == [Mode.SAFE]
+
+
+def test_a_repeated_step_is_answered_with_the_same_command_and_counted():
+    ctl = realtime_controller()
+    first = fly_to(ctl, 0, now=0.0)
+    out = ctl.on_message("estimate", StateEstimate(k=0, t=0.0, x=X.tolist(), P=P_OK.reshape(-1).tolist(),
+                                                   measured=True), 0.01)
+    assert [m.mode for name, m in out.messages if name == "cmd/thrust"] == first
+    assert out.notes == [("duplicates", "estimate")]
+
+
+def test_event_severity_is_typed_not_read_from_text():
+    m = machine()
+    healthy(m, 0.0)
+    accepted = m.offer_gains(good_gains(), 1.0)
+    assert [(e.severity, e.code, e.version) for e in accepted] == [
+        (Severity.INFO, EventCode.GAINS_ACCEPTED, 1), (Severity.INFO, EventCode.MODE, 0)]
+    refused = m.offer_gains(good_gains(version=2, converged=False), 2.0)
+    assert [(e.severity, e.code) for e in refused] == [(Severity.ERROR, EventCode.GAINS_REFUSED),
+                                                       (Severity.ERROR, EventCode.MODE)]

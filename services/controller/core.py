@@ -15,20 +15,44 @@ not validated, a command beyond the limit, and leaving an operator's abort witho
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import IntEnum
 
 import numpy as np
 
+from bus_schema.messages import (
+    CommandResult,
+    ControllerMode,
+    ControllerTelemetry,
+    EventCode,
+    EventRecord,
+    Exostate,
+    GainSet,
+    Message,
+    Mode,
+    OperatorCommand,
+    RelearnRequest,
+    Severity,
+    StateEstimate,
+    ThrustCommand,
+)
 from numerics.kron import Array
 
+__all__ = ["Controller", "ControllerLimits", "Gains", "Mode", "ModeMachine", "Outputs", "Timing", "validate_gains"]
 
-class Mode(IntEnum):
-    STANDBY = 0
-    EXPLORE = 1
-    TRACK = 2
-    SAFE = 3
+
+def info(text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
+    return EventRecord(Severity.INFO, text, code, version)
+
+
+def warning(text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
+    return EventRecord(Severity.WARNING, text, code, version)
+
+
+def error(text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
+    return EventRecord(Severity.ERROR, text, code, version)
 
 
 @dataclass(frozen=True)
@@ -59,14 +83,14 @@ class CommandOutcome:
 
     result: str
     reason: str
-    events: list[str] = field(default_factory=list)
+    events: list[EventRecord] = field(default_factory=list)
 
 
 @dataclass
 class StepResult:
     u: Array
     mode: Mode
-    events: list[str] = field(default_factory=list)
+    events: list[EventRecord] = field(default_factory=list)
 
 
 def validate_gains(g: Gains, q: int, max_gain: float) -> str | None:
@@ -117,7 +141,7 @@ class ModeMachine:
             self.operator_hold = False
             self.healthy_since = None  # recovery counts from the resume
             return CommandOutcome("accepted", f"hands back after {self.limits.recover_s:g} s healthy",
-                                  [f"operator resume at t = {t:.2f} s"])
+                                  [info(f"operator resume at t = {t:.2f} s")])
         if name == "relearn":
             if self.mode is Mode.SAFE:
                 return CommandOutcome("denied", "in SAFE: resume first")
@@ -131,26 +155,26 @@ class ModeMachine:
             return CommandOutcome("accepted", "exploring on the held gains until new ones are validated", events)
         raise ValueError(f"unknown operator command {name!r}")
 
-    def learner_refused(self, why: str) -> list[str]:
+    def learner_refused(self, why: str) -> list[EventRecord]:
         """The open window gave no gains: keep flying as now, and accept a new re-learn command."""
         self.awaiting_gains = False
-        return [f"learner gave no gains: {why}"]
+        return [error(f"learner gave no gains: {why}", EventCode.LEARNER_REFUSED)]
 
-    def offer_gains(self, g: Gains, t: float) -> list[str]:
+    def offer_gains(self, g: Gains, t: float) -> list[EventRecord]:
         """Take newly published gains: kept only if valid; invalid gains in TRACK send the vehicle to SAFE."""
         reason = validate_gains(g, self.q, self.limits.max_gain)
         self.awaiting_gains = False  # the learner answered the open window
         if reason is not None:
-            events = [f"gains v{g.version} refused: {reason}"]
+            events = [error(f"gains v{g.version} refused: {reason}", EventCode.GAINS_REFUSED, g.version)]
             if self.mode is Mode.TRACK:
                 events += self._enter(Mode.SAFE, "invalid gains while tracking", t)
             return events
         if self.gains is not None and g.version <= self.gains.version:
-            return [f"gains v{g.version} ignored: not newer than v{self.gains.version}"]
+            return [info(f"gains v{g.version} ignored: not newer than v{self.gains.version}")]
         if self.gains is not None and self.limits.transfer_s > 0:
             self.transfer = (None, None)  # the next command starts the fade from the last one given
         self.gains = g
-        events = [f"gains v{g.version} accepted"]
+        events = [info(f"gains v{g.version} accepted", EventCode.GAINS_ACCEPTED, g.version)]
         if self.mode is Mode.EXPLORE:
             events += self._enter(Mode.TRACK, f"gains v{g.version} validated", t)
         return events
@@ -159,7 +183,7 @@ class ModeMachine:
              v: Array | None) -> StepResult:
         """One control step at time t from the latest estimate (x̂, P), the time of the last measurement it fused,
         and exostate v."""
-        events: list[str] = []
+        events: list[EventRecord] = []
         problem = self._health_problem(t, x_hat, P, estimate_t, v)
         if problem is not None:
             self.healthy_since = None
@@ -220,10 +244,227 @@ class ModeMachine:
             return f"position σ {sigma:.3g} exceeds {self.limits.max_position_sigma:g}"
         return None
 
-    def _enter(self, mode: Mode, why: str, t: float) -> list[str]:
+    def _enter(self, mode: Mode, why: str, t: float) -> list[EventRecord]:
         if mode is self.mode:
             return []
         old, self.mode = self.mode, mode
         if mode is Mode.SAFE:
             self.healthy_since = None  # recovery counts from health after entering SAFE, not before
-        return [f"mode {old.name} -> {mode.name} at t = {t:.2f} s: {why}"]
+        say = error if mode is Mode.SAFE else info  # SAFE is what an operator must not miss
+        return [say(f"mode {old.name} -> {mode.name} at t = {t:.2f} s: {why}", EventCode.MODE)]
+
+
+@dataclass
+class Outputs:
+    """What one input made the controller say: bus messages in the order to publish them, events, and counts of
+    inputs it took specially (table, stream)."""
+
+    messages: list[tuple[str, Message]] = field(default_factory=list)
+    events: list[EventRecord] = field(default_factory=list)
+    notes: list[tuple[str, str]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Timing:
+    """When the controller acts: the plant's sample time, a new command every ``hold`` steps, the lockstep
+    barrier at the learning window's last step, telemetry every ``telemetry_every`` steps."""
+
+    dt: float
+    hold: int
+    barrier_k: int
+    lockstep: bool
+    relearn_window_s: float
+    barrier_timeout_s: float
+    telemetry_every: int
+
+
+class Controller:
+    """The controller's whole per-step logic, pure: wall time comes in as ``now`` (the node's monotonic clock).
+
+    Estimates and exostates are aligned by step; on a step that has both, the mode machine runs on command steps
+    (every ``hold``) and the held command is published between them. Lockstep: the command of the learning
+    window's last step waits until the learner has answered (gains or a refusal), at most barrier_timeout_s. Real
+    time: with no estimate for the stale limit (SAFE_STALE_S, as tuned now), it flies SAFE on the exostate. A
+    repeated estimate of the step last commanded is answered with that command again (the plant sent the step
+    again); older ones are late. The node and the in-process runner feed it the same messages.
+    """
+
+    def __init__(self, machine: ModeMachine, timing: Timing) -> None:
+        self.machine, self.timing = machine, timing
+        self.estimates: dict[int, StateEstimate] = {}
+        self.exostates: dict[int, Exostate] = {}
+        self.command = np.zeros(3)
+        self.barrier_k = timing.barrier_k  # the open learning window's last step
+        self.barrier_since: float | None = None
+        self.window_s = timing.relearn_window_s
+        self.last_mode: Mode | None = None
+        self.last_estimate_at: float | None = None  # wall time of the last estimate heard (None: none yet)
+        self.measured_t = 0.0  # time of the last estimate that fused a measurement: its age is the staleness
+        self.acted_k = -1  # the last step commanded
+        self.last_k, self.sim_t = 0, 0.0  # the step and time of the last command: what events are stamped with
+
+    # -- inputs ----------------------------------------------------------------------------------------------
+    def on_message(self, stream: str, msg: Message, now: float) -> Outputs:
+        """One input (estimate, exostate, gains, learner/status), then every step that is ready is commanded."""
+        out = Outputs()
+        if self.last_estimate_at is None:
+            self.last_estimate_at = now  # staleness counts from the first input heard
+        self._take(stream, msg, now, out)
+        self._pump(now, out)
+        return out
+
+    def tick(self, now: float) -> Outputs:
+        """Time passing with no input: a barrier that waited too long gives way, a stale estimate sends SAFE."""
+        out = Outputs()
+        self._pump(now, out)
+        return out
+
+    def restore(self, msg: GainSet) -> list[EventRecord]:
+        """A restart: the persisted release, validated like any gains."""
+        return self.machine.offer_gains(to_gains(msg), msg.t)
+
+    def apply_params(self, values: dict[str, float], limit_fields: dict[str, str]) -> Outputs:
+        """A new parameter table (name -> value; ``limit_fields``: which ControllerLimits field each limit name
+        sets): what differs from the values flown takes effect at the next command step.
+
+        "Differs" is beyond a relative 1e-9: the table's starting values equal the configuration's but may not
+        round-trip bit for bit (the exploration peak is a sum), and lockstep runs must stay exact.
+        """
+        out = Outputs()
+        now = self.settings(limit_fields)
+        changed = {n: v for n, v in values.items() if n in now and not math.isclose(v, now[n], rel_tol=1e-9)}
+        if not changed:
+            return out
+        limits = {field: changed[name] for name, field in limit_fields.items() if name in changed}
+        self.machine.limits = dataclasses.replace(self.machine.limits, **limits)
+        if "EXP_AMP" in changed:
+            self.machine.exploration = self.machine.exploration.with_peak(changed["EXP_AMP"])
+        self.window_s = changed.get("LRN_WIN_S", self.window_s)
+        k_next = self.next_command_step()
+        out.events.append(info(f"parameters in effect from step {k_next} (t = {k_next * self.timing.dt:.2f} s): "
+                               + ", ".join(f"{n} {v:g}" for n, v in changed.items())))
+        return out
+
+    def settings(self, limit_fields: dict[str, str]) -> dict[str, float]:
+        """The parameter values the controller flies with now."""
+        limits = self.machine.limits
+        return {**{name: getattr(limits, field) for name, field in limit_fields.items()},
+                "EXP_AMP": self.machine.exploration.peak, "LRN_WIN_S": self.window_s}
+
+    def operator(self, req: OperatorCommand) -> tuple[CommandResult, Outputs]:
+        """controller/command: an operator's (or the learner's) abort, resume or relearn, answered with what the
+        machine did; an accepted relearn opens a window from the next command step and asks the learner."""
+        out = Outputs()
+        t = self.sim_t
+        outcome = self.machine.command(req.command, t)
+        self._report(outcome.events, self.last_k, t, out)
+        if req.command == "relearn" and outcome.result == "accepted":
+            k0 = self.next_command_step()
+            steps = round(self.window_s / self.timing.dt)
+            self.barrier_k = k0 + steps - steps % self.timing.hold
+            self.barrier_since = None
+            out.messages.append(("learner/request", RelearnRequest(k=self.last_k, t=t, window_k0=k0,
+                                                                  window_k1=self.barrier_k)))
+        say = info if outcome.result == "accepted" else warning
+        out.events.append(say(f"operator {req.command} from {req.source}: {outcome.result} ({outcome.reason})"))
+        return CommandResult(command=req.command, result=outcome.result, reason=outcome.reason[:2000]), out
+
+    def next_command_step(self) -> int:
+        """The first step after the last one commanded at which a new command is computed (every ``hold``)."""
+        return (self.last_k // self.timing.hold + 1) * self.timing.hold
+
+    # -- the step ----------------------------------------------------------------------------------------------
+    def _take(self, stream: str, msg: Message, now: float, out: Outputs) -> None:
+        if stream in ("estimate", "exostate") and msg.k <= self.acted_k:
+            # Already commanded. The plant sends a step again when its command is late (lost on the way, or
+            # this controller restarted): the answer is the command it was given, again. Older ones are late.
+            if stream == "estimate" and msg.k == self.acted_k:
+                out.notes.append(("duplicates", stream))
+                self._publish_command(msg.k, msg.t, out)
+            elif msg.k < self.acted_k:
+                out.notes.append(("late", stream))
+            return
+        if stream == "estimate":
+            self.last_estimate_at = now
+            self.estimates[msg.k] = msg
+        elif stream == "exostate":
+            self.exostates[msg.k] = msg
+        elif stream == "gains":
+            self._report(self.machine.offer_gains(to_gains(msg), msg.t), msg.k, msg.t, out)
+        elif stream == "learner/status" and msg.state == "refused" and msg.window_k1 == self.barrier_k:
+            self._report(self.machine.learner_refused(msg.message), msg.k, msg.t, out)
+
+    def _pump(self, now: float, out: Outputs) -> None:
+        """Command every step whose estimate and exostate are in, unless the lockstep barrier holds it."""
+        if not self.timing.lockstep:
+            self._check_stale(now, out)
+        while (k := self._ready_step()) is not None:
+            if self.timing.lockstep and k == self.barrier_k and self.machine.awaiting_gains:
+                self.barrier_since = self.barrier_since if self.barrier_since is not None else now
+                if now - self.barrier_since < self.timing.barrier_timeout_s:
+                    return  # wait for the learner before commanding this step
+                self._report(self.machine.learner_refused(
+                    f"no answer within {self.timing.barrier_timeout_s:g} s; flying on"), k, self.sim_t, out)
+            self._act(k, out)
+
+    def _check_stale(self, now: float, out: Outputs) -> None:
+        """Real time: the plant's exostate keeps stepping; with no estimate for the stale limit, fly SAFE on it."""
+        if (not self.exostates or self.last_estimate_at is None
+                or now - self.last_estimate_at <= self.machine.limits.stale_s):
+            return
+        k = max(self.exostates)
+        exo = self.exostates[k]
+        self._drop_through(k)
+        result = self.machine.step(exo.t, None, None, None, np.array(exo.v))  # no estimate: SAFE, zero thrust
+        self.command = result.u
+        self._report(result.events, k, exo.t, out)
+        self._publish_command(k, exo.t, out)
+
+    def _ready_step(self) -> int | None:
+        """The oldest step with both its estimate and its exostate, else None."""
+        for k in sorted(self.estimates):
+            if k in self.exostates:
+                return k
+        return None
+
+    def _act(self, k: int, out: Outputs) -> None:
+        est, exo = self.estimates[k], self.exostates[k]
+        self._drop_through(k)
+        if est.measured:
+            self.measured_t = est.t
+        P = np.array(est.P).reshape(6, 6)
+        if k % self.timing.hold == 0:
+            result = self.machine.step(est.t, np.array(est.x), P, self.measured_t, np.array(exo.v))
+            self.command = result.u
+            self._report(result.events, k, est.t, out)
+        self._publish_command(k, est.t, out)
+        if k % self.timing.telemetry_every == 0:
+            g = self.machine.gains
+            out.messages.append(("telemetry", ControllerTelemetry(
+                k=k, t=est.t, x=est.x, sigma=np.sqrt(np.diag(P)).tolist(), v=exo.v, u=self.command.tolist(),
+                mode=int(self.machine.mode), gains_version=0 if g is None else g.version)))
+
+    def _drop_through(self, k: int) -> None:
+        """Forget the inputs of step k and of every step before it: they have been acted on."""
+        self.estimates = {j: m for j, m in self.estimates.items() if j > k}
+        self.exostates = {j: m for j, m in self.exostates.items() if j > k}
+
+    def _publish_command(self, k: int, t: float, out: Outputs) -> None:
+        self.acted_k = max(self.acted_k, k)
+        self.last_k, self.sim_t = k, t
+        out.messages.append(("cmd/thrust", ThrustCommand(k=k, t=t, u=self.command.tolist(),
+                                                         mode=int(self.machine.mode))))
+
+    def _report(self, events: list[EventRecord], k: int, t: float, out: Outputs) -> None:
+        out.events.extend(events)
+        if self.machine.mode is not self.last_mode:
+            self.last_mode = self.machine.mode
+            reason = events[-1].text if events else ""
+            out.messages.append(("controller/mode", ControllerMode(k=k, t=t, mode=int(self.machine.mode),
+                                                                   reason=reason[:2000])))
+
+
+def to_gains(msg: GainSet) -> Gains:
+    """A gains release as the mode machine takes it."""
+    return Gains(version=msg.version, K=np.array(msg.K).reshape(3, 6), L=np.array(msg.L).reshape(3, msg.q),
+                 converged=msg.converged, rank=msg.rank, rank_required=msg.rank_required)

@@ -6,9 +6,9 @@ from __future__ import annotations
 import msgspec
 import numpy as np
 
-from bus_schema.messages import GainSet, Role
+from bus_schema.messages import Role
 from services.common.exploration import ExplorationSignal
-from services.controller.core import ControllerLimits, Gains, ModeMachine
+from services.controller.core import Controller, ControllerLimits, ModeMachine, Timing
 
 SERVICE = "controller"
 ROLE = Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
@@ -38,20 +38,18 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     gains_path: str = ""  # the learner's last release: a restarted controller flies it instead of exploring
 
 
-def build(cfg: ControllerConfig) -> ModeMachine:
+def build(cfg: ControllerConfig) -> Controller:
     limits = ControllerLimits(thrust_limit=cfg.thrust_limit, stale_s=cfg.stale_s,
                               max_position_sigma=cfg.max_position_sigma, recover_s=cfg.recover_s,
                               max_gain=cfg.max_gain, transfer_s=cfg.transfer_s)
     eta = ExplorationSignal(np.array(cfg.exploration_amplitudes), np.array(cfg.exploration_frequencies),
                             np.array(cfg.exploration_phases))
-    return ModeMachine(limits, np.array(cfg.K0), eta, cfg.q)
+    timing = Timing(dt=cfg.dt, hold=cfg.hold, barrier_k=cfg.barrier_k, lockstep=cfg.lockstep,
+                    relearn_window_s=cfg.relearn_window_s, barrier_timeout_s=cfg.barrier_timeout_s,
+                    telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)))
+    return Controller(ModeMachine(limits, np.array(cfg.K0), eta, cfg.q), timing)
 
 
 # parameter name -> the ControllerLimits field it sets
 LIMIT_PARAMS = {"CTL_THR_LIM": "thrust_limit", "SAFE_STALE_S": "stale_s", "SAFE_POS_SIGMA": "max_position_sigma",
                 "SAFE_RECOVER_S": "recover_s", "CTL_GAIN_MAX": "max_gain"}
-
-
-def to_gains(msg: GainSet) -> Gains:
-    return Gains(version=msg.version, K=np.array(msg.K).reshape(3, 6), L=np.array(msg.L).reshape(3, msg.q),
-                 converged=msg.converged, rank=msg.rank, rank_required=msg.rank_required)

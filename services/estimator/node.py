@@ -16,7 +16,7 @@ from typing import NoReturn
 
 import numpy as np
 
-from bus_schema.messages import Measurement, SmoothedTrajectory, SmoothRequest, StateEstimate
+from bus_schema.messages import Measurement, Severity, SmoothedTrajectory, SmoothRequest, StateEstimate
 from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, service_main
 from services.estimator.spec import ROLE, SERVICE, EstimatorConfig, build
 
@@ -53,7 +53,8 @@ def run(args) -> int:
                     first = estimator.k + 1
                     for j in range(first, msg.k):
                         estimator.step(j, np.array(msg.thrust_prev), None)
-                    node.event(1, f"no sensor message for steps {first}..{msg.k - 1}: predicted through them")
+                    node.event(Severity.WARNING,
+                               f"no sensor message for steps {first}..{msg.k - 1}: predicted through them")
                 z = None if msg.position is None else np.array(msg.position)
                 if not estimator.started and z is None:
                     # Joined between sensor samples (a restart): nothing is known yet, and the estimate says so,
@@ -65,8 +66,8 @@ def run(args) -> int:
                                                            measured=False))
                     return
                 if not estimator.started and msg.k > 0:
-                    node.event(1, f"estimator started at step {msg.k} (t = {msg.t:.2f} s): initialised from this "
-                                  "measurement")
+                    node.event(Severity.WARNING, f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
+                                                 "initialised from this measurement")
                 try:
                     est = estimator.step(msg.k, np.array(msg.thrust_prev), z)
                 except ValueError as exc:
@@ -74,7 +75,7 @@ def run(args) -> int:
                     return
                 node.last_k, node.sim_t = msg.k, msg.t
                 if est.rejected:
-                    node.event(1, f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}")
+                    node.event(Severity.WARNING, f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}")
                 last[:] = [StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),
                                          measured=est.measured)]
                 node.publish("estimate", last[0])

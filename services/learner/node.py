@@ -31,11 +31,13 @@ import numpy as np
 from bus_schema.messages import (
     TRACE_MAX,
     CommandResult,
+    EventCode,
     Exostate,
     InvalidMessageError,
     LearnerStatus,
     OperatorCommand,
     RelearnRequest,
+    Severity,
     SmoothedTrajectory,
     SmoothRequest,
     ViTrace,
@@ -94,7 +96,7 @@ class Learner:
     def on_request(self, req: RelearnRequest) -> None:
         """An operator's re-learn: a new window replaces the open one."""
         self.window, self.done, self.last_report = (req.window_k0, req.window_k1), False, -1.0
-        self.node.event(0, f"re-learning over steps {req.window_k0}..{req.window_k1}")
+        self.node.event(Severity.INFO, f"re-learning over steps {req.window_k0}..{req.window_k1}")
         if self.latest_k >= req.window_k1:
             self.learn(self.latest_k, self.node.sim_t)
 
@@ -130,7 +132,7 @@ class Learner:
         self.done = True
         k0, k1 = self.window
         self.status(k, t, "learning", message=f"window {k0}..{k1}")
-        self.node.event(0, f"learning started on steps {k0}..{k1} ({(k1 - k0) * self.cfg.dt:g} s of data)")
+        self.node.event(Severity.INFO, f"learning started on steps {k0}..{k1} ({(k1 - k0) * self.cfg.dt:g} s of data)")
         reported = [0.0]
         trace = ValueTrace(TRACE_MAX)
 
@@ -152,7 +154,7 @@ class Learner:
             text = f"learning refused: {exc}"
             log(SERVICE, "error", text)
             self.status(k, t, "refused", message=text)
-            self.node.event(2, text)
+            self.node.event(Severity.ERROR, text)
             return
         self.version += 1
         release = gains_message(lc, self.cfg, self.window, self.version, k, t)
@@ -160,7 +162,7 @@ class Learner:
             try:
                 save_gains(self.cfg.gains_path, release)  # before publishing: what is flown is on disk
             except OSError as exc:
-                self.node.event(1, f"gains v{self.version} not persisted: {exc.strerror}")
+                self.node.event(Severity.WARNING, f"gains v{self.version} not persisted: {exc.strerror}")
         self.node.publish("gains", release)
         # The iterates, for the |P_k − P*| figure; a diverging iterate is clipped to what the bus carries.
         self.node.publish("learner/trace", ViTrace(
@@ -168,7 +170,8 @@ class Learner:
             P=np.clip(np.nan_to_num(np.array(trace.P).reshape(-1), nan=1e15), -1e15, 1e15).tolist()))
         self.status(k, t, "published", evaluations=lc.vi.evaluations, residual=lc.vi.residual,
                     message=lc.vi.stop_reason)
-        self.node.event(0 if lc.vi.converged else 1, f"gains v{self.version} published: {lc.vi.stop_reason}")
+        self.node.event(Severity.INFO if lc.vi.converged else Severity.WARNING,
+                        f"gains v{self.version} published: {lc.vi.stop_reason}")
         if self.cfg.monitor_steps > 0 and lc.prediction is not None:
             self.watch, self.beyond = (lc.P, lc.prediction), 0
             self.next_check = k + self.cfg.monitor_steps
@@ -188,7 +191,7 @@ class Learner:
         try:
             window = fetch_window(self.node, self.cfg, (k0, k1))
         except (LearningError, InvalidMessageError) as exc:
-            self.node.event(1, f"value function not checked at t = {t:.2f} s: {exc}")
+            self.node.event(Severity.WARNING, f"value function not checked at t = {t:.2f} s: {exc}")
             return
         steps = k1 - k0
         traj = Trajectory(t=(k0 + np.arange(steps + 1)) * self.cfg.dt, x=np.array(window.x).reshape(steps + 1, 6),
@@ -201,19 +204,20 @@ class Learner:
         self.beyond = self.beyond + 1 if residual > self.cfg.relearn_residual else 0
         if self.beyond < 2:
             return
-        self.node.event(1, f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains "
-                           f"v{self.version} by {100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} %) "
-                           "twice in a row; asking to re-learn")
+        self.node.event(Severity.WARNING,
+                        f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains "
+                        f"v{self.version} by {100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} %) "
+                        "twice in a row; asking to re-learn", EventCode.PLANT_CHANGE, self.version)
         try:
             answer: CommandResult = self.node.query("controller/command",
                                                     OperatorCommand(command="relearn", source=SERVICE), timeout_s=5.0)
         except (QueryRefusedError, NoAnswerError, InvalidMessageError) as exc:
-            self.node.event(1, f"re-learn not asked: {exc}")
+            self.node.event(Severity.WARNING, f"re-learn not asked: {exc}")
             return
         if answer.result == "accepted":
             self.watch = None  # the next release is watched instead
         else:
-            self.node.event(1, f"re-learn {answer.result}: {answer.reason}")
+            self.node.event(Severity.WARNING, f"re-learn {answer.result}: {answer.reason}")
 
 
 def run(args) -> int:

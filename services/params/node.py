@@ -15,7 +15,7 @@ from typing import NoReturn
 
 import msgspec
 
-from bus_schema.messages import ParamSet, ParamSetResult, ParamTable
+from bus_schema.messages import ParamSet, ParamSetResult, ParamTable, Severity
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from services.common.params import ParameterStore, ParamSpec
 from services.common.persist import read_json, write_atomic
@@ -55,7 +55,7 @@ def run(args) -> int:
                             write_atomic(cfg.persist_path, msgspec.json.encode(table))
                     node.publish("params", table)
             if result.accepted and old != result.value:
-                node.event(0, f"parameter {req.name} set to {result.value:g} (was {old:g}) by {req.source}")
+                node.event(Severity.INFO, f"parameter {req.name} set to {result.value:g} (was {old:g}) by {req.source}")
             elif not result.accepted:  # the asker reports the refusal to its operator; an event would say it twice
                 log(SERVICE, "warning", "parameter change refused", source=req.source, reason=result.reason)
             return result

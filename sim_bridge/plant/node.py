@@ -22,7 +22,7 @@ from typing import NoReturn
 
 import numpy as np
 
-from bus_schema.messages import Exostate, Measurement, ThrustCommand, Truth
+from bus_schema.messages import Exostate, Measurement, Severity, ThrustCommand, Truth
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from sim_bridge.faults import WorldFaults
 from sim_bridge.plant.core import Plant, PositionSensor
@@ -68,7 +68,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
             break
         stall = faults.stall_s(plant.t) if cfg.realtime else 0.0
         if stall > 0:
-            node.event(1, f"clock stalled at t = {plant.t:.2f} s for {stall:g} s (fault)")
+            node.event(Severity.WARNING, f"clock stalled at t = {plant.t:.2f} s for {stall:g} s (fault)")
             node.stop.wait(stall)
             start += stall  # the schedule runs on from here: no catch-up burst
         node.last_k, node.sim_t = k, plant.t
@@ -102,7 +102,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
             if not cfg.realtime:
                 if not node.stop.is_set():
                     log(SERVICE, "error", "no command arrived", k=k, timeout_s=cfg.command_timeout_s)
-                    node.event(2, f"no thrust command for step {k} within {cfg.command_timeout_s:g} s")
+                    node.event(Severity.ERROR, f"no thrust command for step {k} within {cfg.command_timeout_s:g} s")
                     return 1
                 break
             # real time: nothing new came; hold the last command
@@ -123,7 +123,8 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
         change_dynamics(plant, cfg.dynamics_changes)
         plant.step(applied)
     log(SERVICE, "info", "finished", steps=plant.k, deadline_misses=misses, resent_steps=resent)
-    node.event(0, f"plant finished after {plant.k} steps, {misses} deadline misses, {resent} steps sent again")
+    node.event(Severity.INFO,
+               f"plant finished after {plant.k} steps, {misses} deadline misses, {resent} steps sent again")
     return 0
 
 
