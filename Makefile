@@ -4,7 +4,12 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test check lint bench clean
+
+# The fast set: pure cores, the contract, the layer rules; no process, no bus (the rest of tests/ starts real ones).
+UNIT := tests/test_architecture.py tests/test_bus_schema.py tests/test_controller.py tests/test_kron.py \
+	tests/test_mavlink_core.py tests/test_model.py tests/test_oracle.py tests/test_scenario.py \
+	tests/test_value_iteration.py tests/test_roles.py
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "adpdock needs Python >= 3.11; set PYTHON=/path/to/python3.11")'
@@ -19,6 +24,10 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q --durations=15
+
+check: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q $(UNIT)
 
 bench: $(STAMP)
 	@mkdir -p benchmarks

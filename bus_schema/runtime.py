@@ -64,6 +64,7 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     faults: BusFaultPlan | None = None  # the run's bus faults, applied to what this process publishes
     config_file: str = ""  # a Zenoh configuration file (a client of a secure router): it decides mode and endpoints
+    counts_file: str = ""  # where the node writes its message counts as it stops (JSON, atomically); "": nowhere
 
     def zenoh_config(self) -> zenoh.Config:
         if self.config_file:
@@ -154,6 +155,7 @@ class Node:
         self._subscribers: list[Any] = []  # subscribers and queryables, undeclared on close
         self._token: Any = None
         self._faults = None if bus.faults is None else BusFaults(bus.faults, service)
+        self._counts_file = bus.counts_file
         self._delayed: list[tuple[float, int, str, bytes]] = []  # (due, seq, stream, payload): a heap
         self._delay_wake = threading.Condition(self._lock)
         self._delay_seq = itertools.count()
@@ -377,8 +379,10 @@ class Node:
         """
         self.stop.set()
         self._beat.join(timeout=2.0)
-        self._log("info", "stopped", cpu_s=round(time.process_time(), 3),
-                  cpu_ready_s=round(self.ready_cpu_s, 3), **self.counts())
+        counts = {"cpu_s": round(time.process_time(), 3), "cpu_ready_s": round(self.ready_cpu_s, 3), **self.counts()}
+        self._log("info", "stopped", **counts)
+        if self._counts_file:
+            write_counts(self._counts_file, counts)
         finished = threading.Event()
 
         def teardown() -> None:
@@ -398,6 +402,18 @@ class Node:
             log(self.service, level, message, **fields)
 
 
+def write_counts(path: str, counts: dict[str, Any]) -> None:
+    """A node's counts as one JSON file, replaced whole (a reader never sees half of it); a restarted service's
+    replaces its predecessor's."""
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(counts, fh)
+        os.replace(tmp, path)
+    except OSError as exc:
+        log("runtime", "warning", "counts not written", path=path, reason=exc.strerror)
+
+
 def bus_arguments(parser: Any) -> None:
     """The command-line options every node takes (argparse)."""
     parser.add_argument("--vehicle", default="deputy", help="vehicle id: keys are adpdock/<vehicle>/…")
@@ -410,12 +426,14 @@ def bus_arguments(parser: Any) -> None:
                              "--secure); it replaces --mode, --listen and --connect")
     parser.add_argument("--bus-faults", default="", metavar="FILE",
                         help="the run's bus faults (JSON, written by adpdock run) to apply to what this node publishes")
+    parser.add_argument("--counts", default="", metavar="FILE",
+                        help="write the node's message counts and CPU time to FILE (JSON) as it stops")
 
 
 def bus_config(args: Any) -> BusConfig:
     faults = load_config(args.bus_faults, BusFaultPlan) if args.bus_faults else None
     return BusConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect), faults=faults,
-                     config_file=args.zenoh_config)
+                     config_file=args.zenoh_config, counts_file=args.counts)
 
 
 class BusUnavailableError(RuntimeError):

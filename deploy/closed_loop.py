@@ -5,8 +5,11 @@ per step is the bus protocol's, so the two agree bit for bit on a lockstep run:
 
     step k:  plant has x_k, v_k  ─► sensor z_k (every sensor_every steps), truth, exostate
              estimator: predict with u_{k−1} (the held command, echoed by the actuator), update with z_k
-             at k = window end: learner smooths [k0, k_end], learns, offers gains (a barrier before command k)
+             learner: exostate v_k; at a window's end it smooths [k0, k_end], learns and offers gains (the
+                      barrier before command k); with learning.monitor_s it checks its value function on fresh
+                      data and asks the controller to re-learn (services/learner/windows.py, as on the bus)
              controller: on command steps, u_k from the mode machine; between them the held u
+                      (services/controller/core.Controller, as on the bus)
              plant: hold u_k over [t_k, t_{k+1})
 """
 
@@ -18,12 +21,14 @@ from typing import Any
 import numpy as np
 
 from bus_schema.messages import (
+    CommandResult,
     Event,
     EventCode,
     Exostate,
-    LearnerStatus,
-    Message,
+    GainSet,
     Mode,
+    OperatorCommand,
+    RelearnRequest,
     SmoothedTrajectory,
     StateEstimate,
 )
@@ -32,11 +37,12 @@ from deploy.expectations import RunFacts, evaluate
 from deploy.scenario import Scenario, changed_model
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
+from services.controller.core import Outputs as ControllerOutputs
 from services.controller.spec import build as build_controller
+from services.estimator.core import RelativeStateEstimator
 from services.estimator.spec import build as build_estimator
-from services.learner.core import LearnedController, LearningError
-from services.learner.spec import gains_message
-from services.learner.spec import learn as learn_window
+from services.learner.windows import Outputs as LearnerOutputs
+from services.learner.windows import WindowLearner
 from sim_bridge.faults import FaultSpec
 from sim_bridge.oracle import Optimum, gain_cost, optimum
 from sim_bridge.plant.spec import build as build_plant
@@ -54,7 +60,8 @@ class MissionLog:
     u: list[Array] = field(default_factory=list)
     u_applied: list[Array] = field(default_factory=list)
     mode: list[int] = field(default_factory=list)
-    events: list[str] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)  # stamped with the step at which they were said
+    releases: list[GainSet] = field(default_factory=list)
 
     def arrays(self) -> dict[str, Array]:
         return {name: np.asarray(getattr(self, name)) for name in ("t", "x", "x_hat", "v", "u", "u_applied", "mode")}
@@ -143,6 +150,12 @@ def relearn_report(s: Scenario, releases: list[tuple[int, Array, Array]], detect
             "versions": [v for v, _K, _L in releases], "costs": costs}
 
 
+def smoothed(estimator: RelativeStateEstimator, k0: int, k1: int) -> SmoothedTrajectory:
+    """The estimator's smoothed window, as estimator/smoothed serves it."""
+    w = estimator.smooth(k0, k1)
+    return SmoothedTrajectory(k0=k0, k1=k1, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())
+
+
 def needs_bus(s: Scenario) -> str | None:
     """The first fault the in-process run cannot fly: bus and process faults need the bus and its processes,
     a clock stall real time. None if there is none."""
@@ -163,42 +176,47 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     plant, sensor, faults = build_plant(cfg.plant)
     estimator = build_estimator(cfg.estimator)
     controller = build_controller(cfg.controller)
-    k0, k_end = cfg.learner.k0, cfg.learner.k1
+    requests: list[RelearnRequest] = []  # the controller's re-learn requests, for the learner after its step
+
+    def relearn() -> CommandResult:
+        """The learner's re-learn query, answered by the controller core as its node would."""
+        result, out = controller.operator(OperatorCommand(command="relearn", source="learner"))
+        take("controller", out)
+        return result
+
+    learner = WindowLearner(cfg.learner, fetch=lambda k0, k1: smoothed(estimator, k0, k1), ask_relearn=relearn)
     log = MissionLog()
-    window_v: list[Array] = []
-    learned: LearnedController | None = None
     u_prev = np.zeros(3)
     command = np.zeros(3)
     mode = int(Mode.STANDBY)
 
-    def feed(stream: str, msg: Message) -> None:
-        """The controller core as its node feeds it (lockstep: wall time plays no part)."""
+    def take(source: str, out: ControllerOutputs | LearnerOutputs) -> None:
+        """What a core said: to the other core, as the bus would carry it, and into the log."""
         nonlocal command, mode
-        out = controller.on_message(stream, msg, 0.0)
-        log.events += [e.text for e in out.events]
+        log.events += [Event(k=k, t=k * s.dt, source=source, severity=int(e.severity), text=e.text, code=e.code,
+                             version=e.version) for e in out.events]
         for name, m in out.messages:
             if name == "cmd/thrust":
                 command, mode = np.array(m.u), m.mode
+            elif name == "learner/request":
+                requests.append(m)
+            elif name == "gains" or (name == "learner/status" and m.state == "refused"):
+                log.releases += [m] if name == "gains" else []
+                take("controller", controller.on_message(name, m, 0.0))
 
     for k in range(steps):
         t = k * s.dt
         x, v = plant.x, plant.v
         est = estimator.step(k, u_prev, faults.measure(t, sensor.measure(k, x)))
-        if k0 <= k <= k_end:
-            window_v.append(v)
-        if k == k_end:  # the learner answers before the controller commands the window's last step (the barrier)
-            w = estimator.smooth(k0, k_end)
-            window = SmoothedTrajectory(k0=k0, k1=k_end, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())
-            try:
-                learned = learn_window(cfg.learner, window, np.array(window_v))
-                feed("gains", gains_message(learned, cfg.learner, (k0, k_end), 1, k, t))
-            except LearningError as exc:
-                feed("learner/status", LearnerStatus(k=k, t=t, state="refused", progress=1.0, evaluations=0,
-                                                     message=f"learning refused: {exc}", window_k0=k0,
-                                                     window_k1=k_end))
-        feed("exostate", Exostate(k=k, t=t, v=v.tolist()))
-        feed("estimate", StateEstimate(k=k, t=t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),
-                                       measured=est.measured))
+        exostate = Exostate(k=k, t=t, v=v.tolist())
+        # The learner first: a window that closes here is answered before its last step is commanded (the
+        # lockstep barrier); a re-learn it asks for opens from the controller's next command step.
+        take("learner", learner.on_exostate(exostate))
+        while requests:
+            take("learner", learner.on_request(requests.pop(0)))
+        take("controller", controller.on_message("exostate", exostate, 0.0))  # lockstep: no wall time
+        take("controller", controller.on_message("estimate", StateEstimate(
+            k=k, t=t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(), measured=est.measured), 0.0))
         log.t.append(t)
         log.x.append(x)
         log.x_hat.append(est.x)
@@ -211,12 +229,14 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         plant.step(applied)
         u_prev = command
     arrays = log.arrays()
-    facts = RunFacts(events=[("in-process", e) for e in log.events])
-    K, L = (learned.K, learned.L) if learned is not None else (None, None)
+    facts = RunFacts(events=[(e.source, e.text) for e in log.events])
+    releases = [(g.version, np.reshape(g.K, (3, 6)), np.reshape(g.L, (3, g.q))) for g in log.releases]
+    K, L = releases[-1][1:] if releases else (None, None)
     docking = docking_summary(s, arrays)
     return {"scenario": s.name, **gains_report(K, L, best),
+            **({"relearn": relearn_report(s, releases, *relearn_times(log.events))} if s.monitor_s > 0 else {}),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
             **({"nonlinear": truth_report(s, K, L)} if s.truth == "nonlinear" else {}),
             **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
             "mode": Mode(mode).name,
-            "events": log.events, "sim_s": steps * s.dt, "log": arrays}
+            "events": [f"[{e.source}] {e.text}" for e in log.events], "sim_s": steps * s.dt, "log": arrays}

@@ -263,18 +263,17 @@ class ProcessFaultInjector:
                     p.send_signal(signal.SIGCONT)
 
 
-def service_counts(log_path: Path) -> dict[str, Any]:
-    """The message counts a service logs as it stops (its last 'stopped' line)."""
-    counts: dict[str, Any] = {}
-    with contextlib.suppress(OSError):
-        for line in log_path.read_text(errors="replace").splitlines():
-            if '"msg": "stopped"' in line:
-                with contextlib.suppress(json.JSONDecodeError):
-                    record = json.loads(line)
-                    counts = {k: v for k, v in record.items() if isinstance(v, dict)}  # every table it keeps
-                    counts["cpu_s"] = record.get("cpu_s")
-                    counts["cpu_ready_s"] = record.get("cpu_ready_s")
-    return counts
+def service_counts(counts_path: Path) -> dict[str, Any]:
+    """The message counts and CPU time a service wrote as it last stopped ({} if it never did: killed, or not a
+    node)."""
+    try:
+        return json.loads(counts_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def counts_file(run_dir: Path, service: str) -> Path:
+    return run_dir / f"{service}.counts.json"
 
 
 def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool | None = None, vehicle: str = "deputy",
@@ -373,7 +372,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                         say("waiting for the other vehicles")
                         gate.wait(timeout=start_timeout_s)
                     argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, *bus_args(name),
-                            "--config", str(run_dir / f"{name}.json"), *bus_faults]
+                            "--config", str(run_dir / f"{name}.json"), "--counts", str(counts_file(run_dir, name)),
+                            *bus_faults]
                     if netns:
                         argv = hosts[name].wrap(argv)
                     group.start(name, argv, run_dir / f"{name}.log")
@@ -541,7 +541,7 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
     record = dict(np.load(run_dir / "record.npz"))
     g = tm.gains
     K, L = (np.array(g.K).reshape(3, 6), np.array(g.L).reshape(3, g.q)) if g is not None else (None, None)
-    counts = {name: service_counts(path) for name, path in group.logs.items()}
+    counts = {name: service_counts(counts_file(run_dir, name)) for name in group.logs}
     docking = docking_summary(s, record)
     facts = RunFacts(events=[(e.source, e.text) for e in tm.events], restarts={n: len(r) for n, r in restarts.items()},
                      counts={name: {t: v for t, v in c.items() if isinstance(v, dict)} for name, c in counts.items()})

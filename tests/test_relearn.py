@@ -79,3 +79,20 @@ def test_an_operator_on_the_bus_is_answered_by_the_same_mode_machine(thrust_loss
     answers = thrust_loss[2]
     assert answers["resume"].result == "denied", answers["resume"]
     assert answers["relearn"].result == "temporarily_rejected" and "already open" in answers["relearn"].reason
+
+
+def test_the_in_process_runner_watches_and_relearns_like_the_bus(thrust_loss):
+    """The in-process runner flies the same window learner and controller cores: it sees the change at the same
+    check, re-learns, swaps within a second of the bus run (whose re-learn window starts where the controller is
+    when the learner's query arrives) and passes all four expectations. Before, it had no monitor and failed two."""
+    from deploy.closed_loop import fly_mission
+
+    s, bus, _ = thrust_loss
+    r = fly_mission(s)
+    assert r["passed"] and len(r["expectations"]) == 4, r["expectations"]
+    rl, brl = r["relearn"], bus["relearn"]
+    assert rl["versions"] == [1, 2] and rl["detected_at_s"] == brl["detected_at_s"]
+    assert abs(rl["swapped_at_s"] - brl["swapped_at_s"]) < 1.0
+    assert rl["relative_errors"]["K"] < 0.01 and rl["relative_errors"]["L"] < 0.01
+    K, K_bus = np.array(r["K"]), np.array(brl["K"])  # the re-learned gains of two windows a few steps apart
+    assert np.linalg.norm(K - K_bus) / np.linalg.norm(K_bus) < 0.01

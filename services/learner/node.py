@@ -20,33 +20,26 @@ the next release in without a jump in thrust.
 
 from __future__ import annotations
 
-import math
 import queue
 import sys
 import time
 from typing import NoReturn
 
-import numpy as np
-
 from bus_schema.messages import (
-    TRACE_MAX,
     CommandResult,
-    EventCode,
     Exostate,
-    InvalidMessageError,
-    LearnerStatus,
     OperatorCommand,
     RelearnRequest,
     Severity,
     SmoothedTrajectory,
     SmoothRequest,
-    ViTrace,
 )
-from bus_schema.runtime import NoAnswerError, Node, QueryRefusedError, bus_config, load_config, log, service_main
+from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, log, service_main
 from services.common.params import ParamsFollower
 from services.common.persist import reload_gains, save_gains
-from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual
-from services.learner.spec import ROLE, SERVICE, LearnerConfig, gains_message, learn
+from services.learner.core import LearningError
+from services.learner.spec import ROLE, SERVICE, LearnerConfig
+from services.learner.windows import Outputs, WindowLearner
 
 
 def fetch_window(node: Node, cfg: LearnerConfig, window: tuple[int, int]) -> SmoothedTrajectory:
@@ -64,20 +57,14 @@ def fetch_window(node: Node, cfg: LearnerConfig, window: tuple[int, int]) -> Smo
                         f"{cfg.query_timeout_s:g} s ({refusal})")
 
 
-class Learner:
-    """The node's state: the open window, the exostates that may still belong to one, the releases so far."""
+class LearnerNode:
+    """The window learner on the bus: its fetches are queries, its outputs publishes, its releases persisted."""
 
     def __init__(self, node: Node, cfg: LearnerConfig) -> None:
         self.node, self.cfg = node, cfg
-        self.window = (cfg.k0, cfg.k1)
-        self.done = False  # the open window has been answered
-        self.version = 0  # gains releases so far
-        self.v: dict[int, list[float]] = {}
-        self.latest_k = -1
-        self.last_report = -1.0
-        self.watch: tuple[np.ndarray, np.ndarray] | None = None  # (P, its prediction) of the release in flight
-        self.next_check = 0  # the step at which the next fresh window closes
-        self.beyond = 0  # checks in a row beyond relearn_residual
+        self.core = WindowLearner(cfg, fetch=lambda k0, k1: fetch_window(node, cfg, (k0, k1)),
+                                  ask_relearn=self.ask_relearn, clock=time.monotonic,
+                                  on_progress=lambda status: node.publish("learner/status", status))
 
     def reload(self) -> str | None:
         """A restart: the persisted release answers the window it was learned on; nothing is learned again.
@@ -85,146 +72,45 @@ class Learner:
         g, ignored = reload_gains(self.cfg.gains_path)
         if g is None:
             return ignored
-        self.version = g.version
-        self.window, self.done = (g.window_k0, g.window_k1), True
+        self.core.restore(g)
         return (f"restarted: gains v{g.version} (window {g.window_k0}..{g.window_k1}) reloaded from "
                 f"{self.cfg.gains_path}; not learning again")
 
-    def apply_params(self, values: dict[str, float]) -> None:
-        self.cfg.threshold = values.get("LRN_THRESHOLD", self.cfg.threshold)  # read when a window is learned
+    def ask_relearn(self) -> CommandResult:
+        try:
+            return self.node.query("controller/command", OperatorCommand(command="relearn", source=SERVICE),
+                                   timeout_s=5.0)
+        except QueryRefusedError as exc:  # NoAnswerError too
+            raise LearningError(str(exc)) from None
 
-    def on_request(self, req: RelearnRequest) -> None:
-        """An operator's re-learn: a new window replaces the open one."""
-        self.window, self.done, self.last_report = (req.window_k0, req.window_k1), False, -1.0
-        self.node.event(Severity.INFO, f"re-learning over steps {req.window_k0}..{req.window_k1}")
-        if self.latest_k >= req.window_k1:
-            self.learn(self.latest_k, self.node.sim_t)
+    def emit(self, out: Outputs) -> None:
+        for table, stream in out.notes:
+            self.node.note(table, stream)
+        for stream, msg in out.messages:
+            if stream == "gains" and self.cfg.gains_path:
+                try:
+                    save_gains(self.cfg.gains_path, msg)  # before publishing: what is flown is on disk
+                except OSError as exc:
+                    self.node.event(Severity.WARNING, f"gains v{msg.version} not persisted: {exc.strerror}")
+            self.node.publish(stream, msg)
+        for e in out.events:
+            if e.severity is Severity.ERROR:
+                log(SERVICE, "error", e.text)
+        self.node.report(out.events)
 
     def on_exostate(self, msg: Exostate) -> None:
-        if msg.k <= self.latest_k:  # the lockstep plant sent a step again, or a delayed message came late
-            self.node.note("duplicates" if msg.k == self.latest_k else "late", "exostate")
-            return
-        self.node.last_k, self.node.sim_t, self.latest_k = msg.k, msg.t, msg.k
-        self.v[msg.k] = msg.v
-        if len(self.v) > 2 * self.cfg.history:  # amortised pruning: keep what a window may still ask for
-            self.v = {k: x for k, x in self.v.items() if k > msg.k - self.cfg.history}
-        k0, k1 = self.window
-        if self.done:
-            if self.watch is not None and msg.k >= self.next_check:
-                self.check(msg.k, msg.t)
-            return
-        if msg.t - self.last_report >= 1.0:
-            self.last_report = msg.t
-            self.status(msg.k, msg.t, "waiting" if msg.k < k0 else "collecting",
-                        progress=min(1.0, max(0.0, (msg.k - k0) / (k1 - k0))))
-        if msg.k >= k1:  # ≥: if the window's last exostate was lost, the first after it closes the window
-            self.learn(msg.k, msg.t)
+        self.node.last_k, self.node.sim_t = max(self.node.last_k, msg.k), max(self.node.sim_t, msg.t)
+        self.emit(self.core.on_exostate(msg))
 
-    def status(self, k: int, t: float, state: str, *, progress: float = 1.0, evaluations: int = 0,
-               residual: float = 0.0, message: str = "") -> None:
-        self.node.publish("learner/status", LearnerStatus(
-            k=k, t=t, state=state, progress=progress, evaluations=evaluations, message=message[:2000],
-            window_k0=self.window[0], window_k1=self.window[1],
-            residual=min(residual, 1e15) if math.isfinite(residual) else 1e15))  # a diverged VI is still reported
-
-    def learn(self, k: int, t: float) -> None:
-        """Algorithm 2 on the open window: publish gains, or a refusal saying why."""
-        self.done = True
-        k0, k1 = self.window
-        self.status(k, t, "learning", message=f"window {k0}..{k1}")
-        self.node.event(Severity.INFO, f"learning started on steps {k0}..{k1} ({(k1 - k0) * self.cfg.dt:g} s of data)")
-        reported = [0.0]
-        trace = ValueTrace(TRACE_MAX)
-
-        def progress(evaluations: int, P: np.ndarray, residual: float) -> None:
-            trace(evaluations, P, residual)
-            if time.monotonic() - reported[0] >= 0.2:  # the ground sees iterations; the bus is not flooded
-                reported[0] = time.monotonic()
-                self.status(k, t, "learning", evaluations=evaluations, residual=residual,
-                            message=f"window {k0}..{k1}")
-
-        try:
-            missing = [j for j in range(k0, k1 + 1) if j not in self.v]
-            if missing:
-                raise LearningError(f"{len(missing)} exostate samples of the window are missing "
-                                    f"(first: step {missing[0]})")
-            window = fetch_window(self.node, self.cfg, self.window)
-            lc = learn(self.cfg, window, np.array([self.v[j] for j in range(k0, k1 + 1)]), callback=progress)
-        except (LearningError, InvalidMessageError) as exc:
-            text = f"learning refused: {exc}"
-            log(SERVICE, "error", text)
-            self.status(k, t, "refused", message=text)
-            self.node.event(Severity.ERROR, text)
-            return
-        self.version += 1
-        release = gains_message(lc, self.cfg, self.window, self.version, k, t)
-        if self.cfg.gains_path:
-            try:
-                save_gains(self.cfg.gains_path, release)  # before publishing: what is flown is on disk
-            except OSError as exc:
-                self.node.event(Severity.WARNING, f"gains v{self.version} not persisted: {exc.strerror}")
-        self.node.publish("gains", release)
-        # The iterates, for the |P_k − P*| figure; a diverging iterate is clipped to what the bus carries.
-        self.node.publish("learner/trace", ViTrace(
-            k=k, t=t, version=self.version, evaluations=trace.evaluations,
-            P=np.clip(np.nan_to_num(np.array(trace.P).reshape(-1), nan=1e15), -1e15, 1e15).tolist()))
-        self.status(k, t, "published", evaluations=lc.vi.evaluations, residual=lc.vi.residual,
-                    message=lc.vi.stop_reason)
-        self.node.event(Severity.INFO if lc.vi.converged else Severity.WARNING,
-                        f"gains v{self.version} published: {lc.vi.stop_reason}")
-        if self.cfg.monitor_steps > 0 and lc.prediction is not None:
-            self.watch, self.beyond = (lc.P, lc.prediction), 0
-            self.next_check = k + self.cfg.monitor_steps
-
-    def check(self, k: int, t: float) -> None:
-        """The Bellman residual of the release in flight on the last monitor_steps steps; past the threshold twice
-        in a row, ask to re-learn."""
-        assert self.watch is not None
-        hold, n = self.cfg.hold, self.cfg.monitor_steps
-        k1 = k - k % hold
-        k0 = k1 - n
-        self.next_check = k + n
-        missing = [j for j in range(k0, k1 + 1) if j not in self.v]
-        if missing:  # a lost exostate: this window cannot be checked, the next one will be
-            self.node.note("value checks", "skipped")
-            return
-        try:
-            window = fetch_window(self.node, self.cfg, (k0, k1))
-        except (LearningError, InvalidMessageError) as exc:
-            self.node.event(Severity.WARNING, f"value function not checked at t = {t:.2f} s: {exc}")
-            return
-        steps = k1 - k0
-        traj = Trajectory(t=(k0 + np.arange(steps + 1)) * self.cfg.dt, x=np.array(window.x).reshape(steps + 1, 6),
-                          u=np.array(window.u).reshape(steps, 3), v=np.array([self.v[j] for j in range(k0, k1 + 1)]),
-                          hold=hold)
-        P, prediction = self.watch
-        residual = bellman_residual(traj, P, prediction, np.array(self.cfg.R), self.cfg.interval_steps)
-        self.node.note("value checks", "beyond" if residual > self.cfg.relearn_residual else "within")
-        log(SERVICE, "info", "value function checked", k=k, t=round(t, 3), residual=residual)
-        self.beyond = self.beyond + 1 if residual > self.cfg.relearn_residual else 0
-        if self.beyond < 2:
-            return
-        self.node.event(Severity.WARNING,
-                        f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains "
-                        f"v{self.version} by {100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} %) "
-                        "twice in a row; asking to re-learn", EventCode.PLANT_CHANGE, self.version)
-        try:
-            answer: CommandResult = self.node.query("controller/command",
-                                                    OperatorCommand(command="relearn", source=SERVICE), timeout_s=5.0)
-        except (QueryRefusedError, NoAnswerError, InvalidMessageError) as exc:
-            self.node.event(Severity.WARNING, f"re-learn not asked: {exc}")
-            return
-        if answer.result == "accepted":
-            self.watch = None  # the next release is watched instead
-        else:
-            self.node.event(Severity.WARNING, f"re-learn {answer.result}: {answer.reason}")
+    def on_request(self, req: RelearnRequest) -> None:
+        self.emit(self.core.on_request(req))
 
 
 def run(args) -> int:
     cfg: LearnerConfig = load_config(args.config, LearnerConfig)
     inbox: queue.Queue = queue.Queue()
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
-        learner = Learner(node, cfg)
+        learner = LearnerNode(node, cfg)
         reloaded = learner.reload()
         node.subscribe_queue("exostate", Exostate, inbox)  # the only per-step input: every delivery costs CPU
         node.subscribe_queue("learner/request", RelearnRequest, inbox)
@@ -233,7 +119,7 @@ def run(args) -> int:
         if reloaded:
             node.announce(reloaded)
         handlers = {"exostate": learner.on_exostate, "learner/request": learner.on_request,
-                    "params": learner.apply_params}
+                    "params": learner.core.apply_params}
         while not node.stop.is_set():
             try:
                 stream, msg = inbox.get(timeout=0.2)

@@ -1,0 +1,197 @@
+"""The learner's per-step logic, pure: which window is open, when it closes, learning it, watching the release.
+
+The node (``services/learner/node.py``) and the in-process runner (``deploy/closed_loop.py``) feed it the same
+exostates and requests; what needs the bus is passed in as two functions: ``fetch(k0, k1)`` returns the
+estimator's smoothed window (or raises LearningError) and ``ask_relearn()`` asks the controller to re-learn
+(returns its CommandResult, or raises LearningError). Wall time enters only through ``clock``, which paces the
+progress reports while it learns.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bus_schema.messages import (
+    TRACE_MAX,
+    CommandResult,
+    EventCode,
+    EventRecord,
+    Exostate,
+    GainSet,
+    InvalidMessageError,
+    LearnerStatus,
+    Message,
+    RelearnRequest,
+    Severity,
+    SmoothedTrajectory,
+    ViTrace,
+)
+from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual
+from services.learner.spec import LearnerConfig, gains_message, learn
+
+PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
+
+
+@dataclass
+class Outputs:
+    """What one input made the learner say: bus messages in order (a gains release first), events, counts."""
+
+    messages: list[tuple[str, Message]] = field(default_factory=list)
+    events: list[EventRecord] = field(default_factory=list)
+    notes: list[tuple[str, str]] = field(default_factory=list)
+
+
+class WindowLearner:
+    """The open window, the exostates that may still belong to one, the releases so far, the watch on the last."""
+
+    def __init__(self, cfg: LearnerConfig, fetch: Callable[[int, int], SmoothedTrajectory],
+                 ask_relearn: Callable[[], CommandResult], clock: Callable[[], float] = lambda: 0.0,
+                 on_progress: Callable[[LearnerStatus], None] = lambda _status: None) -> None:
+        self.cfg, self.fetch, self.ask_relearn, self.clock = cfg, fetch, ask_relearn, clock
+        self.on_progress = on_progress  # progress reports while it learns go out at once, not with the outputs
+        self.window = (cfg.k0, cfg.k1)
+        self.done = False  # the open window has been answered
+        self.version = 0  # gains releases so far
+        self.v: dict[int, list[float]] = {}
+        self.latest_k = -1
+        self.sim_t = 0.0
+        self.last_report = -1.0
+        self.watch: tuple[np.ndarray, np.ndarray] | None = None  # (P, its prediction) of the release in flight
+        self.next_check = 0  # the step at which the next fresh window closes
+        self.beyond = 0  # checks in a row beyond relearn_residual
+
+    def restore(self, g: GainSet) -> None:
+        """A restart: the persisted release answers the window it was learned on; nothing is learned again."""
+        self.version = g.version
+        self.window, self.done = (g.window_k0, g.window_k1), True
+
+    def apply_params(self, values: dict[str, float]) -> None:
+        self.cfg.threshold = values.get("LRN_THRESHOLD", self.cfg.threshold)  # read when a window is learned
+
+    def on_request(self, req: RelearnRequest) -> Outputs:
+        """A re-learn (the operator's, or its own through the controller): a new window replaces the open one."""
+        out = Outputs()
+        self.window, self.done, self.last_report = (req.window_k0, req.window_k1), False, -1.0
+        out.events.append(EventRecord(Severity.INFO, f"re-learning over steps {req.window_k0}..{req.window_k1}"))
+        if self.latest_k >= req.window_k1:
+            self._learn(self.latest_k, self.sim_t, out)
+        return out
+
+    def on_exostate(self, msg: Exostate) -> Outputs:
+        out = Outputs()
+        if msg.k <= self.latest_k:  # the lockstep plant sent a step again, or a delayed message came late
+            out.notes.append(("duplicates" if msg.k == self.latest_k else "late", "exostate"))
+            return out
+        self.latest_k, self.sim_t = msg.k, msg.t
+        self.v[msg.k] = msg.v
+        if len(self.v) > 2 * self.cfg.history:  # amortised pruning: keep what a window may still ask for
+            self.v = {k: x for k, x in self.v.items() if k > msg.k - self.cfg.history}
+        k0, k1 = self.window
+        if self.done:
+            if self.watch is not None and msg.k >= self.next_check:
+                self._check(msg.k, msg.t, out)
+            return out
+        if msg.t - self.last_report >= 1.0:
+            self.last_report = msg.t
+            out.messages.append(("learner/status", self._status(
+                msg.k, msg.t, "waiting" if msg.k < k0 else "collecting",
+                progress=min(1.0, max(0.0, (msg.k - k0) / (k1 - k0))))))
+        if msg.k >= k1:  # ≥: if the window's last exostate was lost, the first after it closes the window
+            self._learn(msg.k, msg.t, out)
+        return out
+
+    def _status(self, k: int, t: float, state: str, *, progress: float = 1.0, evaluations: int = 0,
+                residual: float = 0.0, message: str = "") -> LearnerStatus:
+        return LearnerStatus(k=k, t=t, state=state, progress=progress, evaluations=evaluations, message=message[:2000],
+                             window_k0=self.window[0], window_k1=self.window[1],
+                             residual=min(residual, 1e15) if math.isfinite(residual) else 1e15)  # diverged: still said
+
+    def _samples(self, k0: int, k1: int) -> list[int]:
+        return [j for j in range(k0, k1 + 1) if j not in self.v]
+
+    def _learn(self, k: int, t: float, out: Outputs) -> None:
+        """Algorithm 2 on the open window: a gains release, or a refusal saying why."""
+        self.done = True
+        k0, k1 = self.window
+        out.messages.append(("learner/status", self._status(k, t, "learning", message=f"window {k0}..{k1}")))
+        out.events.append(EventRecord(Severity.INFO, f"learning started on steps {k0}..{k1} "
+                                                     f"({(k1 - k0) * self.cfg.dt:g} s of data)"))
+        reported = [0.0]
+        trace = ValueTrace(TRACE_MAX)
+
+        def progress(evaluations: int, P: np.ndarray, residual: float) -> None:
+            trace(evaluations, P, residual)
+            if self.clock() - reported[0] >= PROGRESS_PERIOD_S:  # the ground sees iterations while it learns
+                reported[0] = self.clock()
+                self.on_progress(self._status(k, t, "learning", evaluations=evaluations, residual=residual,
+                                                message=f"window {k0}..{k1}"))
+
+        try:
+            missing = self._samples(k0, k1)
+            if missing:
+                raise LearningError(f"{len(missing)} exostate samples of the window are missing "
+                                    f"(first: step {missing[0]})")
+            window = self.fetch(k0, k1)
+            lc = learn(self.cfg, window, np.array([self.v[j] for j in range(k0, k1 + 1)]), callback=progress)
+        except (LearningError, InvalidMessageError) as exc:
+            text = f"learning refused: {exc}"
+            out.messages.append(("learner/status", self._status(k, t, "refused", message=text)))
+            out.events.append(EventRecord(Severity.ERROR, text, EventCode.LEARNER_REFUSED))
+            return
+        self.version += 1
+        out.messages.append(("gains", gains_message(lc, self.cfg, self.window, self.version, k, t)))
+        # The iterates, for the |P_k − P*| figure; a diverging iterate is clipped to what the bus carries.
+        out.messages.append(("learner/trace", ViTrace(
+            k=k, t=t, version=self.version, evaluations=trace.evaluations,
+            P=np.clip(np.nan_to_num(np.array(trace.P).reshape(-1), nan=1e15), -1e15, 1e15).tolist())))
+        out.messages.append(("learner/status", self._status(k, t, "published", evaluations=lc.vi.evaluations,
+                                                            residual=lc.vi.residual, message=lc.vi.stop_reason)))
+        out.events.append(EventRecord(Severity.INFO if lc.vi.converged else Severity.WARNING,
+                                      f"gains v{self.version} published: {lc.vi.stop_reason}"))
+        if self.cfg.monitor_steps > 0 and lc.prediction is not None:
+            self.watch, self.beyond = (lc.P, lc.prediction), 0
+            self.next_check = k + self.cfg.monitor_steps
+
+    def _check(self, k: int, t: float, out: Outputs) -> None:
+        """The Bellman residual of the release in flight on the last monitor_steps steps; past the threshold twice
+        in a row, ask to re-learn."""
+        assert self.watch is not None
+        hold, n = self.cfg.hold, self.cfg.monitor_steps
+        k1 = k - k % hold
+        k0 = k1 - n
+        self.next_check = k + n
+        if self._samples(k0, k1):  # a lost exostate: this window cannot be checked, the next one will be
+            out.notes.append(("value checks", "skipped"))
+            return
+        try:
+            window = self.fetch(k0, k1)
+        except (LearningError, InvalidMessageError) as exc:
+            out.events.append(EventRecord(Severity.WARNING, f"value function not checked at t = {t:.2f} s: {exc}"))
+            return
+        steps = k1 - k0
+        traj = Trajectory(t=(k0 + np.arange(steps + 1)) * self.cfg.dt, x=np.array(window.x).reshape(steps + 1, 6),
+                          u=np.array(window.u).reshape(steps, 3), v=np.array([self.v[j] for j in range(k0, k1 + 1)]),
+                          hold=hold)
+        P, prediction = self.watch
+        residual = bellman_residual(traj, P, prediction, np.array(self.cfg.R), self.cfg.interval_steps)
+        out.notes.append(("value checks", "beyond" if residual > self.cfg.relearn_residual else "within"))
+        self.beyond = self.beyond + 1 if residual > self.cfg.relearn_residual else 0
+        if self.beyond < 2:
+            return
+        out.events.append(EventRecord(
+            Severity.WARNING, f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains "
+                              f"v{self.version} by {100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} "
+                              "%) twice in a row; asking to re-learn", EventCode.PLANT_CHANGE, self.version))
+        try:
+            answer = self.ask_relearn()
+        except (LearningError, InvalidMessageError) as exc:
+            out.events.append(EventRecord(Severity.WARNING, f"re-learn not asked: {exc}"))
+            return
+        if answer.result == "accepted":
+            self.watch = None  # the next release is watched instead
+        else:
+            out.events.append(EventRecord(Severity.WARNING, f"re-learn {answer.result}: {answer.reason}"))
