@@ -9,7 +9,7 @@ failure into :class:`InvalidMessageError` with a sentence naming what was wrong.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
 from typing import Annotated, Any
 
@@ -27,7 +27,6 @@ Mat6 = Annotated[list[Finite], msgspec.Meta(min_length=36, max_length=36)]  # 6Ã
 Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
 Text = Annotated[str, msgspec.Meta(max_length=2000)]
 ParamName = Annotated[str, msgspec.Meta(pattern=r"^[A-Z][A-Z0-9_]{0,15}$")]  # a MAVLink param_id: â‰¤ 16 chars
-
 
 
 class Mode(IntEnum):
@@ -68,6 +67,18 @@ class EventRecord:
     text: str
     code: EventCode = EventCode.NONE
     version: int = 0  # the gains version it is about (0: none)
+
+    @classmethod
+    def info(cls, text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
+        return cls(Severity.INFO, text, code, version)
+
+    @classmethod
+    def warning(cls, text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
+        return cls(Severity.WARNING, text, code, version)
+
+    @classmethod
+    def error(cls, text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
+        return cls(Severity.ERROR, text, code, version)
 
 
 class Message(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -354,6 +365,15 @@ QUERIES: dict[str, tuple[type[Message] | None, type[Message]]] = {
     "controller/command": (OperatorCommand, CommandResult),
 }
 
+
+@dataclass
+class Outputs:
+    """What one input made a core say: bus messages (stream, message) in the order to publish them, events, and
+    the inputs it counted specially (table, stream). Its node publishes them (``Node.emit``)."""
+
+    messages: list[tuple[str, Message]] = field(default_factory=list)
+    events: list[EventRecord] = field(default_factory=list)
+    notes: list[tuple[str, str]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)

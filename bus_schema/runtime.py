@@ -38,10 +38,10 @@ from bus_schema.messages import (
     QUERIES,
     Event,
     EventCode,
-    EventRecord,
     Heartbeat,
     InvalidMessageError,
     Message,
+    Outputs,
     Role,
     Severity,
     decode,
@@ -340,10 +340,18 @@ class Node:
         self.publish("events", Event(k=self.last_k, t=self.sim_t, source=self.service, severity=int(severity),
                                      text=text[:2000], code=code, version=version))
 
-    def report(self, records: list[EventRecord]) -> None:
-        """Publish what a core said, in order."""
-        for r in records:
+    def emit(self, out: Outputs, clock: str | None = None) -> None:
+        """Publish what a core said: its counts, then its events (stamped with the step the node is at), then its
+        messages in order. A message on the ``clock`` stream moves the node to its step and time before it goes
+        out (the controller's commands: what its later events and its bus faults are timed by)."""
+        for table, stream in out.notes:
+            self.note(table, stream)
+        for r in out.events:
             self.event(r.severity, r.text, r.code, r.version)
+        for stream, msg in out.messages:
+            if stream == clock:
+                self.last_k, self.sim_t = msg.k, msg.t
+            self.publish(stream, msg)
 
     def announce(self, text: str, timeout_s: float = 5.0) -> None:
         """An event sent once the node has met the running plant on the bus: a restarted service's first
@@ -381,8 +389,11 @@ class Node:
         self._beat.join(timeout=2.0)
         counts = {"cpu_s": round(time.process_time(), 3), "cpu_ready_s": round(self.ready_cpu_s, 3), **self.counts()}
         self._log("info", "stopped", **counts)
-        if self._counts_file:
-            write_counts(self._counts_file, counts)
+        if self._counts_file:  # replaced whole: a restarted service's counts replace its predecessor's
+            try:
+                write_atomic(self._counts_file, json.dumps(counts).encode())
+            except OSError as exc:
+                self._log("warning", "counts not written", path=self._counts_file, reason=exc.strerror)
         finished = threading.Event()
 
         def teardown() -> None:
@@ -402,16 +413,15 @@ class Node:
             log(self.service, level, message, **fields)
 
 
-def write_counts(path: str, counts: dict[str, Any]) -> None:
-    """A node's counts as one JSON file, replaced whole (a reader never sees half of it); a restarted service's
-    replaces its predecessor's."""
-    tmp = f"{path}.{os.getpid()}.tmp"
-    try:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(counts, fh)
-        os.replace(tmp, path)
-    except OSError as exc:
-        log("runtime", "warning", "counts not written", path=path, reason=exc.strerror)
+def write_atomic(path: str, data: bytes) -> None:
+    """Write so that a reader (or a restart after a crash mid-write) sees the old file or the new one, never
+    half of one: a temporary file, flushed to disk, renamed over the old."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
 
 
 def bus_arguments(parser: Any) -> None:

@@ -28,6 +28,7 @@ from bus_schema.messages import (
     GainSet,
     Mode,
     OperatorCommand,
+    Outputs,
     RelearnRequest,
     SmoothedTrajectory,
     StateEstimate,
@@ -37,11 +38,9 @@ from deploy.expectations import RunFacts, evaluate
 from deploy.scenario import Scenario, changed_model
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
-from services.controller.core import Outputs as ControllerOutputs
 from services.controller.spec import build as build_controller
 from services.estimator.core import RelativeStateEstimator
 from services.estimator.spec import build as build_estimator
-from services.learner.windows import Outputs as LearnerOutputs
 from services.learner.windows import WindowLearner
 from sim_bridge.faults import FaultSpec
 from sim_bridge.oracle import Optimum, gain_cost, optimum
@@ -131,6 +130,11 @@ def relearn_times(events: list[Event]) -> tuple[float | None, float | None]:
     return detected, swapped
 
 
+def release_gains(g: GainSet) -> tuple[int, Array, Array]:
+    """A gains release as relearn_report takes it: (version, K, L)."""
+    return g.version, np.reshape(g.K, (3, 6)), np.reshape(g.L, (3, g.q))
+
+
 def relearn_report(s: Scenario, releases: list[tuple[int, Array, Array]], detected_at_s: float | None,
                    swapped_at_s: float | None) -> dict[str, Any]:
     """The last release against the oracle of the plant as the faults left it (scenario.changed_model), and what
@@ -190,7 +194,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     command = np.zeros(3)
     mode = int(Mode.STANDBY)
 
-    def take(source: str, out: ControllerOutputs | LearnerOutputs) -> None:
+    def take(source: str, out: Outputs) -> None:
         """What a core said: to the other core, as the bus would carry it, and into the log."""
         nonlocal command, mode
         log.events += [Event(k=k, t=k * s.dt, source=source, severity=int(e.severity), text=e.text, code=e.code,
@@ -201,7 +205,8 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
             elif name == "learner/request":
                 requests.append(m)
             elif name == "gains" or (name == "learner/status" and m.state == "refused"):
-                log.releases += [m] if name == "gains" else []
+                if name == "gains":
+                    log.releases.append(m)
                 take("controller", controller.on_message(name, m, 0.0))
 
     for k in range(steps):
@@ -230,7 +235,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         u_prev = command
     arrays = log.arrays()
     facts = RunFacts(events=[(e.source, e.text) for e in log.events])
-    releases = [(g.version, np.reshape(g.K, (3, 6)), np.reshape(g.L, (3, g.q))) for g in log.releases]
+    releases = [release_gains(g) for g in log.releases]
     K, L = releases[-1][1:] if releases else (None, None)
     docking = docking_summary(s, arrays)
     return {"scenario": s.name, **gains_report(K, L, best),

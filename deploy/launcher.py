@@ -51,6 +51,7 @@ from deploy.closed_loop import (
     gains_report,
     relearn_report,
     relearn_times,
+    release_gains,
     truth_report,
 )
 from deploy.configs import bus_fault_plan, service_configs
@@ -530,7 +531,7 @@ def _relearn(s: Scenario, tm: Telemetry) -> dict[str, Any]:
     """The re-learning a watching learner did: every release, when it saw the plant change, when the controller
     took new gains."""
     detected, swapped = relearn_times(tm.events)
-    releases = [(r.version, np.reshape(r.K, (3, 6)), np.reshape(r.L, (3, r.q))) for r in tm.releases.values()]
+    releases = [release_gains(r) for r in tm.releases.values()]
     return relearn_report(s, releases, detected_at_s=detected, swapped_at_s=swapped)
 
 

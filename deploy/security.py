@@ -31,9 +31,9 @@ from sim_bridge.plant import spec as plant_spec
 GROUND = Role(subscribes=("truth", "estimate", "controller/mode", "gains", "learner/status", "learner/trace", "events",
                           "heartbeat/*"))
 ROLES: dict[str, Role] = {
-    "plant": plant_spec.ROLE, "params": params_spec.ROLE, "estimator": estimator_spec.ROLE,
-    "controller": controller_spec.ROLE, "learner": learner_spec.ROLE, "mavlink_bridge": bridge_spec.ROLE,
-    "recorder": recorder_spec.ROLE, "ground": GROUND,
+    **{spec.SERVICE: spec.ROLE for spec in (plant_spec, params_spec, estimator_spec, controller_spec, learner_spec,
+                                            bridge_spec, recorder_spec)},
+    "ground": GROUND,
 }
 
 

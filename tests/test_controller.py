@@ -11,7 +11,6 @@ from hypothesis.extra.numpy import arrays
 from bus_schema.messages import EventCode, Exostate, Severity, StateEstimate
 from services.common.exploration import ExplorationSignal
 from services.controller.core import Controller, ControllerLimits, Gains, Mode, ModeMachine, Timing
-from services.controller.spec import LIMIT_PARAMS
 
 LIMITS = ControllerLimits(thrust_limit=0.05, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
 P_OK = 0.01 * np.eye(6)
@@ -272,7 +271,7 @@ def test_safe_stale_s_tuned_in_flight_decides_when_real_time_staleness_sends_saf
     (The node's wall-clock check used to read the configured value and ignore the tuned one.)"""
     ctl = realtime_controller(stale_s=0.5)
     assert fly_to(ctl, 0, now=100.0) == [Mode.EXPLORE]
-    out = ctl.apply_params({"SAFE_STALE_S": 2.0}, LIMIT_PARAMS)
+    out = ctl.apply_params({"SAFE_STALE_S": 2.0})
     assert ctl.machine.limits.stale_s == 2.0 and "SAFE_STALE_S 2" in out.events[0].text
     modes, _ = exostate_only(ctl, 1, now=101.0)  # 1 s without an estimate: within the tuned limit
     assert modes == [] and ctl.machine.mode is Mode.EXPLORE

@@ -7,24 +7,13 @@ controller reads it back instead of learning again. The parameter store keeps it
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import msgspec
 
 from bus_schema.messages import GainSet
-
-
-def write_atomic(path: str, data: bytes) -> None:
-    """Write so that a reader (or a restart after a crash mid-write) sees the old file or the new one, never
-    half of one: a temporary file, flushed to disk, renamed over the old."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+from bus_schema.runtime import write_atomic
 
 
 def read_json(path: str, kind: type) -> Any:

@@ -33,26 +33,19 @@ from bus_schema.messages import (
     Message,
     Mode,
     OperatorCommand,
+    Outputs,
     RelearnRequest,
-    Severity,
     StateEstimate,
     ThrustCommand,
 )
 from numerics.kron import Array
 
-__all__ = ["Controller", "ControllerLimits", "Gains", "Mode", "ModeMachine", "Outputs", "Timing", "validate_gains"]
+__all__ = ["LIMIT_PARAMS", "Controller", "ControllerLimits", "Gains", "Mode", "ModeMachine", "Timing",
+           "validate_gains"]
 
-
-def info(text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
-    return EventRecord(Severity.INFO, text, code, version)
-
-
-def warning(text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
-    return EventRecord(Severity.WARNING, text, code, version)
-
-
-def error(text: str, code: EventCode = EventCode.NONE, version: int = 0) -> EventRecord:
-    return EventRecord(Severity.ERROR, text, code, version)
+# parameter name -> the ControllerLimits field it sets (the store's names; services/common/params.PARAMETERS)
+LIMIT_PARAMS = {"CTL_THR_LIM": "thrust_limit", "SAFE_STALE_S": "stale_s", "SAFE_POS_SIGMA": "max_position_sigma",
+                "SAFE_RECOVER_S": "recover_s", "CTL_GAIN_MAX": "max_gain"}
 
 
 @dataclass(frozen=True)
@@ -141,7 +134,7 @@ class ModeMachine:
             self.operator_hold = False
             self.healthy_since = None  # recovery counts from the resume
             return CommandOutcome("accepted", f"hands back after {self.limits.recover_s:g} s healthy",
-                                  [info(f"operator resume at t = {t:.2f} s")])
+                                  [EventRecord.info(f"operator resume at t = {t:.2f} s")])
         if name == "relearn":
             if self.mode is Mode.SAFE:
                 return CommandOutcome("denied", "in SAFE: resume first")
@@ -158,23 +151,23 @@ class ModeMachine:
     def learner_refused(self, why: str) -> list[EventRecord]:
         """The open window gave no gains: keep flying as now, and accept a new re-learn command."""
         self.awaiting_gains = False
-        return [error(f"learner gave no gains: {why}", EventCode.LEARNER_REFUSED)]
+        return [EventRecord.error(f"learner gave no gains: {why}", EventCode.LEARNER_REFUSED)]
 
     def offer_gains(self, g: Gains, t: float) -> list[EventRecord]:
         """Take newly published gains: kept only if valid; invalid gains in TRACK send the vehicle to SAFE."""
         reason = validate_gains(g, self.q, self.limits.max_gain)
         self.awaiting_gains = False  # the learner answered the open window
         if reason is not None:
-            events = [error(f"gains v{g.version} refused: {reason}", EventCode.GAINS_REFUSED, g.version)]
+            events = [EventRecord.error(f"gains v{g.version} refused: {reason}", EventCode.GAINS_REFUSED, g.version)]
             if self.mode is Mode.TRACK:
                 events += self._enter(Mode.SAFE, "invalid gains while tracking", t)
             return events
         if self.gains is not None and g.version <= self.gains.version:
-            return [info(f"gains v{g.version} ignored: not newer than v{self.gains.version}")]
+            return [EventRecord.info(f"gains v{g.version} ignored: not newer than v{self.gains.version}")]
         if self.gains is not None and self.limits.transfer_s > 0:
             self.transfer = (None, None)  # the next command starts the fade from the last one given
         self.gains = g
-        events = [info(f"gains v{g.version} accepted", EventCode.GAINS_ACCEPTED, g.version)]
+        events = [EventRecord.info(f"gains v{g.version} accepted", EventCode.GAINS_ACCEPTED, g.version)]
         if self.mode is Mode.EXPLORE:
             events += self._enter(Mode.TRACK, f"gains v{g.version} validated", t)
         return events
@@ -250,18 +243,8 @@ class ModeMachine:
         old, self.mode = self.mode, mode
         if mode is Mode.SAFE:
             self.healthy_since = None  # recovery counts from health after entering SAFE, not before
-        say = error if mode is Mode.SAFE else info  # SAFE is what an operator must not miss
+        say = EventRecord.error if mode is Mode.SAFE else EventRecord.info  # SAFE: what an operator must not miss
         return [say(f"mode {old.name} -> {mode.name} at t = {t:.2f} s: {why}", EventCode.MODE)]
-
-
-@dataclass
-class Outputs:
-    """What one input made the controller say: bus messages in the order to publish them, events, and counts of
-    inputs it took specially (table, stream)."""
-
-    messages: list[tuple[str, Message]] = field(default_factory=list)
-    events: list[EventRecord] = field(default_factory=list)
-    notes: list[tuple[str, str]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -323,32 +306,33 @@ class Controller:
         """A restart: the persisted release, validated like any gains."""
         return self.machine.offer_gains(to_gains(msg), msg.t)
 
-    def apply_params(self, values: dict[str, float], limit_fields: dict[str, str]) -> Outputs:
-        """A new parameter table (name -> value; ``limit_fields``: which ControllerLimits field each limit name
-        sets): what differs from the values flown takes effect at the next command step.
+    def apply_params(self, values: dict[str, float]) -> Outputs:
+        """A new parameter table (name -> value): what differs from the values flown takes effect at the next
+        command step.
 
         "Differs" is beyond a relative 1e-9: the table's starting values equal the configuration's but may not
         round-trip bit for bit (the exploration peak is a sum), and lockstep runs must stay exact.
         """
         out = Outputs()
-        now = self.settings(limit_fields)
+        now = self.settings()
         changed = {n: v for n, v in values.items() if n in now and not math.isclose(v, now[n], rel_tol=1e-9)}
         if not changed:
             return out
-        limits = {field: changed[name] for name, field in limit_fields.items() if name in changed}
+        limits = {field: changed[name] for name, field in LIMIT_PARAMS.items() if name in changed}
         self.machine.limits = dataclasses.replace(self.machine.limits, **limits)
         if "EXP_AMP" in changed:
             self.machine.exploration = self.machine.exploration.with_peak(changed["EXP_AMP"])
         self.window_s = changed.get("LRN_WIN_S", self.window_s)
         k_next = self.next_command_step()
-        out.events.append(info(f"parameters in effect from step {k_next} (t = {k_next * self.timing.dt:.2f} s): "
-                               + ", ".join(f"{n} {v:g}" for n, v in changed.items())))
+        out.events.append(EventRecord.info(f"parameters in effect from step {k_next} "
+                                           f"(t = {k_next * self.timing.dt:.2f} s): "
+                                           + ", ".join(f"{n} {v:g}" for n, v in changed.items())))
         return out
 
-    def settings(self, limit_fields: dict[str, str]) -> dict[str, float]:
+    def settings(self) -> dict[str, float]:
         """The parameter values the controller flies with now."""
         limits = self.machine.limits
-        return {**{name: getattr(limits, field) for name, field in limit_fields.items()},
+        return {**{name: getattr(limits, field) for name, field in LIMIT_PARAMS.items()},
                 "EXP_AMP": self.machine.exploration.peak, "LRN_WIN_S": self.window_s}
 
     def operator(self, req: OperatorCommand) -> tuple[CommandResult, Outputs]:
@@ -365,7 +349,7 @@ class Controller:
             self.barrier_since = None
             out.messages.append(("learner/request", RelearnRequest(k=self.last_k, t=t, window_k0=k0,
                                                                   window_k1=self.barrier_k)))
-        say = info if outcome.result == "accepted" else warning
+        say = EventRecord.info if outcome.result == "accepted" else EventRecord.warning
         out.events.append(say(f"operator {req.command} from {req.source}: {outcome.result} ({outcome.reason})"))
         return CommandResult(command=req.command, result=outcome.result, reason=outcome.reason[:2000]), out
 

@@ -18,12 +18,12 @@ import threading
 import time
 from typing import NoReturn
 
-from bus_schema.messages import CommandResult, Exostate, GainSet, LearnerStatus, OperatorCommand, StateEstimate
+from bus_schema.messages import CommandResult, Exostate, GainSet, LearnerStatus, OperatorCommand, Outputs, StateEstimate
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.common.params import ParamsFollower
 from services.common.persist import reload_gains
-from services.controller.core import Controller, Outputs
-from services.controller.spec import LIMIT_PARAMS, ROLE, SERVICE, ControllerConfig, build
+from services.controller.core import Controller
+from services.controller.spec import ROLE, SERVICE, ControllerConfig, build
 
 INPUTS = (("estimate", StateEstimate), ("exostate", Exostate), ("gains", GainSet), ("learner/status", LearnerStatus))
 
@@ -46,13 +46,7 @@ class ControllerNode:
         return f"restarted: {'; '.join(e.text for e in events)} (reloaded from {self.cfg.gains_path})"
 
     def emit(self, out: Outputs) -> None:
-        for table, stream in out.notes:
-            self.node.note(table, stream)
-        self.node.report(out.events)  # stamped with the step commanded before them
-        for stream, msg in out.messages:
-            if stream == "cmd/thrust":  # events are stamped with the step last commanded
-                self.node.last_k, self.node.sim_t = msg.k, msg.t
-            self.node.publish(stream, msg)
+        self.node.emit(out, clock="cmd/thrust")
 
     def on(self, stream: str):
         def callback(msg) -> None:
@@ -62,7 +56,7 @@ class ControllerNode:
 
     def apply_params(self, values: dict[str, float]) -> None:
         with self.lock:
-            self.emit(self.core.apply_params(values, LIMIT_PARAMS))
+            self.emit(self.core.apply_params(values))
 
     def on_command(self, req: OperatorCommand) -> CommandResult:
         with self.lock:

@@ -48,8 +48,3 @@ def build(cfg: ControllerConfig) -> Controller:
                     relearn_window_s=cfg.relearn_window_s, barrier_timeout_s=cfg.barrier_timeout_s,
                     telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)))
     return Controller(ModeMachine(limits, np.array(cfg.K0), eta, cfg.q), timing)
-
-
-# parameter name -> the ControllerLimits field it sets
-LIMIT_PARAMS = {"CTL_THR_LIM": "thrust_limit", "SAFE_STALE_S": "stale_s", "SAFE_POS_SIGMA": "max_position_sigma",
-                "SAFE_RECOVER_S": "recover_s", "CTL_GAIN_MAX": "max_gain"}

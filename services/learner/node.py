@@ -27,8 +27,10 @@ from typing import NoReturn
 
 from bus_schema.messages import (
     CommandResult,
+    EventRecord,
     Exostate,
     OperatorCommand,
+    Outputs,
     RelearnRequest,
     Severity,
     SmoothedTrajectory,
@@ -39,7 +41,7 @@ from services.common.params import ParamsFollower
 from services.common.persist import reload_gains, save_gains
 from services.learner.core import LearningError
 from services.learner.spec import ROLE, SERVICE, LearnerConfig
-from services.learner.windows import Outputs, WindowLearner
+from services.learner.windows import WindowLearner
 
 
 def fetch_window(node: Node, cfg: LearnerConfig, window: tuple[int, int]) -> SmoothedTrajectory:
@@ -84,19 +86,17 @@ class LearnerNode:
             raise LearningError(str(exc)) from None
 
     def emit(self, out: Outputs) -> None:
-        for table, stream in out.notes:
-            self.node.note(table, stream)
+        """Persist a release before it is published (what is flown is on disk), log refusals, then publish."""
         for stream, msg in out.messages:
             if stream == "gains" and self.cfg.gains_path:
                 try:
-                    save_gains(self.cfg.gains_path, msg)  # before publishing: what is flown is on disk
+                    save_gains(self.cfg.gains_path, msg)
                 except OSError as exc:
-                    self.node.event(Severity.WARNING, f"gains v{msg.version} not persisted: {exc.strerror}")
-            self.node.publish(stream, msg)
+                    out.events.append(EventRecord.warning(f"gains v{msg.version} not persisted: {exc.strerror}"))
         for e in out.events:
             if e.severity is Severity.ERROR:
                 log(SERVICE, "error", e.text)
-        self.node.report(out.events)
+        self.node.emit(out)
 
     def on_exostate(self, msg: Exostate) -> None:
         self.node.last_k, self.node.sim_t = max(self.node.last_k, msg.k), max(self.node.sim_t, msg.t)

@@ -52,14 +52,18 @@ def learn_trajectory(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback 
         pi_max_iterations=cfg.pi_max_iterations, callback=callback)
 
 
+def trajectory(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> Trajectory:
+    """The smoothed window as the core takes it, with the exostate v over it (one row per step k0..k1)."""
+    n_steps = window.k1 - window.k0
+    t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
+    return Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
+                      v=v, hold=cfg.hold)
+
+
 def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray,
           callback: ViCallback | None = None) -> LearnedController:
     """Algorithm 2 on the smoothed window and the exostate over it."""
-    n_steps = window.k1 - window.k0
-    t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
-    traj = Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
-                      v=v, hold=cfg.hold)
-    return learn_trajectory(cfg, traj, callback)
+    return learn_trajectory(cfg, trajectory(cfg, window, v), callback)
 
 
 def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, int], version: int, k: int,
@@ -68,5 +72,3 @@ def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, 
     return GainSet(k=k, t=t, version=version, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
                    P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
                    window_k0=window[0], window_k1=window[1], algorithm=cfg.algorithm, converged=lc.vi.converged)
-
-

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,25 +23,16 @@ from bus_schema.messages import (
     GainSet,
     InvalidMessageError,
     LearnerStatus,
-    Message,
+    Outputs,
     RelearnRequest,
     Severity,
     SmoothedTrajectory,
     ViTrace,
 )
-from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual
-from services.learner.spec import LearnerConfig, gains_message, learn
+from services.learner.core import LearningError, ValueTrace, bellman_residual
+from services.learner.spec import LearnerConfig, gains_message, learn, trajectory
 
 PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
-
-
-@dataclass
-class Outputs:
-    """What one input made the learner say: bus messages in order (a gains release first), events, counts."""
-
-    messages: list[tuple[str, Message]] = field(default_factory=list)
-    events: list[EventRecord] = field(default_factory=list)
-    notes: list[tuple[str, str]] = field(default_factory=list)
 
 
 class WindowLearner:
@@ -76,7 +66,7 @@ class WindowLearner:
         """A re-learn (the operator's, or its own through the controller): a new window replaces the open one."""
         out = Outputs()
         self.window, self.done, self.last_report = (req.window_k0, req.window_k1), False, -1.0
-        out.events.append(EventRecord(Severity.INFO, f"re-learning over steps {req.window_k0}..{req.window_k1}"))
+        out.events.append(EventRecord.info(f"re-learning over steps {req.window_k0}..{req.window_k1}"))
         if self.latest_k >= req.window_k1:
             self._learn(self.latest_k, self.sim_t, out)
         return out
@@ -110,15 +100,19 @@ class WindowLearner:
                              window_k0=self.window[0], window_k1=self.window[1],
                              residual=min(residual, 1e15) if math.isfinite(residual) else 1e15)  # diverged: still said
 
-    def _samples(self, k0: int, k1: int) -> list[int]:
+    def _missing(self, k0: int, k1: int) -> list[int]:
+        """The steps of k0..k1 whose exostate it does not hold."""
         return [j for j in range(k0, k1 + 1) if j not in self.v]
+
+    def _v(self, k0: int, k1: int) -> np.ndarray:
+        return np.array([self.v[j] for j in range(k0, k1 + 1)])
 
     def _learn(self, k: int, t: float, out: Outputs) -> None:
         """Algorithm 2 on the open window: a gains release, or a refusal saying why."""
         self.done = True
         k0, k1 = self.window
         out.messages.append(("learner/status", self._status(k, t, "learning", message=f"window {k0}..{k1}")))
-        out.events.append(EventRecord(Severity.INFO, f"learning started on steps {k0}..{k1} "
+        out.events.append(EventRecord.info(f"learning started on steps {k0}..{k1} "
                                                      f"({(k1 - k0) * self.cfg.dt:g} s of data)"))
         reported = [0.0]
         trace = ValueTrace(TRACE_MAX)
@@ -131,16 +125,16 @@ class WindowLearner:
                                                 message=f"window {k0}..{k1}"))
 
         try:
-            missing = self._samples(k0, k1)
+            missing = self._missing(k0, k1)
             if missing:
                 raise LearningError(f"{len(missing)} exostate samples of the window are missing "
                                     f"(first: step {missing[0]})")
             window = self.fetch(k0, k1)
-            lc = learn(self.cfg, window, np.array([self.v[j] for j in range(k0, k1 + 1)]), callback=progress)
+            lc = learn(self.cfg, window, self._v(k0, k1), callback=progress)
         except (LearningError, InvalidMessageError) as exc:
             text = f"learning refused: {exc}"
             out.messages.append(("learner/status", self._status(k, t, "refused", message=text)))
-            out.events.append(EventRecord(Severity.ERROR, text, EventCode.LEARNER_REFUSED))
+            out.events.append(EventRecord.error(text, EventCode.LEARNER_REFUSED))
             return
         self.version += 1
         out.messages.append(("gains", gains_message(lc, self.cfg, self.window, self.version, k, t)))
@@ -164,34 +158,31 @@ class WindowLearner:
         k1 = k - k % hold
         k0 = k1 - n
         self.next_check = k + n
-        if self._samples(k0, k1):  # a lost exostate: this window cannot be checked, the next one will be
+        if self._missing(k0, k1):  # a lost exostate: this window cannot be checked, the next one will be
             out.notes.append(("value checks", "skipped"))
             return
         try:
             window = self.fetch(k0, k1)
         except (LearningError, InvalidMessageError) as exc:
-            out.events.append(EventRecord(Severity.WARNING, f"value function not checked at t = {t:.2f} s: {exc}"))
+            out.events.append(EventRecord.warning(f"value function not checked at t = {t:.2f} s: {exc}"))
             return
-        steps = k1 - k0
-        traj = Trajectory(t=(k0 + np.arange(steps + 1)) * self.cfg.dt, x=np.array(window.x).reshape(steps + 1, 6),
-                          u=np.array(window.u).reshape(steps, 3), v=np.array([self.v[j] for j in range(k0, k1 + 1)]),
-                          hold=hold)
         P, prediction = self.watch
-        residual = bellman_residual(traj, P, prediction, np.array(self.cfg.R), self.cfg.interval_steps)
+        residual = bellman_residual(trajectory(self.cfg, window, self._v(k0, k1)), P, prediction,
+                                    np.array(self.cfg.R), self.cfg.interval_steps)
         out.notes.append(("value checks", "beyond" if residual > self.cfg.relearn_residual else "within"))
         self.beyond = self.beyond + 1 if residual > self.cfg.relearn_residual else 0
         if self.beyond < 2:
             return
-        out.events.append(EventRecord(
-            Severity.WARNING, f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains "
-                              f"v{self.version} by {100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} "
-                              "%) twice in a row; asking to re-learn", EventCode.PLANT_CHANGE, self.version))
+        out.events.append(EventRecord.warning(
+            f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains v{self.version} by "
+            f"{100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} %) twice in a row; asking to re-learn",
+            EventCode.PLANT_CHANGE, self.version))
         try:
             answer = self.ask_relearn()
         except (LearningError, InvalidMessageError) as exc:
-            out.events.append(EventRecord(Severity.WARNING, f"re-learn not asked: {exc}"))
+            out.events.append(EventRecord.warning(f"re-learn not asked: {exc}"))
             return
         if answer.result == "accepted":
             self.watch = None  # the next release is watched instead
         else:
-            out.events.append(EventRecord(Severity.WARNING, f"re-learn {answer.result}: {answer.reason}"))
+            out.events.append(EventRecord.warning(f"re-learn {answer.result}: {answer.reason}"))

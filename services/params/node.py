@@ -16,9 +16,9 @@ from typing import NoReturn
 import msgspec
 
 from bus_schema.messages import ParamSet, ParamSetResult, ParamTable, Severity
-from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from bus_schema.runtime import Node, bus_config, load_config, log, service_main, write_atomic
 from services.common.params import ParameterStore, ParamSpec
-from services.common.persist import read_json, write_atomic
+from services.common.persist import read_json
 from services.params.spec import ROLE, SERVICE, ParamsConfig
 
 

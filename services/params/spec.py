@@ -13,5 +13,3 @@ SERVICE = "params"
 class ParamsConfig(msgspec.Struct, forbid_unknown_fields=True):
     params: list[tuple[str, float, float, float]]  # name, value, minimum, maximum
     persist_path: str = ""  # where the table is kept across restarts; "" keeps it in memory only
-
-

@@ -38,5 +38,3 @@ def recording_files(path: str) -> list[str]:
     while numbered(path, len(files)).exists():
         files.append(str(numbered(path, len(files))))
     return files
-
-

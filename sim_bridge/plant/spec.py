@@ -57,5 +57,3 @@ def build(cfg: PlantConfig) -> tuple[Plant | TwoBodyPlant, PositionSensor, World
     return (plant,
             PositionSensor(cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed),
             WorldFaults(cfg.faults, cfg.sensor_sigma, cfg.fault_seed))
-
-
