@@ -15,11 +15,21 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import msgspec
 import numpy as np
+from msgspec import Meta
 
-BUS_FAULTS = ("message_loss", "message_delay", "message_garbage")
+from bus_schema.messages import STREAMS
+
+# the parameters each kind takes in a scenario's [[faults]] entry, beyond kind, at and duration
+PARAMS: dict[str, tuple[str, ...]] = {
+    "message_loss": ("key", "fraction"), "message_delay": ("key", "delay_s", "jitter_s"),
+    "message_garbage": ("key", "fraction"),
+}
+BUS_FAULTS = tuple(PARAMS)
+FAULTABLE = tuple(s for s in STREAMS if "<" not in s)  # a fault names one stream, not a family of them
 # A byte that msgpack never uses as a type tag: a payload starting with it can never decode as a message.
 _NEVER_MSGPACK = b"\xc1"
 
@@ -28,12 +38,12 @@ class BusFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """One declared bus fault on the stream ``key`` (e.g. "sensor"), active over [at, at + duration)."""
 
     kind: str
-    key: str
-    at: float
-    duration: float | None = None  # s; None: to the end of the run (JSON has no infinity)
-    fraction: float = 1.0
-    delay_s: float = 0.0
-    jitter_s: float = 0.0
+    key: Literal[FAULTABLE]
+    at: Annotated[float, Meta(ge=0)]
+    duration: Annotated[float, Meta(gt=0)] | None = None  # s; None: to the end of the run (JSON has no infinity)
+    fraction: Annotated[float, Meta(ge=0, le=1)] = 1.0
+    delay_s: Annotated[float, Meta(ge=0, le=10)] = 0.0
+    jitter_s: Annotated[float, Meta(ge=0, le=10)] = 0.0
 
     def active(self, stream: str, t: float) -> bool:
         return stream == self.key and self.at <= t and (self.duration is None or t < self.at + self.duration)

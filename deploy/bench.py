@@ -38,10 +38,10 @@ import numpy as np
 import scipy.linalg
 
 from deploy.closed_loop import fly_mission, gains_report
-from deploy.configs import service_configs
 from deploy.launcher import free_port, latency_figures, run_fleet, run_mission
 from deploy.learn import fly_learning_window, learn_from
 from deploy.scenario import Scenario, derive, load_scenario
+from deploy.scenario.configs import service_configs
 from numerics.discretise import zoh
 from numerics.kron import Array
 from numerics.metrics import relative_error
@@ -133,7 +133,7 @@ def learning_vs_noise(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) ->
 
         def from_states(x: Array, s: Scenario = s, log: dict = log, cfg: Any = cfg) -> dict[str, Any]:
             traj = Trajectory(t=log["t"][k0:k1 + 1], x=x[k0:k1 + 1], u=log["u"][k0:k1], v=log["v"][k0:k1 + 1],
-                              hold=s.samples_per_command)
+                              hold=s.learning.samples_per_command)
             try:
                 lc = learn_trajectory(cfg, traj)
             except LearningError as exc:
@@ -145,9 +145,9 @@ def learning_vs_noise(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) ->
         exact = from_states(log["x"])
         rows.append({"sigma": sigma, "filtered": from_states(log["x_hat"]), "smoothed": smoothed, "exact": exact,
                      "smoothed_over_exact": None if smoothed["max"] is None else smoothed["max"] / exact["max"]})
-    at = next((r for r in rows if r["sigma"] == base.sensor_sigma), None)
+    at = next((r for r in rows if r["sigma"] == base.sensor.sigma), None)
     met = at is not None and at["smoothed"]["max"] is not None and at["smoothed"]["max"] <= 0.01
-    return {"scenario": "docking", "unit": "m", "docking_sigma": base.sensor_sigma, "rows": rows,
+    return {"scenario": "docking", "unit": "m", "docking_sigma": base.sensor.sigma, "rows": rows,
             "target": {"what": "smoothed-state learning within 1 % of the oracle at the docking σ",
                        "value": None if at is None else at["smoothed"]["max"], "limit": 0.01, "met": met}}
 
@@ -155,7 +155,7 @@ def learning_vs_noise(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) ->
 def _window(s: Scenario) -> tuple[Any, Any, Any]:
     """The scenario's learning window with exact states, its data matrices and the VI map built from them."""
     traj = fly_learning_window(s)
-    ints = interval_integrals(traj, s.interval_steps)
+    ints = interval_integrals(traj, s.learning.interval_steps)
     dm0 = data_matrices(ints, np.zeros((6, s.E.shape[0])))  # X_0 = 0: the VI loop's data
     ls0 = LeastSquares(theta(dm0, s.R))
     return traj, ints, vi_map_from_data(ls0, dm0.delta, 6, 3, s.Q, s.R)
@@ -170,8 +170,8 @@ def vi(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) -> dict[str, Any]
     _traj, _ints, vi_map = _window(s)
 
     def solve(step: str, cap: int, callback: Any = None) -> Any:
-        return value_iteration(vi_map, s.P0, threshold=s.threshold, step=step, reset_bound=s.reset_bound,
-                               max_evaluations=cap, callback=callback)
+        return value_iteration(vi_map, s.P0, threshold=s.learning.threshold, step=step,
+                               reset_bound=s.learning.reset_bound, max_evaluations=cap, callback=callback)
 
     say(f"paper step: up to {sz.paper_cap} evaluations")
     paper_s, paper = median_time(lambda: solve("paper", sz.paper_cap), 1)
@@ -183,8 +183,8 @@ def vi(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) -> dict[str, Any]
             reached.append(k)
 
     say("adaptive step")
-    full_s, fast = median_time(lambda: solve("adaptive", s.max_evaluations), sz.repeats)
-    solve("adaptive", s.max_evaluations, watch)
+    full_s, fast = median_time(lambda: solve("adaptive", s.learning.max_evaluations), sz.repeats)
+    solve("adaptive", s.learning.max_evaluations, watch)
     same = reached[0] if reached else None
     same_s = median_time(lambda: solve("adaptive", same), sz.repeats)[0] if same else None
     return {"scenario": "paper",
@@ -208,8 +208,8 @@ def learner_vs_are(sz: Sizes, say: Callable[[str], None], _runs_dir: Path) -> di
         traj, ints, vi_map = _window(s)
         are_s, _ = median_time(lambda model=model, s=s: solve_are(model.A, model.B, s.Q, s.R), max(sz.repeats, 50))
         vi_s, _ = median_time(lambda vi_map=vi_map, s=s: value_iteration(
-            vi_map, s.P0, threshold=s.threshold, step=s.step, reset_bound=s.reset_bound,
-            max_evaluations=s.max_evaluations), sz.repeats)
+            vi_map, s.P0, threshold=s.learning.threshold, step=s.learning.step, reset_bound=s.learning.reset_bound,
+            max_evaluations=s.learning.max_evaluations), sz.repeats)
         total_s, lc = median_time(lambda s=s, traj=traj: learn_from(s, traj), min(sz.repeats, 5))
         rows.append({"scenario": name, "are_s": are_s, "vi_solve_s": vi_s, "learn_total_s": total_s,
                      "vi_solve_over_are": vi_s / are_s, "learn_total_over_are": total_s / are_s,
@@ -298,7 +298,7 @@ def lockstep(sz: Sizes, say: Callable[[str], None], runs_dir: Path) -> dict[str,
     say(f"multi-process over Zenoh, {sz.lockstep_s:g} s simulated")
     bus = run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir)
     multi = sz.lockstep_s / (bus["wall_s"] - bus["startup_s"])
-    return {"rate_hz": s.sample_rate_hz, "simulated_s": sz.lockstep_s, "multi_process_x_realtime": multi,
+    return {"rate_hz": s.learning.sample_rate_hz, "simulated_s": sz.lockstep_s, "multi_process_x_realtime": multi,
             "in_process_x_realtime": in_process, "ratio_multi_to_in_process": multi / in_process,
             "startup_s": bus["startup_s"],
             "target": {"what": "lockstep ≥ 20× real time at 100 Hz (multi-process)", "value": multi, "limit": 20.0,
@@ -320,7 +320,7 @@ def scale_vehicles(sz: Sizes, say: Callable[[str], None], runs_dir: Path) -> dic
     for r in rows:
         r["p99_over_one_vehicle"] = None if not one or r["latency_ms_p99"] is None else r["latency_ms_p99"] / one
     most = rows[-1]
-    return {"rate_hz": s.sample_rate_hz, "wall_s": sz.fleet_s, "rows": rows,
+    return {"rate_hz": s.learning.sample_rate_hz, "wall_s": sz.fleet_s, "rows": rows,
             "target": {"what": f"p99 ≤ 5 ms for {most['vehicles']} vehicles", "value": most["latency_ms_p99"],
                        "limit": 5.0, "met": most["latency_ms_p99"] is not None and most["latency_ms_p99"] <= 5.0}}
 

@@ -100,7 +100,7 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     line = LiveLine(enabled=sys.stderr.isatty())
 
     def progress(evaluations: int, _P: np.ndarray, residual: float) -> None:
-        line.update(f"learning: {evaluations}/{scenario.max_evaluations} evaluations, |ΔP|/ε = {residual:.3g}")
+        line.update(f"learning: {evaluations}/{scenario.learning.max_evaluations} evaluations, |ΔP|/ε = {residual:.3g}")
 
     try:
         outcome = learn(scenario, callback=progress, on_stage=line.update)

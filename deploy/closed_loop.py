@@ -33,9 +33,9 @@ from bus_schema.messages import (
     SmoothedTrajectory,
     StateEstimate,
 )
-from deploy.configs import service_configs
-from deploy.expectations import RunFacts, evaluate
 from deploy.scenario import Scenario, changed_model
+from deploy.scenario.configs import service_configs
+from deploy.scenario.expectations import RunFacts, evaluate
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
 from services.controller.spec import build as build_controller
@@ -74,8 +74,8 @@ def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
     ref_vel = -(v @ (model.F @ model.E).T)
     pos_err = np.linalg.norm(x[:, :3] - ref_pos, axis=1)
     vel_err = np.linalg.norm(x[:, 3:] - ref_vel, axis=1)
-    inside = (pos_err < s.position_tolerance) & (vel_err < s.speed_tolerance)
-    dwell = max(1, round(s.dwell_s / s.dt))
+    inside = (pos_err < s.success.position_tolerance) & (vel_err < s.success.speed_tolerance)
+    dwell = max(1, round(s.success.dwell_s / s.dt))
     docked_at = None
     run = 0
     for i, ok in enumerate(inside):
@@ -96,7 +96,7 @@ def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
 def expectations_report(s: Scenario, record: dict[str, Array], docked_at_s: float | None,
                         facts: RunFacts) -> dict[str, Any]:
     """The scenario's faults and whether each expected response held (empty without [[expect]])."""
-    outcomes = evaluate(s.expectations, s.faults, record, reference_F=s.F, thrust_limit=s.thrust_limit,
+    outcomes = evaluate(s.expectations, s.faults, record, reference_F=s.F, thrust_limit=s.controller.thrust_limit,
                         docked_at_s=docked_at_s, facts=facts)
     return {"faults": [f.kind for f in s.faults], "expectations": [o.as_json() for o in outcomes],
             "passed": all(o.passed for o in outcomes)}
@@ -119,7 +119,7 @@ def truth_report(s: Scenario, K: Array | None, L: Array | None) -> dict[str, Any
     costs = {"linear_oracle": gain_cost(model, s.Q, s.R, best.K, best.L)}
     if K is not None and L is not None:
         costs["learned"] = gain_cost(model, s.Q, s.R, K, L)
-    return {"truth": s.truth, **gains_report(K, L, best), "costs": costs}
+    return {"truth": s.plant.truth, **gains_report(K, L, best), "costs": costs}
 
 
 def relearn_times(events: list[Event]) -> tuple[float | None, float | None]:
@@ -174,7 +174,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     if needs_bus(s):
         raise ValueError(f"scenario {s.name} injects {needs_bus(s)}, which needs the services on the bus; "
                          "run it without --in-process")
-    steps = round((duration_s or s.run_duration_s) * s.sample_rate_hz)
+    steps = round((duration_s or s.run.duration_s) * s.learning.sample_rate_hz)
     cfg = service_configs(s, steps=steps)
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
     plant, sensor, faults = build_plant(cfg.plant)
@@ -239,9 +239,10 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     K, L = releases[-1][1:] if releases else (None, None)
     docking = docking_summary(s, arrays)
     return {"scenario": s.name, **gains_report(K, L, best),
-            **({"relearn": relearn_report(s, releases, *relearn_times(log.events))} if s.monitor_s > 0 else {}),
+            **({"relearn": relearn_report(s, releases, *relearn_times(log.events))}
+               if s.learning.monitor_s > 0 else {}),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
-            **({"nonlinear": truth_report(s, K, L)} if s.truth == "nonlinear" else {}),
+            **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
             **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
             "mode": Mode(mode).name,
             "events": [f"[{e.source}] {e.text}" for e in log.events], "sim_s": steps * s.dt, "log": arrays}

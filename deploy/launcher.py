@@ -54,12 +54,12 @@ from deploy.closed_loop import (
     release_gains,
     truth_report,
 )
-from deploy.configs import bus_fault_plan, service_configs
-from deploy.expectations import RunFacts
 from deploy.keys import write_private
 from deploy.netns import Hosts, NamespaceError
 from deploy.process_faults import ProcessFault
 from deploy.scenario import Scenario, scenario_json
+from deploy.scenario.configs import bus_fault_plan, service_configs
+from deploy.scenario.expectations import RunFacts
 from deploy.security import Keys, client_settings, router_settings, zenoh_file
 from services.recorder.spec import recording_files
 from sim_bridge.oracle import optimum
@@ -298,9 +298,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     opening it here; ``gate``: once every service but the plant is live, wait there before starting the plant."""
     if netns and secure is None:
         raise ValueError("netns runs go through the secure router: give secure= credentials")
-    realtime = s.realtime if realtime is None else realtime
-    duration = duration_s or s.run_duration_s
-    steps = round(duration * s.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
+    realtime = s.run.realtime if realtime is None else realtime
+    duration = duration_s or s.run.duration_s
+    steps = round(duration * s.learning.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = runs_dir / f"{s.name}-{vehicle}-{stamp}-{os.getpid()}"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -549,8 +549,8 @@ def _summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, cod
     return {
         "scenario": s.name,
         **gains_report(K, L, best),
-        **({"relearn": _relearn(s, tm)} if s.monitor_s > 0 else {}),
-        **({"nonlinear": truth_report(s, K, L)} if s.truth == "nonlinear" else {}),
+        **({"relearn": _relearn(s, tm)} if s.learning.monitor_s > 0 else {}),
+        **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
         **docking,
         **expectations_report(s, record, docking["docked_at_s"], facts),

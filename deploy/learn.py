@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from deploy.configs import exploration_signal, service_configs
 from deploy.scenario import Scenario, ScenarioError
+from deploy.scenario.configs import exploration_signal, service_configs
 from numerics.metrics import max_abs, relative_error
 from numerics.value_iteration import ViCallback, ViResult
 from services.learner.core import LearnedController, LearningError, Trajectory
@@ -27,7 +27,7 @@ from sim_bridge.plant.core import Plant
 def fly_learning_window(s: Scenario) -> Trajectory:
     """Exact samples of the plant under u = −K0 x + η, each command held for ``samples_per_command`` samples."""
     model = s.model()
-    dt = 1.0 / s.sample_rate_hz
+    dt = 1.0 / s.learning.sample_rate_hz
     plant = Plant(model, dt, s.x0, s.v0)
     eta = exploration_signal(s)
     steps = s.steps
@@ -38,12 +38,12 @@ def fly_learning_window(s: Scenario) -> Trajectory:
     x[0], v[0] = plant.x, plant.v
     command = np.zeros(m)
     for k in range(steps):
-        if k % s.samples_per_command == 0:
+        if k % s.learning.samples_per_command == 0:
             command = -s.initial_gain @ plant.x + eta(plant.t)
         u[k] = command
         plant.step(command)
         x[k + 1], v[k + 1] = plant.x, plant.v
-    return Trajectory(t=np.arange(steps + 1) * dt, x=x, u=u, v=v, hold=s.samples_per_command)
+    return Trajectory(t=np.arange(steps + 1) * dt, x=x, u=u, v=v, hold=s.learning.samples_per_command)
 
 
 def learn_from(s: Scenario, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
@@ -58,8 +58,9 @@ def oracle_for(s: Scenario) -> tuple[Optimum, ViResult]:
         best = optimum(model, s.Q, s.R, s.Qbar, s.Rbar)
     except OracleError as exc:
         raise ScenarioError(f"scenario {s.name}: {exc}") from exc
-    vi = model_based_vi(model, s.Q, s.R, s.P0, threshold=s.threshold, step=s.step, reset_bound=s.reset_bound,
-                        max_evaluations=s.max_evaluations)
+    lrn = s.learning
+    vi = model_based_vi(model, s.Q, s.R, s.P0, threshold=lrn.threshold, step=lrn.step, reset_bound=lrn.reset_bound,
+                        max_evaluations=lrn.max_evaluations)
     return best, vi
 
 
@@ -88,9 +89,9 @@ class LearnOutcome:
             "rank": lc.rank,
             "rank_required": lc.rank_required,
             "intervals": lc.intervals,
-            "algorithm": self.scenario.algorithm,
+            "algorithm": self.scenario.learning.algorithm,
             "pi_iterations": lc.pi_iterations,
-            "step": self.scenario.step,
+            "step": self.scenario.learning.step,
             "reference": {
                 "K": best.K.tolist(), "L": best.L.tolist(), "P": best.P.tolist(),
                 "X": best.X.tolist(), "U": best.U.tolist(),
@@ -114,7 +115,7 @@ def learn(s: Scenario, callback: ViCallback | None = None,
     start = time.perf_counter()
     say("oracle: ARE, regulator equations, Algorithm 1")
     best, model_vi = oracle_for(s)  # first: an unsolvable model is the scenario's fault, said before flying
-    say(f"flying the learning window: {s.steps} samples over {s.duration_s:g} s")
+    say(f"flying the learning window: {s.steps} samples over {s.learning.duration_s:g} s")
     traj = fly_learning_window(s)
     say("learning: data matrices and the rank condition")
     try:

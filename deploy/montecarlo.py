@@ -39,7 +39,7 @@ class Spread:
 def default_spread(s: Scenario) -> Spread:
     """5 % of the initial range per position axis; velocity that would cover as much in the learning window."""
     r0 = float(np.linalg.norm(s.x0[:3]))
-    return Spread(position_sigma=0.05 * r0, velocity_sigma=0.05 * r0 / s.duration_s)
+    return Spread(position_sigma=0.05 * r0, velocity_sigma=0.05 * r0 / s.learning.duration_s)
 
 
 def dispersion(s: Scenario, seed: int, index: int, spread: Spread) -> dict[str, Any]:
@@ -48,7 +48,7 @@ def dispersion(s: Scenario, seed: int, index: int, spread: Spread) -> dict[str, 
     x0 = s.x0 + np.concatenate([rng.normal(0.0, spread.position_sigma, 3), rng.normal(0.0, spread.velocity_sigma, 3)])
     lo, hi = spread.noise_scale
     return {"plant.initial_state": [float(a) for a in x0],
-            "sensor.sigma": float(s.sensor_sigma * rng.uniform(lo, hi)),
+            "sensor.sigma": float(s.sensor.sigma * rng.uniform(lo, hi)),
             "sensor.seed": int(rng.integers(0, 2**31)),
             "learning.seed": int(rng.integers(0, 2**31))}
 

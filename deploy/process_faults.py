@@ -9,15 +9,21 @@ The supervisor's answer to both is the same as to any crash or hang: restart the
 
 from __future__ import annotations
 
-import msgspec
+from typing import Annotated, Literal
 
-PROCESS_FAULTS = ("service_kill", "service_hang")
+import msgspec
+from msgspec import Meta
+
+# the parameters each kind takes in a scenario's [[faults]] entry, beyond kind, at and duration
+PARAMS: dict[str, tuple[str, ...]] = {"service_kill": ("service",), "service_hang": ("service",)}
+PROCESS_FAULTS = tuple(PARAMS)
 # What the launcher may kill and restart: every service but the plant, which is the world itself.
 RESTARTABLE = ("params", "estimator", "controller", "learner", "mavlink_bridge", "recorder")
 
 
 class ProcessFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     kind: str
-    service: str
-    at: float  # simulated s
-    duration: float | None = None  # wall s (service_hang); None: until the supervisor replaces it
+    service: Literal[RESTARTABLE]
+    at: Annotated[float, Meta(ge=0)]  # simulated s
+    # wall s (service_hang); None: until the supervisor replaces it
+    duration: Annotated[float, Meta(gt=0)] | None = None

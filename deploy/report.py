@@ -185,7 +185,7 @@ def _per_step(steps: Array, msgs: dict[int, dict], name: str, width: int, hold: 
 
 
 def length_unit(s: Scenario) -> str:
-    return {1.0: "m", 1000.0: "km"}.get(s.length_m, f"{s.length_m:g} m")
+    return {1.0: "m", 1000.0: "km"}.get(s.units.length_m, f"{s.units.length_m:g} m")
 
 
 def estimate_errors(data: RunData) -> tuple[Array, Array, Array]:
@@ -264,7 +264,7 @@ def figures(data: RunData) -> dict[str, tuple[str, Any]]:
         if data.u_applied is not None and not np.array_equal(data.u_applied, data.u):
             ax.plot(t, data.u_applied[:, i], "--", label="applied (thruster faults)")
         for sign in (1, -1):
-            ax.axhline(sign * s.thrust_limit, color="r", linewidth=0.8, linestyle=":",
+            ax.axhline(sign * s.controller.thrust_limit, color="r", linewidth=0.8, linestyle=":",
                        label="thrust limit" if sign > 0 else None)
         ax.set_ylabel(f"u_{axis} [{unit}/s²]")
         ax.grid(True, alpha=0.3)
@@ -360,7 +360,7 @@ def write_report(data: RunData, out_dir: Path) -> Path:
     docked = f"docked at t = {docking['docked_at_s']:.1f} s" if docking["docked"] else "not docked"
     facts = [f"scenario <b>{html.escape(s.name)}</b>: {html.escape(s.description)}",
              f"source: {html.escape(data.source)}",
-             f"{len(data.t)} steps ({len(data.t) * s.dt:g} s simulated at {s.sample_rate_hz:g} Hz); {docked}; "
+             f"{len(data.t)} steps ({len(data.t) * s.dt:g} s simulated at {s.learning.sample_rate_hz:g} Hz); {docked}; "
              f"final tracking error {docking['final_tracking_error']:.3g} {length_unit(s)}; "
              f"delta-v {docking['delta_v']:.4g} {length_unit(s)}/s"]
     gain_rows = "".join(

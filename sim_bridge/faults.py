@@ -24,9 +24,11 @@ The rig's timing (real-time runs only):
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
 import msgspec
 import numpy as np
+from msgspec import Meta
 
 from numerics.kron import Array
 
@@ -36,22 +38,31 @@ DYNAMICS_FAULTS = ("mean_motion_error",)
 PLANT_CHANGES = ("thrust_efficiency", "mass_change", *DYNAMICS_FAULTS)  # faults that change the plant itself
 TIMING_FAULTS = ("clock_stall",)
 WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS + DYNAMICS_FAULTS + TIMING_FAULTS
+# the parameters each kind takes in a scenario's [[faults]] entry, beyond kind, at and duration
+PARAMS: dict[str, tuple[str, ...]] = {
+    "sensor_dropout": (), "sensor_bias": ("bias",), "sensor_outliers": ("rate", "magnitude"),
+    "sensor_noise": ("factor",), "thruster_stuck": ("axis", "value"), "thruster_dead": ("axis",),
+    "thrust_efficiency": ("axis", "efficiency"), "mass_change": ("ratio",), "mean_motion_error": ("ratio",),
+    "clock_stall": ("duration",),
+}
+Seconds = Annotated[float, Meta(ge=0)]
+Duration = Annotated[float, Meta(gt=0)] | None  # s; None: to the end of the run (JSON has no infinity)
 
 
 class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """One declared world fault (a scenario's ``[[faults]]`` entry); parameters a kind does not use stay default."""
 
     kind: str
-    at: float  # s
-    duration: float | None = None  # s; None: to the end of the run (JSON has no infinity)
+    at: Seconds
+    duration: Duration = None
     bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rate: float = 0.0
-    magnitude: float = 0.0
-    factor: float = 1.0
-    axis: int = 0
+    rate: Annotated[float, Meta(ge=0, le=1)] = 0.0
+    magnitude: Annotated[float, Meta(ge=0)] = 0.0
+    factor: Annotated[float, Meta(ge=1)] = 1.0
+    axis: Annotated[int, Meta(ge=0, le=2)] = 0
     value: float = 0.0
-    efficiency: float = 1.0
-    ratio: float = 1.0
+    efficiency: Annotated[float, Meta(ge=0, le=1)] = 1.0
+    ratio: Annotated[float, Meta(ge=0.1, le=10)] = 1.0
 
     def active(self, t: float) -> bool:
         return self.at <= t and (self.duration is None or t < self.at + self.duration)

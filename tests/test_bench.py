@@ -27,7 +27,7 @@ def test_smoothing_is_what_makes_noisy_data_learnable(measured):
     """At the docking σ: the true states learn the oracle's gains; the filtered estimates do not; the smoothed
     ones (what the flight software learns from) are within the issue's 1 %."""
     (row,) = measured["learning_vs_noise"]["rows"]
-    assert row["sigma"] == load_scenario("docking").sensor_sigma
+    assert row["sigma"] == load_scenario("docking").sensor.sigma
     assert row["exact"]["max"] < 1e-6
     assert row["smoothed"]["max"] < 0.01 and measured["learning_vs_noise"]["target"]["met"] is True
     assert row["filtered"]["max"] is None or row["filtered"]["max"] > 10 * row["smoothed"]["max"]

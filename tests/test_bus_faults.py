@@ -16,9 +16,9 @@ import pytest
 from bus_schema.faults import BusFault, BusFaultPlan, BusFaults
 from bus_schema.messages import InvalidMessageError, Measurement, decode, encode
 from deploy.closed_loop import fly_mission, needs_bus
-from deploy.configs import service_configs
 from deploy.launcher import LaunchError, run_mission
 from deploy.scenario import builtin_names, load_scenario
+from deploy.scenario.configs import service_configs
 from tests.conftest import ROOT
 from tests.support import alive
 
@@ -48,7 +48,7 @@ def test_bus_faults_act_on_their_key_while_active_and_are_seeded():
     assert [other.apply("sensor", 1.5, payload).fault for _ in range(20000)] != fates  # its own stream
 
 
-@pytest.fixture(scope="module", params=[n for n in BUS_SCENARIOS if not load_scenario(n).realtime])
+@pytest.fixture(scope="module", params=[n for n in BUS_SCENARIOS if not load_scenario(n).run.realtime])
 def bus_run(request, tmp_path_factory):
     s = load_scenario(request.param)
     return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"))
@@ -64,7 +64,7 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
         # lockstep: each lost step was sent again, and the run is the nominal one, bit for bit
         lost = r["bus_faults"]["plant"]["lost"]["sensor"]
         assert lost > 0 and r["resent"]["sensor"] >= lost
-        baseline = fly_mission(load_scenario("docking"), duration_s=s.run_duration_s)
+        baseline = fly_mission(load_scenario("docking"), duration_s=s.run.duration_s)
         record = np.load(Path(r["run_dir"]) / "record.npz")
         np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
         np.testing.assert_array_equal(record["u"], baseline["log"]["u"])

@@ -11,6 +11,7 @@ from hypothesis.extra.numpy import arrays
 from bus_schema.messages import EventCode, Exostate, Severity, StateEstimate
 from services.common.exploration import ExplorationSignal
 from services.controller.core import Controller, ControllerLimits, Gains, Mode, ModeMachine, Timing
+from services.controller.spec import LIMIT_PARAMS
 
 LIMITS = ControllerLimits(thrust_limit=0.05, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
 P_OK = 0.01 * np.eye(6)
@@ -205,7 +206,7 @@ def test_exploration_peak_can_be_retuned():
 def test_a_relearn_and_its_new_gains_come_in_without_a_jump_in_thrust():
     """Bumpless transfer: the re-learn's exploration fades in over transfer_s, and when its gains replace the held
     ones the difference to the last command fades out over the same time."""
-    from dataclasses import replace
+    from msgspec.structs import replace
 
     eta = np.array([0.004, -0.002, 0.001])
     m = ModeMachine(replace(LIMITS, transfer_s=5.0), np.zeros((3, 6)), lambda t: eta, q=3)
@@ -232,7 +233,7 @@ def test_a_relearn_and_its_new_gains_come_in_without_a_jump_in_thrust():
 
 def test_the_first_gains_take_over_at_once():
     """No held gains, nothing to transfer from: the nominal EXPLORE → TRACK is the run it always was."""
-    from dataclasses import replace
+    from msgspec.structs import replace
 
     m = ModeMachine(replace(LIMITS, transfer_s=5.0), np.zeros((3, 6)), lambda t: np.full(3, 0.004), q=3)
     x = np.array([0.1, -0.2, 0.05, 0.0, 0.0, 0.0])
@@ -247,7 +248,7 @@ def realtime_controller(stale_s=0.5):
     timing = Timing(dt=0.01, hold=1, barrier_k=10_000, lockstep=False, relearn_window_s=10.0, barrier_timeout_s=1.0,
                     telemetry_every=10)
     eta = ExplorationSignal.sum_of_sines(axes=3, tones=2, band=(0.1, 1.0), peak=0.01, seed=1)
-    return Controller(ModeMachine(limits, np.zeros((3, 6)), eta, q=3), timing)
+    return Controller(ModeMachine(limits, np.zeros((3, 6)), eta, q=3), timing, LIMIT_PARAMS)
 
 
 def fly_to(ctl, k, now):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import rts_smoother
 
-from deploy.configs import exploration_signal, service_configs
-from deploy.scenario import load_scenario
+from deploy.scenario import derive, load_scenario
+from deploy.scenario.configs import exploration_signal, service_configs
 from services.estimator.spec import build
 from sim_bridge.plant.core import Plant, PositionSensor
 
@@ -21,7 +21,7 @@ def flight():
     """60 s of the docking scenario's exploration, measured by its lidar-class sensor."""
     s = load_scenario("docking")
     plant = Plant(s.model(), s.dt, s.x0, s.v0)
-    sensor = PositionSensor(s.sensor_sigma, s.sensor_every, s.sensor_seed)
+    sensor = PositionSensor(s.sensor.sigma, s.sensor_every, s.sensor.seed)
     est = make_estimator(s)
     eta = exploration_signal(s)
     xs, us, filtered = [], [], []
@@ -30,7 +30,7 @@ def flight():
         e = est.step(k, u, sensor.measure(k, plant.x))
         xs.append(plant.x)
         filtered.append(e)
-        u = eta(plant.t) if k % s.samples_per_command == 0 else u
+        u = eta(plant.t) if k % s.learning.samples_per_command == 0 else u
         us.append(u)
         plant.step(u)
     return s, est, np.array(xs), filtered
@@ -73,9 +73,8 @@ def test_smoothing_outside_the_history_is_refused(flight):
 
 def test_kinematic_model_runs_without_orbital_knowledge():
     s = load_scenario("docking")
-    from dataclasses import replace
 
-    est = make_estimator(replace(s, estimator_model="kinematic"))
+    est = make_estimator(derive(s, {"estimator.model": "kinematic"}))
     e = est.step(0, np.zeros(3), np.array([1.0, 2.0, 3.0]))
     np.testing.assert_allclose(e.x[:3], [1.0, 2.0, 3.0], atol=0.01)
     with pytest.raises(ValueError, match="expected step 1"):

@@ -71,7 +71,7 @@ def test_a_mean_motion_error_changes_the_plant_s_dynamics_from_its_time_on():
     """The plant propagates the true orbit's A from ``at`` on; what came before is the nominal plant's, exactly."""
     from dataclasses import replace
 
-    from deploy.configs import service_configs
+    from deploy.scenario.configs import service_configs
     from sim_bridge.plant.spec import build as build_plant
     from sim_bridge.plant.spec import change_dynamics
 
@@ -190,10 +190,10 @@ def test_every_fault_kind_has_a_scenario():
      "expect[0].mode must be one of"),
     ('[[expect]]\nkind = "tracking_error_below"\n', "expect[0] (tracking_error_below) needs bound"),
     ('[[faults]]\nkind = "message_loss"\nat = 1.0\nkey = "nowhere"\nfraction = 0.1\n',
-     "faults[0].key must be one of \"sensor\""),
+     "faults[0].key must be one of \"cmd/thrust\""),
     ('[[faults]]\nkind = "message_garbage"\nat = 1.0\nkey = "sensor"\nfraction = 2\n',
      "faults[0].fraction must be at most 1"),
-    ('[[faults]]\nkind = "service_kill"\nat = 1.0\nservice = "plant"\n', "faults[0].service must be one of \"params\""),
+    ('[[faults]]\nkind = "service_kill"\nat = 1.0\nservice = "plant"\n', "faults[0].service must be one of \"controller\""),
     ('[[faults]]\nkind = "clock_stall"\nat = 1.0\nduration = 1.0\n', "set run.realtime = true"),
     ('[[faults]]\nkind = "sensor_dropout"\nat = 1.0\n[[expect]]\nkind = "rejections_counted"\n',
      "it needs a message_garbage fault"),

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from deploy.learn import learn_from
+from deploy.scenario import derive
 from numerics.kron import vec, vecs
 from numerics.metrics import relative_error
 from services.learner.core import (
@@ -49,7 +50,7 @@ def data_equation_residual(paper, traj, interval_steps):
 def test_data_equation_holds_with_the_true_unknowns(paper, paper_trajectory):
     """The Kronecker bookkeeping and the held-input quadrature together, on real dynamics: with Simpson over
     each held command the data equation holds to rounding (measured 3.5e-13)."""
-    assert data_equation_residual(paper, paper_trajectory, paper.interval_steps) < 1e-11
+    assert data_equation_residual(paper, paper_trajectory, paper.learning.interval_steps) < 1e-11
 
 
 def test_trapezoid_on_one_sample_per_command_is_far_less_accurate(paper, paper_trajectory):
@@ -58,8 +59,8 @@ def test_trapezoid_on_one_sample_per_command_is_far_less_accurate(paper, paper_t
     samples_per_command = 2."""
     coarse = Trajectory(t=paper_trajectory.t[::2], x=paper_trajectory.x[::2], u=paper_trajectory.u[::2],
                         v=paper_trajectory.v[::2], hold=1)
-    fine = data_equation_residual(paper, paper_trajectory, paper.interval_steps)
-    assert data_equation_residual(paper, coarse, paper.interval_steps // 2) > 1e4 * fine
+    fine = data_equation_residual(paper, paper_trajectory, paper.learning.interval_steps)
+    assert data_equation_residual(paper, coarse, paper.learning.interval_steps // 2) > 1e4 * fine
 
 
 @pytest.mark.parametrize("hold", [1, 2, 4])
@@ -99,9 +100,9 @@ def test_tracking_basis_spans_the_papers_sets(paper):
 def test_policy_iteration_from_vi_converges_in_under_10(paper, paper_trajectory, paper_outcome):
     coarse = value_iteration_from_data(
         paper_trajectory, C=paper.model().C, F=paper.model().F, Q=paper.Q, R=paper.R, Qbar=paper.Qbar,
-        Rbar=paper.Rbar, interval_steps=paper.interval_steps, P0=paper.P0, threshold=1e-1)
+        Rbar=paper.Rbar, interval_steps=paper.learning.interval_steps, P0=paper.P0, threshold=1e-1)
     assert relative_error(coarse.K, paper_outcome.best.K) > 1e-3  # a start worth refining
-    dm = data_matrices(interval_integrals(paper_trajectory, paper.interval_steps), np.zeros((6, 8)))
+    dm = data_matrices(interval_integrals(paper_trajectory, paper.learning.interval_steps), np.zeros((6, 8)))
     P, K, iterations = policy_iteration_from_data(dm, coarse.K, paper.Q, paper.R, threshold=1e-9)
     assert iterations < 10
     assert relative_error(K, paper_outcome.best.K) < 1e-5
@@ -109,9 +110,7 @@ def test_policy_iteration_from_vi_converges_in_under_10(paper, paper_trajectory,
 
 
 def test_pi_algorithm_end_to_end(paper, paper_trajectory, paper_outcome):
-    from dataclasses import replace
-
-    lc = learn_from(replace(paper, algorithm="pi"), paper_trajectory)
+    lc = learn_from(derive(paper, {"learning.algorithm": "pi"}), paper_trajectory)
     assert lc.pi_iterations is not None and lc.pi_iterations < 10
     assert relative_error(lc.K, paper_outcome.best.K) < 1e-5
     assert relative_error(lc.L, paper_outcome.best.L) < 1e-4
@@ -120,7 +119,7 @@ def test_pi_algorithm_end_to_end(paper, paper_trajectory, paper_outcome):
 def test_policy_iteration_refuses_a_non_stabilising_start(paper, paper_trajectory):
     """K = 2[I3 0] pushes on position without damping velocity: not stabilising, so PI's precondition fails
     and it says so."""
-    dm = data_matrices(interval_integrals(paper_trajectory, paper.interval_steps), np.zeros((6, 8)))
+    dm = data_matrices(interval_integrals(paper_trajectory, paper.learning.interval_steps), np.zeros((6, 8)))
     with pytest.raises(LearningError):
         policy_iteration_from_data(dm, 2.0 * np.eye(3, 6), paper.Q, paper.R, threshold=1e-9, max_iterations=50)
 
@@ -131,7 +130,8 @@ def test_short_window_fails_the_rank_condition_and_says_what_to_do(paper, paper_
     model = paper.model()
     with pytest.raises(LearningError, match=r"rank condition failed: rank .* = \d+ < 87.*lengthen learning"):
         value_iteration_from_data(short, C=model.C, F=model.F, Q=paper.Q, R=paper.R, Qbar=paper.Qbar,
-                                  Rbar=paper.Rbar, interval_steps=paper.interval_steps, P0=paper.P0, threshold=1e-6)
+                                  Rbar=paper.Rbar, interval_steps=paper.learning.interval_steps, P0=paper.P0,
+                                  threshold=1e-6)
     with pytest.raises(LearningError, match="holds 50 intervals but the rank condition needs at least 87"):
         value_iteration_from_data(short, C=model.C, F=model.F, Q=paper.Q, R=paper.R, Qbar=paper.Qbar,
                                   Rbar=paper.Rbar, interval_steps=100, P0=paper.P0, threshold=1e-6)
@@ -171,7 +171,7 @@ def test_fresh_data_miss_the_value_function_only_when_the_plant_changed():
             x.append(plant.x)
             v.append(plant.v)
         traj = Trajectory(t=np.arange(1001) * s.dt, x=np.array(x), u=np.array(u), v=np.array(v), hold=2)
-        return bellman_residual(traj, lc.P, lc.prediction, s.R, s.interval_steps)
+        return bellman_residual(traj, lc.P, lc.prediction, s.R, s.learning.interval_steps)
 
     same, changed = residual(m), residual(weak)
     assert same < 1e-8 and changed > 1e-4 and changed > 1e5 * same, (same, changed)

@@ -24,9 +24,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bus_schema.messages import Truth
 from bus_schema.runtime import BusConfig, Node
-from deploy.configs import service_configs
 from deploy.launcher import free_port
 from deploy.scenario import load_scenario
+from deploy.scenario.configs import service_configs
 from tests.support import ServiceProcess, alive, fly, wait_until
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"

@@ -4,17 +4,21 @@ the table published on change, refusals, garbage, a restart that keeps what was 
 from __future__ import annotations
 
 import math
+import re
+from pathlib import Path
 
 import pytest
 
 from bus_schema.messages import ParamSet, ParamTable
 from bus_schema.runtime import BusConfig, Node, QueryRefusedError
-from deploy.configs import parameter_specs
 from deploy.launcher import free_port
 from deploy.scenario import builtin_names, load_scenario
-from services.common.params import PARAMETERS, ParameterStore, ParamSpec
+from deploy.scenario.configs import PARAMS, parameter_specs
+from services.common.params import ParameterStore, ParamSpec
 from services.params.spec import ParamsConfig
 from tests.support import ServiceProcess, wait_until
+
+PARAMETERS = [p.name for p in PARAMS]
 
 
 def store() -> ParameterStore:
@@ -47,6 +51,13 @@ def test_every_built_in_scenario_gives_every_parameter_inside_its_range():
         specs = parameter_specs(load_scenario(name))
         assert [p.name for p in specs] == list(PARAMETERS)
         ParameterStore(specs)  # raises on a value outside its range
+
+
+def test_the_readme_table_is_the_declared_parameters():
+    """The README's parameter table derives from the services' PARAMS (name, what it sets, range), in order."""
+    readme = (Path(__file__).parents[1] / "README.md").read_text(encoding="utf-8")
+    rows = re.findall(r"^\| `([A-Z_]+)` \| (.+?) \| (.+?) \|$", readme, flags=re.MULTILINE)
+    assert rows == [(p.name, p.text, p.range_text) for p in PARAMS]
 
 
 def test_the_store_refuses_a_configuration_outside_its_ranges():

@@ -63,8 +63,8 @@ def test_the_estimator_joins_late_and_predicts_through_lost_messages(tmp_path):
     """A real estimator process: its first message is step 100 (it joined a running plant), then steps 106..
     arrive after 101..105 were lost; it estimates on, and says what it did."""
     from bus_schema.messages import StateEstimate
-    from deploy.configs import service_configs
     from deploy.scenario import load_scenario
+    from deploy.scenario.configs import service_configs
     from tests.support import ServiceProcess
 
     hub = f"tcp/127.0.0.1:{free_port()}"

@@ -16,29 +16,26 @@ def write(tmp_path, text: str, name: str = "s.toml"):
     return str(path)
 
 
-def test_builtins_load_and_document_every_key():
+def test_builtins_load_and_every_key_is_documented_where_it_is_declared():
     assert {"paper", "paper-gains"} <= set(builtin_names())
-    paper_text = (load_scenario.__globals__["resources"].files("deploy") / "scenarios" / "paper.toml").read_text()
-    for key in KEYS:
-        if key not in {"extends", "exosystem.E", "description"}:
-            assert key.split(".")[-1] in paper_text, key
+    assert all(len(doc) > 10 for doc in KEYS.values()), [k for k, d in KEYS.items() if len(d) <= 10]
     s = load_scenario("paper")
     np.testing.assert_array_equal(s.Q, 0.05 * np.eye(6))
     np.testing.assert_array_equal(s.R, 10 * np.eye(3))
     assert s.E[0, 1] == 0.1 and s.E[6, 7] == 0.4
-    assert s.step == "adaptive" and s.duration_s == 100.0
+    assert s.learning.step == "adaptive" and s.learning.duration_s == 100.0
 
 
 def test_extends_overrides_only_named_keys(tmp_path):
     s = load_scenario(write(tmp_path, X + '[learning]\nstep = "paper"\n[cost]\nR = [[1,0,0],[0,2,0],[0,0,3]]\n'))
-    assert s.step == "paper"
+    assert s.learning.step == "paper"
     np.testing.assert_array_equal(s.R, np.diag([1.0, 2.0, 3.0]))
-    assert s.duration_s == load_scenario("paper").duration_s
+    assert s.learning.duration_s == load_scenario("paper").learning.duration_s
 
 
 def test_built_in_extending_a_built_in():
     assert load_scenario("paper-gains").E[1, 0] == -1.0
-    assert load_scenario("paper-gains").reset_bound == 10.0
+    assert load_scenario("paper-gains").learning.reset_bound == 10.0
 
 
 def test_exosystem_given_whole_needs_its_own_d(tmp_path):
@@ -58,7 +55,7 @@ def test_exosystem_given_whole_needs_its_own_d(tmp_path):
     (X + '[orbit]\nreference_radius_km = inf\n', "orbit.reference_radius_km must be a finite number"),
     (X + '[plant]\ninitial_state = [1, 2, 3]\n', "plant.initial_state must be a list of 6 finite numbers"),
     (X + '[exosystem]\ninitial_state = [1, 0]\n', "exosystem.initial_state must be a list of 8"),
-    (X + '[learning]\nalgorithm = "qlearning"\n', 'learning.algorithm must be one of "vi", "pi"'),
+    (X + '[learning]\nalgorithm = "qlearning"\n', 'learning.algorithm must be one of "pi", "vi"'),
     (X + '[learning]\nseed = 1.5\n', "learning.seed must be a whole number"),
     (X + '[learning]\ninterval_steps = 21\n', "must be a multiple of learning.samples_per_command"),
     (X + '[learning]\nduration_s = 0.01\n', "holds fewer samples than one interval"),

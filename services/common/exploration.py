@@ -7,11 +7,26 @@ drawn once from a seed, so the same seed gives the same signal.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
+import msgspec
 import numpy as np
-from numpy.typing import NDArray
+from msgspec import Meta
 
-Array = NDArray[np.float64]
+from numerics.kron import Array
+
+
+class ExplorationSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [exploration] section: the input that excites the plant while the learner gathers data."""
+
+    amplitude: Annotated[float, Meta(gt=0, description="peak exploration input per axis (sum of sines), scenario "
+                                                       "units of acceleration")]
+    tones: Annotated[int, Meta(ge=1, description="sinusoids per axis, all frequencies distinct")]
+    band_rad_s: Annotated[tuple[Annotated[float, Meta(ge=0)], Annotated[float, Meta(ge=0)]],
+                          Meta(description="[low, high] frequency band of the tones, rad/s")]
+    initial_gain: Annotated[float | list[list[float]], Meta(
+        description="K0 during exploration: 0 or a 3×6 matrix; need not stabilise",
+        extra={"kind": "gain", "shape": (3, 6)})]
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Operator-tunable parameters: the names the services know, the store's pure core, and the services' client.
+"""Operator-tunable parameters: how a service declares one, the store's pure core, and the services' client.
 
 One parameter store on the bus (``python -m services.params``) holds every value with its allowed range and is
 the only place a value changes: ground tools ask it through ``params/set``, it refuses anything out of range,
@@ -15,22 +15,22 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from bus_schema.messages import ParamSetResult, ParamTable
 from bus_schema.runtime import Node, QueryRefusedError
 
-# name (a MAVLink param_id) -> what it sets; every service reads only the names it uses
-PARAMETERS: dict[str, str] = {
-    "CTL_THR_LIM": "controller: per-axis thrust limit, scenario length/s²",
-    "EXP_AMP": "controller: peak exploration input per axis, scenario length/s²",
-    "SAFE_STALE_S": "controller: SAFE when no measurement has been fused for this long, s",
-    "SAFE_POS_SIGMA": "controller: SAFE when the estimate's position σ exceeds this, scenario length",
-    "SAFE_RECOVER_S": "controller: healthy this long before SAFE hands back, s",
-    "CTL_GAIN_MAX": "controller: gains with an entry larger than this are refused",
-    "LRN_WIN_S": "controller: length of the window a re-learn command opens, s",
-    "LRN_THRESHOLD": "learner: ε of the value-iteration stop rule",
-    "MAV_POS_HZ": "mavlink_bridge: LOCAL_POSITION_NED and telemetry messages per wall-clock second",
-}
+
+@dataclass(frozen=True)
+class Param:
+    """A tunable parameter as its service declares it (in its spec.py): the store's table, the starting values and
+    the README's table derive from these."""
+
+    name: str  # its MAVLink param_id (at most 16 characters)
+    key: str  # the scenario key it starts from, e.g. "controller.stale_s"
+    text: str  # what it sets, with its unit
+    range_text: str  # its range, as the README says it
+    bounds: Callable[[float, Any], tuple[float, float]]  # (starting value, scenario) -> (minimum, maximum)
 
 
 @dataclass(frozen=True)
@@ -48,8 +48,6 @@ class ParameterStore:
 
     def __init__(self, specs: list[ParamSpec], seq: int = 0) -> None:
         for p in specs:
-            if p.name not in PARAMETERS:
-                raise ValueError(f"unknown parameter {p.name}; known: {', '.join(PARAMETERS)}")
             if not p.minimum <= p.value <= p.maximum:
                 raise ValueError(f"parameter {p.name} = {p.value:g} lies outside its range "
                                  f"[{p.minimum:g}, {p.maximum:g}]")

@@ -15,12 +15,14 @@ not validated, a command beyond the limit, and leaving an operator's abort witho
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Annotated
 
+import msgspec
 import numpy as np
+from msgspec import Meta
 
 from bus_schema.messages import (
     CommandResult,
@@ -40,12 +42,8 @@ from bus_schema.messages import (
 )
 from numerics.kron import Array
 
-__all__ = ["LIMIT_PARAMS", "Controller", "ControllerLimits", "Gains", "Mode", "ModeMachine", "Timing",
+__all__ = ["Controller", "ControllerLimits", "Gains", "Mode", "ModeMachine", "Timing",
            "validate_gains"]
-
-# parameter name -> the ControllerLimits field it sets (the store's names; services/common/params.PARAMETERS)
-LIMIT_PARAMS = {"CTL_THR_LIM": "thrust_limit", "SAFE_STALE_S": "stale_s", "SAFE_POS_SIGMA": "max_position_sigma",
-                "SAFE_RECOVER_S": "recover_s", "CTL_GAIN_MAX": "max_gain"}
 
 
 @dataclass(frozen=True)
@@ -60,14 +58,18 @@ class Gains:
     rank_required: int
 
 
-@dataclass(frozen=True)
-class ControllerLimits:
-    thrust_limit: float  # per-axis saturation, scenario units of acceleration
-    stale_s: float  # an estimate that has fused no measurement for this long is stale (prediction only)
-    max_position_sigma: float  # SAFE when the estimate's position σ (largest axis) exceeds this
-    recover_s: float  # healthy this long before leaving SAFE
-    max_gain: float  # gains with any |entry| above this are refused
-    transfer_s: float = 0.0  # new gains replacing held ones: the command's jump fades out over this long
+class ControllerLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [controller] section: what the mode machine enforces (bounds and meaning of each key)."""
+
+    thrust_limit: Annotated[float, Meta(gt=0, description="per-axis saturation of the thrust acceleration")]
+    stale_s: Annotated[float, Meta(gt=0, description="SAFE when the estimate has fused no measurement for this "
+                                                     "long, s")]
+    max_position_sigma: Annotated[float, Meta(gt=0, description="SAFE when the estimate's position σ exceeds this")]
+    recover_s: Annotated[float, Meta(ge=0, description="healthy this long before SAFE hands back, s")]
+    max_gain: Annotated[float, Meta(gt=0, description="gains with any entry larger than this are refused")]
+    transfer_s: Annotated[float, Meta(ge=0, description="bumpless transfer: when new gains replace held ones, the "
+                                                        "command's jump fades out linearly over this long, s (0: at "
+                                                        "once)")] = 0.0
 
 
 @dataclass(frozen=True)
@@ -272,8 +274,9 @@ class Controller:
     again); older ones are late. The node and the in-process runner feed it the same messages.
     """
 
-    def __init__(self, machine: ModeMachine, timing: Timing) -> None:
+    def __init__(self, machine: ModeMachine, timing: Timing, limit_params: dict[str, str]) -> None:
         self.machine, self.timing = machine, timing
+        self.limit_params = limit_params  # parameter name -> the ControllerLimits field it tunes (spec.LIMIT_PARAMS)
         self.estimates: dict[int, StateEstimate] = {}
         self.exostates: dict[int, Exostate] = {}
         self.command = np.zeros(3)
@@ -318,8 +321,8 @@ class Controller:
         changed = {n: v for n, v in values.items() if n in now and not math.isclose(v, now[n], rel_tol=1e-9)}
         if not changed:
             return out
-        limits = {field: changed[name] for name, field in LIMIT_PARAMS.items() if name in changed}
-        self.machine.limits = dataclasses.replace(self.machine.limits, **limits)
+        limits = {field: changed[name] for name, field in self.limit_params.items() if name in changed}
+        self.machine.limits = msgspec.structs.replace(self.machine.limits, **limits)
         if "EXP_AMP" in changed:
             self.machine.exploration = self.machine.exploration.with_peak(changed["EXP_AMP"])
         self.window_s = changed.get("LRN_WIN_S", self.window_s)
@@ -332,7 +335,7 @@ class Controller:
     def settings(self) -> dict[str, float]:
         """The parameter values the controller flies with now."""
         limits = self.machine.limits
-        return {**{name: getattr(limits, field) for name, field in LIMIT_PARAMS.items()},
+        return {**{name: getattr(limits, field) for name, field in self.limit_params.items()},
                 "EXP_AMP": self.machine.exploration.peak, "LRN_WIN_S": self.window_s}
 
     def operator(self, req: OperatorCommand) -> tuple[CommandResult, Outputs]:

@@ -8,6 +8,7 @@ import numpy as np
 
 from bus_schema.messages import Role
 from services.common.exploration import ExplorationSignal
+from services.common.params import Param
 from services.controller.core import Controller, ControllerLimits, ModeMachine, Timing
 
 SERVICE = "controller"
@@ -15,17 +16,35 @@ ROLE = Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/re
             subscribes=("estimate", "exostate", "gains", "learner/status", "params"),
             serves=("controller/command",), asks=("params/get",))
 TELEMETRY_PERIOD_S = 0.1  # simulated seconds between telemetry messages; the bridge paces the radio itself
+RELEARN_WINDOW_MAX = 2.0  # LRN_WIN_S may reach this multiple of learning.duration_s
+
+# What an operator may tune in flight. A "controller." key tunes that ControllerLimits field; EXP_AMP and
+# LRN_WIN_S have effects of their own (Controller.apply_params).
+PARAMS = (
+    Param("CTL_THR_LIM", "controller.thrust_limit", "per-axis thrust limit, scenario length/s²",
+          "0.001× to 10× the scenario's", lambda v, s: (1e-3 * v, 10 * v)),
+    Param("EXP_AMP", "exploration.amplitude", "peak exploration input per axis, scenario length/s²",
+          "0 to 10×", lambda v, s: (0.0, 10 * v)),
+    Param("SAFE_STALE_S", "controller.stale_s", "SAFE when no measurement has been fused for this long, s",
+          "one step to 60 s", lambda v, s: (s.dt, 60.0)),
+    Param("SAFE_POS_SIGMA", "controller.max_position_sigma", "SAFE when the position σ exceeds this, scenario length",
+          "0.001× to 1000×", lambda v, s: (1e-3 * v, 1e3 * v)),
+    Param("SAFE_RECOVER_S", "controller.recover_s", "healthy this long before SAFE hands back, s",
+          "0 to 600 s", lambda v, s: (0.0, 600.0)),
+    Param("CTL_GAIN_MAX", "controller.max_gain", "gains with a larger entry are refused",
+          "0.001× to 1000×", lambda v, s: (1e-3 * v, 1e3 * v)),
+    Param("LRN_WIN_S", "learning.relearn_duration_s", "length of a re-learning window, s",
+          "0.25× to 2× `learning.duration_s`",
+          lambda v, s: (0.25 * s.learning.duration_s, RELEARN_WINDOW_MAX * s.learning.duration_s)),
+)
+LIMIT_PARAMS = {p.name: p.key.removeprefix("controller.") for p in PARAMS if p.key.startswith("controller.")}
 
 
 class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     dt: float
     hold: int
     q: int
-    thrust_limit: float
-    stale_s: float
-    max_position_sigma: float
-    recover_s: float
-    max_gain: float
+    limits: ControllerLimits
     K0: list[list[float]]
     exploration_amplitudes: list[list[float]]
     exploration_frequencies: list[list[float]]
@@ -33,18 +52,14 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     barrier_k: int  # the learning window's last step: lockstep waits here for the learner
     lockstep: bool
     relearn_window_s: float  # length of a window opened by an operator's re-learn
-    transfer_s: float = 0.0  # bumpless transfer when new gains replace held ones
     barrier_timeout_s: float = 120.0
     gains_path: str = ""  # the learner's last release: a restarted controller flies it instead of exploring
 
 
 def build(cfg: ControllerConfig) -> Controller:
-    limits = ControllerLimits(thrust_limit=cfg.thrust_limit, stale_s=cfg.stale_s,
-                              max_position_sigma=cfg.max_position_sigma, recover_s=cfg.recover_s,
-                              max_gain=cfg.max_gain, transfer_s=cfg.transfer_s)
     eta = ExplorationSignal(np.array(cfg.exploration_amplitudes), np.array(cfg.exploration_frequencies),
                             np.array(cfg.exploration_phases))
     timing = Timing(dt=cfg.dt, hold=cfg.hold, barrier_k=cfg.barrier_k, lockstep=cfg.lockstep,
                     relearn_window_s=cfg.relearn_window_s, barrier_timeout_s=cfg.barrier_timeout_s,
                     telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)))
-    return Controller(ModeMachine(limits, np.array(cfg.K0), eta, cfg.q), timing)
+    return Controller(ModeMachine(cfg.limits, np.array(cfg.K0), eta, cfg.q), timing, LIMIT_PARAMS)

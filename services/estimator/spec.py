@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import msgspec
+from msgspec import Meta
 
 from bus_schema.messages import Role
 from services.estimator.core import RelativeStateEstimator
@@ -11,24 +14,40 @@ SERVICE = "estimator"
 ROLE = Role(publishes=("estimate",), subscribes=("sensor",), serves=("estimator/smoothed",))
 
 
+class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [estimator] section: the navigation filter's model and tuning."""
+
+    model: Annotated[Literal["cw", "kinematic"], Meta(description="\"cw\" (nominal Clohessy–Wiltshire, this mean "
+                                                                  "motion) or \"kinematic\" (double integrator)")]
+    accel_noise: Annotated[float, Meta(ge=0, description="process noise: white acceleration density, scenario "
+                                                         "units/s²·√s")]
+    initial_position_sigma: Annotated[float, Meta(gt=0, description="prior σ of the position at the first "
+                                                                    "measurement")]
+    initial_velocity_sigma: Annotated[float, Meta(gt=0, description="prior σ of the velocity at the first "
+                                                                    "measurement")]
+    innovation_gate: Annotated[float, Meta(gt=0, description="a measurement with χ² innovation d² (3 dof) beyond "
+                                                             "this is an outlier, not fused")]
+    max_rejections: Annotated[int, Meta(ge=0, description="outliers in a row after which the filter re-initialises "
+                                                          "at the measurement")]
+    efficiency_sigma: Annotated[float, Meta(ge=0, description="prior σ of each thruster axis's efficiency "
+                                                              "(delivered / commanded thrust), estimated by the "
+                                                              "filter; 0: assumed 1, not estimated")]
+    efficiency_noise: Annotated[float, Meta(ge=0, description="how fast the efficiencies may change: random-walk "
+                                                              "density, 1/√s")]
+
+
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     dt: float
-    model: str
-    mean_motion: float
-    sigma: float
-    accel_noise: float
-    initial_position_sigma: float
-    initial_velocity_sigma: float
-    history: int
-    gate: float  # χ² (3 degrees of freedom) beyond which a measurement is an outlier
-    max_rejections: int  # gated in a row before the filter re-initialises at the measurement
-    efficiency_sigma: float = 0.0  # > 0: the thrust efficiency per axis is estimated too
-    efficiency_noise: float = 0.0
+    mean_motion: float  # the nominal model's (the scenario's orbit.mean_motion)
+    sigma: float  # the sensor's noise σ, as the scenario declares it
+    history: int  # filtered steps kept for windows the learner may still ask for
+    settings: EstimatorSettings
 
 
 def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
-    return RelativeStateEstimator(dt=cfg.dt, model=cfg.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
-                                  accel_noise=cfg.accel_noise, initial_position_sigma=cfg.initial_position_sigma,
-                                  initial_velocity_sigma=cfg.initial_velocity_sigma, history=cfg.history,
-                                  gate=cfg.gate, max_rejections=cfg.max_rejections,
-                                  efficiency_sigma=cfg.efficiency_sigma, efficiency_noise=cfg.efficiency_noise)
+    e = cfg.settings
+    return RelativeStateEstimator(dt=cfg.dt, model=e.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
+                                  accel_noise=e.accel_noise, initial_position_sigma=e.initial_position_sigma,
+                                  initial_velocity_sigma=e.initial_velocity_sigma, history=cfg.history,
+                                  gate=e.innovation_gate, max_rejections=e.max_rejections,
+                                  efficiency_sigma=e.efficiency_sigma, efficiency_noise=e.efficiency_noise)

@@ -3,17 +3,62 @@ the core (Algorithm 2 on a window, the gains release it publishes)."""
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import msgspec
 import numpy as np
+from msgspec import Meta
 
 from bus_schema.messages import GainSet, Role, SmoothedTrajectory
 from numerics.value_iteration import ViCallback
+from services.common.params import Param
 from services.learner.core import LearnedController, Trajectory, value_iteration_from_data
 
 ROLE = Role(publishes=("gains", "learner/status", "learner/trace"),
             subscribes=("exostate", "learner/request", "params"),
             asks=("estimator/smoothed", "params/get", "controller/command"))
 SERVICE = "learner"
+PARAMS = (Param("LRN_THRESHOLD", "learning.threshold", "ε of the VI stop rule (read when a window is learned)",
+                "0.001× to 1000×", lambda v, s: (1e-3 * v, 1e3 * v)),)
+
+
+class LearningSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [learning] section: the learning window, the data it holds and Algorithm 2's settings."""
+
+    duration_s: Annotated[float, Meta(gt=0, description="length of the learning window, s")]
+    sample_rate_hz: Annotated[float, Meta(gt=0, description="state samples per second seen by the learner")]
+    samples_per_command: Annotated[int, Meta(ge=1, description="samples per held thrust command (2 lets the "
+                                                               "learner integrate by Simpson)")]
+    interval_steps: Annotated[int, Meta(ge=1, description="samples per data interval [t_l, t_l+1]; a multiple of "
+                                                          "samples_per_command")]
+    algorithm: Annotated[Literal["vi", "pi"], Meta(description="\"vi\" (Algorithm 2) or \"pi\" (VI, then "
+                                                               "off-policy policy iteration from its K)")]
+    step: Annotated[Literal["adaptive", "paper"], Meta(description="the VI step rule: \"adaptive\" (step control "
+                                                                   "on the Riccati residual) or \"paper\" (ε_k = "
+                                                                   "1/k)")]
+    threshold: Annotated[float, Meta(gt=0, description="ε in the stop rule |P_k − P_k−1|/ε_k < ε")]
+    seed: Annotated[int, Meta(ge=0, description="seed of the exploration signal")]
+    P0: Annotated[float | list[list[float]], Meta(
+        description="initial value matrix: a positive number (that multiple of I6) or a 6×6 matrix",
+        extra={"kind": "weight", "size": 6})]
+    reset_bound: Annotated[float, Meta(gt=0, description="b in B_r = {P ⪰ 0, |P| ≤ b(r+1)} (the paper: 10)")]
+    max_evaluations: Annotated[int, Meta(ge=1, description="cap on evaluations of the VI map; reaching it is "
+                                                           "reported")]
+    pi_max_iterations: Annotated[int, Meta(ge=1, description="cap on policy-iteration steps for algorithm = "
+                                                             "\"pi\"")]
+    start_s: Annotated[float, Meta(ge=0, description="adpdock run: the learning window starts this long into the "
+                                                     "run (the filter settles)")]
+    monitor_s: Annotated[float, Meta(ge=0, description="after a release the learner checks its value function on "
+                                                       "each this many seconds of fresh data (the Bellman "
+                                                       "residual); 0: never")]
+    relearn_residual: Annotated[float, Meta(gt=0, description="relative Bellman residual on fresh data beyond which "
+                                                              "(twice in a row) the learner asks the controller to "
+                                                              "re-learn")]
+    relearn_duration_s: Annotated[float, Meta(gt=0, description="length of a re-learning window (operator's or the "
+                                                                "learner's own), s: the LRN_WIN_S parameter's "
+                                                                "starting value, 0.25 to 2 times "
+                                                                "learning.duration_s (default: "
+                                                                "learning.duration_s)")] | None = None
 
 
 class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):

@@ -4,11 +4,26 @@ the model-based optimum is the ground's to compute (the run's summary)."""
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import msgspec
+from msgspec import Meta
 
 from bus_schema.messages import Role
+from services.common.params import Param
 
 SERVICE = "mavlink_bridge"
+PARAMS = (Param("MAV_POS_HZ", "mavlink.position_rate_hz", "LOCAL_POSITION_NED and telemetry messages per wall-clock "
+                "second", "0.1 to 50", lambda v, s: (0.1, 50.0)),)
+
+
+class MavlinkSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [mavlink] section."""
+
+    system_id: Annotated[int, Meta(ge=1, le=255, description="the vehicle's MAVLink system id, 1…255 (its component "
+                                                             "id is 1)")]
+    position_rate_hz: Annotated[float, Meta(ge=0.1, le=50.0, description="LOCAL_POSITION_NED and telemetry messages "
+                                                                          "per wall-clock second")]
 ROLE = Role(subscribes=("telemetry", "controller/mode", "learner/status", "events", "heartbeat/*", "params"),
             asks=("params/get", "params/set", "controller/command"))
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import msgspec
 import numpy as np
+from msgspec import Meta
 
 from bus_schema.messages import Role
 from sim_bridge.faults import FaultSpec, WorldFaults
@@ -13,6 +16,26 @@ from sim_bridge.plant.core import Plant, PositionSensor
 
 ROLE = Role(publishes=("sensor", "exostate", "truth"), subscribes=("cmd/thrust",))
 SERVICE = "plant"
+
+
+class PlantSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [plant] section: where the deputy starts and which truth it flies in."""
+
+    initial_state: Annotated[list[float], Meta(min_length=6, max_length=6, description="x(0) = [x, y, z, ẋ, ẏ, ż] "
+                                                                                      "in the Hill frame, scenario "
+                                                                                      "units")]
+    truth: Annotated[Literal["linear", "nonlinear"], Meta(description="\"linear\" (the CW+J2 model, exactly) or "
+                                                                      "\"nonlinear\" (chief and deputy as two "
+                                                                      "bodies with J2, sim_bridge/nonlinear.py)")]
+
+
+class SensorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [sensor] section: the relative-position sensor the plant emulates."""
+
+    sigma: Annotated[float, Meta(ge=0, description="position noise σ per axis, scenario length units")]
+    rate_hz: Annotated[float, Meta(gt=0, description="position measurements per second; must divide "
+                                                     "learning.sample_rate_hz")]
+    seed: Annotated[int, Meta(ge=0, description="seed of the measurement noise")]
 
 
 class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):

@@ -24,33 +24,58 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from msgspec import Meta
 
 from bus_schema.messages import MODES
+from deploy.process_faults import RESTARTABLE
 from numerics.kron import Array
 
-EXPECTATIONS = ("mode_within", "mode_never", "tracking_error_below", "thrust_within", "docked", "deadlines_met",
-                "restarted", "event", "rejections_counted")
+
+@dataclass(frozen=True)
+class Kind:
+    """What an expectation kind takes in a scenario's [[expect]] entry, beyond kind and name."""
+
+    params: tuple[str, ...]
+    needs: tuple[str, ...] = ()
+    defaults: dict[str, Any] = field(default_factory=dict)
+
+
+KINDS = {
+    "mode_within": Kind(("mode", "within_s", "after", "fault", "from_mode"), needs=("mode", "within_s")),
+    "mode_never": Kind(("mode", "fault", "after_s"), needs=("mode",)),
+    "tracking_error_below": Kind(("bound", "after", "after_s", "fault"), needs=("bound",), defaults={"after": "end"}),
+    "thrust_within": Kind(("limit",)),
+    "docked": Kind(()),
+    "deadlines_met": Kind(("count",), defaults={"count": 0}),
+    "restarted": Kind(("service", "count")),
+    "event": Kind(("contains", "source"), needs=("contains",)),
+    "rejections_counted": Kind(("fault",)),
+}
+EXPECTATIONS = tuple(KINDS)
+Mode = Literal[MODES]
+NonNegative = Annotated[float, Meta(ge=0)]
+Positive = Annotated[float, Meta(gt=0)]
 
 
 @dataclass(frozen=True)
 class Expectation:
     kind: str
     name: str
-    mode: str = "SAFE"
-    within_s: float = 0.0
-    after: str = "start"  # of the fault: "start" or "end"
-    from_mode: str | None = None
-    fault: int = 0  # which [[faults]] entry the times refer to
-    bound: float = 0.0
-    after_s: float = 0.0
-    limit: float | None = None
-    service: str | None = None
-    count: int = 1
+    mode: Mode = "SAFE"
+    within_s: NonNegative = 0.0
+    after: Literal["start", "end"] = "start"  # of the fault
+    from_mode: Mode | None = None
+    fault: Annotated[int, Meta(ge=0)] = 0  # which [[faults]] entry the times refer to
+    bound: Positive = 0.0
+    after_s: NonNegative = 0.0
+    limit: Positive | None = None
+    service: Literal[RESTARTABLE] | None = None
+    count: Annotated[int, Meta(ge=0)] = 1
     contains: str = ""
-    source: str | None = None
+    source: Literal[("plant", *RESTARTABLE)] | None = None
 
 
 @dataclass(frozen=True)

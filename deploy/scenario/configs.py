@@ -12,12 +12,15 @@ from dataclasses import dataclass
 import msgspec
 
 from bus_schema.faults import BusFault, BusFaultPlan
-from deploy.scenario import Scenario, orbit_of, scenario_json
+from deploy.scenario.load import Scenario, orbit_of, scenario_json
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamSpec
-from services.controller.spec import ControllerConfig
+from services.controller import spec as controller
+from services.controller.spec import RELEARN_WINDOW_MAX, ControllerConfig
 from services.estimator.spec import EstimatorConfig
+from services.learner import spec as learner
 from services.learner.spec import LearnerConfig
+from services.mavlink_bridge import spec as mavlink_bridge
 from services.mavlink_bridge.spec import BridgeConfig
 from services.params.spec import ParamsConfig
 from services.recorder.spec import RecorderConfig
@@ -25,7 +28,7 @@ from sim_bridge.faults import DYNAMICS_FAULTS, FaultSpec
 from sim_bridge.plant.spec import PlantConfig
 
 FLIGHT_SERVICES = ("params", "estimator", "controller", "learner")
-RELEARN_WINDOW_MAX = 2.0  # LRN_WIN_S may reach this multiple of learning.duration_s
+PARAMS = (*controller.PARAMS, *learner.PARAMS, *mavlink_bridge.PARAMS)  # every tunable parameter, in table order
 HISTORY_SLACK_S = 10.0  # filtered steps kept beyond the longest window: the learner asks after it closes
 
 
@@ -47,34 +50,27 @@ class ServiceConfigs:
 
 
 def parameter_specs(s: Scenario) -> list[ParamSpec]:
-    """The store's table: the scenario's values, each with a range wide enough to tune and narrow enough to
-    catch a slip of a decimal point (ranges of unit-bearing values are multiples of the scenario's)."""
-    def spec(name: str, value: float, lo: float, hi: float) -> ParamSpec:
-        return ParamSpec(name, float(value), float(lo), float(hi))
-
-    return [
-        spec("CTL_THR_LIM", s.thrust_limit, 1e-3 * s.thrust_limit, 10 * s.thrust_limit),
-        spec("EXP_AMP", s.exploration_amplitude, 0.0, 10 * s.exploration_amplitude),
-        spec("SAFE_STALE_S", s.stale_s, s.dt, 60.0),
-        spec("SAFE_POS_SIGMA", s.max_position_sigma, 1e-3 * s.max_position_sigma, 1e3 * s.max_position_sigma),
-        spec("SAFE_RECOVER_S", s.recover_s, 0.0, 600.0),
-        spec("CTL_GAIN_MAX", s.max_gain, 1e-3 * s.max_gain, 1e3 * s.max_gain),
-        spec("LRN_WIN_S", s.relearn_duration_s, 0.25 * s.duration_s, RELEARN_WINDOW_MAX * s.duration_s),
-        spec("LRN_THRESHOLD", s.threshold, 1e-3 * s.threshold, 1e3 * s.threshold),
-        spec("MAV_POS_HZ", s.mavlink_position_rate_hz, 0.1, 50.0),
-    ]
+    """The store's table: every declared parameter at the scenario's value, each with a range wide enough to tune
+    and narrow enough to catch a slip of a decimal point (ranges of unit-bearing values are multiples of the
+    scenario's)."""
+    specs = []
+    for p in PARAMS:
+        value = float(s.value(p.key))
+        lo, hi = p.bounds(value, s)
+        specs.append(ParamSpec(p.name, value, float(lo), float(hi)))
+    return specs
 
 
 def bus_fault_plan(s: Scenario) -> BusFaultPlan | None:
     """The scenario's bus faults for every node (None without any)."""
     faults = [f for f in s.faults if isinstance(f, BusFault)]
-    return BusFaultPlan(faults=faults, seed=s.sensor_seed + 2) if faults else None
+    return BusFaultPlan(faults=faults, seed=s.sensor.seed + 2) if faults else None
 
 
 def exploration_signal(s: Scenario) -> ExplorationSignal:
     """The scenario's exploration η, drawn from its seed."""
-    return ExplorationSignal.sum_of_sines(axes=3, tones=s.exploration_tones, band=s.exploration_band,
-                                          peak=s.exploration_amplitude, seed=s.seed)
+    return ExplorationSignal.sum_of_sines(axes=3, tones=s.exploration.tones, band=s.exploration.band_rad_s,
+                                          peak=s.exploration.amplitude, seed=s.learning.seed)
 
 
 def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_url: str | None = None,
@@ -85,40 +81,38 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     k0, k1 = s.window_steps()
     eta = exploration_signal(s)
     # An operator's re-learn may ask for any window up to the longest LRN_WIN_S that ends at the current step.
-    history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.sample_rate_hz))
+    history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.learning.sample_rate_hz))
     plant = PlantConfig(
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
-        F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor_sigma,
-        sensor_every=s.sensor_every, sensor_seed=s.sensor_seed, steps=steps, realtime=realtime,
-        faults=[f for f in s.faults if isinstance(f, FaultSpec)], fault_seed=s.sensor_seed + 1,
+        F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor.sigma,
+        sensor_every=s.sensor_every, sensor_seed=s.sensor.seed, steps=steps, realtime=realtime,
+        faults=[f for f in s.faults if isinstance(f, FaultSpec)], fault_seed=s.sensor.seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
-        orbit=list(orbit_of(s)) if s.truth == "nonlinear" else [],
+        orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
         wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),
                   *(["recorder"] if recording_path else [])])
-    estimator = EstimatorConfig(
-        dt=s.dt, model=s.estimator_model, mean_motion=s.mean_motion, sigma=s.sensor_sigma, accel_noise=s.accel_noise,
-        initial_position_sigma=s.initial_position_sigma, initial_velocity_sigma=s.initial_velocity_sigma,
-        history=history, gate=s.innovation_gate, max_rejections=s.max_rejections,
-        efficiency_sigma=s.efficiency_sigma, efficiency_noise=s.efficiency_noise)
+    estimator = EstimatorConfig(dt=s.dt, mean_motion=s.orbit.mean_motion, sigma=s.sensor.sigma, history=history,
+                                settings=s.estimator)
     controller = ControllerConfig(
-        dt=s.dt, hold=s.samples_per_command, q=model.E.shape[0], thrust_limit=s.thrust_limit, stale_s=s.stale_s,
-        max_position_sigma=s.max_position_sigma, recover_s=s.recover_s, max_gain=s.max_gain,
+        dt=s.dt, hold=s.learning.samples_per_command, q=model.E.shape[0], limits=s.controller,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),
         exploration_frequencies=eta.frequencies.tolist(), exploration_phases=eta.phases.tolist(),
-        barrier_k=k1, lockstep=not realtime, relearn_window_s=s.relearn_duration_s, transfer_s=s.transfer_s)
+        barrier_k=k1, lockstep=not realtime, relearn_window_s=s.learning.relearn_duration_s)
+    lrn = s.learning
     learner = LearnerConfig(
-        dt=s.dt, hold=s.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),
-        R=s.R.tolist(), Qbar=s.Qbar.tolist(), Rbar=s.Rbar.tolist(), P0=s.P0.tolist(), interval_steps=s.interval_steps,
-        threshold=s.threshold, step=s.step, reset_bound=s.reset_bound, max_evaluations=s.max_evaluations,
-        algorithm=s.algorithm, pi_max_iterations=s.pi_max_iterations, history=history,
-        monitor_steps=round(s.monitor_s * s.sample_rate_hz) // s.samples_per_command * s.samples_per_command,
-        relearn_residual=s.relearn_residual)
+        dt=s.dt, hold=lrn.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),
+        R=s.R.tolist(), Qbar=s.Qbar.tolist(), Rbar=s.Rbar.tolist(), P0=s.P0.tolist(),
+        interval_steps=lrn.interval_steps, threshold=lrn.threshold, step=lrn.step, reset_bound=lrn.reset_bound,
+        max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm, pi_max_iterations=lrn.pi_max_iterations,
+        history=history,
+        monitor_steps=round(lrn.monitor_s * lrn.sample_rate_hz) // lrn.samples_per_command * lrn.samples_per_command,
+        relearn_residual=lrn.relearn_residual)
     params = ParamsConfig(params=[(p.name, p.value, p.minimum, p.maximum) for p in parameter_specs(s)])
     bridge = None
     if mavlink_url:
-        bridge = BridgeConfig(url=mavlink_url, system_id=s.mavlink_system_id, length_m=s.length_m,
+        bridge = BridgeConfig(url=mavlink_url, system_id=s.mavlink.system_id, length_m=s.units.length_m,
                               C=model.C.tolist(), F=model.F.tolist(), services=["plant", *FLIGHT_SERVICES],
-                              position_rate_hz=s.mavlink_position_rate_hz, tlog_path="",
+                              position_rate_hz=s.mavlink.position_rate_hz, tlog_path="",
                               signing_passphrase_file=signing_passphrase_file)
     recorder = RecorderConfig(path=recording_path, scenario=scenario_json(s)) if recording_path else None
     return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder)

@@ -1,0 +1,79 @@
+"""A scenario's [[faults]] and [[expect]] tables: each entry decoded into the Struct that its kind's code
+declares (world faults: sim_bridge/faults.py, bus faults: bus_schema/faults.py, process faults:
+deploy/process_faults.py, expectations: deploy/scenario/expectations.py), with the same one-sentence errors
+as every other key."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from bus_schema import faults as bus
+from bus_schema.faults import BusFault
+from deploy import process_faults as process
+from deploy.process_faults import ProcessFault
+from deploy.scenario.decode import ScenarioError, decode
+from deploy.scenario.expectations import KINDS, Expectation
+from sim_bridge import faults as world
+from sim_bridge.faults import DYNAMICS_FAULTS, FaultSpec
+
+Fault = FaultSpec | BusFault | ProcessFault
+# fault kind -> (its Struct, the parameters it takes beyond kind, at and duration)
+FAULT_KINDS: dict[str, tuple[type, tuple[str, ...]]] = {
+    **{k: (FaultSpec, p) for k, p in world.PARAMS.items()},
+    **{k: (BusFault, p) for k, p in bus.PARAMS.items()},
+    **{k: (ProcessFault, p) for k, p in process.PARAMS.items()},
+}
+FAULT_PARAMS = {kind: params for kind, (_, params) in FAULT_KINDS.items()}
+
+
+def _table_list(value: Any, key: str) -> list[dict[str, Any]]:
+    if not isinstance(value, list) or not all(isinstance(e, dict) for e in value):
+        raise ScenarioError(f"{key} must be written as [[{key}]] tables, one per entry")
+    return value
+
+
+def _kind(key: str, i: int, entry: dict[str, Any], allowed: tuple[str, ...], kinds: dict[str, tuple[str, ...]]):
+    """The kind of the i-th [[key]] entry, after checking that it names only keys its kind takes."""
+    kind = entry.get("kind")
+    if kind not in kinds:
+        raise ScenarioError(f"{key}[{i}].kind = {kind!r} is not one of {', '.join(kinds)}")
+    extra = set(entry) - {"kind", *allowed, *kinds[kind]}
+    if extra:
+        raise ScenarioError(f"{key}[{i}] ({kind}) has no key {sorted(extra)[0]}; it takes "
+                            f"{', '.join((*allowed, *kinds[kind]))}")
+    return kind
+
+
+def faults(value: Any) -> tuple[Fault, ...]:
+    out = []
+    for i, entry in enumerate(_table_list(value, "faults")):
+        kind = _kind("faults", i, entry, ("at", "duration"), FAULT_PARAMS)
+        missing = [p for p in ("at", *FAULT_PARAMS[kind]) if p not in entry]
+        if missing:
+            raise ScenarioError(f"faults[{i}] ({kind}) needs {missing[0]}")
+        if kind in DYNAMICS_FAULTS and "duration" in entry:
+            raise ScenarioError(f"faults[{i}]: {kind} changes the spacecraft from at on; remove duration")
+        out.append(decode(f"faults[{i}].", entry, FAULT_KINDS[kind][0], docs=f"a {kind} fault"))
+    return tuple(out)
+
+
+def expectations(value: Any, declared: tuple[Fault, ...]) -> tuple[Expectation, ...]:
+    out = []
+    params = {kind: k.params for kind, k in KINDS.items()}
+    for i, entry in enumerate(_table_list(value, "expect")):
+        kind = _kind("expect", i, entry, ("name",), params)
+        missing = [p for p in KINDS[kind].needs if p not in entry]
+        if missing:
+            raise ScenarioError(f"expect[{i}] ({kind}) needs {missing[0]}")
+        table = {"name": f"{kind} #{i}", **KINDS[kind].defaults, **entry}
+        if "name" in entry and not isinstance(entry["name"], str):
+            table["name"] = str(entry["name"])
+        e = decode(f"expect[{i}].", table, Expectation, docs=f"a {kind} expectation")
+        if "fault" in KINDS[kind].params and e.fault >= len(declared):  # times refer to a declared fault
+            raise ScenarioError(f"expect[{i}] refers to fault {e.fault} but the scenario declares "
+                                f"{len(declared)} [[faults]]")
+        if kind == "rejections_counted" and declared[e.fault].kind != "message_garbage":
+            raise ScenarioError(f"expect[{i}] (rejections_counted) refers to fault {e.fault}, a "
+                                f"{declared[e.fault].kind}; it needs a message_garbage fault")
+        out.append(e)
+    return tuple(out)
