@@ -6,10 +6,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: run test check lint bench clean
 
-# The fast set: pure cores, the contract, the layer rules; no process, no bus (the rest of tests/ starts real ones).
-UNIT := tests/test_architecture.py tests/test_bus_schema.py tests/test_controller.py tests/test_kron.py \
-	tests/test_mavlink_core.py tests/test_model.py tests/test_oracle.py tests/test_scenario.py \
-	tests/test_value_iteration.py tests/test_roles.py
+# tests/unit: pure cores, the contract, the layer rules, no process and no bus (make check); tests/flight: whole
+# flights in one process; tests/bus: real processes on real Zenoh, the CLI, the ground tool.
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "adpdock needs Python >= 3.11; set PYTHON=/path/to/python3.11")'
@@ -27,7 +25,7 @@ test: $(STAMP)
 
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q $(UNIT)
+	$(BIN)/python -m pytest -q tests/unit
 
 bench: $(STAMP)
 	@mkdir -p benchmarks

@@ -254,7 +254,7 @@ class Heartbeat(Message, frozen=True):
     """heartbeat/<service>: a liveliness token alone does not catch a hung process; a counting beat does."""
 
     k: Step  # the last plant step the service handled
-    t: Seconds  # wall-clock seconds since the service started
+    uptime_s: Seconds  # wall-clock seconds since the service started (every other message's t is simulated time)
     service: Name
     seq: Annotated[int, msgspec.Meta(ge=0)]
     pid: Annotated[int, msgspec.Meta(ge=0)]
@@ -369,18 +369,20 @@ QUERIES: dict[str, tuple[type[Message] | None, type[Message]]] = {
 @dataclass
 class Outputs:
     """What one input made a core say: bus messages (stream, message) in the order to publish them, events, and
-    the inputs it counted specially (table, stream). Its node publishes them (``Node.emit``)."""
+    the inputs it counted specially (table, stream) or dropped as invalid (stream, reason). Its node publishes
+    them (``Node.emit``)."""
 
     messages: list[tuple[str, Message]] = field(default_factory=list)
     events: list[EventRecord] = field(default_factory=list)
     notes: list[tuple[str, str]] = field(default_factory=list)
+    rejects: list[tuple[str, str]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
 class Role:
     """What one process does on the bus, by stream name (relative to adpdock/<vehicle>/): declared once in the
     service's ``spec.py``; its node subscribes and serves from it, and the router's access-control list is built
-    from it (``deploy/security.py``)."""
+    from it (``deploy/security/roles.py``)."""
 
     publishes: tuple[str, ...] = ()
     subscribes: tuple[str, ...] = ()

@@ -346,6 +346,8 @@ class Node:
         out (the controller's commands: what its later events and its bus faults are timed by)."""
         for table, stream in out.notes:
             self.note(table, stream)
+        for stream, reason in out.rejects:
+            self.reject(stream, reason)
         for r in out.events:
             self.event(r.severity, r.text, r.code, r.version)
         for stream, msg in out.messages:
@@ -368,7 +370,7 @@ class Node:
         where = zenoh.KeyExpr(self.key(f"heartbeat/{self.service}"))
         seq = 0
         while not self.stop.wait(HEARTBEAT_PERIOD_S):
-            beat = Heartbeat(k=self.last_k, t=time.monotonic() - self._started, service=self.service, seq=seq,
+            beat = Heartbeat(k=self.last_k, uptime_s=time.monotonic() - self._started, service=self.service, seq=seq,
                              pid=os.getpid(), invalid=self.invalid_total())
             self.session.put(where, encode(beat))
             seq += 1

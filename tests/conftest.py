@@ -10,10 +10,9 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from deploy.learn import fly_learning_window, learn
+from deploy.analysis.learn import fly_learning_window, learn
 from deploy.scenario import load_scenario
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support import ROOT
 
 # Property tests are deterministic: the same examples on every run and machine.
 settings.register_profile("adpdock", derandomize=True, max_examples=200, deadline=None)
@@ -38,11 +37,11 @@ def paper_outcome(paper):
 @pytest.fixture(scope="session")
 def docking_run(tmp_path_factory):
     """The whole docking mission over the bus, once per session: (scenario, summary). The MAVLink bridge sends to a
-    port where no ground station listens, and the recorder records (tests/test_report.py re-plots the run from
+    port where no ground station listens, and the recorder records (tests/bus/test_report.py re-plots the run from
     its folder and from its recording)."""
     import socket
 
-    from deploy.launcher import run_mission
+    from deploy.run.launcher import run_mission
 
     s = load_scenario("docking")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:

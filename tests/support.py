@@ -11,7 +11,8 @@ from pathlib import Path
 
 import msgspec
 
-from deploy.launcher import LaunchError, run_mission
+from deploy.run.launcher import run_mission
+from deploy.run.processes import LaunchError
 
 ROOT = Path(__file__).resolve().parents[1]
 

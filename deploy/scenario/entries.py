@@ -1,6 +1,6 @@
 """A scenario's [[faults]] and [[expect]] tables: each entry decoded into the Struct that its kind's code
 declares (world faults: sim_bridge/faults.py, bus faults: bus_schema/faults.py, process faults:
-deploy/process_faults.py, expectations: deploy/scenario/expectations.py), with the same one-sentence errors
+deploy/run/process_faults.py, expectations: deploy/scenario/expectations.py), with the same one-sentence errors
 as every other key."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ from typing import Any
 
 from bus_schema import faults as bus
 from bus_schema.faults import BusFault
-from deploy import process_faults as process
-from deploy.process_faults import ProcessFault
+from deploy.run import process_faults as process
+from deploy.run.process_faults import ProcessFault
 from deploy.scenario.decode import ScenarioError, decode
 from deploy.scenario.expectations import KINDS, Expectation
 from sim_bridge import faults as world

@@ -30,7 +30,7 @@ import numpy as np
 from msgspec import Meta
 
 from bus_schema.messages import MODES
-from deploy.process_faults import RESTARTABLE
+from deploy.run.process_faults import RESTARTABLE
 from numerics.kron import Array
 
 

@@ -95,7 +95,7 @@ TOP_LEVEL = {
     "description": "one line saying what the scenario is for",
     "extends": "a built-in scenario whose keys this file starts from",
     "faults": "[[faults]] tables: kind (world: sim_bridge/faults.py, bus: bus_schema/faults.py, process: "
-              "deploy/process_faults.py), at (s), duration (s, default: to the end), and the kind's parameters",
+              "deploy/run/process_faults.py), at (s), duration (s, default: to the end), and the kind's parameters",
     "expect": "[[expect]] tables: kind (see deploy/scenario/expectations.py), an optional name, and the kind's "
               "parameters",
 }

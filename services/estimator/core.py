@@ -30,10 +30,12 @@ import numpy as np
 import scipy.linalg
 from filterpy.kalman import KalmanFilter
 
+from bus_schema.messages import EventRecord, Measurement, Outputs, SmoothedTrajectory, StateEstimate
 from numerics.discretise import zoh
 from numerics.kron import Array
 
 MODELS = ("kinematic", "cw")
+UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
 
 
 def process_model(model: str, mean_motion: float) -> tuple[Array, Array]:
@@ -190,3 +192,72 @@ class RelativeStateEstimator:
             xs[i] = xf[i] + C @ (xs[i + 1] - xp[i])
             Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i]) @ C.T
         return SmoothedWindow(k0=k0, x=xs[:, :6], P=Ps[:, :6, :6], u=u)
+
+
+class NotFilteredYetError(Exception):
+    """A smoothing window that ends past the step the filter is at: a normal race with the learner."""
+
+
+class MeasurementStream:
+    """The estimator's per-message step, run by its node and by the in-process runner alike: a measurement of any
+    step in, the estimate to publish out.
+
+    It starts at the first position it hears, whatever its step (a restarted estimator joins a running plant),
+    and predicts through steps whose messages were lost. A repeated measurement of the step it is at (the
+    lockstep plant sends a step again when its command is late) is answered with the same estimate again; an
+    older one is late and dropped. Both are counted (``duplicates``, ``late``), neither is invalid."""
+
+    def __init__(self, estimator: RelativeStateEstimator) -> None:
+        self.estimator = estimator
+        self.last: StateEstimate | None = None  # the estimate of the step the filter is at
+
+    def on_measurement(self, msg: Measurement) -> Outputs:
+        out = Outputs()
+        f = self.estimator
+        if f.started and msg.k <= f.k:
+            if msg.k == f.k and self.last is not None:
+                out.notes.append(("duplicates", "sensor"))
+                out.messages.append(("estimate", self.last))
+            else:
+                out.notes.append(("late", "sensor"))
+            return out
+        thrust_prev = np.array(msg.thrust_prev)
+        if f.started and msg.k > f.k + 1:
+            # Lost messages: predict through the steps they held, with the thrust held before this one (commands
+            # are held for several steps, so that is the best guess the bus leaves).
+            first = f.k + 1
+            for j in range(first, msg.k):
+                f.step(j, thrust_prev, None)
+            out.events.append(EventRecord.warning(f"no sensor message for steps {first}..{msg.k - 1}: predicted "
+                                                  "through them"))
+        z = None if msg.position is None else np.array(msg.position)
+        if not f.started and z is None:
+            # Joined between sensor samples (a restart): nothing is known yet, and the estimate says so, so that
+            # the controller commands this step (zero thrust: SAFE or STANDBY) and the plant moves on to the step
+            # that brings a position.
+            out.notes.append(("before first position", "sensor"))
+            out.messages.append(("estimate", StateEstimate(k=msg.k, t=msg.t, x=[0.0] * 6, measured=False,
+                                                           P=np.diag([UNKNOWN_VARIANCE] * 6).reshape(-1).tolist())))
+            return out
+        if not f.started and msg.k > 0:
+            out.events.append(EventRecord.warning(f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
+                                                  "initialised from this measurement"))
+        try:
+            est = f.step(msg.k, thrust_prev, z)
+        except ValueError as exc:
+            out.rejects.append(("sensor", str(exc)))
+            return out
+        if est.rejected:
+            out.events.append(EventRecord.warning(f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}"))
+        self.last = StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),
+                                  measured=est.measured)
+        out.messages.append(("estimate", self.last))
+        return out
+
+    def smoothed(self, k0: int, k1: int) -> SmoothedTrajectory:
+        """estimator/smoothed: the RTS-smoothed window [k0, k1]; NotFilteredYetError before k1 is filtered, ValueError
+        for a window it no longer (or never) holds."""
+        if self.estimator.k < k1:
+            raise NotFilteredYetError(f"step {k1} not filtered yet (at step {self.estimator.k})")
+        w = self.estimator.smooth(k0, k1)
+        return SmoothedTrajectory(k0=k0, k1=k1, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())

@@ -87,7 +87,7 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     relearn_residual: float = 0.005  # the relative Bellman residual beyond which (twice running) it asks to re-learn
 
 
-def learn_trajectory(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
+def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
     """Algorithm 2 with the learner's settings: the one place they meet the core (bus, in-process, adpdock learn)."""
     m = {name: np.array(getattr(cfg, name)) for name in ("C", "F", "Q", "R", "Qbar", "Rbar", "P0")}
     return value_iteration_from_data(
@@ -103,12 +103,6 @@ def trajectory(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) ->
     t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
     return Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
                       v=v, hold=cfg.hold)
-
-
-def learn(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray,
-          callback: ViCallback | None = None) -> LearnedController:
-    """Algorithm 2 on the smoothed window and the exostate over it."""
-    return learn_trajectory(cfg, trajectory(cfg, window, v), callback)
 
 
 def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, int], version: int, k: int,

@@ -1,6 +1,6 @@
 """The learner's per-step logic, pure: which window is open, when it closes, learning it, watching the release.
 
-The node (``services/learner/node.py``) and the in-process runner (``deploy/closed_loop.py``) feed it the same
+The node (``services/learner/node.py``) and the in-process runner (``deploy/analysis/closed_loop.py``) feed it the same
 exostates and requests; what needs the bus is passed in as two functions: ``fetch(k0, k1)`` returns the
 estimator's smoothed window (or raises LearningError) and ``ask_relearn()`` asks the controller to re-learn
 (returns its CommandResult, or raises LearningError). Wall time enters only through ``clock``, which paces the
@@ -30,7 +30,7 @@ from bus_schema.messages import (
     ViTrace,
 )
 from services.learner.core import LearningError, ValueTrace, bellman_residual
-from services.learner.spec import LearnerConfig, gains_message, learn, trajectory
+from services.learner.spec import LearnerConfig, gains_message, learn_window, trajectory
 
 PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
 
@@ -130,7 +130,7 @@ class WindowLearner:
                 raise LearningError(f"{len(missing)} exostate samples of the window are missing "
                                     f"(first: step {missing[0]})")
             window = self.fetch(k0, k1)
-            lc = learn(self.cfg, window, self._v(k0, k1), callback=progress)
+            lc = learn_window(self.cfg, trajectory(self.cfg, window, self._v(k0, k1)), callback=progress)
         except (LearningError, InvalidMessageError) as exc:
             text = f"learning refused: {exc}"
             out.messages.append(("learner/status", self._status(k, t, "refused", message=text)))

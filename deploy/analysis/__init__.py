@@ -1,0 +1,1 @@
+"""What a run means: the in-process runner, run reports, benchmarks and Monte Carlo campaigns."""

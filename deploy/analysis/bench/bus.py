@@ -1,0 +1,202 @@
+"""The bus's sections: latency in real time beside the raw Zenoh round trip, lockstep speed beside the
+in-process run, and vehicles on one bus."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy import ROOT
+from deploy.analysis.bench.common import Say, Section, Sizes, fmt, table, target
+from deploy.analysis.closed_loop import fly_mission
+from deploy.run.ground import latency_figures
+from deploy.run.launcher import run_fleet, run_mission
+from deploy.run.processes import free_port
+from deploy.scenario import derive, load_scenario
+
+
+def raw_zenoh_round_trip(samples: int = 3000) -> dict[str, float]:
+    """Round trips of 120 bytes to a raw Zenoh echo process (no codec, no runtime): the floor under every hop."""
+    import threading
+
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    echo = subprocess.Popen([sys.executable, "-m", "deploy.run.zenoh_echo", endpoint], stdin=subprocess.PIPE,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    got = threading.Event()
+    times = []
+    try:
+        with zenoh.open(conf) as session:
+            sub = session.declare_subscriber("bench/echo/back", lambda _sample: got.set())
+            pub = session.declare_publisher("bench/echo/out", express=True)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:  # until the echo answers
+                got.clear()
+                pub.put(b"x" * 120)
+                if got.wait(0.2):
+                    break
+            for _ in range(samples):
+                got.clear()
+                start = time.perf_counter()
+                pub.put(b"x" * 120)
+                got.wait(1.0)
+                times.append(time.perf_counter() - start)
+            sub.undeclare()
+            pub.undeclare()
+    finally:
+        echo.stdin.close()
+        try:
+            echo.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            echo.kill()
+            echo.wait()
+    rtt = np.array(times[100:])
+    return {"p50": 1e3 * float(np.median(rtt)), "p99": 1e3 * float(np.percentile(rtt, 99))}
+
+
+def latency_ms(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
+    """The docking mission in real time at each rate: wall time from the plant publishing step k's measurement to
+    holding command k (plant → estimator → controller → plant: three hops)."""
+    base = load_scenario("docking")
+    say("raw Zenoh round trip")
+    floor = raw_zenoh_round_trip()
+    rates = {}
+    for hz in sz.rates_hz:
+        say(f"{hz:g} Hz in real time for {sz.realtime_s:g} s")
+        s = derive(base, {"learning.sample_rate_hz": hz})
+        r = run_mission(s, duration_s=sz.realtime_s, realtime=True, runs_dir=runs_dir)
+        stats = latency_figures(Path(r["run_dir"]) / "record.npz")
+        three_hops = 1.5 * floor["p50"]  # a round trip is two hops
+        rates[f"{hz:g}"] = {**stats, "deadline_s": 1.0 / hz,
+                            "p50_over_raw_floor": stats.get("latency_ms_p50", np.nan) / three_hops}
+    p99 = rates.get("100", {}).get("latency_ms_p99")
+    return {"rates_hz": rates, "raw_zenoh_round_trip_ms": floor,
+            "target": {"what": "p99 ≤ 2 ms at 100 Hz, one vehicle", "value": p99, "limit": 2.0,
+                       "met": p99 is not None and p99 <= 2.0}}
+
+
+def lockstep(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
+    """The same docking flight in lockstep: every service its own process over Zenoh, and the same cores in one
+    process (the baseline). Start-up is left out of the multi-process time and reported apart."""
+    s = load_scenario("docking")
+    say(f"in-process, {sz.lockstep_s:g} s simulated")
+    start = time.perf_counter()
+    fly_mission(s, duration_s=sz.lockstep_s)
+    in_process = sz.lockstep_s / (time.perf_counter() - start)
+    say(f"multi-process over Zenoh, {sz.lockstep_s:g} s simulated")
+    bus = run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir)
+    multi = sz.lockstep_s / (bus["wall_s"] - bus["startup_s"])
+    return {"rate_hz": s.learning.sample_rate_hz, "simulated_s": sz.lockstep_s, "multi_process_x_realtime": multi,
+            "in_process_x_realtime": in_process, "ratio_multi_to_in_process": multi / in_process,
+            "startup_s": bus["startup_s"],
+            "target": {"what": "lockstep ≥ 20× real time at 100 Hz (multi-process)", "value": multi, "limit": 20.0,
+                       "met": multi >= 20.0}}
+
+
+def scale_vehicles(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
+    """N vehicles at once on one bus in real time at 100 Hz, each its own processes under adpdock/<vehicle>-i/."""
+    s = load_scenario("docking")
+    rows = []
+    for n in sz.vehicles:
+        say(f"{n} vehicle{'s' if n > 1 else ''}, {sz.fleet_s:g} s in real time")
+        fleet = run_fleet(s, n, duration_s=sz.fleet_s, realtime=True, runs_dir=runs_dir)
+        rows.append({"vehicles": n, "steps": fleet["steps"], "deadline_misses": fleet["deadline_misses"],
+                     "latency_ms_p50": fleet.get("latency_ms_p50"), "latency_ms_p99": fleet.get("latency_ms_p99"),
+                     "cpu_s_per_vehicle": fleet["cpu_s_per_vehicle"],
+                     "cpu_per_sim_s_per_vehicle": fleet["cpu_per_sim_s_per_vehicle"]})
+    one = rows[0]["latency_ms_p99"]
+    for r in rows:
+        r["p99_over_one_vehicle"] = None if not one or r["latency_ms_p99"] is None else r["latency_ms_p99"] / one
+    most = rows[-1]
+    return {"rate_hz": s.learning.sample_rate_hz, "wall_s": sz.fleet_s, "rows": rows,
+            "target": {"what": f"p99 ≤ 5 ms for {most['vehicles']} vehicles", "value": most["latency_ms_p99"],
+                       "limit": 5.0, "met": most["latency_ms_p99"] is not None and most["latency_ms_p99"] <= 5.0}}
+
+
+def latency_ms_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
+    z = r["raw_zenoh_round_trip_ms"]
+    return (
+        "Real time: wall time from the plant publishing step k's measurement to holding command k "
+        "(plant → estimator → controller → plant, three hops). Baseline: the raw Zenoh round trip "
+        f"(two hops, 120 B, no codec): p50 {z['p50']:.3f} ms, p99 {z['p99']:.3f} ms.",
+        table(["rate", "steps", "p50", "p99", "max", "deadline misses", "p50 ÷ raw 3-hop floor"],
+               [[f"{hz} Hz", str(row["steps"]), f"{fmt(row.get('latency_ms_p50'))} ms",
+                 f"{fmt(row.get('latency_ms_p99'))} ms", f"{fmt(row.get('latency_ms_max'))} ms",
+                 str(row["deadline_misses"]), f"{fmt(row['p50_over_raw_floor'], '.1f')}×"]
+                for hz, row in r["rates_hz"].items()]),
+        ["", target(r["target"])])
+
+
+def latency_ms_plot(r: dict[str, Any], plt: Any) -> Any:
+    rates = r["rates_hz"]
+    names = list(rates)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    at = np.arange(len(names))
+    ax.bar(at - 0.2, [rates[h].get("latency_ms_p50", np.nan) for h in names], 0.4, label="p50")
+    ax.bar(at + 0.2, [rates[h].get("latency_ms_p99", np.nan) for h in names], 0.4, label="p99")
+    ax.axhline(1.5 * r["raw_zenoh_round_trip_ms"]["p50"], color="k", linestyle="--",
+               label="raw Zenoh 3-hop floor (p50)")
+    ax.axhline(2.0, color="r", linestyle=":", label="target p99 at 100 Hz")
+    ax.set_xticks(at, [f"{h} Hz" for h in names])
+    ax.set(ylabel="measurement → command latency [ms]", title="Closed-loop latency in real time")
+    ax.legend(fontsize="small")
+    return fig
+
+
+def lockstep_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
+    return (
+        f"Docking at {r['rate_hz']:g} Hz, {r['simulated_s']:g} s simulated, as fast as the processes go.",
+        table(["run", "simulated s per wall s"],
+               [["every service its own process over Zenoh", f"{r['multi_process_x_realtime']:.1f}×"],
+                ["the same cores in one process (baseline)", f"{r['in_process_x_realtime']:.0f}×"],
+                ["ratio", f"{r['ratio_multi_to_in_process']:.3f}"]]),
+        ["", f"Start-up (left out above): {r['startup_s']:.1f} s.", "", target(r["target"])])
+
+
+def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
+    return (
+        f"N vehicles on one bus in real time at {r['rate_hz']:g} Hz for {r['wall_s']:g} s "
+        "(`adpdock run --vehicles N`, each its own processes under adpdock/<vehicle>-i/). CPU is each "
+        "vehicle's processes' own, start-up left out; per simulated second it is the share of one core.",
+        table(["vehicles", "steps", "p50", "p99", "p99 ÷ 1 vehicle", "deadline misses", "CPU per vehicle",
+                "CPU s per sim s"],
+               [[str(row["vehicles"]), str(row["steps"]), f"{fmt(row['latency_ms_p50'])} ms",
+                 f"{fmt(row['latency_ms_p99'])} ms", fmt(row["p99_over_one_vehicle"], ".2f"),
+                 str(row["deadline_misses"]), f"{row['cpu_s_per_vehicle']:.2f} s",
+                 f"{row['cpu_per_sim_s_per_vehicle']:.3f}"] for row in r["rows"]]),
+        ["", target(r["target"])])
+
+
+def scale_vehicles_plot(r: dict[str, Any], plt: Any) -> Any:
+    rows = r["rows"]
+    n = [row["vehicles"] for row in rows]
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(n, [row["latency_ms_p99"] for row in rows], "o-", label="p99 latency")
+    ax.plot(n, [row["latency_ms_p50"] for row in rows], "s-", label="p50 latency")
+    ax.axhline(5.0, color="r", linestyle=":", label="target p99 for 8 vehicles")
+    ax.set(xlabel="vehicles on one bus", ylabel="latency [ms]", title="Vehicles on one bus (real time, 100 Hz)")
+    ax.set_xticks(n)
+    right = ax.twinx()
+    right.bar(n, [row["deadline_misses"] / row["steps"] * 100 for row in rows], alpha=0.25, color="C3",
+              label="deadline misses")
+    right.set_ylabel("deadline misses [% of steps]")
+    ax.legend(loc="upper left", fontsize="small")
+    right.legend(loc="upper center", fontsize="small")
+    return fig
+
+
+LATENCY_MS = Section("latency_ms", latency_ms, latency_ms_table, latency_ms_plot)
+LOCKSTEP = Section("lockstep", lockstep, lockstep_table)
+SCALE_VEHICLES = Section("scale_vehicles", scale_vehicles, scale_vehicles_table, scale_vehicles_plot)

@@ -1,0 +1,153 @@
+"""adpdock bench: the cheap sections really measured (small sizes), a fleet on one bus, and BENCHMARKS.md as the
+rendering of the committed JSON. The figures themselves are the benchmark's to report, not a test's to time."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.analysis import bench
+from deploy.scenario import load_scenario
+from tests.conftest import ROOT, run_cli
+from tests.support import alive
+
+SMALL = replace(bench.QUICK, sigmas=(0.01,), paper_cap=2000, repeats=2, learner_n=(6,), learner_q=(2, 3))
+
+
+@pytest.fixture(scope="module")
+def measured():
+    return bench.run_bench(True, ("learning_vs_noise", "vi", "learner_vs_are", "scale_learner"), sizes=SMALL)
+
+
+def test_smoothing_is_what_makes_noisy_data_learnable(measured):
+    """At the docking σ: the true states learn the oracle's gains; the filtered estimates do not; the smoothed
+    ones (what the flight software learns from) are within the issue's 1 %."""
+    (row,) = measured["learning_vs_noise"]["rows"]
+    assert row["sigma"] == load_scenario("docking").sensor.sigma
+    assert row["exact"]["max"] < 1e-6
+    assert row["smoothed"]["max"] < 0.01 and measured["learning_vs_noise"]["target"]["met"] is True
+    assert row["filtered"]["max"] is None or row["filtered"]["max"] > 10 * row["smoothed"]["max"]
+
+
+def test_the_adaptive_step_reaches_the_paper_step_s_accuracy_in_fewer_evaluations(measured):
+    r = measured["vi"]
+    assert r["paper"]["evaluations"] == SMALL.paper_cap and not r["paper"]["converged"]
+    assert r["fast"]["converged"] and r["fast"]["relative_P_error_at_threshold"] < r["paper"]["relative_P_error"]
+    assert 1 <= r["fast"]["evaluations_to_same_accuracy"] < r["fast"]["evaluations_to_threshold"]
+    assert r["ratio_evaluations"] == SMALL.paper_cap / r["fast"]["evaluations_to_same_accuracy"]
+
+
+def test_learner_against_the_are_is_a_ratio_of_times_measured_together(measured):
+    for row in measured["learner_vs_are"]["rows"]:
+        assert row["vi_solve_over_are"] == pytest.approx(row["vi_solve_s"] / row["are_s"])
+        assert row["learn_total_s"] > row["vi_solve_s"] > 0 and row["relative_K_error"] < 1e-4
+
+
+def test_synthetic_plants_are_learned_to_the_are_s_gains(measured):
+    rows = measured["scale_learner"]["rows"]
+    assert [(r["n"], r["q"]) for r in rows] == [(6, 2), (6, 3)]
+    for r in rows:
+        assert r["converged"] and r["relative_K_error"] < 1e-5
+        assert r["intervals"] == 2 * r["unknowns"] and r["peak_mb"] > 0
+
+
+def test_render_writes_every_table_and_plot(measured, tmp_path):
+    written = bench.render(measured, tmp_path / "BENCHMARKS.md")
+    text = (tmp_path / "BENCHMARKS.md").read_text()
+    for name in ("learning_vs_noise", "vi", "learner_vs_are", "scale_learner"):
+        assert f"## {name}" in text
+    m = measured["machine"]
+    assert f"{m['cpu']}, {m['cores']} cores" in text
+    assert {p.name for p in written[1:]} == {"learning_vs_noise.png", "scale_learner.png"}
+    assert all(p.read_bytes().startswith(b"\x89PNG") for p in written[1:])
+    assert "![scale_learner](benchmarks/scale_learner.png)" in text
+
+
+def test_benchmarks_md_is_the_rendering_of_the_committed_results(tmp_path):
+    """One source: BENCHMARKS.md is regenerated from benchmarks/results.json, never edited by hand."""
+    report = json.loads((ROOT / "benchmarks" / "results.json").read_text())
+    assert set(bench.SECTIONS) <= set(report) and report["quick"] is False
+    bench.render(report, tmp_path / "BENCHMARKS.md")
+    assert (tmp_path / "BENCHMARKS.md").read_text() == (ROOT / "BENCHMARKS.md").read_text()
+
+
+def test_two_vehicles_fly_on_one_bus_each_in_its_own_namespace(tmp_path):
+    """`adpdock run --vehicles 2`: two sets of processes on one bus, neither hearing the other's messages."""
+    proc = run_cli("run", "docking", "--vehicles", "2", "--realtime", "--duration", "2", "--json", "--no-report",
+                   "--runs-dir", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    fleet = json.loads(proc.stdout)
+    assert fleet["vehicles"] == 2 and fleet["ids"] == ["deputy-1", "deputy-2"]
+    assert fleet["steps"] == 400 and 0 <= fleet["deadline_misses"] <= 400
+    assert 0 < fleet["cpu_per_sim_s_per_vehicle"] < 2
+    for r in fleet["runs"]:
+        assert r["messages"]["plant"]["sensor"] == 200 + r["resent"].get("sensor", 0)
+        # cross-talk would double what the estimator hears
+        assert r["received"]["estimator"]["sensor"] == r["messages"]["plant"]["sensor"]
+        assert not [name for name, pid in r["pids"].items() if alive(pid)]
+    folders = {Path(r["run_dir"]).name.split("-2026")[0] for r in fleet["runs"]}
+    assert len(folders) == 2 and len({r["run_dir"] for r in fleet["runs"]}) == 2
+    lat = np.concatenate([np.load(Path(r["run_dir"]) / "record.npz")["latency"] for r in fleet["runs"]])
+    assert fleet["latency_ms_p99"] == pytest.approx(1e3 * np.percentile(lat[np.isfinite(lat)], 99))
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["bench", "--only", "speed"], "--only speed is no section; choose from learning_vs_noise"),
+    (["bench", "--render", "/no/such.json"], "--render /no/such.json: cannot read it as JSON"),
+    (["bench", "--render", "/etc/hostname"], "cannot read it as JSON"),
+    (["run", "docking", "--vehicles", "0"], "--vehicles must be a whole number from 1 to 16"),
+    (["run", "docking", "--vehicles", "2", "--mavlink"], "--mavlink flies one vehicle; drop it or --vehicles"),
+    (["run", "docking", "--vehicles", "2", "--vehicle", "x" * 31], "is too long a prefix for 2 vehicles"),
+])
+def test_bench_and_fleet_usage_errors_exit_2_in_one_line(args, message):
+    proc = run_cli(*args)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_render_refuses_json_that_is_no_bench_report(tmp_path):
+    path = tmp_path / "other.json"
+    path.write_text(json.dumps({"scenario": "docking"}))
+    proc = run_cli("bench", "--render", str(path))
+    assert proc.returncode == 2 and "is not the output of adpdock bench --json" in proc.stderr
+
+
+def _stderr_on_a_terminal(*args: str) -> tuple[int, str]:
+    """Run adpdock with stderr on a pseudo-terminal (stdout piped); returns its exit code and what the terminal
+    showed."""
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    leader, follower = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=subprocess.PIPE, stderr=follower,
+                            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    os.close(follower)
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        shown += chunk
+    proc.stdout.read()
+    code = proc.wait(timeout=120)
+    os.close(leader)
+    return code, shown.decode(errors="replace")
+
+
+def test_long_commands_show_a_live_line_on_a_terminal_and_nothing_when_piped():
+    code, shown = _stderr_on_a_terminal("bench", "--quick", "--only", "vi")
+    assert code == 0
+    assert "[1/1] vi: " in shown and "\r\x1b[K" in shown  # the live line, redrawn in place and cleared
+    piped = run_cli("bench", "--quick", "--only", "vi", "--json")
+    assert piped.returncode == 0 and piped.stderr == ""
+    assert set(json.loads(piped.stdout)) >= {"machine", "vi"}

@@ -1,0 +1,33 @@
+"""`adpdock faults` through the real command on real processes: a passing and a failing scenario, the table, the
+exit codes."""
+
+from __future__ import annotations
+
+import json
+
+from tests.conftest import run_cli
+
+
+def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
+    """The real command on real processes: the bias scenario (a fault to the end of the run) passes, a dropout
+    scenario whose SAFE is disabled fails, the table says which expectation and what was seen, and the exit
+    code is 1."""
+    bad = tmp_path / "no-safe.toml"
+    bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n[run]\nduration_s = 170.0\n')
+    bias = tmp_path / "bias-240.toml"  # 20 s past where its last expectation starts (CI time)
+    bias.write_text('extends = "fault-sensor-bias"\n[run]\nduration_s = 240.0\n')
+    proc = run_cli("faults", str(bias), str(bad), "--json", "--runs-dir", str(tmp_path / "runs"))
+    assert proc.returncode == 1, proc.stderr
+    results = json.loads(proc.stdout)
+    assert [r["scenario"] for r in results] == ["bias-240", "no-safe"]
+    assert results[0]["passed"] and results[0]["kind"] == "sensor_bias", results[0]
+    assert results[0]["published"]["plant"]["sensor"] >= 24000 and results[0]["recorded"] is None
+    assert not results[1]["passed"]
+    failed = [e for e in results[1]["expectations"] if not e["passed"]]
+    assert failed[0]["name"] == "SAFE within 0.6 s of the dropout" and "never SAFE" in failed[0]["observed"]
+
+
+def test_adpdock_faults_usage_errors_exit_2():
+    proc = run_cli("faults", "docking")
+    assert proc.returncode == 2 and "declares no [[expect]]" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1

@@ -1,0 +1,223 @@
+"""The flight software as separate processes on real Zenoh on loopback (unique ports), started and ended here.
+
+Every wait is on a predicate with a deadline; every process a test starts is gone when it ends.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from bus_schema.messages import Event, ThrustCommand
+from bus_schema.runtime import BusConfig, Node
+from deploy.analysis.closed_loop import fly_mission
+from deploy.run import launcher
+from deploy.run.launcher import run_mission
+from deploy.run.processes import LaunchError, free_port
+from deploy.scenario import load_scenario
+from services.controller.core import Mode
+from tests.support import ROOT, alive, children_of, fly, wait_until
+
+
+def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
+    """The product: noisy lidar-class measurements, a filter and smoother, learned gains, docking."""
+    _, r = docking_run
+    assert r["relative_errors"]["K"] < 0.01 and r["relative_errors"]["L"] < 0.01
+    assert r["docked"] is True
+    assert r["final_tracking_error"] < 0.05 and r["final_relative_speed"] < 0.01
+    assert r["max_thrust"] <= 0.05 + 1e-12
+    assert r["mode"] == "TRACK"
+    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner", "mavlink_bridge", "recorder"}
+    # the plant sends a step again while the learner's barrier holds its command; each repeat is answered again
+    resent = r["resent"].get("sensor", 0)
+    assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000 + resent
+    assert r["duplicates"].get("estimator", {}).get("sensor", 0) == resent
+    # an estimate repeated after its step was commanded (the original was just late) is answered with the command
+    again = r["duplicates"].get("controller", {}).get("estimate", 0)
+    assert again <= resent
+    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000 + again
+    assert all(not sum(v.values()) for v in r["invalid"].values())
+
+
+def test_every_process_has_ended(docking_run):
+    _, r = docking_run
+    assert not [name for name, pid in r["pids"].items() if alive(pid)]
+    assert all(code == 0 for code in r["exit_codes"].values())
+
+
+def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run):
+    """Same seed, same run: the multi-process lockstep record is the in-process baseline's, exactly — with the
+    MAVLink bridge running and no ground station there: the bridge changes nothing on board."""
+    s, r = docking_run
+    record = np.load(Path(r["run_dir"]) / "record.npz")
+    baseline = fly_mission(s)
+    np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
+    np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
+    assert r["K"] == baseline["K"] and r["L"] == baseline["L"]
+
+
+def test_the_bridge_kept_sending_with_nobody_listening(docking_run):
+    _, r = docking_run
+    assert r["mavlink"]["sent_HEARTBEAT"] >= 20 and r["mavlink"]["sent_LOCAL_POSITION_NED"] > 0
+    assert sum(r["messages"]["mavlink_bridge"].values()) == 0  # it publishes nothing on the bus
+
+
+def test_a_second_lockstep_run_repeats_the_first(docking_run, tmp_path):
+    """Without the bridge this time: the same steps, bit for bit."""
+    s, first = docking_run
+    second = run_mission(s, duration_s=20.0, runs_dir=tmp_path)
+    a = np.load(Path(first["run_dir"]) / "record.npz")
+    b = np.load(Path(second["run_dir"]) / "record.npz")
+    np.testing.assert_array_equal(b["x"], a["x"][: len(b["x"])])
+    np.testing.assert_array_equal(b["u"], a["u"][: len(b["u"])])
+
+
+def test_invalid_messages_on_every_subscribed_key_are_dropped_counted_and_reported(tmp_path):
+    """Garbage and well-formed-but-wrong messages on each key a service subscribes to; all keep running."""
+    s = load_scenario("docking")
+    port = free_port()
+    thread, result = fly(s, duration_s=40.0, runs_dir=tmp_path, hub_port=port)
+    events: list[Event] = []
+    targets = {"sensor": "estimator", "cmd/thrust": "plant", "estimate": "controller", "exostate": "learner",
+               "gains": "controller", "learner/status": "controller", "learner/request": "learner",
+               "params": "controller"}
+    queries = {"estimator/smoothed": "estimator", "controller/command": "controller", "params/set": "params"}
+    with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
+        tester.subscribe("events", Event, events.append)
+        wait_until(lambda: not tester.wait_for(["plant", "params", "estimator", "controller", "learner"], 0.2), 60,
+                   "every service live")
+        for stream in targets:
+            pub = tester.session.declare_publisher(tester.key(stream))
+            pub.put(b"\x00 not msgpack at all")
+            pub.put(msgspec.msgpack.encode({"k": 1, "t": float("nan")}))
+            pub.undeclare()
+        for query in queries:
+            replies = list(tester.session.get(tester.key(query), payload=b"junk", timeout=5.0))
+            assert replies and replies[0].err is not None, query
+        wait_until(lambda: all(any(f"on adpdock/deputy/{k}" in e.text for e in events) for k in targets), 30,
+                   "an event naming every key")
+    thread.join(timeout=120)
+    assert not thread.is_alive()
+    for stream, service in targets.items():
+        assert result["invalid"][service].get(stream, 0) >= 2, (stream, service, result["invalid"])
+    for query, service in queries.items():
+        assert result["invalid"][service].get(query, 0) >= 1, (query, service, result["invalid"])
+    assert result["sim_s"] == 40.0 and result["exit_codes"]["plant"] == 0  # the run carried on to its end
+    assert not [pid for pid in result["pids"].values() if alive(pid)]
+
+
+def test_a_service_that_dies_at_start_stops_the_run_and_leaves_nothing(tmp_path, monkeypatch):
+    monkeypatch.setitem(launcher.MODULES, "learner", "services.no_such_module")
+    started: list[int] = []
+    real_start = launcher.ProcessGroup.start
+
+    def spy(self, name, argv, log_path):
+        real_start(self, name, argv, log_path)
+        started.append(self.procs[name].pid)
+
+    monkeypatch.setattr(launcher.ProcessGroup, "start", spy)
+    with pytest.raises(LaunchError, match=r"service learner exited with code 1 during start-up"):
+        run_mission(load_scenario("docking"), duration_s=20.0, runs_dir=tmp_path)
+    assert len(started) == 5 and not [pid for pid in started if alive(pid)]
+
+
+def test_ctrl_c_ends_every_process(tmp_path):
+    """SIGINT to `adpdock run` mid-flight: it stops all five services and exits."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "docking", "--runs-dir", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+    try:
+        wait_until(lambda: len(children_of(proc.pid)) == 5 and any(tmp_path.glob("*/plant.log"))
+                   and "finished" not in next(tmp_path.glob("*/plant.log")).read_text()
+                   and '"started"' in next(tmp_path.glob("*/plant.log")).read_text(), 60, "five services running")
+        kids = children_of(proc.pid)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        assert proc.returncode == 130
+        wait_until(lambda: not [pid for pid in kids if alive(pid)], 15, "every service to end")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_service_with_a_bad_configuration_exits_2_in_one_line(tmp_path):
+    bad = tmp_path / "learner.json"
+    bad.write_text('{"dt": "fast"}')
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "services.learner", "--config", str(bad)], capture_output=True,
+                          text=True, env=env, cwd=ROOT, timeout=60, check=False)
+    assert proc.returncode == 2
+    assert "configuration" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+
+def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_path):
+    """Real time (HIL mode): the estimator hangs (SIGSTOP); the controller goes SAFE on the stale estimate,
+    commands zero thrust, and hands back once estimates flow again (SIGCONT)."""
+    s = load_scenario("docking")
+    port = free_port()
+    thread, result = fly(s, duration_s=12.0, realtime=True, runs_dir=tmp_path, hub_port=port)
+    events: list[Event] = []
+    modes: list[int] = []  # every command carries the mode it was flown in: a stream no test can miss
+    with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
+        tester.subscribe("events", Event, events.append)
+        tester.subscribe("cmd/thrust", ThrustCommand, lambda c: modes.append(c.mode))
+        wait_until(lambda: Mode.EXPLORE in modes, 60, "exploration to begin")
+        estimator = next(pid for pid in children_of(os.getpid())
+                         if b"services.estimator" in Path(f"/proc/{pid}/cmdline").read_bytes())
+        os.kill(estimator, signal.SIGSTOP)
+        try:
+            wait_until(lambda: Mode.SAFE in modes, 10, "SAFE on the stale estimate")
+        finally:
+            os.kill(estimator, signal.SIGCONT)
+        wait_until(lambda: Mode.EXPLORE in modes[modes.index(Mode.SAFE):], 10, "recovery to EXPLORE")
+        wait_until(lambda: any("-> SAFE" in e.text for e in events), 10, "the SAFE event")
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    safe = next(e.text for e in events if "-> SAFE" in e.text)
+    assert "no estimate" in safe
+    record = np.load(Path(result["run_dir"]) / "record.npz")
+    zero = np.all(record["u"] == 0.0, axis=1)
+    first_thrust = int(np.argmax(~zero))
+    assert zero[first_thrust:].any()  # after exploration began, SAFE flew with zero thrust
+    assert not [pid for pid in result["pids"].values() if alive(pid)]
+
+
+def test_a_hung_service_is_caught_by_its_heartbeat_and_replaced(tmp_path):
+    """SIGSTOP keeps a process's liveliness token for the lease; only the stalled heartbeat tells. The supervisor
+    kills the hung learner, starts it again, and the run goes on to its end with nothing left behind."""
+    s = load_scenario("docking")
+    port = free_port()
+    thread, result = fly(s, duration_s=20.0, runs_dir=tmp_path, hub_port=port)
+    with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
+        wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
+                   "every service live")
+    learner = next(pid for pid in children_of(os.getpid())
+                   if b"services.learner" in Path(f"/proc/{pid}/cmdline").read_bytes())
+    os.kill(learner, signal.SIGSTOP)
+    thread.join(timeout=90)
+    assert not thread.is_alive() and "error" not in result, result.get("error")
+    (restart,) = result["restarts"]["learner"]
+    assert restart["reason"].startswith("hung: no heartbeat for") and restart["pid"] != learner
+    assert not alive(learner) and not [pid for pid in result["pids"].values() if alive(pid)]
+
+
+def test_learner_refuses_a_window_too_short_for_the_rank_condition_and_says_how_to_fix_it(tmp_path):
+    """The learner publishes no gains when the rank condition cannot hold; the controller keeps exploring."""
+    path = tmp_path / "short.toml"
+    path.write_text('extends = "docking"\n[learning]\nduration_s = 5.0\nstart_s = 1.0\n[run]\nduration_s = 8.0\n')
+    r = run_mission(load_scenario(str(path)), runs_dir=tmp_path)
+    refusal = [e for e in r["events"] if "learning refused" in e]
+    assert refusal and "holds 25 intervals but the rank condition needs at least 57" in refusal[0]
+    assert "lengthen learning.duration_s" in refusal[0]
+    assert r["K"] is None and r["mode"] == "EXPLORE"
+    assert r["exit_codes"]["plant"] == 0  # no gains, no barrier deadlock: the run flew to its end

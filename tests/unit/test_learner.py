@@ -1,0 +1,177 @@
+"""Data-driven VI (Algorithm 2) and off-policy PI against the oracle, from exact states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deploy.analysis.learn import learn_from
+from deploy.scenario import derive
+from numerics.kron import vec, vecs
+from numerics.metrics import relative_error
+from services.learner.core import (
+    LearningError,
+    Trajectory,
+    data_matrices,
+    hold_weights,
+    interval_integrals,
+    policy_iteration_from_data,
+    theta,
+    tracking_basis,
+    value_iteration_from_data,
+)
+from sim_bridge.oracle import optimum
+
+
+def test_paper_scenario_learns_the_oracle_within_1e3(paper_outcome):
+    lc, best = paper_outcome.learned, paper_outcome.best
+    assert lc.vi.converged
+    assert lc.rank == lc.rank_required == 87
+    assert relative_error(lc.K, best.K) < 1e-3
+    assert relative_error(lc.L, best.L) < 1e-3
+    # What the data say about the plant matches it, although the learner was never told.
+    model = paper_outcome.scenario.model()
+    np.testing.assert_allclose(lc.B_hat, model.B, atol=1e-4)
+    np.testing.assert_allclose(lc.D_hat, model.D, atol=1e-5)
+
+
+def data_equation_residual(paper, traj, interval_steps):
+    """|Θ_0 y* − δ vecs P*| / |δ vecs P*| with the model's own H, K and D: zero but for quadrature and rounding."""
+    model = paper.model()
+    P = optimum(model, paper.Q, paper.R, paper.Qbar, paper.Rbar).P
+    H = model.A.T @ P + P @ model.A
+    K = np.linalg.solve(paper.R, model.B.T @ P)
+    dm = data_matrices(interval_integrals(traj, interval_steps), np.zeros((6, 8)))
+    lhs = theta(dm, paper.R) @ np.concatenate([vecs(H), vec(K), vec(model.D.T @ P)])
+    rhs = dm.delta @ vecs(P)
+    return np.linalg.norm(lhs - rhs) / np.linalg.norm(rhs)
+
+
+def test_data_equation_holds_with_the_true_unknowns(paper, paper_trajectory):
+    """The Kronecker bookkeeping and the held-input quadrature together, on real dynamics: with Simpson over
+    each held command the data equation holds to rounding (measured 3.5e-13)."""
+    assert data_equation_residual(paper, paper_trajectory, paper.learning.interval_steps) < 1e-11
+
+
+def test_trapezoid_on_one_sample_per_command_is_far_less_accurate(paper, paper_trajectory):
+    """The negative case for the quadrature: the same flight sampled once per command, integrated by the
+    trapezoid, leaves a data-equation error over 10⁴ times larger (measured 1.4e-7) — the reason for
+    samples_per_command = 2."""
+    coarse = Trajectory(t=paper_trajectory.t[::2], x=paper_trajectory.x[::2], u=paper_trajectory.u[::2],
+                        v=paper_trajectory.v[::2], hold=1)
+    fine = data_equation_residual(paper, paper_trajectory, paper.learning.interval_steps)
+    assert data_equation_residual(paper, coarse, paper.learning.interval_steps // 2) > 1e4 * fine
+
+
+@pytest.mark.parametrize("hold", [1, 2, 4])
+def test_hold_weights_integrate_polynomials_exactly(hold):
+    """Trapezoid is exact for lines, Simpson for cubics, over one held segment."""
+    dt = 0.3
+    tau = np.arange(hold + 1) * dt
+    w = hold_weights(hold, dt)
+    T = hold * dt
+    degree = 3 if hold % 2 == 0 else 1
+    for p in range(degree + 1):
+        assert w @ tau**p == pytest.approx(T ** (p + 1) / (p + 1), rel=1e-12)
+
+
+def test_held_input_integral_is_state_integral_times_input():
+    """∫ z uᵀ over a hold = (∫ z) uᵀ: with z linear in t and u held, the result is exact."""
+    t = np.linspace(0.0, 1.0, 5)
+    x = np.column_stack([t, 2 * t, np.ones_like(t), t, t, t])
+    u = np.repeat(np.array([[1.0, -2.0, 3.0], [4.0, 5.0, 6.0]]), 2, axis=0)
+    v = np.column_stack([np.ones_like(t)] * 8)
+    ints = interval_integrals(Trajectory(t, x, u, v, hold=2), 4)
+    expected = np.outer(np.trapezoid(x[:3], t[:3], axis=0), u[0]) + np.outer(np.trapezoid(x[2:], t[2:], axis=0), u[2])
+    np.testing.assert_allclose(ints.zu[0, :6], expected, rtol=1e-12)
+
+
+def test_tracking_basis_spans_the_papers_sets(paper):
+    model = paper.model()
+    basis = tracking_basis(model.C, model.F)
+    assert len(basis) == 2 + (6 - 3) * 8  # X_0, X_1 and h = (n − p) q
+    np.testing.assert_array_equal(basis[0], 0)
+    np.testing.assert_allclose(model.C @ basis[1] + model.F, 0, atol=1e-14)
+    kernel = np.column_stack([vec(X) for X in basis[2:]])
+    assert np.linalg.matrix_rank(kernel) == 24
+    np.testing.assert_allclose(model.C @ basis[5], 0, atol=1e-14)
+
+
+def test_policy_iteration_from_vi_converges_in_under_10(paper, paper_trajectory, paper_outcome):
+    coarse = value_iteration_from_data(
+        paper_trajectory, C=paper.model().C, F=paper.model().F, Q=paper.Q, R=paper.R, Qbar=paper.Qbar,
+        Rbar=paper.Rbar, interval_steps=paper.learning.interval_steps, P0=paper.P0, threshold=1e-1)
+    assert relative_error(coarse.K, paper_outcome.best.K) > 1e-3  # a start worth refining
+    dm = data_matrices(interval_integrals(paper_trajectory, paper.learning.interval_steps), np.zeros((6, 8)))
+    P, K, iterations = policy_iteration_from_data(dm, coarse.K, paper.Q, paper.R, threshold=1e-9)
+    assert iterations < 10
+    assert relative_error(K, paper_outcome.best.K) < 1e-5
+    assert relative_error(P, paper_outcome.best.P) < 1e-5
+
+
+def test_pi_algorithm_end_to_end(paper, paper_trajectory, paper_outcome):
+    lc = learn_from(derive(paper, {"learning.algorithm": "pi"}), paper_trajectory)
+    assert lc.pi_iterations is not None and lc.pi_iterations < 10
+    assert relative_error(lc.K, paper_outcome.best.K) < 1e-5
+    assert relative_error(lc.L, paper_outcome.best.L) < 1e-4
+
+
+def test_policy_iteration_refuses_a_non_stabilising_start(paper, paper_trajectory):
+    """K = 2[I3 0] pushes on position without damping velocity: not stabilising, so PI's precondition fails
+    and it says so."""
+    dm = data_matrices(interval_integrals(paper_trajectory, paper.learning.interval_steps), np.zeros((6, 8)))
+    with pytest.raises(LearningError):
+        policy_iteration_from_data(dm, 2.0 * np.eye(3, 6), paper.Q, paper.R, threshold=1e-9, max_iterations=50)
+
+
+def test_short_window_fails_the_rank_condition_and_says_what_to_do(paper, paper_trajectory):
+    short = Trajectory(t=paper_trajectory.t[:5001], x=paper_trajectory.x[:5001], u=paper_trajectory.u[:5000],
+                       v=paper_trajectory.v[:5001], hold=2)  # 25 s, the printed window
+    model = paper.model()
+    with pytest.raises(LearningError, match=r"rank condition failed: rank .* = \d+ < 87.*lengthen learning"):
+        value_iteration_from_data(short, C=model.C, F=model.F, Q=paper.Q, R=paper.R, Qbar=paper.Qbar,
+                                  Rbar=paper.Rbar, interval_steps=paper.learning.interval_steps, P0=paper.P0,
+                                  threshold=1e-6)
+    with pytest.raises(LearningError, match="holds 50 intervals but the rank condition needs at least 87"):
+        value_iteration_from_data(short, C=model.C, F=model.F, Q=paper.Q, R=paper.R, Qbar=paper.Qbar,
+                                  Rbar=paper.Rbar, interval_steps=100, P0=paper.P0, threshold=1e-6)
+
+
+def test_trajectory_validation():
+    t = np.linspace(0, 1, 5)
+    with pytest.raises(LearningError, match="not constant over each hold"):
+        Trajectory(t, np.zeros((5, 6)), np.arange(12.0).reshape(4, 3), np.zeros((5, 8)), hold=2)
+    with pytest.raises(LearningError, match="non-finite"):
+        Trajectory(t, np.full((5, 6), np.nan), np.zeros((4, 3)), np.zeros((5, 8)))
+    with pytest.raises(LearningError, match="uniform"):
+        Trajectory(np.array([0, 1, 3, 4, 5.0]), np.zeros((5, 6)), np.zeros((4, 3)), np.zeros((5, 8)))
+
+
+def test_fresh_data_miss_the_value_function_only_when_the_plant_changed():
+    """The Bellman residual of learned P on 10 s of fresh flight: ~0 on the plant it was learned on, large once
+    the radial thruster delivers 70 %; no rank condition needed, the same inputs fly both."""
+    from deploy.analysis.learn import fly_learning_window, learn_from
+    from deploy.scenario import load_scenario
+    from services.learner.core import Trajectory, bellman_residual
+    from sim_bridge.model import OutputRegulationModel
+    from sim_bridge.plant.core import Plant
+
+    s = load_scenario("docking")
+    lc = learn_from(s, fly_learning_window(s))
+    m = s.model()
+    weak = OutputRegulationModel(A=m.A, B=m.B @ np.diag([0.7, 1.0, 1.0]), C=m.C, D=m.D, E=m.E, F=m.F)
+
+    def residual(model):
+        plant = Plant(model, s.dt, np.array([0.5, -10.0, 0.2, 0.0, 0.01, 0.0]), s.v0)
+        x, v, u = [plant.x], [plant.v], []
+        for k in range(1000):
+            command = -lc.K @ plant.x + lc.L @ plant.v + 0.01 * np.sin([0.3 * k * s.dt, 0.7 * k * s.dt, 1.1 * k * s.dt])
+            u.append(command if k % 2 == 0 else u[-1])
+            plant.step(u[-1])
+            x.append(plant.x)
+            v.append(plant.v)
+        traj = Trajectory(t=np.arange(1001) * s.dt, x=np.array(x), u=np.array(u), v=np.array(v), hold=2)
+        return bellman_residual(traj, lc.P, lc.prediction, s.R, s.learning.interval_steps)
+
+    same, changed = residual(m), residual(weak)
+    assert same < 1e-8 and changed > 1e-4 and changed > 1e5 * same, (same, changed)
