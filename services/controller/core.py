@@ -67,6 +67,9 @@ class ControllerLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_position_sigma: Annotated[float, Meta(gt=0, description="SAFE when the estimate's position σ exceeds this")]
     recover_s: Annotated[float, Meta(ge=0, description="healthy this long before SAFE hands back, s")]
     max_gain: Annotated[float, Meta(gt=0, description="gains with any entry larger than this are refused")]
+    max_velocity_sigma: Annotated[float, Meta(ge=0, description="SAFE when the estimate's velocity σ exceeds this "
+                                                                "(a filter just re-initialised at a measurement "
+                                                                "knows where, not how fast); 0: no limit")] = 0.0
     transfer_s: Annotated[float, Meta(ge=0, description="bumpless transfer: when new gains replace held ones, the "
                                                         "command's jump fades out linearly over this long, s (0: at "
                                                         "once)")] = 0.0
@@ -237,6 +240,9 @@ class ModeMachine:
         sigma = float(np.sqrt(np.max(np.diag(P)[:3])))
         if not np.isfinite(sigma) or sigma > self.limits.max_position_sigma:
             return f"position σ {sigma:.3g} exceeds {self.limits.max_position_sigma:g}"
+        speed_sigma = float(np.sqrt(np.max(np.diag(P)[3:6])))
+        if self.limits.max_velocity_sigma > 0 and not speed_sigma <= self.limits.max_velocity_sigma:
+            return f"velocity σ {speed_sigma:.3g} exceeds {self.limits.max_velocity_sigma:g}"
         return None
 
     def _enter(self, mode: Mode, why: str, t: float) -> list[EventRecord]:

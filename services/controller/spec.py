@@ -29,6 +29,9 @@ PARAMS = (
           "one step to 60 s", lambda v, s: (s.dt, 60.0)),
     Param("SAFE_POS_SIGMA", "controller.max_position_sigma", "SAFE when the position σ exceeds this, scenario length",
           "0.001× to 1000×", lambda v, s: (1e-3 * v, 1e3 * v)),
+    Param("SAFE_VEL_SIGMA", "controller.max_velocity_sigma", "SAFE when the velocity σ exceeds this, scenario "
+          "length/s (0: no limit)", "0 to 1000× `controller.max_position_sigma` per second",
+          lambda v, s: (0.0, 1e3 * s.controller.max_position_sigma)),
     Param("SAFE_RECOVER_S", "controller.recover_s", "healthy this long before SAFE hands back, s",
           "0 to 600 s", lambda v, s: (0.0, 600.0)),
     Param("CTL_GAIN_MAX", "controller.max_gain", "gains with a larger entry are refused",

@@ -100,6 +100,22 @@ def test_uncertain_estimate_enters_safe_then_back_to_explore_without_gains():
     assert healthy(m, 2.2).mode is Mode.EXPLORE
 
 
+def test_an_unknown_velocity_enters_safe_only_with_a_velocity_limit_tuned_in():
+    """SAFE_VEL_SIGMA (controller.max_velocity_sigma): off by default (0), so a filter that knows where the deputy
+    is but not how fast flies on; tuned to 0.15 it sends SAFE, and a known velocity (σ 0.1) hands back."""
+    unsure = np.diag([0.01, 0.01, 0.01, 0.04, 0.04, 0.04])  # position σ 0.1, velocity σ 0.2
+    ctl = realtime_controller()
+    m = ctl.machine
+    healthy(m, 0.0)
+    assert m.step(0.5, X, unsure, 0.5, V).mode is Mode.EXPLORE
+    out = ctl.apply_params({"SAFE_VEL_SIGMA": 0.15})
+    assert m.limits.max_velocity_sigma == 0.15 and "SAFE_VEL_SIGMA 0.15" in out.events[0].text
+    r = m.step(0.6, X, unsure, 0.6, V)
+    assert r.mode is Mode.SAFE and "velocity σ 0.2 exceeds 0.15" in r.events[0].text
+    healthy(m, 0.7)
+    assert healthy(m, 1.8).mode is Mode.EXPLORE
+
+
 def test_missing_inputs_enter_safe():
     m = machine()
     healthy(m, 0.0)
