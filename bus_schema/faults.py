@@ -23,36 +23,49 @@ from msgspec import Meta
 
 from bus_schema.messages import STREAMS
 
-# the parameters each kind takes in a scenario's [[faults]] entry, beyond kind, at and duration
-PARAMS: dict[str, tuple[str, ...]] = {
-    "message_loss": ("key", "fraction"), "message_delay": ("key", "delay_s", "jitter_s"),
-    "message_garbage": ("key", "fraction"),
-}
-BUS_FAULTS = tuple(PARAMS)
 FAULTABLE = tuple(s for s in STREAMS if "<" not in s)  # a fault names one stream, not a family of them
 # A byte that msgpack never uses as a type tag: a payload starting with it can never decode as a message.
 _NEVER_MSGPACK = b"\xc1"
 
 
-class BusFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """One declared bus fault on the stream ``key`` (e.g. "sensor"), active over [at, at + duration)."""
+class BusFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True, tag_field="kind"):
+    """One declared bus fault on the stream ``key`` (e.g. "sensor"), active over [at, at + duration): one Struct
+    per kind, its ``kind`` the tag."""
 
-    kind: str
     key: Literal[FAULTABLE]
     at: Annotated[float, Meta(ge=0)]
     duration: Annotated[float, Meta(gt=0)] | None = None  # s; None: to the end of the run (JSON has no infinity)
-    fraction: Annotated[float, Meta(ge=0, le=1)] = 1.0
-    delay_s: Annotated[float, Meta(ge=0, le=10)] = 0.0
-    jitter_s: Annotated[float, Meta(ge=0, le=10)] = 0.0
+
+    @property
+    def kind(self) -> str:
+        return self.__struct_config__.tag
 
     def active(self, stream: str, t: float) -> bool:
         return stream == self.key and self.at <= t and (self.duration is None or t < self.at + self.duration)
 
 
+class MessageLoss(BusFault, tag="message_loss"):
+    fraction: Annotated[float, Meta(ge=0, le=1)]
+
+
+class MessageDelay(BusFault, tag="message_delay"):
+    delay_s: Annotated[float, Meta(ge=0, le=10)]
+    jitter_s: Annotated[float, Meta(ge=0, le=10)]
+
+
+class MessageGarbage(BusFault, tag="message_garbage"):
+    fraction: Annotated[float, Meta(ge=0, le=1)]
+
+
+AnyBusFault = MessageLoss | MessageDelay | MessageGarbage  # what a plan decodes
+KINDS: dict[str, type[BusFault]] = {c.__struct_config__.tag: c for c in AnyBusFault.__args__}
+BUS_FAULTS = tuple(KINDS)
+
+
 class BusFaultPlan(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """What every node of a run reads from ``--bus-faults FILE``."""
 
-    faults: list[BusFault]
+    faults: list[AnyBusFault]
     seed: int = 0
 
 
@@ -70,9 +83,6 @@ class BusFaults:
     """Decides each publish's fate. One per node; the random stream is the run's seed and the service's name."""
 
     def __init__(self, plan: BusFaultPlan, service: str) -> None:
-        unknown = [f.kind for f in plan.faults if f.kind not in BUS_FAULTS]
-        if unknown:
-            raise ValueError(f"not bus faults: {', '.join(unknown)}")
         self.faults = plan.faults
         self.rng = np.random.default_rng([plan.seed, zlib.crc32(service.encode())])
 

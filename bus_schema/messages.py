@@ -185,17 +185,21 @@ class ViTrace(Message, frozen=True):
 
 
 class LearnerStatus(Message, frozen=True):
-    """learner/status: where the learner is: collecting, learning, published or refused."""
+    """learner/status: where the learner is: collecting, learning, published or refused; checked after each check
+    of the release's value function on fresh data (learning.monitor_s)."""
 
     k: Step
     t: Seconds
-    state: Annotated[str, msgspec.Meta(pattern=r"^(waiting|collecting|learning|published|refused)$")]
+    state: Annotated[str, msgspec.Meta(pattern=r"^(waiting|collecting|learning|published|refused|checked)$")]
     progress: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]  # fraction of the window collected
     evaluations: Annotated[int, msgspec.Meta(ge=0)]  # evaluations of the VI map so far
     message: Text
     window_k0: Step = 0  # the window this status is about
     window_k1: Step = 0
     residual: Annotated[float, msgspec.Meta(ge=0.0, le=1e15)] = 0.0  # |P_k − P_k−1|/ε_k of the last VI evaluation
+    # the step at which the learner next checks its release on fresh data (0: it is not watching): a lockstep
+    # controller waits there for the check, whose re-learn opens from the step it is at
+    check_k: Step = 0
     schema: int = SCHEMA_VERSION
 
 

@@ -32,50 +32,122 @@ from msgspec import Meta
 
 from numerics.kron import Array
 
+Seconds = Annotated[float, Meta(ge=0)]
+Duration = Annotated[float, Meta(gt=0)] | None  # s; None: to the end of the run (JSON has no infinity)
+Axis = Annotated[int, Meta(ge=0, le=2)]
+
+
+class WorldFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True, tag_field="kind"):
+    """One declared world fault (a scenario's ``[[faults]]`` entry): one Struct per kind, its ``kind`` the tag,
+    its parameters its own fields, what it does to the sensor or the thrusters its own method."""
+
+    at: Seconds
+    duration: Duration = None
+
+    @property
+    def kind(self) -> str:
+        return self.__struct_config__.tag
+
+    def active(self, t: float) -> bool:
+        return self.at <= t and (self.duration is None or t < self.at + self.duration)
+
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+        """The measurement with this fault active (the sensor faults change it)."""
+        return z
+
+    def actuate(self, u: Array) -> Array:
+        """The thrust applied with this fault active (the thruster faults change it, in place)."""
+        return u
+
+
+class SensorDropout(WorldFault, tag="sensor_dropout"):
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+        return None
+
+
+class SensorBias(WorldFault, tag="sensor_bias"):
+    bias: tuple[float, float, float]  # length units
+
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+        return z + np.array(self.bias)
+
+
+class SensorOutliers(WorldFault, tag="sensor_outliers"):
+    rate: Annotated[float, Meta(ge=0, le=1)]  # probability per measurement
+    magnitude: Annotated[float, Meta(ge=0)]
+
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+        if rng.uniform() < self.rate:
+            direction = rng.standard_normal(3)
+            z = z + self.magnitude * direction / np.linalg.norm(direction)
+        return z
+
+
+class SensorNoise(WorldFault, tag="sensor_noise"):
+    factor: Annotated[float, Meta(ge=1)]  # σ multiplied by this
+
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+        return z + sigma * math.sqrt(max(self.factor**2 - 1.0, 0.0)) * rng.standard_normal(3)
+
+
+class ThrusterStuck(WorldFault, tag="thruster_stuck"):
+    axis: Axis
+    value: float  # delivered whatever is commanded
+
+    def actuate(self, u: Array) -> Array:
+        u[self.axis] = self.value
+        return u
+
+
+class ThrusterDead(WorldFault, tag="thruster_dead"):
+    axis: Axis
+
+    def actuate(self, u: Array) -> Array:
+        u[self.axis] = 0.0
+        return u
+
+
+class ThrustEfficiency(WorldFault, tag="thrust_efficiency"):
+    axis: Axis
+    efficiency: Annotated[float, Meta(ge=0, le=1)]  # the share of the command delivered
+
+    def actuate(self, u: Array) -> Array:
+        u[self.axis] *= self.efficiency
+        return u
+
+
+class MassChange(WorldFault, tag="mass_change"):
+    ratio: Annotated[float, Meta(ge=0.1, le=10)]  # the new mass over the old: 1/ratio of the acceleration
+
+    def actuate(self, u: Array) -> Array:
+        u /= self.ratio
+        return u
+
+
+class MeanMotionError(WorldFault, tag="mean_motion_error"):
+    ratio: Annotated[float, Meta(ge=0.1, le=10)]  # the true mean motion over the nominal one
+
+
+class ClockStall(WorldFault, tag="clock_stall"):
+    duration: Annotated[float, Meta(gt=0)]  # wall seconds the clock stops
+
+
+AnyWorldFault = (SensorDropout | SensorBias | SensorOutliers | SensorNoise | ThrusterStuck | ThrusterDead
+             | ThrustEfficiency | MassChange | MeanMotionError | ClockStall)  # what a configuration decodes
+KINDS: dict[str, type[WorldFault]] = {c.__struct_config__.tag: c for c in AnyWorldFault.__args__}
 SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_outliers", "sensor_noise")
 THRUSTER_FAULTS = ("thruster_stuck", "thruster_dead", "thrust_efficiency", "mass_change")
 DYNAMICS_FAULTS = ("mean_motion_error",)
 PLANT_CHANGES = ("thrust_efficiency", "mass_change", *DYNAMICS_FAULTS)  # faults that change the plant itself
 TIMING_FAULTS = ("clock_stall",)
-WORLD_FAULTS = SENSOR_FAULTS + THRUSTER_FAULTS + DYNAMICS_FAULTS + TIMING_FAULTS
-# the parameters each kind takes in a scenario's [[faults]] entry, beyond kind, at and duration
-PARAMS: dict[str, tuple[str, ...]] = {
-    "sensor_dropout": (), "sensor_bias": ("bias",), "sensor_outliers": ("rate", "magnitude"),
-    "sensor_noise": ("factor",), "thruster_stuck": ("axis", "value"), "thruster_dead": ("axis",),
-    "thrust_efficiency": ("axis", "efficiency"), "mass_change": ("ratio",), "mean_motion_error": ("ratio",),
-    "clock_stall": ("duration",),
-}
-Seconds = Annotated[float, Meta(ge=0)]
-Duration = Annotated[float, Meta(gt=0)] | None  # s; None: to the end of the run (JSON has no infinity)
-
-
-class FaultSpec(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """One declared world fault (a scenario's ``[[faults]]`` entry); parameters a kind does not use stay default."""
-
-    kind: str
-    at: Seconds
-    duration: Duration = None
-    bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rate: Annotated[float, Meta(ge=0, le=1)] = 0.0
-    magnitude: Annotated[float, Meta(ge=0)] = 0.0
-    factor: Annotated[float, Meta(ge=1)] = 1.0
-    axis: Annotated[int, Meta(ge=0, le=2)] = 0
-    value: float = 0.0
-    efficiency: Annotated[float, Meta(ge=0, le=1)] = 1.0
-    ratio: Annotated[float, Meta(ge=0.1, le=10)] = 1.0
-
-    def active(self, t: float) -> bool:
-        return self.at <= t and (self.duration is None or t < self.at + self.duration)
+WORLD_FAULTS = tuple(KINDS)
 
 
 class WorldFaults:
     """The faults of a run: ``measure`` turns the true sensor reading into the faulty one, ``actuate`` the
     commanded thrust into the applied one."""
 
-    def __init__(self, faults: list[FaultSpec], sigma: float, seed: int) -> None:
-        unknown = [f.kind for f in faults if f.kind not in WORLD_FAULTS]
-        if unknown:
-            raise ValueError(f"not world faults: {', '.join(unknown)}")
+    def __init__(self, faults: list[WorldFault], sigma: float, seed: int) -> None:
         self.faults = faults
         self.sigma = sigma
         self.rng = np.random.default_rng(seed)  # its own stream: the nominal sensor noise is not disturbed
@@ -93,30 +165,15 @@ class WorldFaults:
             return None
         z = z.copy()
         for f in self.faults:
-            if not f.active(t):
-                continue
-            if f.kind == "sensor_dropout":
-                return None
-            if f.kind == "sensor_bias":
-                z += np.array(f.bias)
-            elif f.kind == "sensor_outliers" and self.rng.uniform() < f.rate:
-                direction = self.rng.standard_normal(3)
-                z += f.magnitude * direction / np.linalg.norm(direction)
-            elif f.kind == "sensor_noise":
-                z += self.sigma * math.sqrt(max(f.factor**2 - 1.0, 0.0)) * self.rng.standard_normal(3)
+            if f.active(t):
+                z = f.measure(z, self.rng, self.sigma)
+                if z is None:
+                    return None
         return z
 
     def actuate(self, t: float, u: Array) -> Array:
         u = np.array(u, dtype=float)
         for f in self.faults:
-            if not f.active(t):
-                continue
-            if f.kind == "thruster_stuck":
-                u[f.axis] = f.value
-            elif f.kind == "thruster_dead":
-                u[f.axis] = 0.0
-            elif f.kind == "thrust_efficiency":
-                u[f.axis] *= f.efficiency
-            elif f.kind == "mass_change":
-                u /= f.ratio
+            if f.active(t):
+                u = f.actuate(u)
         return u

@@ -42,7 +42,7 @@ from services.controller.spec import build as build_controller
 from services.estimator.core import MeasurementStream
 from services.estimator.spec import build as build_estimator
 from services.learner.windows import WindowLearner
-from sim_bridge.faults import FaultSpec
+from sim_bridge.faults import WorldFault
 from sim_bridge.oracle import Optimum, gain_cost, optimum
 from sim_bridge.plant.spec import build as build_plant
 from sim_bridge.plant.spec import change_dynamics
@@ -157,7 +157,7 @@ def relearn_report(s: Scenario, releases: list[tuple[int, Array, Array]], detect
 def needs_bus(s: Scenario) -> str | None:
     """The first fault the in-process run cannot fly: bus and process faults need the bus and its processes,
     a clock stall real time. None if there is none."""
-    kinds = [f.kind for f in s.faults if not isinstance(f, FaultSpec) or f.kind == "clock_stall"]
+    kinds = [f.kind for f in s.faults if not isinstance(f, WorldFault) or f.kind == "clock_stall"]
     return kinds[0] if kinds else None
 
 
@@ -201,7 +201,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
                 command, mode = np.array(m.u), m.mode
             elif name == "learner/request":
                 requests.append(m)
-            elif name == "gains" or (name == "learner/status" and m.state == "refused"):
+            elif name in ("gains", "learner/status"):
                 if name == "gains":
                     log.releases.append(m)
                 take("controller", controller.on_message(name, m, 0.0))

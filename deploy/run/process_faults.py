@@ -14,16 +14,30 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta
 
-# the parameters each kind takes in a scenario's [[faults]] entry, beyond kind, at and duration
-PARAMS: dict[str, tuple[str, ...]] = {"service_kill": ("service",), "service_hang": ("service",)}
-PROCESS_FAULTS = tuple(PARAMS)
 # What the launcher may kill and restart: every service but the plant, which is the world itself.
 RESTARTABLE = ("params", "estimator", "controller", "learner", "mavlink_bridge", "recorder")
 
 
-class ProcessFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    kind: str
+class ProcessFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True, tag_field="kind"):
+    """One declared process fault: one Struct per kind, its ``kind`` the tag."""
+
     service: Literal[RESTARTABLE]
     at: Annotated[float, Meta(ge=0)]  # simulated s
-    # wall s (service_hang); None: until the supervisor replaces it
+    # service_hang: wall s until SIGCONT; None: until the supervisor replaces it
     duration: Annotated[float, Meta(gt=0)] | None = None
+
+    @property
+    def kind(self) -> str:
+        return self.__struct_config__.tag
+
+
+class ServiceKill(ProcessFault, tag="service_kill"):
+    pass
+
+
+class ServiceHang(ProcessFault, tag="service_hang"):
+    pass
+
+
+KINDS: dict[str, type[ProcessFault]] = {c.__struct_config__.tag: c for c in (ServiceKill, ServiceHang)}
+PROCESS_FAULTS = tuple(KINDS)

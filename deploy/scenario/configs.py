@@ -24,7 +24,7 @@ from services.mavlink_bridge import spec as mavlink_bridge
 from services.mavlink_bridge.spec import BridgeConfig
 from services.params.spec import ParamsConfig
 from services.recorder.spec import RecorderConfig
-from sim_bridge.faults import DYNAMICS_FAULTS, FaultSpec
+from sim_bridge.faults import DYNAMICS_FAULTS, WorldFault
 from sim_bridge.plant.spec import PlantConfig
 
 FLIGHT_SERVICES = ("params", "estimator", "controller", "learner")
@@ -86,7 +86,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor.sigma,
         sensor_every=s.sensor_every, sensor_seed=s.sensor.seed, steps=steps, realtime=realtime,
-        faults=[f for f in s.faults if isinstance(f, FaultSpec)], fault_seed=s.sensor.seed + 1,
+        faults=[f for f in s.faults if isinstance(f, WorldFault)], fault_seed=s.sensor.seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
         wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),

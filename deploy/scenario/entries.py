@@ -11,19 +11,16 @@ from bus_schema import faults as bus
 from bus_schema.faults import BusFault
 from deploy.run import process_faults as process
 from deploy.run.process_faults import ProcessFault
-from deploy.scenario.decode import ScenarioError, decode
+from deploy.scenario.decode import ScenarioError, decode, fields
 from deploy.scenario.expectations import KINDS, Expectation
 from sim_bridge import faults as world
-from sim_bridge.faults import DYNAMICS_FAULTS, FaultSpec
+from sim_bridge.faults import DYNAMICS_FAULTS, WorldFault
 
-Fault = FaultSpec | BusFault | ProcessFault
-# fault kind -> (its Struct, the parameters it takes beyond kind, at and duration)
-FAULT_KINDS: dict[str, tuple[type, tuple[str, ...]]] = {
-    **{k: (FaultSpec, p) for k, p in world.PARAMS.items()},
-    **{k: (BusFault, p) for k, p in bus.PARAMS.items()},
-    **{k: (ProcessFault, p) for k, p in process.PARAMS.items()},
-}
-FAULT_PARAMS = {kind: params for kind, (_, params) in FAULT_KINDS.items()}
+Fault = WorldFault | BusFault | ProcessFault
+# fault kind -> its Struct (its fields are what a [[faults]] entry of that kind may name)
+FAULT_KINDS: dict[str, type] = {**world.KINDS, **bus.KINDS, **process.KINDS}
+# fault kind -> the parameters it takes beyond at and duration
+FAULT_PARAMS = {kind: tuple(n for n in fields(cls) if n not in ("at", "duration")) for kind, cls in FAULT_KINDS.items()}
 
 
 def _table_list(value: Any, key: str) -> list[dict[str, Any]]:
@@ -48,32 +45,35 @@ def faults(value: Any) -> tuple[Fault, ...]:
     out = []
     for i, entry in enumerate(_table_list(value, "faults")):
         kind = _kind("faults", i, entry, ("at", "duration"), FAULT_PARAMS)
-        missing = [p for p in ("at", *FAULT_PARAMS[kind]) if p not in entry]
+        cls = FAULT_KINDS[kind]
+        missing = sorted((n for n, f in fields(cls).items() if f.required and n not in entry), key=lambda n: n != "at")
         if missing:
             raise ScenarioError(f"faults[{i}] ({kind}) needs {missing[0]}")
         if kind in DYNAMICS_FAULTS and "duration" in entry:
             raise ScenarioError(f"faults[{i}]: {kind} changes the spacecraft from at on; remove duration")
-        out.append(decode(f"faults[{i}].", entry, FAULT_KINDS[kind][0], docs=f"a {kind} fault"))
+        out.append(decode(f"faults[{i}].", {k: v for k, v in entry.items() if k != "kind"}, cls,
+                          docs=f"a {kind} fault"))
     return tuple(out)
 
 
 def expectations(value: Any, declared: tuple[Fault, ...]) -> tuple[Expectation, ...]:
     out = []
-    params = {kind: k.params for kind, k in KINDS.items()}
+    params = {kind: tuple(n for n in fields(cls) if n != "name") for kind, cls in KINDS.items()}
     for i, entry in enumerate(_table_list(value, "expect")):
         kind = _kind("expect", i, entry, ("name",), params)
-        missing = [p for p in KINDS[kind].needs if p not in entry]
+        cls = KINDS[kind]
+        missing = [n for n, f in fields(cls).items() if f.required and n != "name" and n not in entry]
         if missing:
             raise ScenarioError(f"expect[{i}] ({kind}) needs {missing[0]}")
-        table = {"name": f"{kind} #{i}", **KINDS[kind].defaults, **entry}
-        if "name" in entry and not isinstance(entry["name"], str):
-            table["name"] = str(entry["name"])
-        e = decode(f"expect[{i}].", table, Expectation, docs=f"a {kind} expectation")
-        if "fault" in KINDS[kind].params and e.fault >= len(declared):  # times refer to a declared fault
-            raise ScenarioError(f"expect[{i}] refers to fault {e.fault} but the scenario declares "
+        table = {k: v for k, v in entry.items() if k != "kind"}
+        table["name"] = str(entry.get("name", f"{kind} #{i}"))
+        e = decode(f"expect[{i}].", table, cls, docs=f"a {kind} expectation")
+        fault = getattr(e, "fault", None)
+        if fault is not None and fault >= len(declared):  # the times refer to a declared fault, the first by default
+            raise ScenarioError(f"expect[{i}] refers to fault {fault} but the scenario declares "
                                 f"{len(declared)} [[faults]]")
-        if kind == "rejections_counted" and declared[e.fault].kind != "message_garbage":
-            raise ScenarioError(f"expect[{i}] (rejections_counted) refers to fault {e.fault}, a "
-                                f"{declared[e.fault].kind}; it needs a message_garbage fault")
+        if kind == "rejections_counted" and declared[fault].kind != "message_garbage":
+            raise ScenarioError(f"expect[{i}] (rejections_counted) refers to fault {fault}, a "
+                                f"{declared[fault].kind}; it needs a message_garbage fault")
         out.append(e)
     return tuple(out)

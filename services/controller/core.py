@@ -274,7 +274,9 @@ class Controller:
 
     Estimates and exostates are aligned by step; on a step that has both, the mode machine runs on command steps
     (every ``hold``) and the held command is published between them. Lockstep: the command of the learning
-    window's last step waits until the learner has answered (gains or a refusal), at most barrier_timeout_s. Real
+    window's last step waits until the learner has answered (gains or a refusal), and the step at which the learner
+    checks its release on fresh data (``check_k`` of its status) until it has checked, each at most
+    barrier_timeout_s: a re-learn it asks for then opens from the same step on the bus as in one process. Real
     time: with no estimate for the stale limit (SAFE_STALE_S, as tuned now), it flies SAFE on the exostate. A
     repeated estimate of the step last commanded is answered with that command again (the plant sent the step
     again); older ones are late. The node and the in-process runner feed it the same messages.
@@ -287,6 +289,7 @@ class Controller:
         self.exostates: dict[int, Exostate] = {}
         self.command = np.zeros(3)
         self.barrier_k = timing.barrier_k  # the open learning window's last step
+        self.check_k = 0  # the step of the learner's next value check (0: none announced)
         self.barrier_since: float | None = None
         self.window_s = timing.relearn_window_s
         self.last_mode: Mode | None = None
@@ -384,8 +387,11 @@ class Controller:
             self.exostates[msg.k] = msg
         elif stream == "gains":
             self._report(self.machine.offer_gains(to_gains(msg), msg.t), msg.k, msg.t, out)
-        elif stream == "learner/status" and msg.state == "refused" and msg.window_k1 == self.barrier_k:
-            self._report(self.machine.learner_refused(msg.message), msg.k, msg.t, out)
+        elif stream == "learner/status":
+            if msg.state in ("published", "checked"):
+                self.check_k, self.barrier_since = msg.check_k, None
+            elif msg.state == "refused" and msg.window_k1 == self.barrier_k:
+                self._report(self.machine.learner_refused(msg.message), msg.k, msg.t, out)
 
     def _pump(self, now: float, out: Outputs) -> None:
         """Command every step whose estimate and exostate are in, unless the lockstep barrier holds it."""
@@ -398,6 +404,14 @@ class Controller:
                     return  # wait for the learner before commanding this step
                 self._report(self.machine.learner_refused(
                     f"no answer within {self.timing.barrier_timeout_s:g} s; flying on"), k, self.sim_t, out)
+            if self.timing.lockstep and self.check_k and k == self.check_k:  # 0: no check announced
+                self.barrier_since = self.barrier_since if self.barrier_since is not None else now
+                if now - self.barrier_since < self.timing.barrier_timeout_s:
+                    return  # wait for the learner's value check of this step
+                self.check_k, self.barrier_since = 0, None
+                self._report([EventRecord.warning(f"the learner's value check of step {k} gave no word within "
+                                                  f"{self.timing.barrier_timeout_s:g} s; flying on")],
+                             k, self.sim_t, out)
             self._act(k, out)
 
     def _check_stale(self, now: float, out: Outputs) -> None:

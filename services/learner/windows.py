@@ -98,7 +98,8 @@ class WindowLearner:
                 residual: float = 0.0, message: str = "") -> LearnerStatus:
         return LearnerStatus(k=k, t=t, state=state, progress=progress, evaluations=evaluations, message=message[:2000],
                              window_k0=self.window[0], window_k1=self.window[1],
-                             residual=min(residual, 1e15) if math.isfinite(residual) else 1e15)  # diverged: still said
+                             residual=min(residual, 1e15) if math.isfinite(residual) else 1e15,  # diverged: said
+                             check_k=self.next_check if self.watch is not None else 0)
 
     def _missing(self, k0: int, k1: int) -> list[int]:
         """The steps of k0..k1 whose exostate it does not hold."""
@@ -142,17 +143,23 @@ class WindowLearner:
         out.messages.append(("learner/trace", ViTrace(
             k=k, t=t, version=self.version, evaluations=trace.evaluations,
             P=np.clip(np.nan_to_num(np.array(trace.P).reshape(-1), nan=1e15), -1e15, 1e15).tolist())))
+        if self.cfg.monitor_steps > 0 and lc.prediction is not None:
+            self.watch, self.beyond = (lc.P, lc.prediction), 0
+            self.next_check = k + self.cfg.monitor_steps
         out.messages.append(("learner/status", self._status(k, t, "published", evaluations=lc.vi.evaluations,
                                                             residual=lc.vi.residual, message=lc.vi.stop_reason)))
         out.events.append(EventRecord(Severity.INFO if lc.vi.converged else Severity.WARNING,
                                       f"gains v{self.version} published: {lc.vi.stop_reason}"))
-        if self.cfg.monitor_steps > 0 and lc.prediction is not None:
-            self.watch, self.beyond = (lc.P, lc.prediction), 0
-            self.next_check = k + self.cfg.monitor_steps
 
     def _check(self, k: int, t: float, out: Outputs) -> None:
+        """One check of the release in flight, then a "checked" status naming the next (what a lockstep controller
+        waits for at this step)."""
+        said = self._check_value(k, t, out)
+        out.messages.append(("learner/status", self._status(k, t, "checked", message=said)))
+
+    def _check_value(self, k: int, t: float, out: Outputs) -> str:
         """The Bellman residual of the release in flight on the last monitor_steps steps; past the threshold twice
-        in a row, ask to re-learn."""
+        in a row, ask to re-learn. Returns what it found, in a few words."""
         assert self.watch is not None
         hold, n = self.cfg.hold, self.cfg.monitor_steps
         k1 = k - k % hold
@@ -160,19 +167,20 @@ class WindowLearner:
         self.next_check = k + n
         if self._missing(k0, k1):  # a lost exostate: this window cannot be checked, the next one will be
             out.notes.append(("value checks", "skipped"))
-            return
+            return "skipped: an exostate of the window is missing"
         try:
             window = self.fetch(k0, k1)
         except (LearningError, InvalidMessageError) as exc:
             out.events.append(EventRecord.warning(f"value function not checked at t = {t:.2f} s: {exc}"))
-            return
+            return "not checked: the estimator did not serve the window"
         P, prediction = self.watch
         residual = bellman_residual(trajectory(self.cfg, window, self._v(k0, k1)), P, prediction,
                                     np.array(self.cfg.R), self.cfg.interval_steps)
         out.notes.append(("value checks", "beyond" if residual > self.cfg.relearn_residual else "within"))
         self.beyond = self.beyond + 1 if residual > self.cfg.relearn_residual else 0
+        said = f"relative Bellman residual {residual:.3g} on steps {k0}..{k1}"
         if self.beyond < 2:
-            return
+            return said
         out.events.append(EventRecord.warning(
             f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains v{self.version} by "
             f"{100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} %) twice in a row; asking to re-learn",
@@ -181,8 +189,9 @@ class WindowLearner:
             answer = self.ask_relearn()
         except (LearningError, InvalidMessageError) as exc:
             out.events.append(EventRecord.warning(f"re-learn not asked: {exc}"))
-            return
+            return f"{said}; re-learn not asked"
         if answer.result == "accepted":
             self.watch = None  # the next release is watched instead
         else:
             out.events.append(EventRecord.warning(f"re-learn {answer.result}: {answer.reason}"))
+        return f"{said}; re-learn {answer.result}"

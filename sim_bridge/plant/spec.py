@@ -9,7 +9,7 @@ import numpy as np
 from msgspec import Meta
 
 from bus_schema.messages import Role
-from sim_bridge.faults import FaultSpec, WorldFaults
+from sim_bridge.faults import AnyWorldFault, WorldFaults
 from sim_bridge.model import OutputRegulationModel
 from sim_bridge.nonlinear import Orbit, TwoBodyPlant
 from sim_bridge.plant.core import Plant, PositionSensor
@@ -55,7 +55,7 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     realtime: bool
     wait_for: list[str]
     record_path: str = ""  # where to write the exact per-step record (t, x, v, u, latency) when the run ends
-    faults: list[FaultSpec] = msgspec.field(default_factory=list)  # world faults, applied in simulated time
+    faults: list[AnyWorldFault] = msgspec.field(default_factory=list)  # world faults, applied in simulated time
     fault_seed: int = 0
     start_timeout_s: float = 60.0
     command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error

@@ -13,7 +13,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from bus_schema.faults import BusFault, BusFaultPlan, BusFaults
+from bus_schema.faults import BusFaultPlan, BusFaults, MessageDelay, MessageGarbage, MessageLoss
 from bus_schema.messages import InvalidMessageError, Measurement, decode, encode
 from deploy.analysis.closed_loop import fly_mission, needs_bus
 from deploy.run.launcher import run_mission
@@ -27,9 +27,9 @@ BUS_SCENARIOS = [n for n in builtin_names() if n.startswith("fault-") and needs_
 
 
 def test_bus_faults_act_on_their_key_while_active_and_are_seeded():
-    plan = BusFaultPlan(faults=[BusFault("message_loss", key="sensor", at=1.0, duration=1.0, fraction=0.25),
-                                BusFault("message_garbage", key="estimate", at=0.0, fraction=1.0),
-                                BusFault("message_delay", key="exostate", at=0.0, delay_s=0.01, jitter_s=0.02)],
+    plan = BusFaultPlan(faults=[MessageLoss(key="sensor", at=1.0, duration=1.0, fraction=0.25),
+                                MessageGarbage(key="estimate", at=0.0, fraction=1.0),
+                                MessageDelay(key="exostate", at=0.0, delay_s=0.01, jitter_s=0.02)],
                         seed=3)
     payload = encode(Measurement(k=1, t=0.1, position=[1.0, 2.0, 3.0], thrust_prev=[0.0, 0.0, 0.0]))
     faults = BusFaults(plan, "plant")
@@ -189,8 +189,8 @@ def test_the_in_process_run_refuses_what_needs_the_bus():
 
 
 @pytest.mark.parametrize(("content", "message"), [
-    ('{"faults": [{"kind": "message_loss"}]}', "is invalid: Object missing required field `key`"),
-    ('{"faults": [{"kind": "meteor", "key": "sensor", "at": 0}]}', "not bus faults: meteor"),
+    ('{"faults": [{"kind": "message_loss"}]}', "is invalid: Object missing required field `fraction`"),
+    ('{"faults": [{"kind": "meteor", "key": "sensor", "at": 0}]}', "Invalid value 'meteor'"),
 ])
 def test_a_bad_bus_fault_file_ends_a_service_in_one_line_with_exit_2(tmp_path, content, message):
     cfg = tmp_path / "estimator.json"

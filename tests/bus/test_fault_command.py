@@ -1,10 +1,14 @@
 """`adpdock faults` through the real command on real processes: a passing and a failing scenario, the table, the
-exit codes."""
+exit codes, and the fault scenario's record equal to the in-process run's bit for bit."""
 
 from __future__ import annotations
 
 import json
 
+import numpy as np
+
+from deploy.analysis.closed_loop import fly_mission
+from deploy.scenario import load_scenario
 from tests.conftest import run_cli
 
 
@@ -25,6 +29,11 @@ def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
     assert not results[1]["passed"]
     failed = [e for e in results[1]["expectations"] if not e["passed"]]
     assert failed[0]["name"] == "SAFE within 0.6 s of the dropout" and "never SAFE" in failed[0]["observed"]
+    # the fault scenario flown on the bus is the in-process run of the same cores, bit for bit
+    record = np.load(next((tmp_path / "runs").glob("bias-240-*/record.npz")))
+    baseline = fly_mission(load_scenario(str(bias)))["log"]
+    np.testing.assert_array_equal(record["x"], baseline["x"])
+    np.testing.assert_array_equal(record["u"], baseline["u"])
 
 
 def test_adpdock_faults_usage_errors_exit_2():

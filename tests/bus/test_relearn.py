@@ -81,18 +81,21 @@ def test_an_operator_on_the_bus_is_answered_by_the_same_mode_machine(thrust_loss
     assert answers["relearn"].result == "temporarily_rejected" and "already open" in answers["relearn"].reason
 
 
-def test_the_in_process_runner_watches_and_relearns_like_the_bus(thrust_loss):
-    """The in-process runner flies the same window learner and controller cores: it sees the change at the same
-    check, re-learns, swaps within a second of the bus run (whose re-learn window starts where the controller is
-    when the learner's query arrives) and passes all four expectations. Before, it had no monitor and failed two."""
+def test_the_in_process_runner_watches_and_relearns_like_the_bus_bit_for_bit(thrust_loss):
+    """The in-process runner flies the same window learner and controller cores, and the lockstep controller
+    waits at each of the learner's value checks (check_k), so the re-learn the learner asks for opens at the same
+    step on the bus: the two records are equal bit for bit, the re-learned gains too, and all four expectations
+    pass. (Without that barrier the bus window opened wherever the controller was when the query came; before
+    the window learner was shared, the in-process run had no monitor and failed two expectations.)"""
     from deploy.analysis.closed_loop import fly_mission
 
     s, bus, _ = thrust_loss
     r = fly_mission(s)
     assert r["passed"] and len(r["expectations"]) == 4, r["expectations"]
+    record = np.load(Path(bus["run_dir"]) / "record.npz")
+    np.testing.assert_array_equal(record["x"], r["log"]["x"])
+    np.testing.assert_array_equal(record["u"], r["log"]["u"])
     rl, brl = r["relearn"], bus["relearn"]
     assert rl["versions"] == [1, 2] and rl["detected_at_s"] == brl["detected_at_s"]
-    assert abs(rl["swapped_at_s"] - brl["swapped_at_s"]) < 1.0
+    assert rl["swapped_at_s"] == brl["swapped_at_s"] and rl["K"] == brl["K"] and rl["L"] == brl["L"]
     assert rl["relative_errors"]["K"] < 0.01 and rl["relative_errors"]["L"] < 0.01
-    K, K_bus = np.array(r["K"]), np.array(brl["K"])  # the re-learned gains of two windows a few steps apart
-    assert np.linalg.norm(K - K_bus) / np.linalg.norm(K_bus) < 0.01

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from bus_schema.messages import EventCode, Exostate, Severity, StateEstimate
+from bus_schema.messages import EventCode, Exostate, LearnerStatus, Severity, StateEstimate
 from services.common.exploration import ExplorationSignal
 from services.controller.core import Controller, ControllerLimits, Gains, Mode, ModeMachine, Timing
 from services.controller.spec import LIMIT_PARAMS
@@ -259,10 +260,10 @@ def test_the_first_gains_take_over_at_once():
     np.testing.assert_allclose(m.step(130.0, x, P_OK, 130.0, V).u, -g.K @ x + g.L @ V)
 
 
-def realtime_controller(stale_s=0.5):
+def realtime_controller(stale_s=0.5, lockstep=False):
     limits = ControllerLimits(thrust_limit=0.05, stale_s=stale_s, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
-    timing = Timing(dt=0.01, hold=1, barrier_k=10_000, lockstep=False, relearn_window_s=10.0, barrier_timeout_s=1.0,
-                    telemetry_every=10)
+    timing = Timing(dt=0.01, hold=1, barrier_k=10_000, lockstep=lockstep, relearn_window_s=10.0,
+                    barrier_timeout_s=1.0, telemetry_every=10)
     eta = ExplorationSignal.sum_of_sines(axes=3, tones=2, band=(0.1, 1.0), peak=0.01, seed=1)
     return Controller(ModeMachine(limits, np.zeros((3, 6)), eta, q=3), timing, LIMIT_PARAMS)
 
@@ -324,3 +325,22 @@ def test_event_severity_is_typed_not_read_from_text():
     refused = m.offer_gains(good_gains(version=2, converged=False), 2.0)
     assert [(e.severity, e.code) for e in refused] == [(Severity.ERROR, EventCode.GAINS_REFUSED),
                                                        (Severity.ERROR, EventCode.MODE)]
+
+
+def test_lockstep_waits_at_the_learner_s_value_check_and_gives_way_after_the_timeout():
+    """The learner's status names the step of its next value check (check_k): a lockstep controller commands up
+    to it and waits there until the learner says it has checked (so a re-learn it asks for opens from that
+    step, as in one process); with no word for barrier_timeout_s it flies on and says so."""
+    ctl = realtime_controller(lockstep=True)
+    status = LearnerStatus(k=0, t=0.0, state="published", progress=1.0, evaluations=1, message="", check_k=3)
+    ctl.on_message("learner/status", status, 0.0)
+    assert [fly_to(ctl, k, now=0.0) for k in range(3)] == [[Mode.EXPLORE]] * 3
+    assert fly_to(ctl, 3, now=0.0) == []  # waits at the check
+    checked = msgspec.structs.replace(status, k=3, t=0.03, state="checked", check_k=6)
+    out = ctl.on_message("learner/status", checked, 0.1)
+    assert [m.k for name, m in out.messages if name == "cmd/thrust"] == [3]
+    assert [fly_to(ctl, k, now=0.2) for k in (4, 5)] == [[Mode.EXPLORE]] * 2
+    assert fly_to(ctl, 6, now=0.3) == []
+    late = exostate_only(ctl, 7, now=1.5)[1]  # no word within 1 s of waiting: fly on
+    assert any("gave no word within 1 s" in e.text for e in late.events)
+    assert [m.k for name, m in late.messages if name == "cmd/thrust"] == [6]

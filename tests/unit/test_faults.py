@@ -12,13 +12,25 @@ import pytest
 
 from deploy.scenario import ScenarioError, load_scenario
 from services.estimator.core import RelativeStateEstimator
-from sim_bridge.faults import FaultSpec, WorldFaults
+from sim_bridge.faults import (
+    AnyWorldFault,
+    MassChange,
+    MeanMotionError,
+    SensorBias,
+    SensorDropout,
+    SensorNoise,
+    SensorOutliers,
+    ThrustEfficiency,
+    ThrusterDead,
+    ThrusterStuck,
+    WorldFaults,
+)
 
 
 def test_sensor_faults_act_only_while_active():
     z = np.array([1.0, 2.0, 3.0])
-    w = WorldFaults([FaultSpec("sensor_dropout", at=1.0, duration=2.0),
-                     FaultSpec("sensor_bias", at=5.0, bias=(0.5, 0.0, -0.5))], sigma=0.01, seed=1)
+    w = WorldFaults([SensorDropout(at=1.0, duration=2.0),
+                     SensorBias(at=5.0, bias=(0.5, 0.0, -0.5))], sigma=0.01, seed=1)
     np.testing.assert_array_equal(w.measure(0.9, z), z)
     assert w.measure(1.0, z) is None and w.measure(2.99, z) is None
     np.testing.assert_array_equal(w.measure(3.0, z), z)
@@ -30,18 +42,18 @@ def test_a_fault_to_the_end_of_the_run_survives_the_configuration_file():
     """JSON has no infinity: "to the end" is no duration at all, and a service's configuration keeps it."""
     import msgspec
 
-    spec = FaultSpec("sensor_bias", at=5.0, bias=(0.5, 0.0, 0.0))
-    back = msgspec.json.decode(msgspec.json.encode(spec), type=FaultSpec)
+    spec = SensorBias(at=5.0, bias=(0.5, 0.0, 0.0))
+    back = msgspec.json.decode(msgspec.json.encode(spec), type=AnyWorldFault)
     assert back == spec and back.duration is None and back.active(1e9)
 
 
 def test_outliers_and_noise_have_their_rate_and_size():
     z = np.zeros(3)
-    w = WorldFaults([FaultSpec("sensor_outliers", at=0.0, rate=0.1, magnitude=2.0)], sigma=0.01, seed=3)
+    w = WorldFaults([SensorOutliers(at=0.0, rate=0.1, magnitude=2.0)], sigma=0.01, seed=3)
     offsets = np.array([np.linalg.norm(w.measure(1.0, z)) for _ in range(20000)])
     hits = offsets > 0
     assert abs(hits.mean() - 0.1) < 0.01 and np.allclose(offsets[hits], 2.0)
-    noisy = WorldFaults([FaultSpec("sensor_noise", at=0.0, factor=3.0)], sigma=0.01, seed=4)
+    noisy = WorldFaults([SensorNoise(at=0.0, factor=3.0)], sigma=0.01, seed=4)
     extra = np.array([noisy.measure(1.0, z) for _ in range(20000)])
     # the sensor's own σ plus this: the total is factor·σ, so the added part has σ·√(factor² − 1)
     assert extra.std() == pytest.approx(0.01 * math.sqrt(8.0), rel=0.03)
@@ -49,14 +61,14 @@ def test_outliers_and_noise_have_their_rate_and_size():
 
 def test_thruster_faults_change_what_is_applied():
     u = np.array([0.01, -0.02, 0.03])
-    w = WorldFaults([FaultSpec("thruster_stuck", at=0.0, duration=1.0, axis=1, value=0.05),
-                     FaultSpec("thruster_dead", at=2.0, duration=1.0, axis=2),
-                     FaultSpec("thrust_efficiency", at=4.0, axis=0, efficiency=0.7)], sigma=0.0, seed=0)
+    w = WorldFaults([ThrusterStuck(at=0.0, duration=1.0, axis=1, value=0.05),
+                     ThrusterDead(at=2.0, duration=1.0, axis=2),
+                     ThrustEfficiency(at=4.0, axis=0, efficiency=0.7)], sigma=0.0, seed=0)
     np.testing.assert_allclose(w.actuate(0.5, u), [0.01, 0.05, 0.03])
     np.testing.assert_allclose(w.actuate(2.5, u), [0.01, -0.02, 0.0])
     np.testing.assert_allclose(w.actuate(4.5, u), [0.007, -0.02, 0.03])
     np.testing.assert_array_equal(w.actuate(1.5, u), u)
-    heavier = WorldFaults([FaultSpec("mass_change", at=1.0, ratio=1.25)], sigma=0.0, seed=0)
+    heavier = WorldFaults([MassChange(at=1.0, ratio=1.25)], sigma=0.0, seed=0)
     np.testing.assert_array_equal(heavier.actuate(0.5, u), u)
     np.testing.assert_allclose(heavier.actuate(1.5, u), u / 1.25)
 
@@ -70,7 +82,7 @@ def test_a_mean_motion_error_changes_the_plant_s_dynamics_from_its_time_on():
     from sim_bridge.plant.spec import change_dynamics
 
     s = load_scenario("docking")
-    shifted = replace(s, faults=(FaultSpec("mean_motion_error", at=1.0, ratio=1.2),))
+    shifted = replace(s, faults=(MeanMotionError(at=1.0, ratio=1.2),))
     cfg = service_configs(shifted, steps=300).plant
     assert cfg.dynamics_changes == [(1.0, s.model(1.2).A.tolist())]
     nominal, _, _ = build_plant(service_configs(s, steps=300).plant)
