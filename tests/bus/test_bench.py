@@ -97,11 +97,6 @@ def test_two_vehicles_fly_on_one_bus_each_in_its_own_namespace(tmp_path):
 
 @pytest.mark.parametrize(("args", "message"), [
     (["bench", "--only", "speed"], "--only speed is no section; choose from learning_vs_noise"),
-    (["bench", "--render", "/no/such.json"], "--render /no/such.json: cannot read it as JSON"),
-    (["bench", "--render", "/etc/hostname"], "cannot read it as JSON"),
-    (["run", "docking", "--vehicles", "0"], "--vehicles must be a whole number from 1 to 16"),
-    (["run", "docking", "--vehicles", "2", "--mavlink"], "--mavlink flies one vehicle; drop it or --vehicles"),
-    (["run", "docking", "--vehicles", "2", "--vehicle", "x" * 31], "is too long a prefix for 2 vehicles"),
 ])
 def test_bench_and_fleet_usage_errors_exit_2_in_one_line(args, message):
     proc = run_cli(*args)

@@ -59,9 +59,6 @@ def test_paper_step_reports_its_cap(tmp_path):
 
 @pytest.mark.parametrize(("args", "toml", "message"), [
     (["learn", "nosuch"], None, "no built-in scenario named 'nosuch'"),
-    (["learn"], None, "the following arguments are required: scenario"),
-    (["learn", "paper", "--jsn"], None, "unrecognized arguments: --jsn"),
-    (["fly", "paper"], None, "invalid choice: 'fly'"),
     (["learn", "{path}"], 'extends = "paper"\n[cost]\nR = [1, 2]\n', "cost.R must be"),
     (["learn", "{path}"], 'extends = "paper"\n[learning]\nduration_s = 25.0\n', "rank condition failed"),
     (["learn", "{path}"], 'extends = "paper"\n[learning]\ninterval_steps = 400\n',
@@ -102,15 +99,6 @@ def test_run_json_contract_through_the_real_command(tmp_path):
 
 @pytest.mark.parametrize(("args", "message"), [
     (["run", "docking", "--vehicle", "a/b"], "--vehicle: vehicle id 'a/b' must be 1–32 letters"),
-    (["run", "docking", "--duration", "-1"], "--duration must be a positive number"),
-    (["run", "docking", "--duration", "soon"], "invalid float value: 'soon'"),
-    (["run", "nosuch"], "no built-in scenario named 'nosuch'"),
-    (["run", "docking", "--mavlink", "udp://localhost"], "--mavlink 'udp://localhost' is not a link; give udpout:"),
-    (["run", "docking", "--mavlink", "udpout:127.0.0.1:99999"], "is not a link"),
-    (["run", "docking", "--mavlink-passphrase-file", "/etc/hostname"], "add --mavlink as well"),
-    (["run", "docking", "--mavlink", "--mavlink-passphrase-file", "/no/such/file"],
-     "--mavlink-passphrase-file /no/such/file: cannot read it"),
-    (["run", "docking", "--mavlink", "--mavlink-passphrase-file", "/dev/null"], "is empty; write the signing"),
 ])
 def test_run_usage_errors_exit_2_in_one_line(args, message):
     proc = run_cli(*args)

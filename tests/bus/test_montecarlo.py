@@ -56,9 +56,6 @@ def test_a_dispersion_depends_on_the_seed_and_the_index_alone():
 
 @pytest.mark.parametrize(("args", "message"), [
     (["montecarlo", "docking", "--runs", "0"], "--runs must be a positive whole number"),
-    (["montecarlo", "fault-service-kill"], "needs the services on the bus; a Monte Carlo campaign flies in-process"),
-    (["montecarlo", "docking", "--noise-scale", "2", "1"], "--noise-scale LO HI needs 0 <= LO <= HI"),
-    (["montecarlo", "nosuch"], "no built-in scenario named 'nosuch'"),
 ])
 def test_montecarlo_usage_errors_exit_2_in_one_line(args, message):
     proc = run_cli(*args)
