@@ -84,8 +84,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.learning.sample_rate_hz))
     plant = PlantConfig(
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
-        F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor_sigma=s.sensor.sigma,
-        sensor_every=s.sensor_every, sensor_seed=s.sensor.seed, steps=steps, realtime=realtime,
+        F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor=s.sensor,
+        sensor_every=s.sensor_every, steps=steps, realtime=realtime,
         faults=[f for f in s.faults if isinstance(f, WorldFault)], fault_seed=s.sensor.seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
@@ -101,18 +101,14 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     lrn = s.learning
     learner = LearnerConfig(
         dt=s.dt, hold=lrn.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),
-        R=s.R.tolist(), Qbar=s.Qbar.tolist(), Rbar=s.Rbar.tolist(), P0=s.P0.tolist(),
-        interval_steps=lrn.interval_steps, threshold=lrn.threshold, step=lrn.step, reset_bound=lrn.reset_bound,
-        max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm, pi_max_iterations=lrn.pi_max_iterations,
-        history=history,
-        monitor_steps=round(lrn.monitor_s * lrn.sample_rate_hz) // lrn.samples_per_command * lrn.samples_per_command,
-        relearn_residual=lrn.relearn_residual)
+        R=s.R.tolist(), Qbar=s.Qbar.tolist(), Rbar=s.Rbar.tolist(), P0=s.P0.tolist(), history=history, settings=lrn,
+        monitor_steps=round(lrn.monitor_s * lrn.sample_rate_hz) // lrn.samples_per_command * lrn.samples_per_command)
     params = ParamsConfig(params=[(p.name, p.value, p.minimum, p.maximum) for p in parameter_specs(s)])
     bridge = None
     if mavlink_url:
-        bridge = BridgeConfig(url=mavlink_url, system_id=s.mavlink.system_id, length_m=s.units.length_m,
+        bridge = BridgeConfig(url=mavlink_url, settings=s.mavlink, length_m=s.units.length_m,
                               C=model.C.tolist(), F=model.F.tolist(), services=["plant", *FLIGHT_SERVICES],
-                              position_rate_hz=s.mavlink.position_rate_hz, tlog_path="",
+                              tlog_path="",
                               signing_passphrase_file=signing_passphrase_file)
     recorder = RecorderConfig(path=recording_path, scenario=scenario_json(s)) if recording_path else None
     return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder)

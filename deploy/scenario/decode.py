@@ -122,11 +122,10 @@ def decode(prefix: str, table: dict[str, Any], cls: type, docs: str | None = Non
             array(f"{prefix}{name}", x, info[name])
     try:
         return msgspec.convert(table, cls)
-    except msgspec.ValidationError as exc:  # only a "matrix" field can get here
+    except msgspec.ValidationError as exc:  # only a "matrix" field can get here: its type is its form
         name = str(exc).rpartition("$.")[2].rstrip("`").split(".")[0].split("[")[0]
-        key = f"{prefix}{name}"
-        raise fail(key, table.get(name), "what its documentation says", doc(info[name]) if name in info
-                   else str(exc)) from None
+        form = doc(info[name]) if name in info else str(exc)
+        raise ScenarioError(f"{prefix}{name} must be {form}; got {table.get(name)!r}") from None
 
 
 def array(key: str, x: Any, field: mi.Field) -> Array:

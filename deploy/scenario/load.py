@@ -283,7 +283,7 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         name=name, description=str(flat.get("description", "")), **sec, E=E, D=D, F=F,
         v0=vector("exosystem.initial_state", exo.initial_state, KEYS["exosystem.initial_state"], length=E.shape[0]),
         x0=np.array(sec["plant"].initial_state),
-        **{name: _array("cost", cost, name) for name in ("Q", "R", "Qbar", "Rbar")},
+        **{w: _array("cost", cost, w) for w in ("Q", "R", "Qbar", "Rbar")},
         initial_gain=_array("exploration", sec["exploration"], "initial_gain"), P0=_array("learning", lrn, "P0"),
         faults=entries.faults(flat.get("faults", [])),
         table=flat,

@@ -44,7 +44,7 @@ class Exosystem(Section):
     frequencies: Annotated[list[Annotated[float, Meta(ge=0)]], Meta(
         description="rad/s; E = bdiag([[0, ω], [−ω, 0]]) with one block per frequency")]
     initial_state: Annotated[list[float], Meta(description="v(0), q numbers", extra=MATRIX)]
-    E: Annotated[list[list[float]] | None, Meta(description="optional q×q matrix given whole; replaces "
+    E: Annotated[list[list[float]] | None, Meta(description="a q×q matrix given whole (optional): it replaces "
                                                             "exosystem.frequencies", extra=MATRIX)] = None
 
 

@@ -66,35 +66,29 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     hold: int
     k0: int
     k1: int
-    C: list[list[float]]
+    C: list[list[float]]  # the tracking error is e = Cx + Fv: what tracking means, not the plant
     F: list[list[float]]
     Q: list[list[float]]
     R: list[list[float]]
     Qbar: list[list[float]]
     Rbar: list[list[float]]
     P0: list[list[float]]
-    interval_steps: int
-    threshold: float
-    step: str
-    reset_bound: float
-    max_evaluations: int
-    algorithm: str
-    pi_max_iterations: int
     history: int  # exostate steps kept for windows an operator may still open (the estimator keeps as many)
+    settings: LearningSettings  # the scenario's [learning] section (LRN_THRESHOLD tunes its threshold)
     query_timeout_s: float = 30.0
     gains_path: str = ""  # the last release, kept across a restart ("" keeps nothing)
     monitor_steps: int = 0  # after a release, check the value function on each this many fresh steps (0: never)
-    relearn_residual: float = 0.005  # the relative Bellman residual beyond which (twice running) it asks to re-learn
 
 
 def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
     """Algorithm 2 with the learner's settings: the one place they meet the core (bus, in-process, adpdock learn)."""
     m = {name: np.array(getattr(cfg, name)) for name in ("C", "F", "Q", "R", "Qbar", "Rbar", "P0")}
+    lrn = cfg.settings
     return value_iteration_from_data(
         traj, C=m["C"], F=m["F"], Q=m["Q"], R=m["R"], Qbar=m["Qbar"], Rbar=m["Rbar"],
-        interval_steps=cfg.interval_steps, P0=m["P0"], threshold=cfg.threshold, step=cfg.step,
-        reset_bound=cfg.reset_bound, max_evaluations=cfg.max_evaluations, algorithm=cfg.algorithm,
-        pi_max_iterations=cfg.pi_max_iterations, callback=callback)
+        interval_steps=lrn.interval_steps, P0=m["P0"], threshold=lrn.threshold, step=lrn.step,
+        reset_bound=lrn.reset_bound, max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm,
+        pi_max_iterations=lrn.pi_max_iterations, callback=callback)
 
 
 def trajectory(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> Trajectory:
@@ -110,4 +104,5 @@ def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, 
     """The gains release of a learned controller over ``window``."""
     return GainSet(k=k, t=t, version=version, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
                    P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
-                   window_k0=window[0], window_k1=window[1], algorithm=cfg.algorithm, converged=lc.vi.converged)
+                   window_k0=window[0], window_k1=window[1], algorithm=cfg.settings.algorithm,
+                   converged=lc.vi.converged)

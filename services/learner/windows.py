@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import msgspec
 import numpy as np
 
 from bus_schema.messages import (
@@ -60,7 +61,8 @@ class WindowLearner:
         self.window, self.done = (g.window_k0, g.window_k1), True
 
     def apply_params(self, values: dict[str, float]) -> None:
-        self.cfg.threshold = values.get("LRN_THRESHOLD", self.cfg.threshold)  # read when a window is learned
+        if "LRN_THRESHOLD" in values:  # read when a window is learned
+            self.cfg.settings = msgspec.structs.replace(self.cfg.settings, threshold=values["LRN_THRESHOLD"])
 
     def on_request(self, req: RelearnRequest) -> Outputs:
         """A re-learn (the operator's, or its own through the controller): a new window replaces the open one."""
@@ -175,15 +177,16 @@ class WindowLearner:
             return "not checked: the estimator did not serve the window"
         P, prediction = self.watch
         residual = bellman_residual(trajectory(self.cfg, window, self._v(k0, k1)), P, prediction,
-                                    np.array(self.cfg.R), self.cfg.interval_steps)
-        out.notes.append(("value checks", "beyond" if residual > self.cfg.relearn_residual else "within"))
-        self.beyond = self.beyond + 1 if residual > self.cfg.relearn_residual else 0
+                                    np.array(self.cfg.R), self.cfg.settings.interval_steps)
+        out.notes.append(("value checks", "beyond" if residual > self.cfg.settings.relearn_residual else "within"))
+        self.beyond = self.beyond + 1 if residual > self.cfg.settings.relearn_residual else 0
         said = f"relative Bellman residual {residual:.3g} on steps {k0}..{k1}"
         if self.beyond < 2:
             return said
+        limit = self.cfg.settings.relearn_residual
         out.events.append(EventRecord.warning(
             f"plant change detected at t = {t:.2f} s: fresh data miss the value function of gains v{self.version} by "
-            f"{100 * residual:.1f} % (limit {100 * self.cfg.relearn_residual:g} %) twice in a row; asking to re-learn",
+            f"{100 * residual:.1f} % (limit {100 * limit:g} %) twice in a row; asking to re-learn",
             EventCode.PLANT_CHANGE, self.version))
         try:
             answer = self.ask_relearn()

@@ -121,7 +121,7 @@ class Bridge:
         self.C, self.F = np.array(cfg.C), np.array(cfg.F)
         try:
             resolve(cfg.url)
-            self.link = mavutil.mavlink_connection(cfg.url, source_system=cfg.system_id, source_component=1,
+            self.link = mavutil.mavlink_connection(cfg.url, source_system=cfg.settings.system_id, source_component=1,
                                                    autoreconnect=True)
             key = None
             if cfg.signing_passphrase_file:
@@ -178,7 +178,7 @@ class Bridge:
             self.send(core.sys_status(tuple(self.cfg.services), view.healthy(), mode, view.invalid_total(),
                                       link_errors))
         with view.lock:
-            rate = view.params.get("MAV_POS_HZ", self.cfg.position_rate_hz)
+            rate = view.params.get("MAV_POS_HZ", self.cfg.settings.position_rate_hz)
         if now >= self.next_position:
             self.next_position = now + 1.0 / rate
             self.send_telemetry()
@@ -219,7 +219,7 @@ class Bridge:
             return
         self.bump(f"received_{kind}")
         target = getattr(msg, "target_system", None)
-        if target not in (None, 0, self.cfg.system_id):
+        if target not in (None, 0, self.cfg.settings.system_id):
             return  # for another vehicle on the same link
         if kind == "TIMESYNC" and msg.tc1 == 0:
             self.send(mavlink.MAVLink_timesync_message(tc1=time.time_ns(), ts1=msg.ts1))
@@ -295,7 +295,7 @@ class Bridge:
                                                       target_system=msg.get_srcSystem(),
                                                       target_component=msg.get_srcComponent()))
         if action.kind == "autopilot_version":
-            self.send(core.autopilot_version(self.cfg.system_id))
+            self.send(core.autopilot_version(self.cfg.settings.system_id))
 
     # -- the loop ----------------------------------------------------------------------------------------
     def serve(self) -> None:
@@ -314,8 +314,6 @@ class Bridge:
 
 def run(args) -> int:
     cfg: BridgeConfig = load_config(args.config, BridgeConfig)
-    if not 1 <= cfg.system_id <= 255:
-        raise ValueError(f"system_id {cfg.system_id} must be 1…255")
     view = BusView()
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         for stream, kind, attr in (("telemetry", ControllerTelemetry, "telemetry"),

@@ -30,11 +30,10 @@ ROLE = Role(subscribes=("telemetry", "controller/mode", "learner/status", "event
 
 class BridgeConfig(msgspec.Struct, forbid_unknown_fields=True):
     url: str  # the MAVLink link: udpout:HOST:PORT (the ground tool listens), udpin:..., tcp:..., a serial port
-    system_id: int
+    settings: MavlinkSettings  # the scenario's [mavlink] section: system id, telemetry rate (MAV_POS_HZ)
     length_m: float  # metres per scenario length unit
     C: list[list[float]]  # the tracking error is ê = C x̂ + F v
     F: list[list[float]]
     services: list[str]  # the services of this deployment, for SYS_STATUS
-    position_rate_hz: float
     tlog_path: str
     signing_passphrase_file: str = ""  # MAVProxy-compatible: the key is sha256(passphrase)

@@ -48,9 +48,8 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     dt: float
     x0: list[float]
     v0: list[float]
-    sensor_sigma: float
-    sensor_every: int
-    sensor_seed: int
+    sensor: SensorSettings  # the scenario's [sensor] section
+    sensor_every: int  # plant steps per measurement (the sample rate over sensor.rate_hz)
     steps: int
     realtime: bool
     wait_for: list[str]
@@ -78,5 +77,5 @@ def build(cfg: PlantConfig) -> tuple[Plant | TwoBodyPlant, PositionSensor, World
     plant = (TwoBodyPlant(model, Orbit(*cfg.orbit), cfg.dt, np.array(cfg.x0), np.array(cfg.v0)) if cfg.orbit
              else Plant(model, cfg.dt, np.array(cfg.x0), np.array(cfg.v0)))
     return (plant,
-            PositionSensor(cfg.sensor_sigma, cfg.sensor_every, cfg.sensor_seed),
-            WorldFaults(cfg.faults, cfg.sensor_sigma, cfg.fault_seed))
+            PositionSensor(cfg.sensor.sigma, cfg.sensor_every, cfg.sensor.seed),
+            WorldFaults(cfg.faults, cfg.sensor.sigma, cfg.fault_seed))

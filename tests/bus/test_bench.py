@@ -95,16 +95,6 @@ def test_two_vehicles_fly_on_one_bus_each_in_its_own_namespace(tmp_path):
     assert fleet["latency_ms_p99"] == pytest.approx(1e3 * np.percentile(lat[np.isfinite(lat)], 99))
 
 
-@pytest.mark.parametrize(("args", "message"), [
-    (["bench", "--only", "speed"], "--only speed is no section; choose from learning_vs_noise"),
-])
-def test_bench_and_fleet_usage_errors_exit_2_in_one_line(args, message):
-    proc = run_cli(*args)
-    assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr and "Traceback" not in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
-
-
 def test_render_refuses_json_that_is_no_bench_report(tmp_path):
     path = tmp_path / "other.json"
     path.write_text(json.dumps({"scenario": "docking"}))

@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -26,7 +27,7 @@ from bus_schema.messages import Truth
 from bus_schema.runtime import BusConfig, Node
 from deploy.run.processes import free_port
 from deploy.scenario import load_scenario
-from deploy.scenario.configs import service_configs
+from deploy.scenario.configs import PARAMS, service_configs
 from tests.support import ServiceProcess, alive, fly, wait_until
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
@@ -121,7 +122,7 @@ def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavprox
     truth: list[Truth] = []
     try:
         gcs.wait_for(r"Detected vehicle 1:1", timeout_s=60)
-        gcs.wait_for(r"Received 9 parameters")
+        gcs.wait_for(rf"Received {len(PARAMS)} parameters")
         gcs.wait_for(r"AP: \[controller\] mode STANDBY -> EXPLORE")
         with Node("clock", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{hub}",)), quiet=True) as clock:
             clock.subscribe("truth", Truth, truth.append)
@@ -211,7 +212,7 @@ def test_with_signing_only_signed_commands_are_taken(tmp_path):
             wait_until(lambda: truth and truth[-1].t > 1.0, 60, "the run under way")
         gcs = MAVProxy(port, tmp_path)
         gcs.wait_for(r"Detected vehicle 1:1", timeout_s=30)
-        gcs.wait_for(r"Received 9 parameters")
+        gcs.wait_for(rf"Received {len(PARAMS)} parameters")
         mark = gcs.send("long DO_SET_MODE 1 3")
         gcs.wait_for(r"AP: dropped COMMAND_LONG without a valid signature", mark)
         gcs.send("signing key another-passphrase")
@@ -279,7 +280,7 @@ def test_protocol_details_with_a_raw_ground_station(tmp_path):
     hub = f"tcp/127.0.0.1:{free_port()}"
     cfgs = service_configs(load_scenario("docking"), steps=100, mavlink_url=f"udpout:127.0.0.1:{port}")
     cfgs.mavlink_bridge.tlog_path = str(tmp_path / "bridge.tlog")
-    cfgs.mavlink_bridge.system_id = 42
+    cfgs.mavlink_bridge.settings = msgspec.structs.replace(cfgs.mavlink_bridge.settings, system_id=42)
     store = ServiceProcess("services.params", cfgs.params, tmp_path, hub)
     bridge = ServiceProcess("services.mavlink_bridge", cfgs.mavlink_bridge, tmp_path, hub)
 
@@ -300,10 +301,11 @@ def test_protocol_details_with_a_raw_ground_station(tmp_path):
             mav.param_request_list_send(42, 1)
             return {m.param_id: m for m in ground.drain("PARAM_VALUE")}
 
-        wait_until(lambda: len(params()) == 9, 20, "the parameter list (the store may start after the bridge)")
+        wait_until(lambda: len(params()) == len(PARAMS), 20,
+                   "the parameter list (the store may start after the bridge)")
         table = params()
-        assert {m.param_count for m in table.values()} == {9}
-        assert sorted(m.param_index for m in table.values()) == list(range(9))
+        assert {m.param_count for m in table.values()} == {len(PARAMS)}
+        assert sorted(m.param_index for m in table.values()) == list(range(len(PARAMS)))
         mav.param_request_read_send(42, 1, b"EXP_AMP", -1)
         m = ground.expect("PARAM_VALUE", condition=lambda m: m.param_id == "EXP_AMP")
         assert m.param_value == pytest.approx(0.04) and m.param_index == table["EXP_AMP"].param_index

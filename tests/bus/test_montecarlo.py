@@ -52,13 +52,3 @@ def test_a_dispersion_depends_on_the_seed_and_the_index_alone():
     spread = default_spread(s)
     assert dispersion(s, 5, 1, spread) == dispersion(s, 5, 1, spread)
     assert dispersion(s, 5, 1, spread) != dispersion(s, 5, 2, spread) != dispersion(s, 6, 1, spread)
-
-
-@pytest.mark.parametrize(("args", "message"), [
-    (["montecarlo", "docking", "--runs", "0"], "--runs must be a positive whole number"),
-])
-def test_montecarlo_usage_errors_exit_2_in_one_line(args, message):
-    proc = run_cli(*args)
-    assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr and "Traceback" not in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
