@@ -33,6 +33,7 @@ from bus_schema.messages import (
     RelearnRequest,
     StateEstimate,
 )
+from deploy.analysis.fidelity import fidelity
 from deploy.scenario import Scenario, changed_model
 from deploy.scenario.configs import service_configs
 from deploy.scenario.expectations import RunFacts, evaluate
@@ -237,7 +238,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     releases = [release_gains(g) for g in log.releases]
     K, L = releases[-1][1:] if releases else (None, None)
     docking = docking_summary(s, arrays)
-    return {"scenario": s.name, **gains_report(K, L, best),
+    return {"scenario": s.name, **gains_report(K, L, best), "fidelity": fidelity(s, K, L, learner.learned_from),
             **({"relearn": relearn_report(s, releases, *relearn_times(log.events))}
                if s.learning.monitor_s > 0 else {}),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},

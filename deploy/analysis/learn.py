@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from deploy.analysis.fidelity import fidelity
 from deploy.scenario import Scenario, ScenarioError
 from deploy.scenario.configs import exploration_signal, service_configs
 from numerics.metrics import max_abs, relative_error
@@ -71,6 +72,7 @@ class LearnOutcome:
     best: Optimum
     model_vi: ViResult
     elapsed_s: float
+    window: Trajectory  # what was learned from
 
     def as_json(self) -> dict[str, Any]:
         """The ``adpdock learn --json`` object."""
@@ -101,6 +103,7 @@ class LearnOutcome:
             "errors": {"K": max_abs(lc.K, best.K), "L": max_abs(lc.L, best.L), "P": max_abs(lc.P, best.P)},
             "relative_errors": {"K": relative_error(lc.K, best.K), "L": relative_error(lc.L, best.L),
                                 "P": relative_error(lc.P, best.P)},
+            "fidelity": fidelity(self.scenario, lc.K, lc.L, self.window),
             "elapsed_s": self.elapsed_s,
         }
 
@@ -122,4 +125,4 @@ def learn(s: Scenario, callback: ViCallback | None = None,
         learned = learn_from(s, traj, callback)
     except LearningError as exc:
         raise ScenarioError(f"scenario {s.name}: {exc}") from exc
-    return LearnOutcome(s, learned, best, model_vi, time.perf_counter() - start)
+    return LearnOutcome(s, learned, best, model_vi, time.perf_counter() - start, traj)

@@ -63,7 +63,8 @@ def fly_one(table_json: str, changes: dict[str, Any]) -> dict[str, Any]:
     rel = r["relative_errors"]
     return {"success": bool(r["docked"] and r["passed"]), "docked": r["docked"], "docked_at_s": r["docked_at_s"],
             "gain_error": None if rel is None else max(rel["K"], rel["L"]),
-            "relative_errors": rel, "final_error": r["final_tracking_error"], "delta_v": r["delta_v"],
+            "relative_errors": rel, "fidelity": r["fidelity"], "final_error": r["final_tracking_error"],
+            "delta_v": r["delta_v"],
             "mode": r["mode"], "wall_s": time.perf_counter() - start}
 
 

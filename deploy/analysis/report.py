@@ -26,11 +26,14 @@ import numpy as np
 
 from bus_schema.messages import Event
 from deploy.analysis.closed_loop import docking_summary, relearn_report, relearn_times
+from deploy.analysis.fidelity import CONTROLLERS, fidelity
 from deploy.analysis.figures import figures, length_unit
 from deploy.scenario import Scenario, ScenarioError, scenario_from_json
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
 from services.common.persist import reload_gains
+from services.learner.core import Trajectory
+from services.learner.spec import load_window
 from sim_bridge.faults import PLANT_CHANGES
 from sim_bridge.oracle import optimum
 
@@ -62,6 +65,7 @@ class RunData:
     traces: list[Trace] = field(default_factory=list)
     releases: list[tuple[int, Array, Array]] = field(default_factory=list)  # every release: (version, K, L)
     events: list[Event] = field(default_factory=list)
+    window: Trajectory | None = None  # what the last release was learned on (run folder only)
 
     @property
     def K(self) -> Array | None:
@@ -71,6 +75,9 @@ class RunData:
     @property
     def L(self) -> Array | None:
         return self.releases[-1][2] if self.releases else None
+
+
+FIDELITY_COLUMNS = ("K_rel_fro", "L_rel_fro", "K_worst_entry", "L_worst_entry", "cost", "suboptimality")
 
 
 class ReportError(ScenarioError):
@@ -108,6 +115,7 @@ def load_run_dir(folder: Path) -> RunData:
         data.releases = [] if gains is None else [_release(msgspec.to_builtins(gains))]
     if (folder / "events.json").is_file():
         data.events = msgspec.json.decode((folder / "events.json").read_bytes(), type=list[Event])
+    data.window = load_window(str(folder / "window.npz"))
     return data
 
 
@@ -209,6 +217,20 @@ def _matrix_html(M: list[list[float]] | None) -> str:
     return f"<table class='m'>{body}</table>"
 
 
+def _fidelity_rows(fid: dict[str, Any]) -> str:
+    """The fidelity table's rows: a controller's figures, or why it has none."""
+    width = len(FIDELITY_COLUMNS)
+    if "optimum" in fid["why"]:
+        return f"<tr><td colspan='{width + 1}'>no optimum to judge by: {html.escape(fid['why']['optimum'])}</td></tr>"
+    rows = []
+    for name in CONTROLLERS:
+        e = fid[name]
+        cells = ("".join(f"<td>{_number(e[c])}</td>" for c in FIDELITY_COLUMNS) if e is not None
+                 else f"<td colspan='{width}'>{html.escape(fid['why'][name])}</td>")
+        rows.append(f"<tr><th>{name}</th>{cells}</tr>")
+    return "".join(rows)
+
+
 def write_report(data: RunData, out_dir: Path) -> Path:
     """The PNGs and report.html (which embeds them) in ``out_dir``; returns the HTML's path."""
     import matplotlib.pyplot as plt
@@ -235,6 +257,7 @@ def write_report(data: RunData, out_dir: Path) -> Path:
         f"<tr><th>{name}</th><td>{_matrix_html(r['learned'])}</td><td>{_matrix_html(r['oracle'])}</td>"
         f"<td>{_number(r['max_abs_error'])}</td><td>{_number(r['relative_error'])}</td></tr>"
         for name, r in table.items())
+    fid_rows = _fidelity_rows(fidelity(s, data.K, data.L, data.window))
     relearn = ""
     if len(data.releases) > 1 or any(f.kind in PLANT_CHANGES for f in s.faults):
         rl = relearn_report(s, data.releases, *relearn_times(data.events))
@@ -260,6 +283,12 @@ table.m td{{border:none;font-family:monospace}} figcaption{{color:#444;margin-bo
 <h2>Learned gains against the oracle (model-based optimum)</h2>
 <table><tr><th></th><th>learned</th><th>oracle</th><th>max |learned − oracle|</th><th>relative error</th></tr>
 {gain_rows}</table>
+<h2>What learning bought: the learned gains beside gains designed without learning</h2>
+<p>Each against the optimum of the plant as flown (plant changes included): relative Frobenius error, the worst
+relative error over the entries at least 1 % of the largest, and what the gains cost on that plant.
+<i>no_model</i>: a double integrator's optimum; <i>nominal</i>: the nominal model's; <i>identified</i>: least
+squares on the learner's own window, then the ARE and the regulator equations.</p>
+<table><tr><th></th>{''.join(f"<th>{c}</th>" for c in FIDELITY_COLUMNS)}</tr>{fid_rows}</table>
 {relearn}
 <h2>Figures</h2>
 {''.join(sections)}

@@ -24,9 +24,11 @@ from deploy.analysis.closed_loop import (
     release_gains,
     truth_report,
 )
+from deploy.analysis.fidelity import fidelity
 from deploy.run.processes import ProcessGroup, counts_file, service_counts
 from deploy.scenario import Scenario
 from deploy.scenario.expectations import RunFacts
+from services.learner.spec import load_window
 from services.recorder.spec import recording_files
 from sim_bridge.oracle import optimum
 
@@ -161,6 +163,7 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
     return {
         "scenario": s.name,
         **gains_report(K, L, best),
+        "fidelity": fidelity(s, K, L, load_window(str(run_dir / "window.npz"))),
         **({"relearn": _relearn(s, tm)} if s.learning.monitor_s > 0 else {}),
         **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},

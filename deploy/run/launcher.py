@@ -147,6 +147,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         cfgs.plant.command_timeout_s = command_timeout_s
     cfgs.params.persist_path = str(run_dir / "params-table.json")  # params.json is its configuration
     cfgs.learner.gains_path = cfgs.controller.gains_path = str(run_dir / "gains.json")  # survives restarts
+    cfgs.learner.window_path = str(run_dir / "window.npz")  # what the last release was learned on (fidelity)
     if cfgs.mavlink_bridge is not None:
         cfgs.mavlink_bridge.tlog_path = str(run_dir / "mavlink.tlog")
     services = tuple(cfgs.as_dict())  # start order: the plant last

@@ -40,7 +40,7 @@ from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config,
 from services.common.params import ParamsFollower
 from services.common.persist import reload_gains, save_gains
 from services.learner.core import LearningError
-from services.learner.spec import ROLE, SERVICE, LearnerConfig
+from services.learner.spec import ROLE, SERVICE, LearnerConfig, save_window
 from services.learner.windows import WindowLearner
 
 
@@ -86,13 +86,19 @@ class LearnerNode:
             raise LearningError(str(exc)) from None
 
     def emit(self, out: Outputs) -> None:
-        """Persist a release before it is published (what is flown is on disk), log refusals, then publish."""
+        """Persist a release (and the window it was learned on) before it is published: what is flown is on
+        disk. Then log refusals and publish."""
         for stream, msg in out.messages:
             if stream == "gains" and self.cfg.gains_path:
                 try:
                     save_gains(self.cfg.gains_path, msg)
                 except OSError as exc:
                     out.events.append(EventRecord.warning(f"gains v{msg.version} not persisted: {exc.strerror}"))
+            if stream == "gains" and self.cfg.window_path and self.core.learned_from is not None:
+                try:
+                    save_window(self.cfg.window_path, self.core.learned_from)
+                except OSError as exc:
+                    out.events.append(EventRecord.warning(f"window of v{msg.version} not kept: {exc.strerror}"))
         for e in out.events:
             if e.severity is Severity.ERROR:
                 log(SERVICE, "error", e.text)

@@ -3,6 +3,7 @@ the core (Algorithm 2 on a window, the gains release it publishes)."""
 
 from __future__ import annotations
 
+import io
 from typing import Annotated, Literal
 
 import msgspec
@@ -10,6 +11,7 @@ import numpy as np
 from msgspec import Meta
 
 from bus_schema.messages import GainSet, Role, SmoothedTrajectory
+from bus_schema.runtime import write_atomic
 from numerics.value_iteration import ViCallback
 from services.common.params import Param
 from services.learner.core import LearnedController, Trajectory, value_iteration_from_data
@@ -78,6 +80,7 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     query_timeout_s: float = 30.0
     gains_path: str = ""  # the last release, kept across a restart ("" keeps nothing)
     monitor_steps: int = 0  # after a release, check the value function on each this many fresh steps (0: never)
+    window_path: str = ""  # where the window of the last release is kept for the ground ("" keeps none)
 
 
 def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
@@ -106,3 +109,19 @@ def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, 
                    P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
                    window_k0=window[0], window_k1=window[1], algorithm=cfg.settings.algorithm,
                    converged=lc.vi.converged)
+
+
+def save_window(path: str, traj: Trajectory) -> None:
+    """The window of the last release, for the ground to judge what learning bought (deploy/analysis/fidelity.py)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, t=traj.t, x=traj.x, u=traj.u, v=traj.v, hold=traj.hold)
+    write_atomic(path, buffer.getvalue())
+
+
+def load_window(path: str) -> Trajectory | None:
+    """What :func:`save_window` wrote, None if there is none (nothing learned, or not kept)."""
+    try:
+        with np.load(path) as w:
+            return Trajectory(t=w["t"], x=w["x"], u=w["u"], v=w["v"], hold=int(w["hold"]))
+    except (OSError, ValueError, KeyError):
+        return None

@@ -30,7 +30,7 @@ from bus_schema.messages import (
     SmoothedTrajectory,
     ViTrace,
 )
-from services.learner.core import LearningError, ValueTrace, bellman_residual
+from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual
 from services.learner.spec import LearnerConfig, gains_message, learn_window, trajectory
 
 PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
@@ -52,6 +52,7 @@ class WindowLearner:
         self.sim_t = 0.0
         self.last_report = -1.0
         self.watch: tuple[np.ndarray, np.ndarray] | None = None  # (P, its prediction) of the release in flight
+        self.learned_from: Trajectory | None = None  # the window of the last release (the ground judges it)
         self.next_check = 0  # the step at which the next fresh window closes
         self.beyond = 0  # checks in a row beyond relearn_residual
 
@@ -132,14 +133,15 @@ class WindowLearner:
             if missing:
                 raise LearningError(f"{len(missing)} exostate samples of the window are missing "
                                     f"(first: step {missing[0]})")
-            window = self.fetch(k0, k1)
-            lc = learn_window(self.cfg, trajectory(self.cfg, window, self._v(k0, k1)), callback=progress)
+            window = trajectory(self.cfg, self.fetch(k0, k1), self._v(k0, k1))
+            lc = learn_window(self.cfg, window, callback=progress)
         except (LearningError, InvalidMessageError) as exc:
             text = f"learning refused: {exc}"
             out.messages.append(("learner/status", self._status(k, t, "refused", message=text)))
             out.events.append(EventRecord.error(text, EventCode.LEARNER_REFUSED))
             return
         self.version += 1
+        self.learned_from = window
         out.messages.append(("gains", gains_message(lc, self.cfg, self.window, self.version, k, t)))
         # The iterates, for the |P_k − P*| figure; a diverging iterate is clipped to what the bus carries.
         out.messages.append(("learner/trace", ViTrace(

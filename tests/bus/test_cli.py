@@ -29,6 +29,9 @@ def test_json_is_one_object_and_nothing_else(paper_json):
     assert np.array(report["K"]).shape == (3, 6) and np.array(report["L"]).shape == (3, 8)
     assert report["rank"] == report["rank_required"] == 87
     assert report["algorithm"] == "vi" and report["step"] == "adaptive" and report["converged"]
+    assert set(report["fidelity"]) == {"against", "why", "learned", "no_model", "nominal", "identified"}
+    # measured: learned 9e-7, the double integrator 4.9e-3
+    assert report["fidelity"]["learned"]["L_rel_fro"] < 3e-6 and report["fidelity"]["no_model"]["L_rel_fro"] > 3e-3
     assert paper_json.stderr == ""
 
 

@@ -32,6 +32,7 @@ def test_a_campaign_reports_its_statistics_and_every_run(campaign):
     x0s = {tuple(r["dispersion"]["plant.initial_state"]) for r in report["runs"]}
     assert len(x0s) == 3 and len({r["dispersion"]["sensor.seed"] for r in report["runs"]}) == 3
     assert report["success_rate"] == sum(r["success"] for r in report["runs"]) / 3
+    assert all(r["fidelity"]["learned"] is not None and r["fidelity"]["identified"] is not None for r in report["runs"])
 
 
 def test_the_campaign_folder_keeps_every_run_and_one_run_flies_again_alone(campaign, tmp_path):

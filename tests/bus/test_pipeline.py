@@ -61,6 +61,8 @@ def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run):
     np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
     np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
     assert r["K"] == baseline["K"] and r["L"] == baseline["L"]
+    # what learning bought, judged on the window the bus learner kept (window.npz): the in-process run's exactly
+    assert r["fidelity"] == baseline["fidelity"] and r["fidelity"]["identified"] is not None
 
 
 def test_the_bridge_kept_sending_with_nobody_listening(docking_run):

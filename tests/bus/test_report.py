@@ -60,6 +60,9 @@ def test_report_embeds_every_figure_and_the_gains_table(both, tmp_path):
     assert "src='http" not in page and "<script" not in page
     assert f"{r['relative_errors']['K']:.3e}" in page and f"{r['relative_errors']['L']:.3e}" in page
     assert "docked at t = " in page
+    # the fidelity table: from the run folder, the identified row too (the learner kept its window)
+    assert "What learning bought" in page and "<th>identified</th><td>" in page
+    assert f"{r['fidelity']['no_model']['L_rel_fro']:.3e}" in page
 
 
 def test_figures_have_titles_axis_units_and_legends(both):
