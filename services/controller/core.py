@@ -388,8 +388,9 @@ class Controller:
         elif stream == "gains":
             self._report(self.machine.offer_gains(to_gains(msg), msg.t), msg.k, msg.t, out)
         elif stream == "learner/status":
+            self.check_k = msg.check_k  # every status names the next check (0: none, e.g. a new window is open)
             if msg.state in ("published", "checked"):
-                self.check_k, self.barrier_since = msg.check_k, None
+                self.barrier_since = None
             elif msg.state == "refused" and msg.window_k1 == self.barrier_k:
                 self._report(self.machine.learner_refused(msg.message), msg.k, msg.t, out)
 

@@ -69,6 +69,7 @@ class WindowLearner:
         """A re-learn (the operator's, or its own through the controller): a new window replaces the open one."""
         out = Outputs()
         self.window, self.done, self.last_report = (req.window_k0, req.window_k1), False, -1.0
+        self.watch = None  # the new window's release is watched instead (its next status says: no check due)
         out.events.append(EventRecord.info(f"re-learning over steps {req.window_k0}..{req.window_k1}"))
         if self.latest_k >= req.window_k1:
             self._learn(self.latest_k, self.sim_t, out)

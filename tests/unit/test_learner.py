@@ -175,3 +175,22 @@ def test_fresh_data_miss_the_value_function_only_when_the_plant_changed():
 
     same, changed = residual(m), residual(weak)
     assert same < 1e-8 and changed > 1e-4 and changed > 1e5 * same, (same, changed)
+
+
+def test_a_new_window_ends_the_watch_and_its_first_status_says_no_check_is_due():
+    """A lockstep controller waits at the step the learner's status names for its next value check; when a
+    re-learn opens a new window (an operator's), no check of the old release will come, and the next status
+    says so (check_k 0) instead of leaving the controller waiting."""
+    from bus_schema.messages import Exostate, RelearnRequest
+    from deploy.scenario import load_scenario
+    from deploy.scenario.configs import service_configs
+    from services.learner.windows import WindowLearner
+
+    cfg = service_configs(load_scenario("thrust-loss"), steps=10).learner
+    wl = WindowLearner(cfg, fetch=lambda k0, k1: None, ask_relearn=lambda: None)
+    wl.done, wl.watch, wl.next_check = True, (np.eye(6), np.zeros(1)), 500  # watching a release
+    assert wl._status(400, 4.0, "checked").check_k == 500
+    wl.on_request(RelearnRequest(k=400, t=4.0, window_k0=402, window_k1=900))
+    out = wl.on_exostate(Exostate(k=401, t=4.01, v=[0.0] * len(cfg.F[0])))
+    statuses = [m for name, m in out.messages if name == "learner/status"]
+    assert statuses and statuses[0].check_k == 0 and statuses[0].state == "waiting"
