@@ -86,6 +86,17 @@ def designed(model: OutputRegulationModel, s: Scenario) -> Optimum | str:
         return str(exc)
 
 
+def identified(window: Trajectory | None, s: Scenario) -> Optimum | str:
+    """The indirect-adaptive design from the learner's window, or why there is none."""
+    if window is None:
+        return "no learning window was kept"
+    try:
+        model = identify(window, s.E, s.model().C, s.F)
+    except (ValueError, np.linalg.LinAlgError) as exc:  # ModelError: a fit with a non-finite entry
+        return f"identification failed: {exc}"
+    return designed(model, s)
+
+
 def fidelity(s: Scenario, K: Array | None, L: Array | None, window: Trajectory | None) -> dict[str, Any]:
     """The four controllers against the optimum of the plant as flown (scenario.changed_model: the plant changes
     that last to the end included). A controller that could not be designed (or was not learned) is None, with
@@ -96,13 +107,11 @@ def fidelity(s: Scenario, K: Array | None, L: Array | None, window: Trajectory |
         return {"against": "the optimum of the plant as flown", "why": {"optimum": best},
                 **{name: None for name in CONTROLLERS}}
     best_cost = gain_cost(plant, s.Q, s.R, best.K, best.L)["cost"]
-    nominal = s.model()
     candidates: dict[str, Optimum | tuple[Array, Array] | str] = {
         "learned": (K, L) if K is not None and L is not None else "nothing was learned",
         "no_model": designed(double_integrator(s), s),
-        "nominal": designed(nominal, s),
-        "identified": (designed(identify(window, s.E, nominal.C, s.F), s) if window is not None
-                       else "no learning window was kept"),
+        "nominal": designed(s.model(), s),
+        "identified": identified(window, s),
     }
     out: dict[str, Any] = {"against": "the optimum of the plant as flown", "why": {}}
     for name, c in candidates.items():

@@ -51,3 +51,22 @@ def test_what_could_not_be_designed_says_why():
     f = fidelity(s, None, None, None)
     assert f["learned"] is None and f["identified"] is None and f["no_model"] is not None
     assert f["why"] == {"learned": "nothing was learned", "identified": "no learning window was kept"}
+
+
+def test_the_bench_section_says_each_target_and_whether_it_was_met():
+    from deploy.analysis.bench.fidelity import fidelity_table
+
+    def e(k, l_):
+        return {"K_rel_fro": k, "L_rel_fro": l_}
+
+    row = {"scenario": "docking", "bus": True, "docked": True, "why": {}, "learned": e(3e-5, 1.5e-3),
+           "no_model": e(6e-4, 1.3e-2), "nominal": e(0.0, 0.0), "identified": e(4.6e-6, 1.9e-4),
+           "learned_over_identified": 7.9}
+    r = {"rows": [row],
+         "target": {"what": "within 0.5 %", "value": 1.5e-3, "limit": 0.005, "met": True},
+         "target_identified": {"what": "at most 2× identified", "value": 7.9, "limit": 2.0, "met": False}}
+    text, lines, after = fidelity_table(r)
+    assert "plant as flown" in text
+    assert lines[2] == "| docking | yes | 3.0e-05 / 1.5e-03 | 6.0e-04 / 1.3e-02 | 0.0e+00 / 0.0e+00 | " \
+                       "4.6e-06 / 1.9e-04 | 7.9 |"
+    assert "— met" in after[1] and "**not met**" in after[3]
