@@ -68,15 +68,14 @@ class LearnerNode:
                                   ask_relearn=self.ask_relearn, clock=time.monotonic,
                                   on_progress=lambda status: node.publish("learner/status", status))
 
-    def reload(self) -> str | None:
+    def reload(self) -> tuple[str | None, Outputs]:
         """A restart: the persisted release answers the window it was learned on; nothing is learned again.
-        Returns what to tell the operator (None on a first start)."""
+        Returns what to tell the operator (None on a first start) and what to publish once on the bus."""
         g, ignored = reload_gains(self.cfg.gains_path)
         if g is None:
-            return ignored
-        self.core.restore(g)
+            return ignored, Outputs()
         return (f"restarted: gains v{g.version} (window {g.window_k0}..{g.window_k1}) reloaded from "
-                f"{self.cfg.gains_path}; not learning again")
+                f"{self.cfg.gains_path}; not learning again"), self.core.restore(g)
 
     def ask_relearn(self) -> CommandResult:
         try:
@@ -117,13 +116,14 @@ def run(args) -> int:
     inbox: queue.Queue = queue.Queue()
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         learner = LearnerNode(node, cfg)
-        reloaded = learner.reload()
+        reloaded, restored = learner.reload()
         node.subscribe_queue("exostate", Exostate, inbox)  # the only per-step input: every delivery costs CPU
         node.subscribe_queue("learner/request", RelearnRequest, inbox)
         ParamsFollower(node, lambda values: inbox.put(("params", values)))  # applied between windows
         node.ready()
         if reloaded:
-            node.announce(reloaded)
+            node.announce(reloaded)  # once the plant is met: what it publishes now is heard
+            node.emit(restored)
         handlers = {"exostate": learner.on_exostate, "learner/request": learner.on_request,
                     "params": learner.core.apply_params}
         while not node.stop.is_set():

@@ -56,10 +56,15 @@ class WindowLearner:
         self.next_check = 0  # the step at which the next fresh window closes
         self.beyond = 0  # checks in a row beyond relearn_residual
 
-    def restore(self, g: GainSet) -> None:
-        """A restart: the persisted release answers the window it was learned on; nothing is learned again."""
+    def restore(self, g: GainSet) -> Outputs:
+        """A restart: the persisted release answers the window it was learned on; nothing is learned again, and
+        it is not watched (its prediction is not persisted). The status says so (check_k 0), so that a lockstep
+        controller waiting at a check the learner had announced before it died flies on."""
         self.version = g.version
         self.window, self.done = (g.window_k0, g.window_k1), True
+        out = Outputs()
+        out.messages.append(("learner/status", self._status(g.k, g.t, "published", message="restarted")))
+        return out
 
     def apply_params(self, values: dict[str, float]) -> None:
         if "LRN_THRESHOLD" in values:  # read when a window is learned

@@ -194,3 +194,22 @@ def test_a_new_window_ends_the_watch_and_its_first_status_says_no_check_is_due()
     out = wl.on_exostate(Exostate(k=401, t=4.01, v=[0.0] * len(cfg.F[0])))
     statuses = [m for name, m in out.messages if name == "learner/status"]
     assert statuses and statuses[0].check_k == 0 and statuses[0].state == "waiting"
+
+
+def test_a_restarted_learner_says_it_watches_nothing_so_no_controller_waits_for_its_check():
+    """The release's prediction is not persisted: a restarted learner cannot check it. Its first status says so
+    (check_k 0), so a lockstep controller waiting at the check it had announced flies on instead of waiting out
+    barrier_timeout_s (longer than the plant waits for a command)."""
+    from bus_schema.messages import GainSet
+    from deploy.scenario import load_scenario
+    from deploy.scenario.configs import service_configs
+    from services.learner.windows import WindowLearner
+
+    cfg = service_configs(load_scenario("thrust-loss"), steps=10).learner
+    wl = WindowLearner(cfg, fetch=lambda k0, k1: None, ask_relearn=lambda: None)
+    g = GainSet(k=13000, t=130.0, version=1, K=[0.0] * 18, L=[0.0] * 9, P=np.eye(6).reshape(-1).tolist(), q=3,
+                rank=57, rank_required=57, window_k0=1000, window_k1=13000, algorithm="vi", converged=True)
+    out = wl.restore(g)
+    [(stream, status)] = out.messages
+    assert stream == "learner/status" and status.state == "published" and status.check_k == 0
+    assert wl.done and wl.version == 1 and wl.watch is None
