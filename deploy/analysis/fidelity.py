@@ -86,12 +86,12 @@ def designed(model: OutputRegulationModel, s: Scenario) -> Optimum | str:
         return str(exc)
 
 
-def identified(window: Trajectory | None, s: Scenario) -> Optimum | str:
-    """The indirect-adaptive design from the learner's window, or why there is none."""
+def identified(window: Trajectory | None, s: Scenario, C: Array) -> Optimum | str:
+    """The indirect-adaptive design from the learner's window (C: what tracking means), or why there is none."""
     if window is None:
         return "no learning window was kept"
     try:
-        model = identify(window, s.E, s.model().C, s.F)
+        model = identify(window, s.E, C, s.F)
     except (ValueError, np.linalg.LinAlgError) as exc:  # ModelError: a fit with a non-finite entry
         return f"identification failed: {exc}"
     return designed(model, s)
@@ -107,11 +107,12 @@ def fidelity(s: Scenario, K: Array | None, L: Array | None, window: Trajectory |
         return {"against": "the optimum of the plant as flown", "why": {"optimum": best},
                 **{name: None for name in CONTROLLERS}}
     best_cost = gain_cost(plant, s.Q, s.R, best.K, best.L)["cost"]
+    nominal = s.model()
     candidates: dict[str, Optimum | tuple[Array, Array] | str] = {
         "learned": (K, L) if K is not None and L is not None else "nothing was learned",
         "no_model": designed(double_integrator(s), s),
-        "nominal": designed(s.model(), s),
-        "identified": identified(window, s),
+        "nominal": designed(nominal, s),
+        "identified": identified(window, s, nominal.C),
     }
     out: dict[str, Any] = {"against": "the optimum of the plant as flown", "why": {}}
     for name, c in candidates.items():

@@ -9,6 +9,7 @@ the scenario, which knows the shapes (:mod:`deploy.scenario.load`).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -23,8 +24,9 @@ class ScenarioError(ValueError):
     """A scenario that cannot be run as written; the message names the key and the fix."""
 
 
+@functools.cache  # declarations do not change; every section, entry and matrix asks again
 def fields(cls: type) -> dict[str, mi.Field]:
-    """The declared fields of a Struct or dataclass, by name."""
+    """The declared fields of a Struct or dataclass, by name (read-only: shared between callers)."""
     return {f.name: f for f in mi.type_info(cls).fields}
 
 

@@ -43,7 +43,7 @@ def test_the_metric_tells_learning_from_not_learning(docking_exact):
     assert f["nominal"]["K_rel_fro"] == 0.0 and f["nominal"]["suboptimality"] == 0.0  # no plant change
     assert 5e-4 < f["no_model"]["K_rel_fro"] < 1e-3 and 1e-2 < f["no_model"]["L_rel_fro"] < 2e-2
     assert f["no_model"]["L_worst_entry"] == pytest.approx(1.0)  # D = 0: an L entry it cannot know
-    assert double_integrator(s).D.any() == False  # noqa: E712  the design holds no disturbance
+    assert not double_integrator(s).D.any()  # the design holds no disturbance
 
 
 def test_what_could_not_be_designed_says_why():
