@@ -7,24 +7,30 @@ Both algorithms iterate
 where H(P) = AᵀP + PA and K(P) = R⁻¹BᵀP come from the model (Algorithm 1) or from a least-squares
 solve on data (Algorithm 2). G is the Riccati residual, so the iteration is an explicit Euler
 integration of the Riccati flow dP/ds = G(P), whose stable fixed point is the ARE solution P*.
-Leaving the reset set B_r = {P ⪰ 0, |P| ≤ b(r+1)} sends P back to P0 (the paper's B_r = 10(r+1)).
+Leaving the reset set B_r sends P back to P0 with the next, larger set.
 
 Two step rules:
 
-* ``"paper"``: ε_k = 1/(k+1), the paper's ε_k = 1/k counted from k = 1. After k steps the flow has
-  run for only ln k, so on slowly converging weights it cannot meet a tight threshold in any
-  practical number of iterations; the result then says so (``converged = False``).
+* ``"paper"``: ε_k = 1/(k+1), the paper's ε_k = 1/k counted from k = 1, with the paper's reset sets
+  B_r = {P ⪰ 0, |P| ≤ b(r+1)}. After k steps the flow has run for only ln k, so on slowly converging
+  weights it cannot meet a tight threshold in any practical number of iterations; the result then says
+  so (``converged = False``).
 * ``"adaptive"``: ε_k is chosen each step so that the residual changes by at most a fixed fraction
   ``rtol`` of itself along the step, |G(P̃) − G(P)| ≤ 2·rtol·|G(P)|. This is the Euler/Heun
   difference of an ODE solver, measured relative to the residual instead of P (in Frobenius norms,
   which only steer the step): it keeps every step inside Euler's stability region of the linearised
   flow, so no scenario needs its own step, and lets the step grow freely while the flow is smooth.
   It needs no stabilising initial gain, like the paper's rule, since it only follows the same flow
-  faster.
+  faster. Its reset sets grow geometrically, B_r = {P ⪰ 0, |P| ≤ b·10^r}: with the adaptive step a
+  reset only says |P*| lies beyond the bound, and a linear growth would climb from P0 once per b of
+  |P*| (|P*| ≈ 1e3 from b = 10 took ~100 resets), so no scenario needs b measured into place.
 
-The stop rule is the paper's: |P_k − P_{k−1}|/ε_{k−1} < threshold, i.e. |G(P_{k−1})| < threshold in
-the induced 2-norm. Every evaluation of the map (one least-squares product and update in Algorithm 2)
-is counted, rejected adaptive trials included.
+The stop rule is the paper's, |P_k − P_{k−1}|/ε_{k−1} = |G(P_{k−1})| in the induced 2-norm, made
+scale-free: |G(P)| < threshold · |Q + KᵀRK|. Along the flow the linearisation at P* is the closed
+loop's Lyapunov operator, whose image of P* is Q + K*ᵀRK*, so the ratio is about |P − P*|/|P*|: one
+threshold serves R over many decades, states in metres or kilometres, fast and slow weightings. Every
+evaluation of the map (one least-squares product and update in Algorithm 2) is counted, rejected
+adaptive trials included.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from numerics.kron import Array
 
 # (P) -> (G(P), K(P)): the Riccati residual and the gain K = R⁻¹BᵀP, however they are obtained.
 ViMap = Callable[[Array], tuple[Array, Array]]
-# (evaluations so far, current P, current residual |G(P)|) -> None; for progress and figures.
+# (evaluations so far, current P, current relative residual) -> None; for progress and figures.
 ViCallback = Callable[[int, Array, float], None]
 
 STEP_RULES = ("adaptive", "paper")
@@ -53,7 +59,7 @@ class ViResult:
     iterations: int  # accepted updates P_k -> P_{k+1}, resets included
     evaluations: int  # calls of the VI map
     resets: int  # times P left B_r and restarted from P0
-    residual: float  # |G(P)| at the returned P: the paper's |P_k − P_{k−1}|/ε_{k−1}
+    residual: float  # |G(P)| / |Q + KᵀRK| at the returned P: the paper's |P_k − P_{k−1}|/ε_{k−1}, relative
     converged: bool
     stop_reason: str
     residual_history: Array = field(repr=False)  # |G(P_k)| for every accepted k
@@ -64,6 +70,11 @@ def spectral_norm(M: Array) -> float:
     if not np.all(np.isfinite(M)):
         return float("inf")
     return float(np.max(np.abs(np.linalg.eigvalsh(M))))
+
+
+def reset_bound_after(resets: int, bound: float, step: str) -> float:
+    """The radius of B_r after r resets: the paper's b(r+1) with its step rule, b·10^r with the adaptive one."""
+    return bound * (resets + 1) if step == "paper" else bound * 10.0 ** resets
 
 
 def reset_set_violation(P: Array, bound: float) -> str | None:
@@ -82,6 +93,8 @@ def value_iteration(
     vi_map: ViMap,
     P0: Array,
     *,
+    Q: Array,
+    R: Array,
     threshold: float,
     step: str = "adaptive",
     reset_bound: float = 10.0,
@@ -94,9 +107,10 @@ def value_iteration(
     Args:
         vi_map: P (n×n) -> (G(P) n×n, K(P) m×n).
         P0: symmetric positive definite n×n start, the paper's P0.
-        threshold: the paper's ε in the stop rule |P_k − P_{k−1}|/ε_{k−1} < ε.
+        Q, R: the costs, which scale the stop rule.
+        threshold: the relative stop rule |G(P)| < threshold · |Q + KᵀRK| (see the module docstring).
         step: ``"adaptive"`` or ``"paper"`` (ε_k = 1/(k+1)); see the module docstring.
-        reset_bound: b in B_r = {P ⪰ 0, |P| ≤ b(r+1)}; the paper uses b = 10.
+        reset_bound: b, the radius of B_0 (the paper uses b = 10).
         max_evaluations: cap on map evaluations; reaching it returns ``converged = False``.
         rtol: fraction of the residual that one adaptive step may change it by (0 < rtol < 1).
     Returns:
@@ -107,12 +121,16 @@ def value_iteration(
     if not 0.0 < rtol < 1.0:
         raise ValueError(f"rtol must lie in (0, 1), got {rtol}")
     P0 = np.array(P0, dtype=float)
+
+    def relative(G: Array, K: Array) -> float:
+        return spectral_norm(G) / max(spectral_norm(Q + K.T @ R @ K), np.finfo(float).tiny)
+
     G0, K0 = vi_map(P0)
     evaluations = 1
     P, G, K = P0, G0, K0
-    res = spectral_norm(G)
+    res = relative(G, K)
     # The first adaptive step moves P by rtol of its own size: scale-free, no per-scenario tuning.
-    h_start = rtol * spectral_norm(P0) / max(res, np.finfo(float).tiny)
+    h_start = rtol * spectral_norm(P0) / max(spectral_norm(G0), np.finfo(float).tiny)
     h = h_start
     k = resets = 0
     history = [res]
@@ -124,12 +142,13 @@ def value_iteration(
         if callback is not None:
             callback(evaluations, P, res)
         if res < threshold:
-            return done(True, f"|P_k − P_k−1|/ε = {res:.3g} < threshold {threshold:g} after {evaluations} evaluations")
+            return done(True, f"|P_k − P_k−1|/ε = {res:.3g} |Q + KᵀRK| < threshold {threshold:g} after {evaluations} "
+                              "evaluations")
         if evaluations >= max_evaluations:
             return done(
                 False,
-                f"stopped at the cap of {max_evaluations} evaluations with |P_k − P_k−1|/ε = {res:.3g}, "
-                f"above the threshold {threshold:g}"
+                f"stopped at the cap of {max_evaluations} evaluations with |P_k − P_k−1|/ε = {res:.3g} "
+                f"|Q + KᵀRK|, above the threshold {threshold:g}"
                 + (
                     "; the paper's ε_k = 1/k runs the Riccati flow for only ln k, use learning.step = \"adaptive\""
                     if step == "paper"
@@ -139,7 +158,7 @@ def value_iteration(
         eps = 1.0 / (k + 1) if step == "paper" else h
         P_try = P + eps * G
         P_try = 0.5 * (P_try + P_try.T)
-        violation = reset_set_violation(P_try, reset_bound * (resets + 1))
+        violation = reset_set_violation(P_try, reset_bound_after(resets, reset_bound, step))
         if violation == "psd" and step == "adaptive":
             # The exact flow stays in the PSD cone; leaving it only says the step was too long.
             h *= 0.5
@@ -148,7 +167,7 @@ def value_iteration(
             # Algorithm 1/2, line "if P̃ ∉ B_r": restart from P0 with a larger set.
             resets += 1
             k += 1
-            P, G, K, res = P0, G0, K0, spectral_norm(G0)
+            P, G, K, res = P0, G0, K0, relative(G0, K0)
             h = h_start
             history.append(res)
             continue
@@ -163,6 +182,6 @@ def value_iteration(
                 continue
             h *= min(2.0, 0.9 * allowed / change) if change > 0 else 2.0
         P, G, K = P_try, G_try, K_try
-        res = spectral_norm(G)
+        res = relative(G, K)
         k += 1
         history.append(res)

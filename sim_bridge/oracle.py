@@ -94,7 +94,7 @@ def model_based_vi(model: OutputRegulationModel, Q: Array, R: Array, P0: Array, 
     def vi_map(P: Array) -> tuple[Array, Array]:
         return riccati_residual(A, B, Q, R, P), np.linalg.solve(R, B.T @ P)
 
-    return value_iteration(vi_map, P0, threshold=threshold, step=step, reset_bound=reset_bound,
+    return value_iteration(vi_map, P0, Q=Q, R=R, threshold=threshold, step=step, reset_bound=reset_bound,
                            max_evaluations=max_evaluations, callback=callback)
 
 

@@ -306,8 +306,8 @@ def value_iteration_from_data(
     dms = [data_matrices(ints, Xj) for Xj in basis]
     solvers = [LeastSquares(theta(dm, R)) for dm in dms]
     rank = _check_rank(solvers, ints.intervals, n, m, q)
-    vi = value_iteration(vi_map_from_data(solvers[0], dms[0].delta, n, m, Q, R), P0, threshold=threshold, step=step,
-                         reset_bound=reset_bound, max_evaluations=max_evaluations, callback=callback)
+    vi = value_iteration(vi_map_from_data(solvers[0], dms[0].delta, n, m, Q, R), P0, Q=Q, R=R, threshold=threshold,
+                         step=step, reset_bound=reset_bound, max_evaluations=max_evaluations, callback=callback)
     P, K = vi.P, vi.K
     pi_iterations = None
     if algorithm == "pi":

@@ -86,7 +86,7 @@ def vi(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
     _traj, _ints, vi_map = _window(s)
 
     def solve(step: str, cap: int, callback: Any = None) -> Any:
-        return value_iteration(vi_map, s.P0, threshold=s.learning.threshold, step=step,
+        return value_iteration(vi_map, s.P0, Q=s.Q, R=s.R, threshold=s.learning.threshold, step=step,
                                reset_bound=s.learning.reset_bound, max_evaluations=cap, callback=callback)
 
     say(f"paper step: up to {sz.paper_cap} evaluations")
@@ -124,8 +124,8 @@ def learner_vs_are(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
         traj, ints, vi_map = _window(s)
         are_s, _ = median_time(lambda model=model, s=s: solve_are(model.A, model.B, s.Q, s.R), max(sz.repeats, 50))
         vi_s, _ = median_time(lambda vi_map=vi_map, s=s: value_iteration(
-            vi_map, s.P0, threshold=s.learning.threshold, step=s.learning.step, reset_bound=s.learning.reset_bound,
-            max_evaluations=s.learning.max_evaluations), sz.repeats)
+            vi_map, s.P0, Q=s.Q, R=s.R, threshold=s.learning.threshold, step=s.learning.step,
+            reset_bound=s.learning.reset_bound, max_evaluations=s.learning.max_evaluations), sz.repeats)
         total_s, lc = median_time(lambda s=s, traj=traj: learn_from(s, traj), min(sz.repeats, 5))
         rows.append({"scenario": name, "are_s": are_s, "vi_solve_s": vi_s, "learn_total_s": total_s,
                      "vi_solve_over_are": vi_s / are_s, "learn_total_over_are": total_s / are_s,
@@ -185,7 +185,7 @@ def scale_learner(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
 
         def learn(traj: Trajectory = traj, mats: dict = mats, n: int = n) -> Any:
             return value_iteration_from_data(traj, **mats, P0=np.eye(n), threshold=1e-9, step="adaptive",
-                                             reset_bound=1e6, max_evaluations=20_000)
+                                             reset_bound=10.0, max_evaluations=20_000)
 
         learn_s, lc = median_time(learn, 1)
         tracemalloc.start()
