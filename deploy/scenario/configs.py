@@ -91,8 +91,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
         wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),
                   *(["recorder"] if recording_path else [])])
-    estimator = EstimatorConfig(dt=s.dt, mean_motion=s.orbit.mean_motion, sigma=s.sensor.sigma, history=history,
-                                settings=s.estimator)
+    estimator = EstimatorConfig(dt=s.dt, mean_motion=s.orbit.mean_motion, sigma=s.sensor.sigma,
+                                exosystem=s.E.tolist(), history=history, settings=s.estimator)
     controller = ControllerConfig(
         dt=s.dt, hold=s.learning.samples_per_command, q=model.E.shape[0], limits=s.controller,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),

@@ -14,6 +14,15 @@ changes with u. A gated measurement reopens the efficiencies' uncertainty. A thr
 shows as η moving from 1, instead of as a model error that gates every measurement; the learner, which sees
 only commanded thrust, learns the changed B from the states this filter reconstructs.
 
+With ``disturbance_sigma`` > 0 it also estimates the unknown acceleration d = D v the exosystem drives (the
+differential drag, the J2 forcing, a port's sway coupling), by the internal model principle: whatever D is, each
+axis's d_i is a signal of the exosystem's modes, so the filter carries a copy of the exosystem per axis,
+ξ̇_i = E' ξ_i, d_i = 1ᵀξ_i (E' = E, with a constant mode added when E has none, for a drag), each ξ a random walk
+of density ``disturbance_noise`` on top. The estimator knows E as the operator states it (as it knows the
+nominal orbit); it never knows D. Without it the process noise has to cover d, and a constant drag then walks
+the along-track estimate out of its band (and the smoother hands the learner a trajectory pulled toward the
+nominal model).
+
 The smoother is the Rauch–Tung–Striebel backward pass *with the input* in the prediction,
 x_{k+1|k} = F x_{k|k} + G u_k. filterpy 2.0's ``rts_smoother`` predicts with F x alone; on a thrusting
 vehicle that made its output two orders of magnitude worse than the filter's (shared/NOTES.md).
@@ -48,6 +57,21 @@ def process_model(model: str, mean_motion: float) -> tuple[Array, Array]:
     elif model != "kinematic":
         raise ValueError(f"unknown estimator model {model!r}; choose one of {', '.join(MODELS)}")
     return A, np.vstack([np.zeros((3, 3)), np.eye(3)])
+
+
+def disturbance_model(E: Array) -> tuple[Array, Array]:
+    """(E', h): the per-axis copy of the exosystem that generates the unknown acceleration, d_i = hᵀξ_i with
+    ξ̇_i = E'ξ_i. E' is E with a constant mode added when E has none; h = 1 must make (E', hᵀ) observable, which
+    holds when no mode repeats (the learner's rank condition asks the same of the exostates)."""
+    E = np.atleast_2d(np.asarray(E, dtype=float))
+    if not np.any(np.isclose(np.linalg.eigvals(E), 0.0, atol=1e-12)):
+        E = scipy.linalg.block_diag(np.zeros((1, 1)), E)
+    h = np.ones(E.shape[0])
+    observability = np.vstack([h @ np.linalg.matrix_power(E, i) for i in range(E.shape[0])])
+    if np.linalg.matrix_rank(observability) < E.shape[0]:
+        raise ValueError("the exosystem's modes repeat, so a disturbance they drive cannot be told apart per mode; "
+                         "set estimator.disturbance_sigma = 0")
+    return E, h
 
 
 def white_acceleration_noise(A: Array, B: Array, dt: float, q: float) -> Array:
@@ -90,20 +114,38 @@ class RelativeStateEstimator:
     def __init__(self, *, dt: float, model: str, mean_motion: float, sigma: float, accel_noise: float,
                  initial_position_sigma: float, initial_velocity_sigma: float, history: int,
                  gate: float = math.inf, max_rejections: int = 10, efficiency_sigma: float = 0.0,
-                 efficiency_noise: float = 0.0) -> None:
+                 efficiency_noise: float = 0.0, disturbance_sigma: float = 0.0,
+                 disturbance_noise: float = 0.0, exosystem: Array | None = None) -> None:
         A, B = process_model(model, mean_motion)
         self.F, self.G = zoh(A, B, dt)
-        self.efficiency = efficiency_sigma > 0  # the augmented filter: [x; η]
-        dim = 9 if self.efficiency else 6
+        self.efficiency = efficiency_sigma > 0  # the augmented filter: [x; η; ξ], η and ξ each when estimated
+        self.disturbance = disturbance_sigma > 0
+        self.d_at = 9 if self.efficiency else 6  # where ξ starts in the filter's state
+        nd = 0
+        if self.disturbance:
+            Ed, h = disturbance_model(np.zeros((1, 1)) if exosystem is None else exosystem)
+            nd = 3 * Ed.shape[0]
+            # [ẋ; ξ̇] = [[A, B (I3⊗hᵀ)], [0, I3⊗E']] [x; ξ]: one exponential gives the step's F, its ξ column
+            # (the disturbance's effect over the step, exact for d driven by the modes) and ξ's own transition.
+            M = np.zeros((6 + nd, 6 + nd))
+            M[:6, :6], M[:6, 6:] = A, B @ np.kron(np.eye(3), h[None, :])
+            M[6:, 6:] = np.kron(np.eye(3), Ed)
+            Phi = scipy.linalg.expm(M * dt)
+            self.Gamma_xi, self.Phi_xi = Phi[:6, 6:], Phi[6:, 6:]
+        dim = self.d_at + nd
+        self.dim = dim
         self.kf = KalmanFilter(dim_x=dim, dim_z=3, dim_u=3)
         # with the efficiencies the thrust enters through the transition matrix, set each step
-        self.kf.F, self.kf.B = self._transition(np.zeros(3)), np.zeros((dim, 3)) if self.efficiency else self.G
+        G_in = np.vstack([self.G, np.zeros((dim - 6, 3))])
+        self.kf.F, self.kf.B = self._transition(np.zeros(3)), np.zeros((dim, 3)) if self.efficiency else G_in
         self.kf.H = np.hstack([np.eye(3), np.zeros((3, dim - 3))])
         self.kf.R = sigma**2 * np.eye(3)
         Q = white_acceleration_noise(A, B, dt, accel_noise**2)
-        self.kf.Q = scipy.linalg.block_diag(Q, efficiency_noise**2 * dt * np.eye(3)) if self.efficiency else Q
+        self.kf.Q = scipy.linalg.block_diag(Q, *([efficiency_noise**2 * dt * np.eye(3)] if self.efficiency else []),
+                                            *([disturbance_noise**2 * dt * np.eye(nd)] if self.disturbance else []))
         self.P_initial = np.diag([initial_position_sigma**2] * 3 + [initial_velocity_sigma**2] * 3
-                                 + [efficiency_sigma**2] * (dim - 6))
+                                 + [efficiency_sigma**2] * (3 if self.efficiency else 0)
+                                 + [disturbance_sigma**2] * nd)
         self.k = -1  # the last step filtered; −1 before the first measurement
         # Innovation gate: a measurement whose squared Mahalanobis distance d² = yᵀS⁻¹y exceeds ``gate`` (χ², 3
         # degrees of freedom) is an outlier and not fused. After ``max_rejections`` in a row the filter, not the
@@ -118,10 +160,17 @@ class RelativeStateEstimator:
         return self.k >= 0
 
     def _transition(self, u: Array) -> Array:
-        """The step's transition matrix: F, or with the efficiencies [[F, G diag(u)], [0, I]] (η held)."""
-        if not self.efficiency:
+        """The step's transition matrix: F, with the efficiencies [[F, G diag(u)], [0, I]] (η held), with the
+        disturbance model [[F, Γ_ξ], [0, Φ_ξ]]."""
+        if not (self.efficiency or self.disturbance):
             return self.F
-        return np.block([[self.F, self.G * np.asarray(u, dtype=float)], [np.zeros((3, 6)), np.eye(3)]])
+        T = np.eye(self.dim)
+        T[:6, :6] = self.F
+        if self.efficiency:
+            T[:6, 6:9] = self.G * np.asarray(u, dtype=float)
+        if self.disturbance:
+            T[:6, self.d_at:], T[self.d_at:, self.d_at:] = self.Gamma_xi, self.Phi_xi
+        return T
 
     def step(self, k: int, u_prev: Array, z: Array | None) -> Estimate:
         """Advance to step k: predict with ``u_prev`` (held over [t_{k−1}, t_k)), then fuse ``z`` if given.
@@ -134,7 +183,8 @@ class RelativeStateEstimator:
         if not self.started:
             if z is None:
                 raise ValueError("the estimator starts at its first measurement")
-            self.kf.x = np.concatenate([z, np.zeros(3), np.ones(3) if self.efficiency else []])
+            self.kf.x = np.concatenate([z, np.zeros(3), np.ones(3) if self.efficiency else [],
+                                        np.zeros(self.dim - self.d_at)])
             self.kf.P = self.P_initial.copy()
             u_prev = np.zeros(3)
         elif self.efficiency:
@@ -153,9 +203,9 @@ class RelativeStateEstimator:
                     # The model, not the sensor, may be what went wrong: a thruster that lost thrust looks like
                     # this. Reopen the efficiencies' uncertainty so the next measurements can move them. (Reopening
                     # the velocity's too was tried: on thrust-loss it re-learned K to 5e-3 instead of 4e-4.)
-                    self.kf.P[6:, :6] = self.kf.P[:6, 6:] = 0.0
-                    self.kf.P[6:, 6:] = self.P_initial[6:, 6:]
-                P_eta = self.kf.P[6:, 6:].copy()
+                    self.kf.P[6:9, :] = self.kf.P[:, 6:9] = 0.0
+                    self.kf.P[6:9, 6:9] = self.P_initial[6:9, 6:9]
+                P_eta = self.kf.P[6:9, 6:9].copy()
                 if self.rejections <= self.max_rejections:
                     rejected = f"innovation d² = {d2:.3g} beyond the gate {self.gate:g} ({self.rejections} in a row)"
                     z = None
@@ -163,7 +213,7 @@ class RelativeStateEstimator:
                     self.kf.x = np.concatenate([z, self.kf.x[3:]])
                     self.kf.P = self.P_initial.copy()
                     if self.efficiency:  # what was learned of the thrusters is not what went wrong
-                        self.kf.P[6:, 6:] = P_eta
+                        self.kf.P[6:9, 6:9] = P_eta
                     rejected = f"re-initialised at the measurement after {self.max_rejections} gated in a row"
                     self.rejections = 0
             else:
@@ -174,7 +224,7 @@ class RelativeStateEstimator:
         x, P = self.kf.x.copy(), self.kf.P.copy()
         self._history.append((*prior, x, P))
         return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
-                        efficiency=x[6:] if self.efficiency else None)
+                        efficiency=x[6:9] if self.efficiency else None)
 
     def smooth(self, k0: int, k1: int) -> SmoothedWindow:
         """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import msgspec
+import numpy as np
 from msgspec import Meta
 
 from bus_schema.messages import Role
@@ -34,12 +35,19 @@ class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
                                                               "filter; 0: assumed 1, not estimated")]
     efficiency_noise: Annotated[float, Meta(ge=0, description="how fast the efficiencies may change: random-walk "
                                                               "density, 1/√s")]
+    disturbance_sigma: Annotated[float, Meta(ge=0, description="prior σ of each mode of the unknown acceleration D v "
+                                                               "(drag, J2 forcing), which the filter estimates "
+                                                               "with a copy of the exosystem per axis; 0: not "
+                                                               "estimated")] = 0.0
+    disturbance_noise: Annotated[float, Meta(ge=0, description="how fast those modes may drift: random-walk density, "
+                                                               "scenario units/s²/√s")] = 0.0
 
 
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     dt: float
     mean_motion: float  # the nominal model's (the scenario's orbit.mean_motion)
     sigma: float  # the sensor's noise σ, as the scenario declares it
+    exosystem: list[list[float]]  # E as the operator states it: the modes an unknown disturbance D v can have
     history: int  # filtered steps kept for windows the learner may still ask for
     settings: EstimatorSettings
 
@@ -50,4 +58,6 @@ def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
                                   accel_noise=e.accel_noise, initial_position_sigma=e.initial_position_sigma,
                                   initial_velocity_sigma=e.initial_velocity_sigma, history=cfg.history,
                                   gate=e.innovation_gate, max_rejections=e.max_rejections,
-                                  efficiency_sigma=e.efficiency_sigma, efficiency_noise=e.efficiency_noise)
+                                  efficiency_sigma=e.efficiency_sigma, efficiency_noise=e.efficiency_noise,
+                                  disturbance_sigma=e.disturbance_sigma, disturbance_noise=e.disturbance_noise,
+                                  exosystem=np.array(cfg.exosystem))

@@ -23,7 +23,7 @@ NEGATIVE = {
     # what is changed (appended to a scenario extending the fault scenario) -> the expectation that must fail
     "fault-sensor-dropout": ("[controller]\nstale_s = 10.0\n", "SAFE within 0.6 s of the dropout"),
     "fault-sensor-bias": ("[estimator]\ninnovation_gate = 1e12\n", "SAFE within 1 s of the bias step"),
-    "fault-sensor-outliers": ("[estimator]\ninnovation_gate = 1e12\n", "tracking error under 1.5 cm"),
+    "fault-sensor-outliers": ("[estimator]\ninnovation_gate = 1e12\n", "tracking error under 0.5 cm"),
     "fault-sensor-noise": ('[[faults]]\nkind = "sensor_noise"\nat = 140.0\nfactor = 8.0\n', "docked by the end"),
     "fault-thruster-stuck": ('[[faults]]\nkind = "thruster_stuck"\nat = 160.0\nduration = 150.0\naxis = 1\n'
                              "value = 0.01\n", "docked by the end"),

@@ -1,6 +1,6 @@
-"""The fidelity of whole flights in one process, pinned where the learner stands today (issue 15's principal
-gap): from the smoothed window, a least-squares fit beats the learner, and where the model is wrong the learner
-loses to the nominal model. These assertions are what issue 15 must turn round."""
+"""The fidelity of whole flights in one process, pinned where the learner stands (issue 15): on docking, with the
+estimator carrying the unknown acceleration, the learner extracts from the smoothed window what a least-squares
+fit does; where the estimator's own model is wrong, both inherit its error and lose to the nominal model."""
 
 from __future__ import annotations
 
@@ -8,15 +8,20 @@ from deploy.analysis.closed_loop import fly_mission
 from deploy.scenario import load_scenario
 
 
-def test_on_docking_identification_from_the_same_window_beats_the_learner():
-    """Measured: learned K 3.1e-5, L 1.5e-3; identified K 4.6e-6, L 1.9e-4; no model K 6.2e-4, L 1.3e-2."""
+def test_on_docking_the_learner_matches_identification_from_the_same_window():
+    """Measured: learned K 2.1e-7, L 6.2e-5; identified K 2.6e-7, L 7.4e-5; no model K 6.2e-4, L 1.3e-2 (before the
+    estimator carried the unknown acceleration: learned K 3.1e-5, L 1.5e-3, identified 7× better)."""
     f = fly_mission(load_scenario("docking"))["fidelity"]
-    assert f["learned"]["L_rel_fro"] < f["no_model"]["L_rel_fro"] / 5
-    assert f["identified"]["L_rel_fro"] < f["learned"]["L_rel_fro"] / 5
+    learned, identified = f["learned"], f["identified"]
+    assert learned["K_rel_fro"] < 5e-7 and learned["L_rel_fro"] < 1.2e-4
+    assert learned["K_rel_fro"] < 2 * identified["K_rel_fro"] and learned["L_rel_fro"] < 2 * identified["L_rel_fro"]
+    assert learned["L_rel_fro"] < f["no_model"]["L_rel_fro"] / 100
 
 
-def test_where_the_model_is_wrong_the_learner_loses_to_the_nominal_model():
-    """fault-mean-motion-error: measured learned L 1.2e-2 against the true plant's optimum, nominal 2.6e-3."""
+def test_where_the_estimators_model_is_wrong_the_learner_loses_to_the_nominal_model():
+    """fault-mean-motion-error: learned L 3.7e-3 against the true plant's optimum, identified 3.7e-3, nominal 2.6e-3.
+    The estimator holds the wrong mean motion and its smoother pulls the window toward it."""
     f = fly_mission(load_scenario("fault-mean-motion-error"))["fidelity"]
-    assert f["learned"]["L_rel_fro"] > 3 * f["nominal"]["L_rel_fro"]
+    assert f["learned"]["L_rel_fro"] > 1.2 * f["nominal"]["L_rel_fro"]
+    assert abs(f["learned"]["L_rel_fro"] / f["identified"]["L_rel_fro"] - 1) < 0.05
     assert f["nominal"]["L_rel_fro"] > 1e-3  # the nominal model is wrong here: its optimum is not the plant's

@@ -11,40 +11,63 @@ from deploy.scenario.configs import exploration_signal, service_configs
 from services.estimator.spec import build
 from sim_bridge.plant.core import Plant, PositionSensor
 
+WITHIN_MEASURED = 1.0  # share of errors inside 3σ measured over 10–60 s of docking's exploration (96.6 % before
+# the filter carried the unknown acceleration)
+
 
 def make_estimator(s):
     return build(service_configs(s, steps=1).estimator)
 
 
-@pytest.fixture(scope="module")
-def flight():
-    """60 s of the docking scenario's exploration, measured by its lidar-class sensor."""
-    s = load_scenario("docking")
+def fly(s, steps=6000):
+    """``steps`` of the scenario's exploration, measured by its sensor: (estimator, true states, estimates)."""
     plant = Plant(s.model(), s.dt, s.x0, s.v0)
     sensor = PositionSensor(s.sensor.sigma, s.sensor_every, s.sensor.seed)
     est = make_estimator(s)
     eta = exploration_signal(s)
     xs, us, filtered = [], [], []
     u = np.zeros(3)
-    for k in range(6000):
+    for k in range(steps):
         e = est.step(k, u, sensor.measure(k, plant.x))
         xs.append(plant.x)
         filtered.append(e)
         u = eta(plant.t) if k % s.learning.samples_per_command == 0 else u
         us.append(u)
         plant.step(u)
-    return s, est, np.array(xs), filtered
+    return est, np.array(xs), filtered
+
+
+@pytest.fixture(scope="module")
+def flight():
+    """60 s of the docking scenario's exploration, measured by its lidar-class sensor."""
+    s = load_scenario("docking")
+    return (s, *fly(s))
+
+
+def inside_3_sigma(x, filtered, start=1000):
+    """The share of estimation errors (per state and step, from ``start``) inside the filter's own 3σ."""
+    err = np.array([f.x for f in filtered]) - x
+    sigma = np.sqrt(np.array([np.diag(f.P) for f in filtered]))
+    return float(np.mean(np.abs(err[start:]) < 3 * sigma[start:])), err[start:]
 
 
 def test_filter_tracks_truth_within_its_covariance(flight):
     _, _, x, filtered = flight
-    err = np.array([f.x for f in filtered]) - x
-    sigma = np.sqrt(np.array([np.diag(f.P) for f in filtered]))
-    late = slice(1000, None)
-    # A consistent filter keeps 99.7 % within 3σ; the docking scenario's low process noise (which the learner
-    # needs) leaves it slightly overconfident: 96.6 % measured. Far below that would be a broken filter.
-    assert np.mean(np.abs(err[late]) < 3 * sigma[late]) > 0.95
-    assert np.sqrt(np.mean(err[late, :3] ** 2)) < 0.01  # m, below the sensor's 1 cm
+    within, err = inside_3_sigma(x, filtered)
+    assert within > WITHIN_MEASURED - 0.01
+    assert np.sqrt(np.mean(err[:, :3] ** 2)) < 0.01  # m, below the sensor's 1 cm
+
+
+def test_estimating_the_unknown_acceleration_keeps_the_filter_consistent():
+    """Docking's drag (2e-6 m/s² along-track) is absent from the nominal CW model. With a constant unknown
+    acceleration per axis in the state the errors stay in their band; without it the process noise has to be
+    raised to cover the drag (1e-6, what docking used before) and the along-track error still walks out of it."""
+    s = load_scenario("docking")
+    _, x, with_d = fly(s, 20000)
+    _, x_blind, without = fly(derive(s, {"estimator.disturbance_sigma": 0.0, "estimator.accel_noise": 1e-6}), 20000)
+    consistent, _ = inside_3_sigma(x, with_d)
+    blind, _ = inside_3_sigma(x_blind, without)
+    assert consistent > 0.99 and blind < 0.85, (consistent, blind)  # measured 99.2 % and 79.1 % over 10–200 s
 
 
 def test_smoother_with_input_beats_the_filter_and_filterpys_smoother(flight):
@@ -55,8 +78,9 @@ def test_smoother_with_input_beats_the_filter_and_filterpys_smoother(flight):
     ours = np.abs(window.x - x[k0 : k1 + 1])[:, 3:].max()
     filt = np.abs(np.array([f.x for f in filtered[k0 : k1 + 1]]) - x[k0 : k1 + 1])[:, 3:].max()
     n = k1 - k0 + 1
+    # filterpy on the filter's own 6 states (the unknown acceleration is the filter's, not the vehicle's)
     fx, _, _, _ = rts_smoother(np.array([f.x for f in filtered[k0 : k1 + 1]]),
-                               np.array([f.P for f in filtered[k0 : k1 + 1]]), [est.F] * n, [est.kf.Q] * n)
+                               np.array([f.P for f in filtered[k0 : k1 + 1]]), [est.F] * n, [est.kf.Q[:6, :6]] * n)
     theirs = np.abs(fx - x[k0 : k1 + 1])[:, 3:].max()
     assert ours < filt < theirs
     assert theirs > 10 * ours
