@@ -25,3 +25,26 @@ def test_where_the_estimators_model_is_wrong_the_learner_loses_to_the_nominal_mo
     assert f["learned"]["L_rel_fro"] > 1.2 * f["nominal"]["L_rel_fro"]
     assert abs(f["learned"]["L_rel_fro"] / f["identified"]["L_rel_fro"] - 1) < 0.05
     assert f["nominal"]["L_rel_fro"] > 1e-3  # the nominal model is wrong here: its optimum is not the plant's
+
+
+def test_the_papers_scenario_flown_from_noisy_measurements_learns_and_docks():
+    """paper (10 cm at 20 Hz, km units): measured learned K 1.3e-7, L 1.4e-5, identified 1.2e-7, 1.4e-5, docked at
+    144.6 s (before the estimator's disturbance model: K 3.2e-2, L 0.36, not docked)."""
+    r = fly_mission(load_scenario("paper"))
+    f = r["fidelity"]
+    assert r["docked"]
+    assert f["learned"]["K_rel_fro"] < 3e-7 and f["learned"]["L_rel_fro"] < 3e-5
+    assert f["learned"]["L_rel_fro"] < 2 * f["identified"]["L_rel_fro"]
+
+
+def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orbit_matters():
+    """approach (R = 1e10, poles at a few n̄): measured learned K 2.9e-5, L 1.3e-3; identified 2.4e-5, 7.9e-4;
+    no model 9.1e-2, 0.53 (so 3,100× and 400× closer); docked at 4,201 s."""
+    r = fly_mission(load_scenario("approach"))
+    f = r["fidelity"]
+    learned, identified, no_model = f["learned"], f["identified"], f["no_model"]
+    assert r["docked"]
+    assert no_model["K_rel_fro"] > 0.05 and no_model["L_rel_fro"] > 0.05  # the orbit matters here
+    for G in ("K_rel_fro", "L_rel_fro"):
+        assert learned[G] < no_model[G] / 100
+        assert learned[G] < 2 * identified[G]

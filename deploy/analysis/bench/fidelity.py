@@ -14,6 +14,7 @@ from deploy.scenario import load_scenario
 
 WITHIN = 0.005  # issue 15: K and L each within 0.5 % relative Frobenius of the optimum
 OF_IDENTIFIED = 2.0  # issue 15: the learned gains at most twice identified's error
+OVER_NO_MODEL = 20.0  # issue 15: on the approach, the learned gains at least 20× closer than no_model's
 
 
 def worst(e: dict[str, Any] | None) -> float | None:
@@ -36,7 +37,15 @@ def fidelity(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     worst_learned = None if None in learned else max(learned)
     ratios = [row["learned_over_identified"] for row in rows]
     worst_ratio = None if None in ratios else max(ratios)
-    return {"rows": rows,
+    out: dict[str, Any] = {}
+    approach = next((row for row in rows if row["scenario"] == "approach"), None)
+    if approach is not None and approach["learned"] and approach["no_model"]:
+        # the smaller of K's and L's no_model ÷ learned: both must be 20× closer
+        gain = min(approach["no_model"][G] / max(approach["learned"][G], 1e-300) for G in ("K_rel_fro", "L_rel_fro"))
+        out["target_approach"] = {"what": f"approach: learned K and L each at least {OVER_NO_MODEL:g}× closer than "
+                                          "no_model's", "value": gain, "limit": OVER_NO_MODEL,
+                                  "met": gain >= OVER_NO_MODEL}
+    return {"rows": rows, **out,
             "target": {"what": f"K and L within {100 * WITHIN:g} % (relative Frobenius) and docked, every scenario",
                        "value": worst_learned, "limit": WITHIN,
                        "met": worst_learned is not None and worst_learned <= WITHIN and all(r["docked"] for r in rows)},
@@ -59,7 +68,8 @@ def fidelity_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
             table(["scenario", "docked", "learned", "no_model", "nominal", "identified", "learned ÷ identified"],
                   [[row["scenario"], "yes" if row["docked"] else "**no**", *(_pair(row[c]) for c in CONTROLLERS),
                     fmt(row["learned_over_identified"], ".2g")] for row in r["rows"]]),
-            ["", target(r["target"]), "", target(r["target_identified"])])
+            ["", target(r["target"]), "", target(r["target_identified"]),
+             *(["", target(r["target_approach"])] if "target_approach" in r else [])])
 
 
 FIDELITY = Section("fidelity", fidelity, fidelity_table)
