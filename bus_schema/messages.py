@@ -53,6 +53,7 @@ class EventCode(StrEnum):
     GAINS_REFUSED = "gains_refused"  # the controller refused gains (version)
     LEARNER_REFUSED = "learner_refused"  # a learning window gave no gains
     PLANT_CHANGE = "plant_change"  # the learner's value function no longer fits fresh data
+    MODEL_MISMATCH = "model_mismatch"  # the estimator's innovations over a learning window fail their χ² test
 
 
 MODES = tuple(m.name for m in Mode)  # names by value: scenario keys and ground tools speak these
@@ -330,13 +331,17 @@ class SmoothRequest(Message, frozen=True):
 
 
 class SmoothedTrajectory(Message, frozen=True):
-    """Reply from estimator/smoothed: x̂ at k0..k1 (row-major (N+1)×6) and the held inputs u (N×3)."""
+    """Reply from estimator/smoothed: x̂ at k0..k1 (row-major (N+1)×6) and the held inputs u (N×3), with the
+    filter's consistency over the window: the mean normalized innovation squared per degree of freedom of the
+    ``fused`` measurements (1 when its model fits the vehicle)."""
 
     k0: Step
     k1: Step
     x: list[Finite]
     u: list[Finite]
     schema: int = SCHEMA_VERSION
+    nis: Annotated[float, msgspec.Meta(ge=0, le=1e15)] = 0.0
+    fused: Step = 0
 
     def __post_init__(self) -> None:
         n = self.k1 - self.k0

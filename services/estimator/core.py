@@ -103,6 +103,12 @@ class SmoothedWindow:
     x: Array  # (N+1, 6)
     P: Array  # (N+1, 6, 6)
     u: Array  # (N, 3): u_k held over [t_k, t_{k+1})
+    # The mean normalized innovation squared per degree of freedom, yᵀS⁻¹y / 3, over the measurements fused in the
+    # window (0 when none was): 1 when the filter's model and noise describe the vehicle, above when they do not
+    # (a wrong mean motion, a missing disturbance, a kinematic model), and then the smoothed states carry the
+    # filter's model rather than the vehicle's (NIS, Bar-Shalom's consistency test).
+    nis: float
+    fused: int  # measurements fused in the window
 
 
 class RelativeStateEstimator:
@@ -152,8 +158,9 @@ class RelativeStateEstimator:
         # sensor, is more likely wrong (a real jump): it re-initialises at the measurement.
         self.gate, self.max_rejections = gate, max_rejections
         self.rejections = 0  # in a row
-        # One record per step, oldest dropped in O(1): (u_{k−1}, x_k|k−1, P_k|k−1, x_k|k, P_k|k).
-        self._history: deque[tuple[Array, Array, Array, Array, Array]] = deque(maxlen=history)
+        # One record per step, oldest dropped in O(1): (u_{k−1}, x_k|k−1, P_k|k−1, x_k|k, P_k|k, d²_k), d² the
+        # fused measurement's normalized innovation squared (NaN when none was fused).
+        self._history: deque[tuple[Array, Array, Array, Array, Array, float]] = deque(maxlen=history)
 
     @property
     def started(self) -> bool:
@@ -194,6 +201,7 @@ class RelativeStateEstimator:
             self.kf.predict(u=u_prev)
         prior = (np.asarray(u_prev, dtype=float).copy(), self.kf.x.copy(), self.kf.P.copy())
         rejected = ""
+        d2 = math.nan
         if z is not None and self.started:
             y = z - self.kf.H @ self.kf.x
             d2 = float(y @ np.linalg.solve(self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R, y))
@@ -216,13 +224,16 @@ class RelativeStateEstimator:
                         self.kf.P[6:9, 6:9] = P_eta
                     rejected = f"re-initialised at the measurement after {self.max_rejections} gated in a row"
                     self.rejections = 0
+                    d2 = math.nan  # the lost filter's innovation, not the restarted one's
             else:
                 self.rejections = 0
         if z is not None:
             self.kf.update(z)
+        else:
+            d2 = math.nan
         self.k = k
         x, P = self.kf.x.copy(), self.kf.P.copy()
-        self._history.append((*prior, x, P))
+        self._history.append((*prior, x, P, d2))
         return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
                         efficiency=x[6:9] if self.efficiency else None)
 
@@ -232,7 +243,8 @@ class RelativeStateEstimator:
         if not self._history or k0 < first or k1 > self.k or k1 <= k0:
             raise ValueError(f"cannot smooth steps {k0}..{k1}: the history holds {max(first, 0)}..{self.k}")
         window = list(islice(self._history, k0 - first, k1 - first + 1))
-        u, xp, Pp, xf, Pf = (np.array(column) for column in zip(*window, strict=True))
+        u, xp, Pp, xf, Pf, d2 = (np.array(column) for column in zip(*window, strict=True))
+        fused = d2[np.isfinite(d2)]
         u, xp, Pp = u[1:], xp[1:], Pp[1:]  # the prediction into step i+1, with the input held before it
         xs, Ps = xf.copy(), Pf.copy()
         for i in range(len(xf) - 2, -1, -1):
@@ -241,7 +253,8 @@ class RelativeStateEstimator:
             C = np.linalg.solve(Pp[i].T, (Pf[i] @ F.T).T).T
             xs[i] = xf[i] + C @ (xs[i + 1] - xp[i])
             Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i]) @ C.T
-        return SmoothedWindow(k0=k0, x=xs[:, :6], P=Ps[:, :6, :6], u=u)
+        return SmoothedWindow(k0=k0, x=xs[:, :6], P=Ps[:, :6, :6], u=u,
+                              nis=float(fused.mean()) / 3.0 if fused.size else 0.0, fused=int(fused.size))
 
 
 class NotFilteredYetError(Exception):
@@ -310,4 +323,5 @@ class MeasurementStream:
         if self.estimator.k < k1:
             raise NotFilteredYetError(f"step {k1} not filtered yet (at step {self.estimator.k})")
         w = self.estimator.smooth(k0, k1)
-        return SmoothedTrajectory(k0=k0, k1=k1, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist())
+        return SmoothedTrajectory(k0=k0, k1=k1, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist(), nis=w.nis,
+                                  fused=w.fused)

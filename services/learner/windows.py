@@ -30,7 +30,7 @@ from bus_schema.messages import (
     SmoothedTrajectory,
     ViTrace,
 )
-from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual
+from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual, model_mismatch
 from services.learner.spec import LearnerConfig, gains_message, learn_window, trajectory
 
 PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
@@ -139,7 +139,8 @@ class WindowLearner:
             if missing:
                 raise LearningError(f"{len(missing)} exostate samples of the window are missing "
                                     f"(first: step {missing[0]})")
-            window = trajectory(self.cfg, self.fetch(k0, k1), self._v(k0, k1))
+            smoothed = self.fetch(k0, k1)
+            window = trajectory(self.cfg, smoothed, self._v(k0, k1))
             lc = learn_window(self.cfg, window, callback=progress)
         except (LearningError, InvalidMessageError) as exc:
             text = f"learning refused: {exc}"
@@ -160,6 +161,10 @@ class WindowLearner:
                                                             residual=lc.vi.residual, message=lc.vi.stop_reason)))
         out.events.append(EventRecord(Severity.INFO if lc.vi.converged else Severity.WARNING,
                                       f"gains v{self.version} published: {lc.vi.stop_reason}"))
+        mismatch = model_mismatch(smoothed.nis, smoothed.fused)
+        if mismatch:  # released all the same (the controller may still need them), but never silently
+            out.events.append(EventRecord(Severity.WARNING, f"gains v{self.version}: {mismatch}",
+                                          EventCode.MODEL_MISMATCH, self.version))
 
     def _check(self, k: int, t: float, out: Outputs) -> None:
         """One check of the release in flight, then a "checked" status naming the next (what a lockstep controller

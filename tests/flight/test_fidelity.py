@@ -5,7 +5,7 @@ fit does; where the estimator's own model is wrong, both inherit its error and l
 from __future__ import annotations
 
 from deploy.analysis.closed_loop import fly_mission
-from deploy.scenario import load_scenario
+from deploy.scenario import derive, load_scenario
 
 
 def test_on_docking_the_learner_matches_identification_from_the_same_window():
@@ -48,3 +48,17 @@ def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orb
     for G in ("K_rel_fro", "L_rel_fro"):
         assert learned[G] < no_model[G] / 100
         assert learned[G] < 2 * identified[G]
+
+
+def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong():
+    """With estimator.model = "kinematic" the smoother imposes a double integrator on the window and the learner
+    learns that model's gains (measured: K 6.2e-4 from the optimum, no_model's 6.2e-4). The estimator's innovations
+    fail their χ² test (2.72 per degree of freedom against a bound of 1.12), and the learner says so with the
+    release; the nominal estimator's (0.99) passes."""
+    kinematic = fly_mission(derive(load_scenario("docking"), {"estimator.model": "kinematic"}))
+    f = kinematic["fidelity"]
+    assert abs(f["learned"]["K_rel_fro"] / f["no_model"]["K_rel_fro"] - 1) < 0.05  # it learned the smoother's model
+    flagged = [e for e in kinematic["events"] if "does not fit the vehicle" in e]
+    assert len(flagged) == 1 and "2.72 per degree of freedom" in flagged[0]
+    nominal = fly_mission(load_scenario("docking"))
+    assert not [e for e in nominal["events"] if "does not fit the vehicle" in e]

@@ -213,3 +213,13 @@ def test_a_restarted_learner_says_it_watches_nothing_so_no_controller_waits_for_
     [(stream, status)] = out.messages
     assert stream == "learner/status" and status.state == "published" and status.check_k == 0
     assert wl.done and wl.version == 1 and wl.watch is None
+
+
+def test_the_windows_innovation_test_passes_a_consistent_filter_and_names_a_wrong_model():
+    """χ² per degree of freedom: 1 ± √(2/(3N)); at N = 1,200 the bound is 1 + 5·0.024 = 1.118."""
+    from services.learner.core import model_mismatch
+
+    assert model_mismatch(0.99, 1200) is None and model_mismatch(1.11, 1200) is None
+    said = model_mismatch(1.18, 1200)
+    assert said and "1.18 per degree of freedom over 1200 measurements, beyond 1.12" in said
+    assert model_mismatch(50.0, 0) is None  # no measurement fused: nothing to test
