@@ -138,9 +138,11 @@ def value_iteration(
     def done(converged: bool, reason: str) -> ViResult:
         return ViResult(P, K, k, evaluations, resets, res, converged, reason, np.asarray(history))
 
+    reported = 0  # the callback hears each evaluation once: a reset or a halved step evaluates nothing new
     while True:
-        if callback is not None:
+        if callback is not None and evaluations > reported:
             callback(evaluations, P, res)
+            reported = evaluations
         if res < threshold:
             return done(True, f"|P_k − P_k−1|/ε = {res:.3g} |Q + KᵀRK| < threshold {threshold:g} after {evaluations} "
                               "evaluations")

@@ -70,6 +70,16 @@ def test_callback_sees_every_evaluation_and_history_is_recorded():
     assert len(res.residual_history) == res.iterations + 1
 
 
+def test_the_callback_hears_each_evaluation_once_across_resets():
+    """A reset returns to P0 without evaluating the map: the trace gets no second point for the same evaluation."""
+    Q, R = 100 * np.eye(6), np.eye(3)
+    seen = []
+    res = value_iteration(riccati_map(Q, R), np.eye(6), Q=Q, R=R, threshold=1e-6,
+                          callback=lambda k, P, r: seen.append(k))
+    assert res.resets == 2
+    assert seen == list(range(1, res.evaluations + 1))
+
+
 def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="unknown step rule"):
         value_iteration(riccati_map(np.eye(6), np.eye(3)), np.eye(6), Q=np.eye(6), R=np.eye(3), threshold=1e-6,
