@@ -343,18 +343,30 @@ def value_iteration_from_data(
                              pi_iterations=pi_iterations, prediction=solvers[0].solve(dms[0].delta @ vecs(P)))
 
 
-def bellman_residual(traj: Trajectory, P: Array, prediction: Array, R: Array, interval_steps: int) -> float:
+@dataclass(frozen=True)
+class BellmanCheck:
+    """What fresh data say of a learned value function: the relative residual and the size of what it is relative
+    to, the observed change of the value ‖δ vecs(P)‖ over the window's intervals."""
+
+    residual: float
+    observed: float
+
+
+def bellman_residual(traj: Trajectory, P: Array, prediction: Array, R: Array, interval_steps: int) -> BellmanCheck:
     """How far fresh data miss a learned value function: ‖Θ y − δ vecs(P)‖ / ‖δ vecs(P)‖ over the intervals of
     ``traj``, with y the learning window's ``prediction`` for P.
 
     Along any trajectory of the plant the data were learned on, x(t_l+1)ᵀPx(t_l+1) − x(t_l)ᵀPx(t_l) equals Θ y
     interval by interval (whatever the input, exploring or not), so this is small up to noise; when the plant
-    changes (B, A or D) it is not. No rank condition: a few seconds of tracking are enough."""
+    changes (B, A or D) it is not. No rank condition: a few seconds of tracking are enough. When the vehicle
+    barely moves (held at the port) δ shrinks to the noise and so does the ratio's meaning: ``observed`` says how
+    much there was to check."""
     ints = interval_integrals(traj, interval_steps)
     dm = data_matrices(ints, np.zeros((traj.x.shape[1], traj.v.shape[1])))
     observed = dm.delta @ vecs(P)
     scale = float(np.linalg.norm(observed))
-    return float(np.linalg.norm(theta(dm, R) @ prediction - observed)) / scale if scale > 0 else 0.0
+    miss = float(np.linalg.norm(theta(dm, R) @ prediction - observed))
+    return BellmanCheck(residual=miss / scale if scale > 0 else 0.0, observed=scale)
 
 
 def _disturbance_block(ls: LeastSquares, delta: Array, P: Array, n: int, m: int, q: int) -> Array:

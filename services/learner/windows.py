@@ -34,6 +34,9 @@ from services.learner.core import LearningError, Trajectory, ValueTrace, bellman
 from services.learner.spec import LearnerConfig, gains_message, learn_window, trajectory
 
 PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
+# A value check whose observed change of the value is under this share of the largest this release has seen is too
+# quiet to say anything (scale-free: relative to the same release's own checks).
+QUIET_SHARE = 0.01
 
 
 class WindowLearner:
@@ -55,6 +58,7 @@ class WindowLearner:
         self.learned_from: Trajectory | None = None  # the window of the last release (the ground judges it)
         self.next_check = 0  # the step at which the next fresh window closes
         self.beyond = 0  # checks in a row beyond relearn_residual
+        self.observed_peak = 0.0  # the largest observed value change among the checks of the release in flight
 
     def restore(self, g: GainSet) -> Outputs:
         """A restart: the persisted release answers the window it was learned on; nothing is learned again, and
@@ -155,7 +159,7 @@ class WindowLearner:
             k=k, t=t, version=self.version, evaluations=trace.evaluations,
             P=np.clip(np.nan_to_num(np.array(trace.P).reshape(-1), nan=1e15), -1e15, 1e15).tolist())))
         if self.cfg.monitor_steps > 0 and lc.prediction is not None:
-            self.watch, self.beyond = (lc.P, lc.prediction), 0
+            self.watch, self.beyond, self.observed_peak = (lc.P, lc.prediction), 0, 0.0
             self.next_check = k + self.cfg.monitor_steps
         out.messages.append(("learner/status", self._status(k, t, "published", evaluations=lc.vi.evaluations,
                                                             residual=lc.vi.residual, message=lc.vi.stop_reason)))
@@ -189,8 +193,17 @@ class WindowLearner:
             out.events.append(EventRecord.warning(f"value function not checked at t = {t:.2f} s: {exc}"))
             return "not checked: the estimator did not serve the window"
         P, prediction = self.watch
-        residual = bellman_residual(trajectory(self.cfg, window, self._v(k0, k1)), P, prediction,
-                                    np.array(self.cfg.R), self.cfg.settings.interval_steps)
+        check = bellman_residual(trajectory(self.cfg, window, self._v(k0, k1)), P, prediction,
+                                 np.array(self.cfg.R), self.cfg.settings.interval_steps)
+        residual = check.residual
+        self.observed_peak = max(self.observed_peak, check.observed)
+        if check.observed < QUIET_SHARE * self.observed_peak:
+            # Held at the port, the value hardly changes and the ratio measures the sensor's noise: measured on
+            # thrust-loss, 0.3–16 % at rest after docking against 7e-6–2e-4 while it flew, and a re-learn there would
+            # explore next to the chief. Not a check, and no evidence either way.
+            out.notes.append(("value checks", "quiet"))
+            return (f"not checked: the value changed by {check.observed:.3g} on steps {k0}..{k1}, under "
+                    f"{100 * QUIET_SHARE:g} % of the {self.observed_peak:.3g} this release has seen")
         out.notes.append(("value checks", "beyond" if residual > self.cfg.settings.relearn_residual else "within"))
         self.beyond = self.beyond + 1 if residual > self.cfg.settings.relearn_residual else 0
         said = f"relative Bellman residual {residual:.3g} on steps {k0}..{k1}"

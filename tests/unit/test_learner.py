@@ -171,7 +171,7 @@ def test_fresh_data_miss_the_value_function_only_when_the_plant_changed():
             x.append(plant.x)
             v.append(plant.v)
         traj = Trajectory(t=np.arange(1001) * s.dt, x=np.array(x), u=np.array(u), v=np.array(v), hold=2)
-        return bellman_residual(traj, lc.P, lc.prediction, s.R, s.learning.interval_steps)
+        return bellman_residual(traj, lc.P, lc.prediction, s.R, s.learning.interval_steps).residual
 
     same, changed = residual(m), residual(weak)
     assert same < 1e-8 and changed > 1e-4 and changed > 1e5 * same, (same, changed)
