@@ -29,6 +29,7 @@ from deploy.scenario.sections import KEYS, REQUIRED, SECTIONS, Exosystem, Model,
 from numerics.kron import Array
 from services.common.exploration import ExplorationSettings
 from services.controller.core import ControllerLimits
+from services.estimator.core import disturbance_model
 from services.estimator.spec import EstimatorSettings
 from services.learner.spec import LearningSettings
 from services.mavlink_bridge.spec import MavlinkSettings
@@ -322,6 +323,11 @@ def _check_across_sections(s: Scenario) -> None:
                             "orbit's: set plant.truth = \"linear\" or drop the fault")
     if any(f.kind == "clock_stall" for f in s.faults) and not s.run.realtime:
         raise ScenarioError("a clock_stall fault stalls the real-time clock; set run.realtime = true")
+    if s.estimator.disturbance_sigma > 0:
+        try:
+            disturbance_model(s.E)
+        except ValueError as exc:
+            raise ScenarioError(f"estimator.disturbance_sigma = {s.estimator.disturbance_sigma:g}: {exc}") from exc
     if float(np.linalg.norm(s.P0, 2)) > lrn.reset_bound:
         raise ScenarioError(f"learning.P0 lies outside B_0 (|P0| > learning.reset_bound = {lrn.reset_bound:g}); "
                             "shrink P0 or raise the bound")

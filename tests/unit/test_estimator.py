@@ -135,3 +135,13 @@ def test_the_filter_finds_a_thruster_that_lost_thrust_when_asked_to_estimate_eff
     blind, gated_blind, err_blind = fly(0.0)
     assert blind.efficiency is None, (gated, err, gated_blind, err_blind)
     assert err_blind > 2 * err, (gated, err, gated_blind, err_blind)
+
+
+def test_a_disturbance_model_needs_modes_that_do_not_repeat():
+    """Two constants in E: a disturbance they drive cannot be told apart per mode, and the scenario says so."""
+    from deploy.scenario import ScenarioError
+
+    s = load_scenario("docking")
+    with pytest.raises(ScenarioError, match=r"estimator\.disturbance_sigma = 1e-06: the exosystem's modes repeat"):
+        derive(s, {"exosystem.E": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]})
+    derive(s, {"exosystem.E": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], "estimator.disturbance_sigma": 0.0})
