@@ -62,7 +62,7 @@ class ViResult:
     residual: float  # |G(P)| / |Q + KᵀRK| at the returned P: the paper's |P_k − P_{k−1}|/ε_{k−1}, relative
     converged: bool
     stop_reason: str
-    residual_history: Array = field(repr=False)  # |G(P_k)| for every accepted k
+    residual_history: Array = field(repr=False)  # the relative residual at every accepted k
 
 
 def spectral_norm(M: Array) -> float:

@@ -20,7 +20,7 @@ ROLE = Role(publishes=("gains", "learner/status", "learner/trace"),
             subscribes=("exostate", "learner/request", "params"),
             asks=("estimator/smoothed", "params/get", "controller/command"))
 SERVICE = "learner"
-PARAMS = (Param("LRN_THRESHOLD", "learning.threshold", "ε of the VI stop rule (read when a window is learned)",
+PARAMS = (Param("LRN_THRESHOLD", "learning.threshold", "the relative VI stop rule (read when a window is learned)",
                 "0.001× to 1000×", lambda v, s: (1e-3 * v, 1e3 * v)),)
 
 
@@ -38,12 +38,14 @@ class LearningSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     step: Annotated[Literal["adaptive", "paper"], Meta(description="the VI step rule: \"adaptive\" (step control "
                                                                    "on the Riccati residual) or \"paper\" (ε_k = "
                                                                    "1/k)")]
-    threshold: Annotated[float, Meta(gt=0, description="ε in the stop rule |P_k − P_k−1|/ε_k < ε")]
+    threshold: Annotated[float, Meta(gt=0, description="the VI stop rule, relative: |P_k − P_k−1|/ε_k < threshold·"
+                                                       "|Q + KᵀRK|, about |P − P*|/|P*|")]
     seed: Annotated[int, Meta(ge=0, description="seed of the exploration signal")]
     P0: Annotated[float | list[list[float]], Meta(
         description="initial value matrix: a positive number (that multiple of I6) or a 6×6 matrix",
         extra={"kind": "weight", "size": 6})]
-    reset_bound: Annotated[float, Meta(gt=0, description="b in B_r = {P ⪰ 0, |P| ≤ b(r+1)} (the paper: 10)")]
+    reset_bound: Annotated[float, Meta(gt=0, description="b, the radius of B_0: B_r = {P ⪰ 0, |P| ≤ b·10^r} with the "
+                                                         "adaptive step, b(r+1) with the paper's (the paper: 10)")]
     max_evaluations: Annotated[int, Meta(ge=1, description="cap on evaluations of the VI map; reaching it is "
                                                            "reported")]
     pi_max_iterations: Annotated[int, Meta(ge=1, description="cap on policy-iteration steps for algorithm = "
