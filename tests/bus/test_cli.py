@@ -30,8 +30,8 @@ def test_json_is_one_object_and_nothing_else(paper_json):
     assert report["rank"] == report["rank_required"] == 87
     assert report["algorithm"] == "vi" and report["step"] == "adaptive" and report["converged"]
     assert set(report["fidelity"]) == {"against", "why", "learned", "no_model", "nominal", "identified"}
-    # measured: learned 9e-7, the double integrator 4.9e-3
-    assert report["fidelity"]["learned"]["L_rel_fro"] < 3e-6 and report["fidelity"]["no_model"]["L_rel_fro"] > 3e-3
+    # measured: learned 4.0e-9, the double integrator 4.9e-3
+    assert report["fidelity"]["learned"]["L_rel_fro"] < 1e-8 and report["fidelity"]["no_model"]["L_rel_fro"] > 3e-3
     assert paper_json.stderr == ""
 
 
@@ -40,7 +40,7 @@ def test_json_errors_are_the_differences_to_the_reference(paper_json):
     for key in ("K", "L", "P"):
         diff = np.abs(np.array(r[key]) - np.array(r["reference"][key])).max()
         assert r["errors"][key] == pytest.approx(diff, rel=1e-12)
-    assert r["errors"]["L"] / np.abs(np.array(r["reference"]["L"])).max() < 1e-3
+    assert r["errors"]["L"] / np.abs(np.array(r["reference"]["L"])).max() < 1e-8  # measured 3.7e-9
 
 
 def test_readable_summary():

@@ -23,16 +23,17 @@ from services.learner.core import (
 from sim_bridge.oracle import optimum
 
 
-def test_paper_scenario_learns_the_oracle_within_1e3(paper_outcome):
+def test_paper_scenario_learns_the_oracle_from_exact_states(paper_outcome):
+    """Measured: K 2.0e-9, L 3.7e-9 relative (the stop rule's 1e-9), B̂ and D̂ within 4.3e-10 and 2.3e-10."""
     lc, best = paper_outcome.learned, paper_outcome.best
     assert lc.vi.converged
     assert lc.rank == lc.rank_required == 87
-    assert relative_error(lc.K, best.K) < 1e-3
-    assert relative_error(lc.L, best.L) < 1e-3
+    assert relative_error(lc.K, best.K) < 1e-8
+    assert relative_error(lc.L, best.L) < 1e-8
     # What the data say about the plant matches it, although the learner was never told.
     model = paper_outcome.scenario.model()
-    np.testing.assert_allclose(lc.B_hat, model.B, atol=1e-4)
-    np.testing.assert_allclose(lc.D_hat, model.D, atol=1e-5)
+    np.testing.assert_allclose(lc.B_hat, model.B, atol=2e-9)
+    np.testing.assert_allclose(lc.D_hat, model.D, atol=1e-9)
 
 
 def data_equation_residual(paper, traj, interval_steps):
@@ -104,16 +105,16 @@ def test_policy_iteration_from_vi_converges_in_under_10(paper, paper_trajectory,
     assert relative_error(coarse.K, paper_outcome.best.K) > 1e-3  # a start worth refining
     dm = data_matrices(interval_integrals(paper_trajectory, paper.learning.interval_steps), np.zeros((6, 8)))
     P, K, iterations = policy_iteration_from_data(dm, coarse.K, paper.Q, paper.R, threshold=1e-9)
-    assert iterations < 10
-    assert relative_error(K, paper_outcome.best.K) < 1e-5
-    assert relative_error(P, paper_outcome.best.P) < 1e-5
+    assert iterations < 10  # measured: 5, from a start 3.7 % off, to 1.6e-10
+    assert relative_error(K, paper_outcome.best.K) < 1e-9
+    assert relative_error(P, paper_outcome.best.P) < 1e-9
 
 
 def test_pi_algorithm_end_to_end(paper, paper_trajectory, paper_outcome):
     lc = learn_from(derive(paper, {"learning.algorithm": "pi"}), paper_trajectory)
-    assert lc.pi_iterations is not None and lc.pi_iterations < 10
-    assert relative_error(lc.K, paper_outcome.best.K) < 1e-5
-    assert relative_error(lc.L, paper_outcome.best.L) < 1e-4
+    assert lc.pi_iterations is not None and lc.pi_iterations < 10  # measured: 2, K 1.6e-10, L 9.8e-10
+    assert relative_error(lc.K, paper_outcome.best.K) < 1e-9
+    assert relative_error(lc.L, paper_outcome.best.L) < 5e-9
 
 
 def test_policy_iteration_refuses_a_non_stabilising_start(paper, paper_trajectory):
