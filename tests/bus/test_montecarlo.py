@@ -32,6 +32,8 @@ def test_a_campaign_reports_its_statistics_and_every_run(campaign):
     x0s = {tuple(r["dispersion"]["plant.initial_state"]) for r in report["runs"]}
     assert len(x0s) == 3 and len({r["dispersion"]["sensor.seed"] for r in report["runs"]}) == 3
     assert report["success_rate"] == sum(r["success"] for r in report["runs"]) / 3
+    # measured: every run docks, gain errors 4.3e-5 to 5.4e-5 (max relative over K and L)
+    assert report["success_rate"] == 1.0 and report["gain_error"]["p95"] < 1e-4
     assert all(r["fidelity"]["learned"] is not None and r["fidelity"]["identified"] is not None for r in report["runs"])
 
 
