@@ -40,8 +40,7 @@ from deploy.scenario.expectations import RunFacts, evaluate
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
 from services.controller.spec import build as build_controller
-from services.estimator.core import MeasurementStream
-from services.estimator.spec import build as build_estimator
+from services.estimator.spec import build_stream
 from services.learner.windows import WindowLearner
 from sim_bridge.faults import WorldFault
 from sim_bridge.oracle import Optimum, gain_cost, optimum
@@ -56,6 +55,7 @@ class MissionLog:
     t: list[float] = field(default_factory=list)
     x: list[Array] = field(default_factory=list)
     x_hat: list[Array] = field(default_factory=list)
+    x_sigma: list[Array] = field(default_factory=list)  # the estimate's σ per state (its covariance's diagonal)
     v: list[Array] = field(default_factory=list)
     u: list[Array] = field(default_factory=list)
     u_applied: list[Array] = field(default_factory=list)
@@ -64,7 +64,18 @@ class MissionLog:
     releases: list[GainSet] = field(default_factory=list)
 
     def arrays(self) -> dict[str, Array]:
-        return {name: np.asarray(getattr(self, name)) for name in ("t", "x", "x_hat", "v", "u", "u_applied", "mode")}
+        return {name: np.asarray(getattr(self, name))
+                for name in ("t", "x", "x_hat", "x_sigma", "v", "u", "u_applied", "mode")}
+
+
+UNKNOWN_SIGMA = 1e5  # σ at or above this is the estimator's "nothing known yet" (√1e12)
+
+
+def within_3sigma(x: Array, x_hat: Array, sigma: Array) -> float | None:
+    """The share of estimation errors (every state, every step the estimator knew something) inside its own 3σ:
+    99.7 % for a consistent filter. None when it never knew anything."""
+    known = np.all(sigma < UNKNOWN_SIGMA, axis=1)
+    return float(np.mean(np.abs(x_hat[known] - x[known]) <= 3.0 * sigma[known])) if known.any() else None
 
 
 def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
@@ -173,7 +184,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     cfg = service_configs(s, steps=steps)
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
     plant, sensor, faults = build_plant(cfg.plant)
-    estimator = MeasurementStream(build_estimator(cfg.estimator))
+    estimator = build_stream(cfg.estimator)
     controller = build_controller(cfg.controller)
     requests: list[RelearnRequest] = []  # the controller's re-learn requests, for the learner after its step
     estimates: list[StateEstimate] = []  # the estimator's, for the controller after the learner's step
@@ -225,6 +236,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         log.t.append(t)
         log.x.append(x)
         log.x_hat.append(np.array(est.x))
+        log.x_sigma.append(np.sqrt(np.diag(np.reshape(est.P, (6, 6)))))
         log.v.append(v)
         log.u.append(command)
         applied = faults.actuate(t, command)
@@ -244,5 +256,6 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
             **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
             **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
+            "estimator": {"within_3sigma": within_3sigma(arrays["x"], arrays["x_hat"], arrays["x_sigma"])},
             "mode": Mode(mode).name,
             "events": [f"[{e.source}] {e.text}" for e in log.events], "sim_s": steps * s.dt, "log": arrays}

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bus_schema.messages import MODES
+from deploy.analysis.closed_loop import UNKNOWN_SIGMA
 from deploy.scenario import Scenario
 from numerics.kron import Array
 from sim_bridge.oracle import optimum
@@ -16,7 +17,7 @@ from sim_bridge.oracle import optimum
 if TYPE_CHECKING:
     from deploy.analysis.report import RunData
 
-UNKNOWN_SIGMA = 1e5  # σ at or above this is the estimator's "nothing known yet" (√1e12): left out of the figures
+
 AXES = ("x", "y", "z")
 
 
@@ -135,7 +136,7 @@ def figures(data: RunData) -> dict[str, tuple[str, Any]]:
                 ax.set_ylim(-lim, lim)
             ax.grid(True, alpha=0.3)
         axes[0, 0].legend(loc="upper right", fontsize="small")
-        within = float(np.mean(np.abs(err) <= 3 * sigma))
+        within = float(np.mean(np.abs(err) <= 3 * sigma))  # closed_loop.within_3sigma, on the kept steps
         axes[0, 0].set_title("Position estimation error")
         axes[0, 1].set_title("Velocity estimation error")
         for ax in axes[-1]:

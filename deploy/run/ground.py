@@ -23,6 +23,7 @@ from deploy.analysis.closed_loop import (
     relearn_times,
     release_gains,
     truth_report,
+    within_3sigma,
 )
 from deploy.analysis.fidelity import fidelity
 from deploy.run.processes import ProcessGroup, counts_file, service_counts
@@ -149,6 +150,17 @@ def _relearn(s: Scenario, tm: Telemetry) -> dict[str, Any]:
     return relearn_report(s, releases, detected_at_s=detected, swapped_at_s=swapped)
 
 
+def _within_3sigma(tm: Telemetry, record: dict[str, Any]) -> float | None:
+    """The estimator's consistency over the steps the ground heard an estimate of."""
+    with tm.lock:
+        est = [tm.estimates[k] for k in sorted(tm.estimates) if k < len(record["x"])]
+    if not est:
+        return None
+    k = np.array([e.k for e in est], dtype=int)
+    sigma = np.sqrt(np.array([np.diag(np.reshape(e.P, (6, 6))) for e in est], dtype=float))
+    return within_3sigma(record["x"][k], np.array([e.x for e in est], dtype=float), sigma)
+
+
 def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, codes: dict[str, int], *,
              wall_s: float, live_s: float, restarts: dict[str, list[dict[str, Any]]],
              injected: list[dict[str, Any]]) -> dict[str, Any]:
@@ -168,6 +180,7 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
         **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
         **docking,
+        "estimator": {"within_3sigma": _within_3sigma(tm, record)},
         **expectations_report(s, record, docking["docked_at_s"], facts),
         "restarts": restarts,  # service -> [{at_s (simulated), reason, pid}]
         "process_faults": injected,

@@ -270,9 +270,18 @@ class MeasurementStream:
     lockstep plant sends a step again when its command is late) is answered with the same estimate again; an
     older one is late and dropped. Both are counted (``duplicates``, ``late``), neither is invalid."""
 
-    def __init__(self, estimator: RelativeStateEstimator) -> None:
+    def __init__(self, estimator: RelativeStateEstimator, smoother: RelativeStateEstimator | None = None) -> None:
         self.estimator = estimator
+        # The filter whose history the learner's windows are smoothed from: the navigation filter itself, or a second
+        # one fed the same measurements that holds the disturbance's modes constant (see spec.build_stream).
+        self.smoother = smoother
         self.last: StateEstimate | None = None  # the estimate of the step the filter is at
+
+    def _step(self, k: int, thrust_prev: Array, z: Array | None) -> Estimate:
+        est = self.estimator.step(k, thrust_prev, z)
+        if self.smoother is not None:  # the same steps, so that any window the navigation filter has is smoothable
+            self.smoother.step(k, thrust_prev, z)
+        return est
 
     def on_measurement(self, msg: Measurement) -> Outputs:
         out = Outputs()
@@ -290,7 +299,7 @@ class MeasurementStream:
             # are held for several steps, so that is the best guess the bus leaves).
             first = f.k + 1
             for j in range(first, msg.k):
-                f.step(j, thrust_prev, None)
+                self._step(j, thrust_prev, None)
             out.events.append(EventRecord.warning(f"no sensor message for steps {first}..{msg.k - 1}: predicted "
                                                   "through them"))
         z = None if msg.position is None else np.array(msg.position)
@@ -306,7 +315,7 @@ class MeasurementStream:
             out.events.append(EventRecord.warning(f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
                                                   "initialised from this measurement"))
         try:
-            est = f.step(msg.k, thrust_prev, z)
+            est = self._step(msg.k, thrust_prev, z)
         except ValueError as exc:
             out.rejects.append(("sensor", str(exc)))
             return out
@@ -322,6 +331,6 @@ class MeasurementStream:
         for a window it no longer (or never) holds."""
         if self.estimator.k < k1:
             raise NotFilteredYetError(f"step {k1} not filtered yet (at step {self.estimator.k})")
-        w = self.estimator.smooth(k0, k1)
+        w = (self.smoother or self.estimator).smooth(k0, k1)
         return SmoothedTrajectory(k0=k0, k1=k1, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist(), nis=w.nis,
                                   fused=w.fused)

@@ -14,13 +14,13 @@ from typing import NoReturn
 
 from bus_schema.messages import Measurement, SmoothedTrajectory, SmoothRequest
 from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, service_main
-from services.estimator.core import MeasurementStream, NotFilteredYetError
-from services.estimator.spec import ROLE, SERVICE, EstimatorConfig, build
+from services.estimator.core import NotFilteredYetError
+from services.estimator.spec import ROLE, SERVICE, EstimatorConfig, build_stream
 
 
 def run(args) -> int:
     cfg: EstimatorConfig = load_config(args.config, EstimatorConfig)
-    stream = MeasurementStream(build(cfg))
+    stream = build_stream(cfg)
     lock = threading.Lock()  # measurements and queries arrive on Zenoh threads
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         def on_query(req: SmoothRequest) -> SmoothedTrajectory:

@@ -9,7 +9,7 @@ import numpy as np
 from msgspec import Meta
 
 from bus_schema.messages import Role
-from services.estimator.core import RelativeStateEstimator
+from services.estimator.core import MeasurementStream, RelativeStateEstimator
 
 SERVICE = "estimator"
 ROLE = Role(publishes=("estimate",), subscribes=("sensor",), serves=("estimator/smoothed",))
@@ -52,12 +52,27 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     settings: EstimatorSettings
 
 
-def build(cfg: EstimatorConfig) -> RelativeStateEstimator:
+def build(cfg: EstimatorConfig, *, history: int | None = None,
+          disturbance_noise: float | None = None) -> RelativeStateEstimator:
     e = cfg.settings
     return RelativeStateEstimator(dt=cfg.dt, model=e.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
                                   accel_noise=e.accel_noise, initial_position_sigma=e.initial_position_sigma,
-                                  initial_velocity_sigma=e.initial_velocity_sigma, history=cfg.history,
+                                  initial_velocity_sigma=e.initial_velocity_sigma,
+                                  history=cfg.history if history is None else history,
                                   gate=e.innovation_gate, max_rejections=e.max_rejections,
                                   efficiency_sigma=e.efficiency_sigma, efficiency_noise=e.efficiency_noise,
-                                  disturbance_sigma=e.disturbance_sigma, disturbance_noise=e.disturbance_noise,
+                                  disturbance_sigma=e.disturbance_sigma,
+                                  disturbance_noise=e.disturbance_noise if disturbance_noise is None
+                                  else disturbance_noise,
                                   exosystem=np.array(cfg.exosystem))
+
+
+def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
+    """The estimator's per-message core. When the disturbance's modes may drift (``disturbance_noise`` > 0) the
+    published estimates come from that navigation filter, whose band then holds what the nominal model misses over a
+    long flight; the learner's windows are smoothed by a second filter fed the same measurements that holds the
+    modes constant, as they are over a window. One filter would trade the two: measured on approach, a drift of
+    1e-9 made the filter 100 % consistent (50.7 % without) and the smoothed window the learner gets 13 % off in L."""
+    if cfg.settings.disturbance_sigma > 0 and cfg.settings.disturbance_noise > 0:
+        return MeasurementStream(build(cfg, history=1), smoother=build(cfg, disturbance_noise=0.0))
+    return MeasurementStream(build(cfg))

@@ -11,8 +11,10 @@ from deploy.scenario import derive, load_scenario
 def test_on_docking_the_learner_matches_identification_from_the_same_window():
     """Measured: learned K 2.1e-7, L 6.2e-5; identified K 2.6e-7, L 7.4e-5; no model K 6.2e-4, L 1.3e-2 (before the
     estimator carried the unknown acceleration: learned K 3.1e-5, L 1.5e-3, identified 7× better)."""
-    f = fly_mission(load_scenario("docking"))["fidelity"]
+    r = fly_mission(load_scenario("docking"))
+    f = r["fidelity"]
     learned, identified = f["learned"], f["identified"]
+    assert r["estimator"]["within_3sigma"] > 0.99  # measured 99.68 % over the 300 s run
     assert learned["K_rel_fro"] < 5e-7 and learned["L_rel_fro"] < 1.2e-4
     assert learned["K_rel_fro"] < 2 * identified["K_rel_fro"] and learned["L_rel_fro"] < 2 * identified["L_rel_fro"]
     assert learned["L_rel_fro"] < f["no_model"]["L_rel_fro"] / 100
@@ -33,6 +35,7 @@ def test_the_papers_scenario_flown_from_noisy_measurements_learns_and_docks():
     r = fly_mission(load_scenario("paper"))
     f = r["fidelity"]
     assert r["docked"]
+    assert r["estimator"]["within_3sigma"] > 0.99  # measured 99.17 % (74 % with no disturbance model)
     assert f["learned"]["K_rel_fro"] < 3e-7 and f["learned"]["L_rel_fro"] < 3e-5
     assert f["learned"]["L_rel_fro"] < 2 * f["identified"]["L_rel_fro"]
 
@@ -45,6 +48,9 @@ def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orb
     f = r["fidelity"]
     learned, identified, no_model = f["learned"], f["identified"], f["no_model"]
     assert r["docked"]
+    # measured 99.98 %: the navigation filter lets the modes drift, the learner's smoother holds them (50.7 % when
+    # one filter served both)
+    assert r["estimator"]["within_3sigma"] > 0.999
     assert no_model["K_rel_fro"] > 0.05 and no_model["L_rel_fro"] > 0.05  # the orbit matters here
     for G in ("K_rel_fro", "L_rel_fro"):
         assert learned[G] < no_model[G] / 100

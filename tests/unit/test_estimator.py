@@ -145,3 +145,23 @@ def test_a_disturbance_model_needs_modes_that_do_not_repeat():
     with pytest.raises(ScenarioError, match=r"estimator\.disturbance_sigma = 1e-06: the exosystem's modes repeat"):
         derive(s, {"exosystem.E": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]})
     derive(s, {"exosystem.E": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], "estimator.disturbance_sigma": 0.0})
+
+
+def test_a_drifting_disturbance_gets_a_learning_smoother_of_its_own():
+    """With disturbance_noise > 0 the estimates come from the navigation filter (modes drifting) and the learner's
+    windows from a second filter fed the same measurements with the modes held; with none, one filter serves both."""
+    from services.estimator.spec import build_stream
+
+    s = load_scenario("approach")
+    stream = build_stream(service_configs(s, steps=200).estimator)
+    assert stream.smoother is not None
+    assert stream.estimator.kf.Q[-1, -1] > 0 and stream.smoother.kf.Q[-1, -1] == 0
+    from bus_schema.messages import Measurement
+
+    rng = np.random.default_rng(1)
+    for k in range(200):
+        z = (np.array([10.0, -250.0, 3.0]) + 0.01 * rng.standard_normal(3)).tolist() if k % 2 == 0 else None
+        stream.on_measurement(Measurement(k=k, t=k * s.dt, position=z, thrust_prev=[0.0, 0.0, 0.0]))
+    window = stream.smoothed(10, 199)
+    np.testing.assert_array_equal(np.array(window.x).reshape(-1, 6), stream.smoother.smooth(10, 199).x)
+    assert build_stream(service_configs(load_scenario("docking"), steps=200).estimator).smoother is None
