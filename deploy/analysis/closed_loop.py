@@ -71,11 +71,11 @@ class MissionLog:
 UNKNOWN_SIGMA = 1e5  # σ at or above this is the estimator's "nothing known yet" (√1e12)
 
 
-def within_3sigma(x: Array, x_hat: Array, sigma: Array) -> float | None:
-    """The share of estimation errors (every state, every step the estimator knew something) inside its own 3σ:
-    99.7 % for a consistent filter. None when it never knew anything."""
+def within_3sigma(err: Array, sigma: Array) -> float | None:
+    """The share of estimation errors x̂ − x (every state, every step the estimator knew something) inside its own
+    3σ: 99.7 % for a consistent filter. None when it never knew anything."""
     known = np.all(sigma < UNKNOWN_SIGMA, axis=1)
-    return float(np.mean(np.abs(x_hat[known] - x[known]) <= 3.0 * sigma[known])) if known.any() else None
+    return float(np.mean(np.abs(err[known]) <= 3.0 * sigma[known])) if known.any() else None
 
 
 def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
@@ -256,6 +256,6 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
             **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
             **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
-            "estimator": {"within_3sigma": within_3sigma(arrays["x"], arrays["x_hat"], arrays["x_sigma"])},
+            "estimator": {"within_3sigma": within_3sigma(arrays["x_hat"] - arrays["x"], arrays["x_sigma"])},
             "mode": Mode(mode).name,
             "events": [f"[{e.source}] {e.text}" for e in log.events], "sim_s": steps * s.dt, "log": arrays}

@@ -9,14 +9,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bus_schema.messages import MODES
-from deploy.analysis.closed_loop import UNKNOWN_SIGMA
+from deploy.analysis.closed_loop import UNKNOWN_SIGMA, within_3sigma
 from deploy.scenario import Scenario
 from numerics.kron import Array
 from sim_bridge.oracle import optimum
 
 if TYPE_CHECKING:
     from deploy.analysis.report import RunData
-
 
 AXES = ("x", "y", "z")
 
@@ -136,7 +135,7 @@ def figures(data: RunData) -> dict[str, tuple[str, Any]]:
                 ax.set_ylim(-lim, lim)
             ax.grid(True, alpha=0.3)
         axes[0, 0].legend(loc="upper right", fontsize="small")
-        within = float(np.mean(np.abs(err) <= 3 * sigma))  # closed_loop.within_3sigma, on the kept steps
+        within = within_3sigma(err, sigma)
         axes[0, 0].set_title("Position estimation error")
         axes[0, 1].set_title("Velocity estimation error")
         for ax in axes[-1]:

@@ -150,15 +150,12 @@ def _relearn(s: Scenario, tm: Telemetry) -> dict[str, Any]:
     return relearn_report(s, releases, detected_at_s=detected, swapped_at_s=swapped)
 
 
-def _within_3sigma(tm: Telemetry, record: dict[str, Any]) -> float | None:
-    """The estimator's consistency over the steps the ground heard an estimate of."""
-    with tm.lock:
-        est = [tm.estimates[k] for k in sorted(tm.estimates) if k < len(record["x"])]
-    if not est:
-        return None
-    k = np.array([e.k for e in est], dtype=int)
-    sigma = np.sqrt(np.array([np.diag(np.reshape(e.P, (6, 6))) for e in est], dtype=float))
-    return within_3sigma(record["x"][k], np.array([e.x for e in est], dtype=float), sigma)
+def _within_3sigma(run_dir: Path, record: dict[str, Any]) -> float | None:
+    """The estimator's consistency over the steps the ground heard an estimate of (save_telemetry's estimates.npz)."""
+    est = np.load(run_dir / "estimates.npz")
+    keep = est["k"] < len(record["x"])
+    k = est["k"][keep]
+    return within_3sigma(est["x"][keep] - record["x"][k], est["sigma"][keep]) if k.size else None
 
 
 def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, codes: dict[str, int], *,
@@ -180,7 +177,7 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
         **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
         **docking,
-        "estimator": {"within_3sigma": _within_3sigma(tm, record)},
+        "estimator": {"within_3sigma": _within_3sigma(run_dir, record)},
         **expectations_report(s, record, docking["docked_at_s"], facts),
         "restarts": restarts,  # service -> [{at_s (simulated), reason, pid}]
         "process_faults": injected,

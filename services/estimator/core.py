@@ -224,16 +224,14 @@ class RelativeStateEstimator:
                         self.kf.P[6:9, 6:9] = P_eta
                     rejected = f"re-initialised at the measurement after {self.max_rejections} gated in a row"
                     self.rejections = 0
-                    d2 = math.nan  # the lost filter's innovation, not the restarted one's
+                    d2 = math.nan  # the lost filter's innovation says nothing of the restarted one
             else:
                 self.rejections = 0
         if z is not None:
             self.kf.update(z)
-        else:
-            d2 = math.nan
         self.k = k
         x, P = self.kf.x.copy(), self.kf.P.copy()
-        self._history.append((*prior, x, P, d2))
+        self._history.append((*prior, x, P, d2 if z is not None else math.nan))  # a gated one was not fused
         return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
                         efficiency=x[6:9] if self.efficiency else None)
 

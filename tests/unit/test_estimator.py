@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import rts_smoother
 
+from deploy.analysis.closed_loop import within_3sigma
 from deploy.scenario import derive, load_scenario
 from deploy.scenario.configs import exploration_signal, service_configs
 from services.estimator.spec import build
@@ -45,10 +46,9 @@ def flight():
 
 
 def inside_3_sigma(x, filtered, start=1000):
-    """The share of estimation errors (per state and step, from ``start``) inside the filter's own 3σ."""
-    err = np.array([f.x for f in filtered]) - x
-    sigma = np.sqrt(np.array([np.diag(f.P) for f in filtered]))
-    return float(np.mean(np.abs(err[start:]) < 3 * sigma[start:])), err[start:]
+    """The share of estimation errors (per state and step, from ``start``) inside the filter's own 3σ, and them."""
+    err = (np.array([f.x for f in filtered]) - x)[start:]
+    return within_3sigma(err, np.sqrt(np.array([np.diag(f.P) for f in filtered]))[start:]), err
 
 
 def test_filter_tracks_truth_within_its_covariance(flight):
@@ -59,15 +59,15 @@ def test_filter_tracks_truth_within_its_covariance(flight):
 
 
 def test_estimating_the_unknown_acceleration_keeps_the_filter_consistent():
-    """Docking's drag (2e-6 m/s² along-track) is absent from the nominal CW model. With a constant unknown
-    acceleration per axis in the state the errors stay in their band; without it the process noise has to be
-    raised to cover the drag (1e-6, what docking used before) and the along-track error still walks out of it."""
+    """Docking's drag (2e-6 m/s² along-track) is absent from the nominal CW model. With the disturbance model (a
+    copy of the exosystem per axis) the errors stay in their band; without it the process noise has to be raised to
+    cover the drag (1e-6, what docking used before) and the along-track error still walks out of it."""
     s = load_scenario("docking")
     _, x, with_d = fly(s, 20000)
     _, x_blind, without = fly(derive(s, {"estimator.disturbance_sigma": 0.0, "estimator.accel_noise": 1e-6}), 20000)
     consistent, _ = inside_3_sigma(x, with_d)
     blind, _ = inside_3_sigma(x_blind, without)
-    assert consistent > 0.99 and blind < 0.85, (consistent, blind)  # measured 99.2 % and 79.1 % over 10–200 s
+    assert consistent > 0.99 and blind < 0.85, (consistent, blind)  # measured 99.5 % and 79.1 % over 10–200 s
 
 
 def test_smoother_with_input_beats_the_filter_and_filterpys_smoother(flight):
