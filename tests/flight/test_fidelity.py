@@ -9,8 +9,8 @@ from deploy.scenario import derive, load_scenario
 
 
 def test_on_docking_the_learner_matches_identification_from_the_same_window():
-    """Measured: learned K 2.1e-7, L 6.2e-5; identified K 2.6e-7, L 7.4e-5; no model K 6.2e-4, L 1.3e-2 (before the
-    estimator carried the unknown acceleration: learned K 3.1e-5, L 1.5e-3, identified 7× better)."""
+    """Measured: learned K 3.0e-7, L 8.5e-5; identified K 3.0e-7, L 8.5e-5; no model K 6.2e-4, L 1.3e-2 (before the
+    estimator carried the unknown disturbance: learned K 3.1e-5, L 1.5e-3, identified 7× better)."""
     r = fly_mission(load_scenario("docking"))
     f = r["fidelity"]
     learned, identified = f["learned"], f["identified"]
@@ -21,7 +21,7 @@ def test_on_docking_the_learner_matches_identification_from_the_same_window():
 
 
 def test_where_the_estimators_model_is_wrong_the_learner_loses_to_the_nominal_model():
-    """fault-mean-motion-error: learned L 3.7e-3 against the true plant's optimum, identified 3.7e-3, nominal 2.6e-3.
+    """fault-mean-motion-error: learned L 3.5e-3 against the true plant's optimum, identified 3.5e-3, nominal 2.6e-3.
     The estimator holds the wrong mean motion and its smoother pulls the window toward it."""
     f = fly_mission(load_scenario("fault-mean-motion-error"))["fidelity"]
     assert f["learned"]["L_rel_fro"] > 1.2 * f["nominal"]["L_rel_fro"]
@@ -43,7 +43,7 @@ def test_the_papers_scenario_flown_from_noisy_measurements_learns_and_docks():
 def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orbit_matters():
     """approach (R = 1e10, poles at a few n̄, a 1200 s window): measured learned K 2.5e-5, L 1.4e-3; identified
     2.3e-5, 5.8e-4 (the learner 2.5× behind in L: issue 15's 2× not met here); no model 9.1e-2, 0.53 (so 3,600×
-    and 370× closer); docked at 4,875 s."""
+    and 370× closer); docked at 4,849 s."""
     r = fly_mission(load_scenario("approach"))
     f = r["fidelity"]
     learned, identified, no_model = f["learned"], f["identified"], f["no_model"]

@@ -9,7 +9,7 @@ from deploy.scenario import derive, load_scenario
 
 def test_held_at_the_port_the_watch_does_not_take_noise_for_a_plant_change():
     """thrust-loss flown on to 450 s: the loss is seen at 170 s and re-learned once. Docked at 273.6 s, the value
-    hardly changes (0.07–1.9e-2 against 3.1 while the release flew) and its relative residual rose to 0.3–16 %:
+    hardly changes (7e-4 to 1.9e-2 against 3.1 while the release flew) and its relative residual rose to 0.3–16 %:
     before the quiet checks were set aside, that asked for two more re-learns, exploring next to the chief."""
     r = fly_mission(derive(load_scenario("thrust-loss"), {"run.duration_s": 450.0}))
     changes = [e for e in r["events"] if "plant change detected" in e]
