@@ -39,6 +39,15 @@ def children_of(pid: int) -> list[int]:
     return kids
 
 
+def cmdline(pid: int) -> bytes:
+    """A process's command line, b"" once it has ended: children_of lists a short-lived child (an ``ip netns exec``,
+    a compiler helper) that may be gone by the time its entry is read."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
 def wait_until(predicate, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():

@@ -23,7 +23,7 @@ from deploy.run.launcher import run_mission
 from deploy.run.processes import LaunchError, free_port
 from deploy.scenario import load_scenario
 from services.controller.core import Mode
-from tests.support import ROOT, alive, children_of, fly, wait_until
+from tests.support import ROOT, alive, children_of, cmdline, fly, wait_until
 
 
 def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
@@ -177,7 +177,7 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
         tester.subscribe("cmd/thrust", ThrustCommand, lambda c: modes.append(c.mode))
         wait_until(lambda: Mode.EXPLORE in modes, 60, "exploration to begin")
         estimator = next(pid for pid in children_of(os.getpid())
-                         if b"services.estimator" in Path(f"/proc/{pid}/cmdline").read_bytes())
+                         if b"services.estimator" in cmdline(pid))
         os.kill(estimator, signal.SIGSTOP)
         try:
             wait_until(lambda: Mode.SAFE in modes, 10, "SAFE on the stale estimate")
@@ -206,7 +206,7 @@ def test_a_hung_service_is_caught_by_its_heartbeat_and_replaced(tmp_path):
         wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
                    "every service live")
     learner = next(pid for pid in children_of(os.getpid())
-                   if b"services.learner" in Path(f"/proc/{pid}/cmdline").read_bytes())
+                   if b"services.learner" in cmdline(pid))
     os.kill(learner, signal.SIGSTOP)
     thread.join(timeout=90)
     assert not thread.is_alive() and "error" not in result, result.get("error")

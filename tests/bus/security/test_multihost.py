@@ -16,7 +16,7 @@ from deploy.run.netns import Hosts, NamespaceError
 from deploy.scenario import load_scenario
 from deploy.security.keys import init
 from tests.conftest import ROOT
-from tests.support import alive, children_of, fly, wait_until
+from tests.support import alive, children_of, cmdline, fly, wait_until
 
 
 def _namespaces_permitted() -> str | None:
@@ -41,10 +41,13 @@ def test_the_namespaced_run_docks_with_the_local_runs_gains(tmp_path):
     def spread() -> bool:  # every service up, each in a network namespace of its own
         found = {}
         for pid in children_of(os.getpid()):
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            cmd = cmdline(pid).split(b"\0")
             name = next((c.decode().split(".")[-1] for c in cmd if c.startswith((b"services.", b"sim_bridge."))), None)
             if name in services:
-                found[name] = os.stat(f"/proc/{pid}/ns/net").st_ino
+                try:
+                    found[name] = os.stat(f"/proc/{pid}/ns/net").st_ino
+                except OSError:  # ended since it was listed (a restart): the next poll sees its successor
+                    continue
         return set(found) == services and ours not in found.values() and len(set(found.values())) == len(services)
 
     wait_until(spread, 60, "every service in a namespace of its own")
