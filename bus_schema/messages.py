@@ -333,7 +333,7 @@ class SmoothRequest(Message, frozen=True):
 class SmoothedTrajectory(Message, frozen=True):
     """Reply from estimator/smoothed: x̂ at k0..k1 (row-major (N+1)×6) and the held inputs u (N×3), with the
     filter's consistency over the window: the mean normalized innovation squared per degree of freedom of the
-    ``fused`` measurements (1 when its model fits the vehicle)."""
+    ``fused`` measurements (1 when its model fits the vehicle), and the mean motion its model was smoothed with."""
 
     k0: Step
     k1: Step
@@ -342,6 +342,8 @@ class SmoothedTrajectory(Message, frozen=True):
     schema: int = SCHEMA_VERSION
     nis: Annotated[float, msgspec.Meta(ge=0, le=1e15)] = 0.0
     fused: Step = 0
+    mean_motion: Annotated[float, msgspec.Meta(ge=0, le=1e3)] = 0.0  # the filter's model's, as smoothed (0: none)
+    refitted: bool = False  # that mean motion was fitted to the data, the nominal one having failed the χ² test
 
     def __post_init__(self) -> None:
         n = self.k1 - self.k0

@@ -32,16 +32,21 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from itertools import islice
+from typing import Any
 
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 from filterpy.kalman import KalmanFilter
 
 from bus_schema.messages import EventRecord, Measurement, Outputs, SmoothedTrajectory, StateEstimate
 from numerics.discretise import zoh
 from numerics.kron import Array
+from numerics.metrics import nis_fits
 
 MODELS = ("kinematic", "cw")
 UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
@@ -158,6 +163,9 @@ class RelativeStateEstimator:
         # sensor, is more likely wrong (a real jump): it re-initialises at the measurement.
         self.gate, self.max_rejections = gate, max_rejections
         self.rejections = 0  # in a row
+        # −2 log p(z | model) up to a constant, summed over the fused measurements: Σ (yᵀS⁻¹y + log det S), what the
+        # mean-motion refit minimises (the prediction-error form of the Gaussian likelihood).
+        self.neg_log_likelihood = 0.0
         # One record per step, oldest dropped in O(1): (u_{k−1}, x_k|k−1, P_k|k−1, x_k|k, P_k|k, d²_k), d² the
         # fused measurement's normalized innovation squared (NaN when none was fused).
         self._history: deque[tuple[Array, Array, Array, Array, Array, float]] = deque(maxlen=history)
@@ -204,7 +212,9 @@ class RelativeStateEstimator:
         d2 = math.nan
         if z is not None and self.started:
             y = z - self.kf.H @ self.kf.x
-            d2 = float(y @ np.linalg.solve(self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R, y))
+            S = self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R
+            d2 = float(y @ np.linalg.solve(S, y))
+            log_det_S = float(np.linalg.slogdet(S)[1])
             if d2 > self.gate:
                 self.rejections += 1
                 if self.efficiency:
@@ -227,6 +237,8 @@ class RelativeStateEstimator:
                     d2 = math.nan  # the lost filter's innovation says nothing of the restarted one
             else:
                 self.rejections = 0
+            if z is not None and math.isfinite(d2):  # fused: its innovation enters the model's likelihood
+                self.neg_log_likelihood += d2 + log_det_S
         if z is not None:
             self.kf.update(z)
         self.k = k
@@ -255,6 +267,17 @@ class RelativeStateEstimator:
                               nis=float(fused.mean()) / 3.0 if fused.size else 0.0, fused=int(fused.size))
 
 
+# The mean-motion refit (MeasurementStream.smoothed): the range it searches, as shares of the nominal mean motion;
+# how closely (in its logarithm); and how much better than the current one a fit must explain the window, in
+# −2 log-likelihood: a χ² of one degree of freedom, so 25 is 5σ.
+REFIT_RANGE = (0.5, 2.0)
+REFIT_XTOL = 1e-5
+REFIT_LR = 25.0
+Filters = tuple[RelativeStateEstimator, "RelativeStateEstimator | None"]  # the navigation filter, the smoothing one
+Rebuild = Callable[[float, "int | None"], Filters]  # the filters at a mean motion, with a history length (None: theirs)
+Step = tuple[int, Array, "Array | None"]  # what a filter step is fed: k, the thrust held before it, the position
+
+
 class NotFilteredYetError(Exception):
     """A smoothing window that ends past the step the filter is at: a normal race with the learner."""
 
@@ -268,17 +291,27 @@ class MeasurementStream:
     lockstep plant sends a step again when its command is late) is answered with the same estimate again; an
     older one is late and dropped. Both are counted (``duplicates``, ``late``), neither is invalid."""
 
-    def __init__(self, estimator: RelativeStateEstimator, smoother: RelativeStateEstimator | None = None) -> None:
+    def __init__(self, estimator: RelativeStateEstimator, smoother: RelativeStateEstimator | None = None, *,
+                 mean_motion: float = 0.0, rebuild: Rebuild | None = None) -> None:
         self.estimator = estimator
         # The filter whose history the learner's windows are smoothed from: the navigation filter itself, or a second
         # one fed the same measurements that holds the disturbance's modes constant (see spec.build_stream).
         self.smoother = smoother
         self.last: StateEstimate | None = None  # the estimate of the step the filter is at
+        # The mean-motion refit (see :meth:`smoothed`): the filters rebuilt at another mean motion, and what they
+        # were fed, so that they can be fed it again. None: the model has no mean motion to fit (kinematic), or the
+        # scenario turned it off.
+        self.nominal_mean_motion = self.mean_motion = mean_motion
+        self.rebuild = rebuild
+        self.record: deque[Step] = deque(
+            maxlen=(smoother or estimator)._history.maxlen if rebuild is not None else 0)
 
     def _step(self, k: int, thrust_prev: Array, z: Array | None) -> Estimate:
         est = self.estimator.step(k, thrust_prev, z)
         if self.smoother is not None:  # the same steps, so that any window the navigation filter has is smoothable
             self.smoother.step(k, thrust_prev, z)
+        if self.rebuild is not None:
+            self.record.append((k, thrust_prev, z))
         return est
 
     def on_measurement(self, msg: Measurement) -> Outputs:
@@ -324,11 +357,74 @@ class MeasurementStream:
         out.messages.append(("estimate", self.last))
         return out
 
-    def smoothed(self, k0: int, k1: int) -> SmoothedTrajectory:
+    def smoothed(self, k0: int, k1: int, lock: AbstractContextManager[Any] | None = None) -> SmoothedTrajectory:
         """estimator/smoothed: the RTS-smoothed window [k0, k1]; NotFilteredYetError before k1 is filtered, ValueError
-        for a window it no longer (or never) holds."""
-        if self.estimator.k < k1:
-            raise NotFilteredYetError(f"step {k1} not filtered yet (at step {self.estimator.k})")
-        w = (self.smoother or self.estimator).smooth(k0, k1)
-        return SmoothedTrajectory(k0=k0, k1=k1, x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist(), nis=w.nis,
-                                  fused=w.fused)
+        for a window it no longer (or never) holds. ``lock``: what guards the stream against the measurements (the
+        node's); held while the stream is read or changed, not while a refit searches.
+
+        A window whose innovations fail their χ² test says the filter's model is not the vehicle's, and its
+        smoothed states would then carry the model, not the data (on fault-mean-motion-error the learner learned
+        the nominal model's gains, 1.3× farther from the true optimum than the nominal model's own). The one
+        parameter of the CW model is the mean motion, so it is fitted to the window by maximum likelihood; a fit
+        that beats the current one by the likelihood ratio REFIT_LR is adopted: the filters are rebuilt at it and fed
+        again what they were fed, and the window is smoothed anew. A model error that is not a mean motion is not
+        mended this way; the window then still fails its test, and the learner says so."""
+        guard = lock or nullcontext()
+        with guard:
+            if self.estimator.k < k1:
+                raise NotFilteredYetError(f"step {k1} not filtered yet (at step {self.estimator.k})")
+            w = (self.smoother or self.estimator).smooth(k0, k1)
+            if self.rebuild is None or nis_fits(w.nis, w.fused):
+                return self._trajectory(w)
+            record, current = list(self.record), self.mean_motion
+        # The search and the rebuilt filters' catching up run on a copy, so that in real time the navigation filter
+        # answers the measurements meanwhile (the search is ~25 filter passes over the window: 2 s on docking's).
+        refit = self._refit(record, k0, k1, current)
+        with guard:
+            if refit is not None:
+                self._adopt(*refit)
+            return self._trajectory((self.smoother or self.estimator).smooth(k0, k1))
+
+    def _trajectory(self, w: SmoothedWindow) -> SmoothedTrajectory:
+        return SmoothedTrajectory(k0=w.k0, k1=w.k0 + len(w.u), x=w.x.reshape(-1).tolist(), u=w.u.reshape(-1).tolist(),
+                                  nis=w.nis, fused=w.fused, mean_motion=self.mean_motion,
+                                  refitted=self.mean_motion != self.nominal_mean_motion)
+
+    def _replay(self, mean_motion: float, history: int | None, record: Iterable[Step]) -> Filters:
+        """The filters rebuilt at ``mean_motion`` and fed ``record`` (from its first measurement on)."""
+        assert self.rebuild is not None
+        estimator, smoother = self.rebuild(mean_motion, history)
+        for k, u, z in record:
+            if estimator.started or z is not None:
+                estimator.step(k, u, z)
+                if smoother is not None:
+                    smoother.step(k, u, z)
+        return estimator, smoother
+
+    def _refit(self, record: list[Step], k0: int, k1: int, current: float) -> tuple[float, Filters, int] | None:
+        """The maximum-likelihood mean motion over the window (a bounded Brent search on its logarithm, each value one
+        filter pass over the window's measurements, started afresh at its first), with the filters rebuilt at it and
+        fed ``record`` and the last step they were fed; None when it does not beat ``current`` by REFIT_LR."""
+        window = [step for step in record if k0 <= step[0] <= k1]
+
+        def nll(mean_motion: float) -> float:
+            estimator, smoother = self._replay(mean_motion, 1, window)
+            return (smoother or estimator).neg_log_likelihood
+
+        lo, hi = (math.log(self.nominal_mean_motion * r) for r in REFIT_RANGE)
+        fit = scipy.optimize.minimize_scalar(lambda ln: nll(math.exp(ln)), bounds=(lo, hi), method="bounded",
+                                             options={"xatol": REFIT_XTOL})
+        if nll(current) - fit.fun <= REFIT_LR:
+            return None
+        mean_motion = math.exp(fit.x)
+        return mean_motion, self._replay(mean_motion, None, record), record[-1][0]
+
+    def _adopt(self, mean_motion: float, filters: Filters, fed: int) -> None:
+        """Fly on with the refitted filters: fed first the steps that came while they were being built."""
+        estimator, smoother = filters
+        for k, u, z in self.record:
+            if k > fed:
+                estimator.step(k, u, z)
+                if smoother is not None:
+                    smoother.step(k, u, z)
+        self.estimator, self.smoother, self.mean_motion = estimator, smoother, mean_motion

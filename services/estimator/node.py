@@ -24,11 +24,10 @@ def run(args) -> int:
     lock = threading.Lock()  # measurements and queries arrive on Zenoh threads
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         def on_query(req: SmoothRequest) -> SmoothedTrajectory:
-            with lock:
-                try:
-                    return stream.smoothed(req.k0, req.k1)  # ValueError: a window it does not hold
-                except NotFilteredYetError as exc:
-                    raise QueryRefusedError(str(exc)) from None
+            try:  # the stream takes the lock itself: a mean-motion refit searches without holding it
+                return stream.smoothed(req.k0, req.k1, lock)  # ValueError: a window it does not hold
+            except NotFilteredYetError as exc:
+                raise QueryRefusedError(str(exc)) from None
 
         def on_measurement(msg: Measurement) -> None:
             # Filtering runs here, on the Zenoh thread: a hand-off to another thread costs more than the step.

@@ -41,6 +41,9 @@ class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
                                                                "estimated")] = 0.0
     disturbance_noise: Annotated[float, Meta(ge=0, description="how fast those modes may drift: random-walk density, "
                                                                "scenario units/s²/√s")] = 0.0
+    refit_mean_motion: Annotated[bool, Meta(description="when a window's innovations fail their χ² test, fit the CW "
+                                                        "model's mean motion to it by maximum likelihood and fly on "
+                                                        "with the fit if it explains the data (\"cw\" only)")] = True
 
 
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -52,10 +55,11 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     settings: EstimatorSettings
 
 
-def build(cfg: EstimatorConfig, *, history: int | None = None,
-          disturbance_noise: float | None = None) -> RelativeStateEstimator:
+def build(cfg: EstimatorConfig, *, history: int | None = None, disturbance_noise: float | None = None,
+          mean_motion: float | None = None) -> RelativeStateEstimator:
     e = cfg.settings
-    return RelativeStateEstimator(dt=cfg.dt, model=e.model, mean_motion=cfg.mean_motion, sigma=cfg.sigma,
+    return RelativeStateEstimator(dt=cfg.dt, model=e.model, mean_motion=cfg.mean_motion if mean_motion is None
+                                  else mean_motion, sigma=cfg.sigma,
                                   accel_noise=e.accel_noise, initial_position_sigma=e.initial_position_sigma,
                                   initial_velocity_sigma=e.initial_velocity_sigma,
                                   history=cfg.history if history is None else history,
@@ -72,7 +76,19 @@ def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
     published estimates come from that navigation filter, whose band then holds what the nominal model misses over a
     long flight; the learner's windows are smoothed by a second filter fed the same measurements that holds the
     modes constant, as they are over a window. One filter would trade the two: measured on approach, a drift of
-    1e-9 made the filter 100 % consistent (50.7 % without) and the smoothed window the learner gets 13 % off in L."""
-    if cfg.settings.disturbance_sigma > 0 and cfg.settings.disturbance_noise > 0:
-        return MeasurementStream(build(cfg, history=1), smoother=build(cfg, disturbance_noise=0.0))
-    return MeasurementStream(build(cfg))
+    1e-9 made the filter 100 % consistent (50.7 % without) and the smoothed window the learner gets 13 % off in L.
+
+    Both are rebuilt at another mean motion when a window refits it (MeasurementStream.smoothed)."""
+    two = cfg.settings.disturbance_sigma > 0 and cfg.settings.disturbance_noise > 0
+
+    def rebuild(mean_motion: float, history: int | None) -> tuple[RelativeStateEstimator,
+                                                                    RelativeStateEstimator | None]:
+        if two:
+            return (build(cfg, history=1, mean_motion=mean_motion),
+                    build(cfg, history=history, disturbance_noise=0.0, mean_motion=mean_motion))
+        return build(cfg, history=history, mean_motion=mean_motion), None
+
+    refit = cfg.settings.refit_mean_motion and cfg.settings.model == "cw"
+    return MeasurementStream(*rebuild(cfg.mean_motion, None),
+                             mean_motion=cfg.mean_motion if cfg.settings.model == "cw" else 0.0,
+                             rebuild=rebuild if refit else None)

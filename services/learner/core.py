@@ -22,26 +22,22 @@ import scipy.linalg
 
 from numerics.kron import Array, sym_size, unvec, unvecs, upper_rows, vec, vecs
 from numerics.lsq import InconsistentConstraintsError, equality_constrained_least_squares
+from numerics.metrics import nis_bound, nis_fits
 from numerics.value_iteration import ViCallback, ViResult, spectral_norm, value_iteration
 
 ALGORITHMS = ("vi", "pi")
 
 # Rank is judged on Θ with unit-norm columns, so that the units of x, u and v do not decide it.
 RANK_RTOL = 1e-9
-# The estimator's innovations over a window pass their χ² test when their mean per degree of freedom lies within
-# this many standard deviations (√(2/(3N)) for N position measurements) of 1: a false alarm once in ~3e6 windows.
-NIS_SIGMAS = 5.0
 
 
 def model_mismatch(nis: float, fused: int) -> str | None:
     """Why the smoothed window carries the estimator's model rather than the vehicle's, or None when its
     innovations pass the χ² test (the data say nothing against the model). ``nis`` is the mean normalized
     innovation squared per degree of freedom over ``fused`` position measurements."""
-    if fused < 1:
+    if nis_fits(nis, fused):
         return None
-    bound = 1.0 + NIS_SIGMAS * (2.0 / (3.0 * fused)) ** 0.5
-    if nis <= bound:
-        return None
+    bound = nis_bound(fused)
     return (f"the estimator's model does not fit the vehicle over the window: its innovations average {nis:.3g} "
             f"per degree of freedom over {fused} measurements, beyond {bound:.3g} (1 when it fits); the smoothed "
             "states follow its model, and so do gains learned from them. Check estimator.model, the orbit's mean "

@@ -165,6 +165,11 @@ class WindowLearner:
                                                             residual=lc.vi.residual, message=lc.vi.stop_reason)))
         out.events.append(EventRecord(Severity.INFO if lc.vi.converged else Severity.WARNING,
                                       f"gains v{self.version} published: {lc.vi.stop_reason}"))
+        if smoothed.refitted:  # the data moved the estimator's model: what the gains rest on
+            out.events.append(EventRecord.warning(
+                f"gains v{self.version} learned from a window the estimator smoothed at the mean motion it fitted to "
+                f"its data, {smoothed.mean_motion:.6g} (its nominal model's failed the χ² test of the innovations)",
+                EventCode.MODEL_MISMATCH, self.version))
         mismatch = model_mismatch(smoothed.nis, smoothed.fused)
         if mismatch:  # released all the same (the controller may still need them), but never silently
             out.events.append(EventRecord(Severity.WARNING, f"gains v{self.version}: {mismatch}",

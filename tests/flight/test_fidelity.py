@@ -1,8 +1,11 @@
 """The fidelity of whole flights in one process, pinned where the learner stands (issue 15): on docking, with the
 estimator carrying the unknown acceleration, the learner extracts from the smoothed window what a least-squares
-fit does; where the estimator's own model is wrong, both inherit its error and lose to the nominal model."""
+fit does; where the estimator's mean motion is wrong, it refits it to the window and the learner beats the nominal
+model; with the refit off both inherit the estimator's error and lose to it."""
 
 from __future__ import annotations
+
+import numpy as np
 
 from deploy.analysis.closed_loop import fly_mission
 from deploy.scenario import derive, load_scenario
@@ -20,13 +23,25 @@ def test_on_docking_the_learner_matches_identification_from_the_same_window():
     assert learned["L_rel_fro"] < f["no_model"]["L_rel_fro"] / 100
 
 
-def test_where_the_estimators_model_is_wrong_the_learner_loses_to_the_nominal_model():
-    """fault-mean-motion-error: learned L 3.5e-3 against the true plant's optimum, identified 3.5e-3, nominal 2.6e-3.
-    The estimator holds the wrong mean motion and its smoother pulls the window toward it."""
-    f = fly_mission(load_scenario("fault-mean-motion-error"))["fidelity"]
-    assert f["learned"]["L_rel_fro"] > 1.2 * f["nominal"]["L_rel_fro"]
-    assert abs(f["learned"]["L_rel_fro"] / f["identified"]["L_rel_fro"] - 1) < 0.05
-    assert f["nominal"]["L_rel_fro"] > 1e-3  # the nominal model is wrong here: its optimum is not the plant's
+def test_where_the_estimators_model_is_wrong_it_refits_the_mean_motion_and_the_learner_beats_the_nominal_model():
+    """fault-mean-motion-error (true mean motion 1.2× the nominal): the learning window fails the χ² test of the
+    innovations (1.18 per degree of freedom), the estimator fits the mean motion to it by maximum likelihood
+    (measured 1.186× the nominal: the likelihood is flat within ~1.5 % over a 120 s window) and smooths it anew.
+    Measured: learned K 9.3e-6, L 2.3e-4 from the true plant's optimum, nominal 1.3e-4, 2.6e-3 (13.6× and 11×).
+    With the refit off, the smoother pulls the window to the nominal model and the learner loses to it (L 3.5e-3)."""
+    s = load_scenario("fault-mean-motion-error")
+    r = fly_mission(s)
+    f = r["fidelity"]
+    for G in ("K_rel_fro", "L_rel_fro"):
+        assert f["learned"][G] < f["nominal"][G] / 8
+    refits = [e for e in r["events"] if "smoothed at the mean motion it fitted" in e]
+    assert len(refits) == 1
+    fitted = float(refits[0].split("fitted to its data, ")[1].split(" ")[0])
+    assert abs(fitted / (1.2 * s.orbit.mean_motion) - 1) < 0.02
+    assert not [e for e in r["events"] if "does not fit the vehicle" in e]  # the refitted window passes its test
+    off = fly_mission(derive(s, {"estimator.refit_mean_motion": False}))["fidelity"]
+    assert off["learned"]["L_rel_fro"] > 1.2 * off["nominal"]["L_rel_fro"]
+    assert abs(off["learned"]["L_rel_fro"] / off["identified"]["L_rel_fro"] - 1) < 0.05
 
 
 def test_the_papers_scenario_flown_from_noisy_measurements_learns_and_docks():
@@ -67,5 +82,55 @@ def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong():
     assert abs(f["learned"]["K_rel_fro"] / f["no_model"]["K_rel_fro"] - 1) < 0.05  # it learned the smoother's model
     flagged = [e for e in kinematic["events"] if "does not fit the vehicle" in e]
     assert len(flagged) == 1 and "2.72 per degree of freedom" in flagged[0]
+    assert not [e for e in kinematic["events"] if "mean motion it fitted" in e]  # no mean motion to fit
     nominal = fly_mission(load_scenario("docking"))
-    assert not [e for e in nominal["events"] if "does not fit the vehicle" in e]
+    assert not [e for e in nominal["events"] if "does not fit the vehicle" in e or "mean motion it fitted" in e]
+
+
+def test_a_refit_lets_the_navigation_filter_answer_meanwhile_and_then_catches_up():
+    """The mean-motion search runs without the stream's lock; measurements that arrive meanwhile are filtered by the
+    old filter, and the refitted one is fed them before it takes over: afterwards it is the filter a fresh stream at
+    the fitted mean motion would be, fed everything."""
+    from bus_schema.messages import Measurement
+    from deploy.scenario.configs import service_configs
+    from services.estimator.spec import build_stream
+    from sim_bridge.plant.spec import build as build_plant
+    from sim_bridge.plant.spec import change_dynamics
+
+    s = load_scenario("fault-mean-motion-error")
+    cfg = service_configs(s, steps=7000)
+    plant, sensor, faults = build_plant(cfg.plant)
+    stream = build_stream(cfg.estimator)
+    messages = []
+    u_prev = np.zeros(3)
+    for k in range(7000):  # a slow sinusoidal exploration through thrust, positions at the sensor's rate
+        z = faults.measure(k * s.dt, sensor.measure(k, plant.x))
+        messages.append(Measurement(k=k, t=k * s.dt, position=None if z is None else z.tolist(),
+                                    thrust_prev=u_prev.tolist()))
+        u = 0.02 * np.sin(2 * np.pi * k * s.dt / np.array([37.0, 23.0, 17.0]))
+        change_dynamics(plant, cfg.plant.dynamics_changes)  # the true mean motion, 1.2× the nominal
+        plant.step(u)
+        u_prev = u
+    for m in messages[:6000]:
+        stream.on_measurement(m)
+
+    class ArrivingMeanwhile:
+        """A lock whose second taking (after the search) finds the last 1000 measurements filtered meanwhile."""
+        taken = 0
+
+        def __enter__(self):
+            self.taken += 1
+            if self.taken == 2:
+                for m in messages[6000:]:
+                    stream.on_measurement(m)
+
+        def __exit__(self, *exc):
+            return False
+
+    window = stream.smoothed(1000, 5999, ArrivingMeanwhile())
+    assert window.refitted and abs(window.mean_motion / (1.2 * s.orbit.mean_motion) - 1) < 0.02
+    assert stream.estimator.k == 6999
+    fresh = build_stream(service_configs(derive(s, {"orbit.mean_motion": window.mean_motion}), steps=7000).estimator)
+    for m in messages:
+        fresh.on_measurement(m)
+    np.testing.assert_allclose(stream.estimator.kf.x, fresh.estimator.kf.x, rtol=0, atol=1e-12)
