@@ -19,9 +19,12 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/adpdock run docking
 
+# Two workers for everything that runs in lockstep or in one process (its timing is simulated), then the tests
+# with wall-clock deadlines alone, so that nothing else competes with them for the two cores.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not realtime" --durations=15
+	$(BIN)/python -m pytest -q -m realtime --durations=5
 
 check: $(STAMP)
 	$(BIN)/ruff check .

@@ -75,6 +75,7 @@ def test_benchmarks_md_is_the_rendering_of_the_committed_results(tmp_path):
     assert (tmp_path / "BENCHMARKS.md").read_text() == (ROOT / "BENCHMARKS.md").read_text()
 
 
+@pytest.mark.realtime
 def test_two_vehicles_fly_on_one_bus_each_in_its_own_namespace(tmp_path):
     """`adpdock run --vehicles 2`: two sets of processes on one bus, neither hearing the other's messages."""
     proc = run_cli("run", "docking", "--vehicles", "2", "--realtime", "--duration", "2", "--json", "--no-report",

@@ -87,6 +87,7 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
         assert restart["pid"] != r["process_faults"][0]["pid"]  # a new process
 
 
+@pytest.mark.realtime
 def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_path):
     """25 s of the real-time scenario (its stall is at 20 s; the whole scenario flies 130 s of wall time)."""
     r = run_mission(load_scenario("fault-clock-stall"), duration_s=25.0, runs_dir=tmp_path)
@@ -99,6 +100,7 @@ def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_p
     assert not [pid for pid in r["pids"].values() if alive(pid)]
 
 
+@pytest.mark.realtime
 def test_negative_a_controller_that_tolerates_long_silences_does_not_go_safe_on_a_stall(tmp_path):
     """stale_s = 10 s: a 2 s stall of the real-time clock passes unnoticed, and the expectation says so."""
     s = _variant(tmp_path, "fault-clock-stall", "[controller]\nstale_s = 10.0\n")
@@ -155,6 +157,7 @@ def test_negative_every_sensor_message_lost_stops_a_lockstep_run_with_the_reason
         run_mission(s, duration_s=5.0, runs_dir=tmp_path, command_timeout_s=3.0)
 
 
+@pytest.mark.realtime
 def test_negative_a_delay_beyond_the_period_misses_deadlines_in_real_time(tmp_path):
     """In lockstep a late message costs wall time only; in real time a 30 ms delay on a 10 ms loop misses
     deadlines, and the plant holds the newest (late) command."""

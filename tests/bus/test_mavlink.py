@@ -30,6 +30,8 @@ from deploy.scenario import load_scenario
 from deploy.scenario.configs import PARAMS, service_configs
 from tests.support import ServiceProcess, alive, fly, wait_until
 
+pytestmark = pytest.mark.realtime  # MAVProxy and the bridge on wall-clock time: make test runs these alone
+
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
 
 

@@ -164,6 +164,7 @@ def test_service_with_a_bad_configuration_exits_2_in_one_line(tmp_path):
 
 
 
+@pytest.mark.realtime
 def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_path):
     """Real time (HIL mode): the estimator hangs (SIGSTOP); the controller goes SAFE on the stale estimate,
     commands zero thrust, and hands back once estimates flow again (SIGCONT)."""
