@@ -390,26 +390,29 @@ class MeasurementStream:
                                   nis=w.nis, fused=w.fused, mean_motion=self.mean_motion,
                                   refitted=self.mean_motion != self.nominal_mean_motion)
 
-    def _replay(self, mean_motion: float, history: int | None, record: Iterable[Step]) -> Filters:
-        """The filters rebuilt at ``mean_motion`` and fed ``record`` (from its first measurement on)."""
-        assert self.rebuild is not None
-        estimator, smoother = self.rebuild(mean_motion, history)
-        for k, u, z in record:
-            if estimator.started or z is not None:
-                estimator.step(k, u, z)
-                if smoother is not None:
-                    smoother.step(k, u, z)
-        return estimator, smoother
+    @staticmethod
+    def _feed(filters: Filters, steps: Iterable[Step]) -> None:
+        """Step ``filters`` through ``steps``; a filter not yet started starts at the first measurement."""
+        for f in filters:
+            if f is not None:
+                for k, u, z in steps:
+                    if f.started or z is not None:
+                        f.step(k, u, z)
 
     def _refit(self, record: list[Step], k0: int, k1: int, current: float) -> tuple[float, Filters, int] | None:
         """The maximum-likelihood mean motion over the window (a bounded Brent search on its logarithm, each value one
-        filter pass over the window's measurements, started afresh at its first), with the filters rebuilt at it and
-        fed ``record`` and the last step they were fed; None when it does not beat ``current`` by REFIT_LR."""
+        pass of the smoothing filter over the window's measurements, started afresh at its first), with the filters
+        rebuilt at it and fed ``record``, and the last step they were fed; None when it does not beat ``current`` by
+        REFIT_LR."""
+        assert self.rebuild is not None
+        rebuild = self.rebuild
         window = [step for step in record if k0 <= step[0] <= k1]
 
         def nll(mean_motion: float) -> float:
-            estimator, smoother = self._replay(mean_motion, 1, window)
-            return (smoother or estimator).neg_log_likelihood
+            estimator, smoother = rebuild(mean_motion, 1)
+            f = smoother or estimator
+            self._feed((f, None), window)
+            return f.neg_log_likelihood
 
         lo, hi = (math.log(self.nominal_mean_motion * r) for r in REFIT_RANGE)
         fit = scipy.optimize.minimize_scalar(lambda ln: nll(math.exp(ln)), bounds=(lo, hi), method="bounded",
@@ -417,14 +420,11 @@ class MeasurementStream:
         if nll(current) - fit.fun <= REFIT_LR:
             return None
         mean_motion = math.exp(fit.x)
-        return mean_motion, self._replay(mean_motion, None, record), record[-1][0]
+        filters = rebuild(mean_motion, None)
+        self._feed(filters, record)
+        return mean_motion, filters, record[-1][0]
 
     def _adopt(self, mean_motion: float, filters: Filters, fed: int) -> None:
         """Fly on with the refitted filters: fed first the steps that came while they were being built."""
-        estimator, smoother = filters
-        for k, u, z in self.record:
-            if k > fed:
-                estimator.step(k, u, z)
-                if smoother is not None:
-                    smoother.step(k, u, z)
-        self.estimator, self.smoother, self.mean_motion = estimator, smoother, mean_motion
+        self._feed(filters, [step for step in self.record if step[0] > fed])
+        (self.estimator, self.smoother), self.mean_motion = filters, mean_motion
