@@ -23,7 +23,7 @@ run: $(STAMP)
 # with wall-clock deadlines alone, so that nothing else competes with them for the two cores.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not realtime" --durations=15
+	$(BIN)/python -m pytest -q -n 3 --dist loadfile -m "not realtime" --durations=15
 	$(BIN)/python -m pytest -q -m realtime --durations=5
 
 check: $(STAMP)
