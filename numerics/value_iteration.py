@@ -187,3 +187,87 @@ def value_iteration(
         res = relative(G, K)
         k += 1
         history.append(res)
+
+
+# (dP) -> (H(dP), K(dP)): the map's linear parts, H = AᵀP + PA and K = R⁻¹BᵀP, however they are obtained. The VI
+# map is G(P) = H(P) + Q − K(P)ᵀRK(P), so they also give its Jacobian.
+LinearParts = Callable[[Array], tuple[Array, Array]]
+
+# The linearly-implicit step's control: a step is taken when P stays PSD and the relative residual grows by at most
+# IMPLICIT_ALLOW; the step then grows by IMPLICIT_GROW, and a refused one shrinks by IMPLICIT_SHRINK.
+IMPLICIT_ALLOW, IMPLICIT_GROW, IMPLICIT_SHRINK = 1.5, 2.0, 0.25
+
+
+def implicit_value_iteration(
+    vi_map: ViMap,
+    linear: LinearParts,
+    P0: Array,
+    *,
+    Q: Array,
+    R: Array,
+    threshold: float,
+    max_evaluations: int = 10_000,
+    callback: ViCallback | None = None,
+) -> ViResult:
+    """The same Riccati flow dP/ds = G(P) from ``P0``, integrated by the linearly-implicit (Rosenbrock) Euler step
+    P ← P + (I − h J)⁻¹ h G(P), J the flow's Jacobian at P: dP ↦ H(dP) − K(dP)ᵀRK − KᵀRK(dP).
+
+    Why: explicit Euler is stable on a mode λ of the linearised flow only for |1 + hλ| < 1, and where the closed
+    loop is lightly damped (a very costly thrust, poles near the orbit's ±i n̄) the flow's modes sit near the
+    imaginary axis, so the step must be tiny: measured on a wide approach with R = 6e11, the adaptive explicit
+    rule oscillated about |P| ≈ 2e9 for 100,000 evaluations, the residual still 25 %. This step is A-stable, so it
+    follows the flow with steps the flow's own curvature allows (the same window: 65 steps to 3e-11), and as
+    h → ∞ it becomes the Newton step of the ARE, the Kleinman policy iteration, without needing a stabilising
+    gain to start: h grows only while P stays PSD and the residual does not run away. No reset sets: a step that
+    would leave the PSD cone is refused and shortened instead. The fixed point is the explicit rule's."""
+    n = P0.shape[0]
+    basis = []  # the symmetric unit matrices E_ij, and the linear parts on them: J is assembled from these
+    for i in range(n):
+        for j in range(i, n):
+            E = np.zeros((n, n))
+            E[i, j] = E[j, i] = 1.0
+            basis.append((E, *linear(E)))
+    iu = np.triu_indices(n)
+
+    def jacobian(K: Array) -> Array:
+        return np.array([(H - dK.T @ R @ K - K.T @ R @ dK)[iu] for _E, H, dK in basis]).T
+
+    def relative(G: Array, K: Array) -> float:
+        return spectral_norm(G) / max(spectral_norm(Q + K.T @ R @ K), np.finfo(float).tiny)
+
+    P = np.array(P0, dtype=float)
+    G, K = vi_map(P)
+    evaluations, k = 1, 0
+    res = relative(G, K)
+    history = [res]
+    h = 0.5 * spectral_norm(P) / max(spectral_norm(G), np.finfo(float).tiny)
+    # The step solves for the upper triangle of ΔP; the basis's E_ij carry both (i, j) and (j, i).
+    to_matrix = np.array([E for E, _H, _dK in basis])
+    while True:
+        if callback is not None:
+            callback(evaluations, P, res)
+        if res < threshold:
+            return ViResult(P, K, k, evaluations, 0, res, True,
+                            f"|G(P)| = {res:.3g} |Q + KᵀRK| < threshold {threshold:g} after {k} linearly-implicit "
+                            "steps", np.asarray(history))
+        if evaluations >= max_evaluations:
+            return ViResult(P, K, k, evaluations, 0, res, False,
+                            f"linearly-implicit steps stopped at the cap of {max_evaluations} evaluations with "
+                            f"|G(P)| = {res:.3g} |Q + KᵀRK|, above the threshold {threshold:g}", np.asarray(history))
+        J = jacobian(K)
+        dp = np.linalg.solve(np.eye(J.shape[0]) - h * J, h * G[iu])
+        P_try = P + np.tensordot(dp, to_matrix, axes=1)
+        P_try = 0.5 * (P_try + P_try.T)
+        if reset_set_violation(P_try, np.inf) is not None:
+            h *= IMPLICIT_SHRINK
+            continue
+        G_try, K_try = vi_map(P_try)
+        evaluations += 1
+        res_try = relative(G_try, K_try)
+        if not np.isfinite(res_try) or res_try > IMPLICIT_ALLOW * res:
+            h *= IMPLICIT_SHRINK
+            continue
+        P, G, K, res = P_try, G_try, K_try, res_try
+        k += 1
+        history.append(res)
+        h *= IMPLICIT_GROW

@@ -15,7 +15,7 @@ so its least-squares solution is one matrix applied to vecs(P_k) at every iterat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
@@ -23,7 +23,15 @@ import scipy.linalg
 from numerics.kron import Array, sym_size, unvec, unvecs, upper_rows, vec, vecs
 from numerics.lsq import InconsistentConstraintsError, equality_constrained_least_squares
 from numerics.metrics import nis_bound, nis_fits
-from numerics.value_iteration import ViCallback, ViResult, spectral_norm, value_iteration
+from numerics.value_iteration import (
+    LinearParts,
+    ViCallback,
+    ViMap,
+    ViResult,
+    implicit_value_iteration,
+    spectral_norm,
+    value_iteration,
+)
 
 ALGORITHMS = ("vi", "pi")
 
@@ -268,21 +276,24 @@ def _check_rank(solvers: list[LeastSquares], rho: int, n: int, m: int, q: int) -
     return rank
 
 
-def vi_map_from_data(ls: LeastSquares, delta: Array, n: int, m: int, Q: Array, R: Array):
-    """The data-driven VI map: P ↦ (H + Q − KᵀRK, K) with [vecs H; vec K; …] = Θ⁺ δ vecs(P).
+def vi_map_from_data(ls: LeastSquares, delta: Array, n: int, m: int, Q: Array, R: Array) -> tuple[ViMap, LinearParts]:
+    """The data-driven VI map: P ↦ (H + Q − KᵀRK, K) with [vecs H; vec K; …] = Θ⁺ δ vecs(P), and its linear parts
+    P ↦ (H, K).
 
     Θ is fixed over k, so Θ⁺δ is formed once and each evaluation is one small matrix-vector product.
     """
     M = ls.solve(delta)[: sym_size(n) + m * n]  # only H and K are needed inside the loop
     ns = sym_size(n)
 
-    def vi_map(P: Array) -> tuple[Array, Array]:
+    def linear(P: Array) -> tuple[Array, Array]:
         y = M @ vecs(P)
-        H = unvecs(y[:ns], n)
-        K = unvec(y[ns:], m, n)
+        return unvecs(y[:ns], n), unvec(y[ns:], m, n)
+
+    def vi_map(P: Array) -> tuple[Array, Array]:
+        H, K = linear(P)
         return H + Q - K.T @ R @ K, K
 
-    return vi_map
+    return vi_map, linear
 
 
 def value_iteration_from_data(
@@ -320,8 +331,17 @@ def value_iteration_from_data(
     dms = [data_matrices(ints, Xj) for Xj in basis]
     solvers = [LeastSquares(theta(dm, R)) for dm in dms]
     rank = _check_rank(solvers, ints.intervals, n, m, q)
-    vi = value_iteration(vi_map_from_data(solvers[0], dms[0].delta, n, m, Q, R), P0, Q=Q, R=R, threshold=threshold,
-                         step=step, reset_bound=reset_bound, max_evaluations=max_evaluations, callback=callback)
+    vi_map, linear = vi_map_from_data(solvers[0], dms[0].delta, n, m, Q, R)
+    vi = value_iteration(vi_map, P0, Q=Q, R=R, threshold=threshold, step=step, reset_bound=reset_bound,
+                         max_evaluations=max_evaluations, callback=callback)
+    if not vi.converged and step == "adaptive":
+        # Explicit Euler cannot follow a lightly damped flow (see implicit_value_iteration): the same flow from P0,
+        # integrated A-stably. Its evaluations count on from the explicit rule's.
+        implicit = implicit_value_iteration(
+            vi_map, linear, P0, Q=Q, R=R, threshold=threshold, max_evaluations=max_evaluations,
+            callback=None if callback is None else lambda e, P, r: callback(vi.evaluations + e, P, r))
+        vi = replace(implicit, evaluations=vi.evaluations + implicit.evaluations,
+                     stop_reason=f"explicit Euler {vi.stop_reason.split(';')[0]}; then {implicit.stop_reason}")
     P, K = vi.P, vi.K
     pi_iterations = None
     if algorithm == "pi":

@@ -84,3 +84,18 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="unknown step rule"):
         value_iteration(riccati_map(np.eye(6), np.eye(3)), np.eye(6), Q=np.eye(6), R=np.eye(3), threshold=1e-6,
                         step="fast")
+
+
+@pytest.mark.parametrize("R_scale", [1e-2, 1e4, 1e10])
+def test_the_linearly_implicit_step_reaches_the_same_optimum(R_scale):
+    """The same flow integrated A-stably (the learner's fallback when explicit Euler stops at its cap): from P0 = I,
+    with no stabilising gain, to the ARE's P* (measured 36–62 steps, within 7.4e-10 of P* at 1e-9)."""
+    from numerics.value_iteration import implicit_value_iteration
+
+    Q, R = np.eye(6), R_scale * np.eye(3)
+    res = implicit_value_iteration(riccati_map(Q, R), lambda P: (A.T @ P + P @ A, np.linalg.solve(R, B.T @ P)),
+                                   np.eye(6), Q=Q, R=R, threshold=1e-9)
+    assert res.converged, res.stop_reason
+    P_star = solve_are(A, B, Q, R)
+    assert np.linalg.norm(res.P - P_star, 2) / np.linalg.norm(P_star, 2) < 3e-9
+    assert res.evaluations < 100 and "linearly-implicit" in res.stop_reason

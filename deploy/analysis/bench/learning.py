@@ -74,7 +74,7 @@ def _window(s: Scenario) -> tuple[Any, Any, Any]:
     ints = interval_integrals(traj, s.learning.interval_steps)
     dm0 = data_matrices(ints, np.zeros((6, s.E.shape[0])))  # X_0 = 0: the VI loop's data
     ls0 = LeastSquares(theta(dm0, s.R))
-    return traj, ints, vi_map_from_data(ls0, dm0.delta, 6, 3, s.Q, s.R)
+    return traj, ints, vi_map_from_data(ls0, dm0.delta, 6, 3, s.Q, s.R)[0]
 
 
 def vi(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
