@@ -119,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "over the learning window)")
     mc.add_argument("--noise-scale", type=float, nargs=2, metavar=("LO", "HI"),
                     help="sensor σ is scaled by a uniform factor in [LO, HI] (default 0.5 2)")
+    mc.add_argument("--disperse", choices=("around", "wide"), default="around",
+                    help="around: seeds, initial state and sensor σ near the scenario's (default); wide: every run a "
+                         "different mission, start range 30–300 m, R over four decades, disturbance 0.1–10×, sensor "
+                         "σ 1 mm–10 cm at 1–50 Hz (the rates that divide the sample rate)")
     mc.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
     mc.add_argument("--runs-dir", default="runs", help="where the campaign folder is written (default: runs)")
     mc.set_defaults(func=tools.montecarlo)

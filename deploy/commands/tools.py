@@ -99,7 +99,7 @@ def bench(args: argparse.Namespace) -> int:
 def montecarlo(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from deploy.analysis.montecarlo import STATISTICS, campaign, default_spread
+    from deploy.analysis.montecarlo import LEARNED_WITHIN, STATISTICS, Wide, campaign, default_spread
 
     scenario = load_scenario(args.scenario)
     if args.runs < 1:
@@ -120,6 +120,11 @@ def montecarlo(args: argparse.Namespace) -> int:
         spread = replace(spread, noise_scale=(lo, hi))
     if spread.position_sigma < 0 or spread.velocity_sigma < 0:
         raise ScenarioError("--position-sigma and --velocity-sigma must not be negative")
+    if args.disperse == "wide":
+        if any(v is not None for v in (args.position_sigma, args.velocity_sigma, args.noise_scale)):
+            raise ScenarioError("--disperse wide draws the start, R, disturbance and sensor itself; drop "
+                                "--position-sigma, --velocity-sigma and --noise-scale")
+        spread = Wide()
     stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     try:
@@ -134,6 +139,9 @@ def montecarlo(args: argparse.Namespace) -> int:
     print(f"adpdock montecarlo {scenario.name}: {report['count']} run{'s' if report['count'] > 1 else ''} over "
           f"{report['workers']} workers in {report['wall_s']:.1f} s, seed {report['seed']}")
     print(f"  success (docked, expectations met): {100 * report['success_rate']:.0f} % ({ok} of {report['count']})")
+    print(f"  learned within {100 * LEARNED_WITHIN:g} % and docked: {100 * report['learned_and_docked_rate']:.0f} %")
+    for cause, count in report["failures"].items():
+        print(f"    {count} × {cause}")
     print(f"  {'statistic':<12} {'median':>10} {'p95':>10}")
     for name in STATISTICS:
         st = report[name]

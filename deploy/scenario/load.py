@@ -309,6 +309,10 @@ def _check_across_sections(s: Scenario) -> None:
     if abs(every - round(every)) > 1e-9 or round(every) < 1:
         raise ScenarioError(f"sensor.rate_hz = {s.sensor.rate_hz:g} must divide learning.sample_rate_hz = "
                             f"{lrn.sample_rate_hz:g} (the sensor measures every whole number of plant steps)")
+    if s.controller.stale_s <= 1.0 / s.sensor.rate_hz:
+        raise ScenarioError(f"controller.stale_s = {s.controller.stale_s:g} s is no longer than the sensor's period, "
+                            f"{1.0 / s.sensor.rate_hz:g} s (sensor.rate_hz = {s.sensor.rate_hz:g}): the controller "
+                            "would go SAFE between two measurements; set it to a few periods")
     if s.steps < lrn.interval_steps:
         raise ScenarioError(f"learning.duration_s = {lrn.duration_s:g} s holds fewer samples than one interval "
                             f"of {lrn.interval_steps}; lengthen the window or shorten learning.interval_steps")
