@@ -19,12 +19,14 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/adpdock run docking
 
-# Two workers for everything that runs in lockstep or in one process (its timing is simulated), then the tests
-# with wall-clock deadlines alone, so that nothing else competes with them for the two cores.
+# Three workers for everything that runs in lockstep or in one process (its timing is simulated), test by test; the
+# files whose fixture several tests share are each one xdist_group, so it is built once. Then the tests with
+# wall-clock deadlines (marked realtime) apart from those, two at a time: a real-time flight uses a fraction of a
+# core, and measured two at a time each took what it took alone.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n 3 --dist loadfile -m "not realtime" --durations=15
-	$(BIN)/python -m pytest -q -m realtime --durations=5
+	$(BIN)/python -m pytest -q -n 3 --dist loadgroup -m "not realtime" --durations=15
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m realtime --durations=5
 
 check: $(STAMP)
 	$(BIN)/ruff check .

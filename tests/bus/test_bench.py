@@ -15,6 +15,8 @@ from deploy.scenario import load_scenario
 from tests.conftest import ROOT, run_cli
 from tests.support import alive
 
+pytestmark = pytest.mark.xdist_group("bench")  # make test: one worker builds its module-scoped fixture once
+
 SMALL = replace(bench.QUICK, sigmas=(0.01,), paper_cap=2000, repeats=2, learner_n=(6,), learner_q=(2, 3))
 
 

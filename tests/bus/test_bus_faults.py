@@ -89,14 +89,14 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
 
 @pytest.mark.realtime
 def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_path):
-    """25 s of the real-time scenario (its stall is at 20 s; the whole scenario flies 130 s of wall time)."""
-    r = run_mission(load_scenario("fault-clock-stall"), duration_s=25.0, runs_dir=tmp_path)
+    """17 s of the real-time scenario (its stall is at 12 s; the whole scenario flies 130 s of wall time)."""
+    r = run_mission(load_scenario("fault-clock-stall"), duration_s=17.0, runs_dir=tmp_path)
     outcomes = {e["name"]: e for e in r["expectations"]}
     assert all(e["passed"] for e in outcomes.values()), outcomes
-    assert [e for e in r["events"] if "clock stalled" in e] == ["[plant] clock stalled at t = 20.00 s for 2 s (fault)"]
+    assert [e for e in r["events"] if "clock stalled" in e] == ["[plant] clock stalled at t = 12.00 s for 2 s (fault)"]
     record = np.load(Path(r["run_dir"]) / "record.npz")
-    assert len(record["t"]) == 2500  # no step skipped
-    assert 25.0 + 2.0 <= r["wall_s"] - r["startup_s"] < 25.0 + 2.0 + 3.0  # the stall, no more: no catch-up burst
+    assert len(record["t"]) == 1700  # no step skipped
+    assert 17.0 + 2.0 <= r["wall_s"] - r["startup_s"] < 17.0 + 2.0 + 3.0  # the stall, no more: no catch-up burst
     assert not [pid for pid in r["pids"].values() if alive(pid)]
 
 
@@ -104,7 +104,7 @@ def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_p
 def test_negative_a_controller_that_tolerates_long_silences_does_not_go_safe_on_a_stall(tmp_path):
     """stale_s = 10 s: a 2 s stall of the real-time clock passes unnoticed, and the expectation says so."""
     s = _variant(tmp_path, "fault-clock-stall", "[controller]\nstale_s = 10.0\n")
-    r = run_mission(s, duration_s=21.0, runs_dir=tmp_path)
+    r = run_mission(s, duration_s=13.0, runs_dir=tmp_path)
     assert _failed(r)["SAFE from the first step after the stall"] == "never SAFE after the fault's start"
 
 

@@ -10,6 +10,8 @@ import pytest
 
 from tests.conftest import run_cli
 
+pytestmark = pytest.mark.xdist_group("cli")  # make test: one worker builds its module-scoped fixture once
+
 JSON_KEYS = {"K", "L", "P", "iterations", "resets", "rank", "rank_required", "algorithm", "step", "reference",
              "errors", "elapsed_s"}
 

@@ -30,7 +30,7 @@ from deploy.scenario import load_scenario
 from deploy.scenario.configs import PARAMS, service_configs
 from tests.support import ServiceProcess, alive, fly, wait_until
 
-pytestmark = pytest.mark.realtime  # MAVProxy and the bridge on wall-clock time: make test runs these alone
+pytestmark = pytest.mark.realtime  # MAVProxy and the bridge on wall-clock time: make test runs these apart
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
 
@@ -87,8 +87,8 @@ class MAVProxy:
     def close(self) -> None:
         if self.proc.poll() is None:
             self.send("exit")
-            try:
-                self.proc.wait(timeout=10)
+            try:  # measured: MAVProxy was still there 10 s after "exit", and 3 s after SIGTERM, every time
+                self.proc.wait(timeout=1)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()

@@ -12,6 +12,8 @@ from deploy.analysis.montecarlo import Wide, default_spread, dispersion, failure
 from deploy.scenario import derive, load_scenario
 from tests.conftest import run_cli
 
+pytestmark = pytest.mark.xdist_group("montecarlo")  # make test: one worker builds its module-scoped fixture once
+
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):

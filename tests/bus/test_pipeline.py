@@ -25,6 +25,8 @@ from deploy.scenario import load_scenario
 from services.controller.core import Mode
 from tests.support import ROOT, alive, children_of, cmdline, fly, wait_until
 
+pytestmark = pytest.mark.xdist_group("docking_run")  # make test: one worker flies docking_run once
+
 
 def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     """The product: noisy lidar-class measurements, a filter and smoother, learned gains, docking."""

@@ -15,6 +15,8 @@ from deploy.run.processes import free_port
 from deploy.scenario import load_scenario
 from tests.support import fly, wait_until
 
+pytestmark = pytest.mark.xdist_group("relearn")  # make test: one worker builds its module-scoped fixture once
+
 
 @pytest.fixture(scope="module")
 def thrust_loss(tmp_path_factory):

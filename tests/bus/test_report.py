@@ -15,6 +15,8 @@ from services.learner.core import ValueTrace
 from sim_bridge.oracle import optimum
 from tests.conftest import run_cli
 
+pytestmark = pytest.mark.xdist_group("docking_run")  # make test: one worker flies docking_run once
+
 FIGURES = {"vi_convergence", "positions", "y_against_x", "deputy_vs_chief", "thrust", "modes", "estimation_error"}
 
 

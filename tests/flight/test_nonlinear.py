@@ -14,6 +14,8 @@ from sim_bridge.model import OutputRegulationModel
 from sim_bridge.nonlinear import Orbit, TwoBodyPlant, energy, from_hill, to_hill
 from sim_bridge.plant.core import Plant
 
+pytestmark = pytest.mark.xdist_group("nonlinear")  # make test: one worker builds its module-scoped fixture once
+
 
 @pytest.fixture(scope="module")
 def docking():

@@ -26,6 +26,8 @@ from deploy.security.roles import Keys, client_settings, router_settings, zenoh_
 from tests.conftest import ROOT
 from tests.support import alive, wait_until
 
+pytestmark = pytest.mark.xdist_group("router")  # make test: one worker builds its module-scoped fixture once
+
 VEHICLE = "deputy"
 
 
