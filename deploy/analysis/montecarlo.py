@@ -107,6 +107,8 @@ def failure_cause(r: dict[str, Any], learned: float | None) -> str | None:
     refused = [e for e in r["events"] if "learning refused" in e]
     if refused:
         return "learning refused: " + refused[0].split("learning refused: ", 1)[1].split(":")[0]
+    if "optimum" in r["fidelity"]["why"]:  # nothing to judge the gains against (e.g. the ARE's solver failed)
+        return f"no optimum to judge by: {r['fidelity']['why']['optimum'][:80]}"
     if learned is None:
         return "nothing learned"
     if not r["docked"]:

@@ -148,7 +148,8 @@ def montecarlo(args: argparse.Namespace) -> int:
         cells = ["—" if st[k] is None else f"{st[k]:.3g}" for k in ("median", "p95")]
         print(f"  {name:<12} {cells[0]:>10} {cells[1]:>10}   (of {st['defined_in']} runs)")
     print(f"  every run's seed and dispersion: {report['folder']}/campaign.json; fly run I alone again with "
-          f"adpdock montecarlo {args.scenario} --seed {report['seed']} --run I")
+          f"adpdock montecarlo {args.scenario} --seed {report['seed']}"
+          f"{' --disperse wide' if args.disperse == 'wide' else ''} --run I")
     return 0
 
 

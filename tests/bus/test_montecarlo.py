@@ -81,7 +81,8 @@ def test_a_wide_dispersion_draws_every_mission_within_its_bounds_and_the_scenari
 
 
 def test_each_failure_is_named_by_its_cause():
-    base = {"events": [], "docked": True, "mode": "DOCKED", "expectations": [{"name": "docked", "passed": True}]}
+    base = {"events": [], "docked": True, "mode": "DOCKED", "expectations": [{"name": "docked", "passed": True}],
+            "fidelity": {"why": {}}}
     assert failure_cause(base, 0.002) is None
     assert failure_cause(base, 0.02) == "learned gains beyond 1 % of the optimum"
     assert failure_cause({**base, "docked": False, "mode": "TRACKING"}, 0.002) == "not docked (mode TRACKING)"
@@ -89,3 +90,5 @@ def test_each_failure_is_named_by_its_cause():
         "expectation failed: thrust")
     refused = {**base, "events": ["[learner] learning refused: rank 40 of the 45 needed: more excitation"]}
     assert failure_cause(refused, None) == "learning refused: rank 40 of the 45 needed"
+    assert failure_cause({**base, "fidelity": {"why": {"optimum": "the ARE has no stabilising solution"}}}, None) == (
+        "no optimum to judge by: the ARE has no stabilising solution")
