@@ -19,13 +19,13 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/adpdock run docking
 
-# Three workers for everything that runs in lockstep or in one process (its timing is simulated), test by test; the
+# Two workers for everything that runs in lockstep or in one process (its timing is simulated), test by test; the
 # files whose fixture several tests share are each one xdist_group, so it is built once. Then the tests with
 # wall-clock deadlines (marked realtime) alone, one at a time: two at a time, the fresh-clone run counted 245 deadline
 # misses where a 2 s delay makes 200 (the test allows 210).
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n 3 --dist loadgroup -m "not realtime" --durations=15
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not realtime" --durations=15
 	$(BIN)/python -m pytest -q -m realtime --durations=5
 
 check: $(STAMP)

@@ -51,8 +51,8 @@ def docking_run(tmp_path_factory):
                           record=True)
 
 
-def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+def run_cli(*args: str, cwd: Path | None = None, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
     """The real ``adpdock`` entry point in a child process, as a user would call it."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run([sys.executable, "-m", "deploy.cli", *args], capture_output=True, text=True,
-                          timeout=120, cwd=cwd or ROOT, env=env, check=False)
+                          timeout=timeout_s, cwd=cwd or ROOT, env=env, check=False)

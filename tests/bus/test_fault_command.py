@@ -20,7 +20,8 @@ def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
     bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n[run]\nduration_s = 170.0\n')
     bias = tmp_path / "bias-240.toml"  # 20 s past where its last expectation starts (CI time)
     bias.write_text('extends = "fault-sensor-bias"\n[run]\nduration_s = 240.0\n')
-    proc = run_cli("faults", str(bias), str(bad), "--json", "--runs-dir", str(tmp_path / "runs"))
+    # two missions on the bus: 47 s alone, 120 s once while other tests shared the two cores
+    proc = run_cli("faults", str(bias), str(bad), "--json", "--runs-dir", str(tmp_path / "runs"), timeout_s=300.0)
     assert proc.returncode == 1, proc.stderr
     results = json.loads(proc.stdout)
     assert [r["scenario"] for r in results] == ["bias-240", "no-safe"]
