@@ -378,7 +378,8 @@ class MeasurementStream:
                 return self._trajectory(w)
             record, current = list(self.record), self.mean_motion
         # The search and the rebuilt filters' catching up run on a copy, so that in real time the navigation filter
-        # answers the measurements meanwhile (the search is ~25 filter passes over the window: 2 s on docking's).
+        # answers the measurements meanwhile (fault-mean-motion-error: 11 passes over the 120 s window, one over the
+        # history; 2.9 s of the 6.1 s flight).
         refit = self._refit(record, k0, k1, current)
         with guard:
             if refit is not None:

@@ -341,7 +341,8 @@ def value_iteration_from_data(
             vi_map, linear, P0, Q=Q, R=R, threshold=threshold, max_evaluations=max_evaluations,
             callback=None if callback is None else lambda e, P, r: callback(vi.evaluations + e, P, r))
         vi = replace(implicit, evaluations=vi.evaluations + implicit.evaluations,
-                     stop_reason=f"explicit Euler {vi.stop_reason.split(';')[0]}; then {implicit.stop_reason}")
+                     stop_reason=f"explicit Euler stopped at the cap of {vi.evaluations} evaluations with the "
+                                 f"residual {vi.residual:.3g} |Q + KᵀRK|; then {implicit.stop_reason}")
     P, K = vi.P, vi.K
     pi_iterations = None
     if algorithm == "pi":

@@ -89,7 +89,8 @@ def test_bad_arguments_are_refused():
 @pytest.mark.parametrize("R_scale", [1e-2, 1e4, 1e10])
 def test_the_linearly_implicit_step_reaches_the_same_optimum(R_scale):
     """The same flow integrated A-stably (the learner's fallback when explicit Euler stops at its cap): from P0 = I,
-    with no stabilising gain, to the ARE's P* (measured 36–62 steps, within 7.4e-10 of P* at 1e-9)."""
+    with no stabilising gain, to the ARE's P* (measured 15, 21 and 44 steps, within 2.2e-11 to 1.5e-10 of P*
+    at 1e-9)."""
     from numerics.value_iteration import implicit_value_iteration
 
     Q, R = np.eye(6), R_scale * np.eye(3)
