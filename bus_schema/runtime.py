@@ -53,6 +53,7 @@ HEARTBEAT_PERIOD_S = 0.2
 TEARDOWN_TIMEOUT_S = 3.0  # undeclaring waits for running callbacks (Zenoh ≥ 1.8); never wait forever
 RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params")  # lossless: BLOCK, not DROP
 TX_QUEUE_BATCHES = 16  # Zenoh's largest transmit queue per link and priority
+DRAIN_CAPACITY = 8192  # samples a drained subscription holds: 2.7 s of a 100 Hz stream at 30× real time
 
 
 @dataclass(frozen=True)
@@ -153,6 +154,7 @@ class Node:
         self._started = time.monotonic()
         self._keys: dict[str, zenoh.KeyExpr] = {}  # stream -> its key, parsed once
         self._subscribers: list[Any] = []  # subscribers and queryables, undeclared on close
+        self._drained: list[tuple[str, type[Message], Callable[[Message], None], Any]] = []  # see subscribe_drained
         self._token: Any = None
         self._faults = None if bus.faults is None else BusFaults(bus.faults, service)
         self._counts_file = bus.counts_file
@@ -253,21 +255,46 @@ class Node:
             self._put(stream, payload)
 
     def subscribe(self, stream: str, kind: type[Message], handler: Callable[[Message], None]) -> None:
-        """Call ``handler`` with each valid message on the stream; invalid ones are dropped and reported."""
+        """Call ``handler`` with each valid message on the stream, on a Zenoh thread; invalid ones are dropped and
+        reported."""
         self._declared(stream, "subscribes")
-        where = self.key(stream)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), kind, str(sample.key_expr))
-            except InvalidMessageError as exc:
-                self.reject(stream, str(exc))
-                return
-            with self._lock:
-                self.counters.bump(self.counters.received, stream)
-            handler(msg)
+            self._deliver(stream, kind, handler, sample)
 
-        self._subscribers.append(self.session.declare_subscriber(where, on_sample))
+        self._subscribers.append(self.session.declare_subscriber(self.key(stream), on_sample))
+
+    def subscribe_drained(self, stream: str, kind: type[Message], handler: Callable[[Message], None],
+                          capacity: int = DRAIN_CAPACITY) -> None:
+        """Like :meth:`subscribe`, but Zenoh queues the samples in a channel and ``handler`` runs on the thread
+        that calls :meth:`drain`. For a per-step stream a service needs in batches, not at once (the ground's
+        truth, the learner's exostates): a Python callback per sample wakes a thread of the process every step.
+        A full channel holds Zenoh's receiving thread back, so ``capacity`` is sized for the steps between two
+        drains."""
+        self._declared(stream, "subscribes")
+        sub = self.session.declare_subscriber(self.key(stream), zenoh.handlers.FifoChannel(capacity))
+        self._subscribers.append(sub)
+        self._drained.append((stream, kind, handler, sub))
+
+    def drain(self) -> int:
+        """Handle what the drained subscriptions hold, stream by stream in arrival order; returns how many."""
+        n = 0
+        for stream, kind, handler, sub in self._drained:
+            while (sample := sub.try_recv()) is not None:
+                self._deliver(stream, kind, handler, sample)
+                n += 1
+        return n
+
+    def _deliver(self, stream: str, kind: type[Message], handler: Callable[[Message], None],
+                 sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), kind, str(sample.key_expr))
+        except InvalidMessageError as exc:
+            self.reject(stream, str(exc))
+            return
+        with self._lock:
+            self.counters.bump(self.counters.received, stream)
+        handler(msg)
 
     def serve(self, stream: str, handler: Callable[[Message | None], Message]) -> None:
         """Answer queries on adpdock/<vehicle>/<stream> (one of QUERIES) with ``handler(request)``.

@@ -193,12 +193,13 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         say = on_progress or (lambda _text: None)
         started = time.monotonic()
         with _ground_node(vehicle, ground_bus, group) as session:
-            session.subscribe("truth", Truth, telemetry.on("truth"))
+            # the per-step streams drained by this loop, not a callback per step (see Node.subscribe_drained)
+            session.subscribe_drained("truth", Truth, telemetry.on("truth"))
             session.subscribe("controller/mode", ControllerMode, telemetry.on("mode"))
             session.subscribe("gains", GainSet, telemetry.on("gains"))
             session.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))
             session.subscribe("events", Event, telemetry.on("events"))
-            session.subscribe("estimate", StateEstimate, telemetry.on("estimates"))  # for the report
+            session.subscribe_drained("estimate", StateEstimate, telemetry.on("estimates"))  # for the report
             session.subscribe("learner/trace", ViTrace, telemetry.on("traces"))
             session.subscribe("heartbeat/*", Heartbeat, telemetry.on_beat)
             session.ready()
@@ -224,6 +225,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                     if "router" in group.dead():
                         raise LaunchError(f"the router exited with code {group.dead()['router']} during the run "
                                           f"({last_error(group.logs['router'])}); see {group.logs['router']}")
+                    session.drain()
                     injector.check()
                     supervisor.check()
                     say(progress_line(telemetry, s, steps))
@@ -233,6 +235,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                                       f"({last_error(group.logs['plant'])}); see {group.logs['plant']}")
             finally:
                 codes = group.stop()
+                session.drain()  # what came in since the last look
     wall_s = time.monotonic() - started
     save_telemetry(run_dir, telemetry)
     summary = ground.summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s,

@@ -43,6 +43,8 @@ from services.learner.core import LearningError
 from services.learner.spec import ROLE, SERVICE, LearnerConfig, save_window
 from services.learner.windows import WindowLearner
 
+DRAIN_S = 0.002  # how long the main loop waits for a request before it looks at the exostates again
+
 
 def fetch_window(node: Node, cfg: LearnerConfig, window: tuple[int, int]) -> SmoothedTrajectory:
     """Ask estimator/smoothed for the window; the estimator may still be filtering its last step, so ask again."""
@@ -117,18 +119,19 @@ def run(args) -> int:
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         learner = LearnerNode(node, cfg)
         reloaded, restored = learner.reload()
-        node.subscribe_queue("exostate", Exostate, inbox)  # the only per-step input: every delivery costs CPU
+        # The only per-step input, drained here in batches: a callback per exostate cost 0.15 ms of CPU a step.
+        node.subscribe_drained("exostate", Exostate, learner.on_exostate)
         node.subscribe_queue("learner/request", RelearnRequest, inbox)
         ParamsFollower(node, lambda values: inbox.put(("params", values)))  # applied between windows
         node.ready()
         if reloaded:
             node.announce(reloaded)  # once the plant is met: what it publishes now is heard
             node.emit(restored)
-        handlers = {"exostate": learner.on_exostate, "learner/request": learner.on_request,
-                    "params": learner.core.apply_params}
+        handlers = {"learner/request": learner.on_request, "params": learner.core.apply_params}
         while not node.stop.is_set():
-            try:
-                stream, msg = inbox.get(timeout=0.2)
+            drained = node.drain()
+            try:  # a window's last exostate is seen within DRAIN_S; in lockstep the controller waits for it
+                stream, msg = inbox.get(timeout=0.0 if drained else DRAIN_S)
             except queue.Empty:
                 continue
             handlers[stream](msg)

@@ -1,9 +1,11 @@
 """The node runtime on real Zenoh: garbage on a subscribed key is dropped, counted and reported one event per
-message, valid messages still arrive, and the node keeps serving."""
+message, valid messages still arrive (in order), and the node keeps serving; for callback subscriptions and for
+drained ones alike."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from bus_schema.messages import Event, Heartbeat, Measurement, encode
 from bus_schema.runtime import BusConfig, Node
@@ -11,7 +13,8 @@ from deploy.run.processes import free_port
 from tests.support import wait_until
 
 
-def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arrive():
+@pytest.mark.parametrize("drained", [False, True], ids=["callback", "drained"])
+def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arrive(drained):
     rng = np.random.default_rng(11)
     hub = f"tcp/127.0.0.1:{free_port()}"
     payloads, valid = [], 0
@@ -35,7 +38,15 @@ def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arr
     beats: list[Heartbeat] = []
     with Node("listener", "deputy", BusConfig(listen=(hub,)), quiet=True) as listener, \
             Node("fuzzer", "deputy", BusConfig(connect=(hub,)), quiet=True) as fuzzer:
-        listener.subscribe("sensor", Measurement, lambda m: received.append(m))
+        if drained:
+            listener.subscribe_drained("sensor", Measurement, received.append)
+        else:
+            listener.subscribe("sensor", Measurement, received.append)
+
+        def handled() -> int:  # a drained subscription is handled when its owner looks
+            listener.drain()
+            return len(received) + listener.invalid_total()
+
         fuzzer.subscribe("events", Event, lambda e: events.append(e))
         fuzzer.subscribe("heartbeat/listener", Heartbeat, lambda b: beats.append(b))
         listener.ready()
@@ -45,17 +56,18 @@ def test_every_rejected_payload_is_counted_and_reported_and_valid_ones_still_arr
         for p in payloads:
             pub.put(p)
         invalid = len(payloads) - valid
-        wait_until(lambda: len(received) + listener.invalid_total() == len(payloads), 60, "every payload handled")
+        wait_until(lambda: handled() == len(payloads), 60, "every payload handled")
         # The count is exact and reaches the ground in every heartbeat; the events themselves are best-effort
         # (DROP: a flood of garbage must not let its reports slow the service), each numbered once.
         wait_until(lambda: beats and beats[-1].invalid == invalid, 30, "the heartbeat counting every rejection")
         assert len(received) == valid and listener.invalid_total() == invalid
+        assert [m.k for m in received] == sorted(m.k for m in received)
         assert events and all("dropped invalid message" in e.text and "adpdock/deputy/sensor" in e.text
                               for e in events)
         counts = [int(e.text.split("#")[1].split(" ")[0]) for e in events]
         assert len(set(counts)) == len(counts) and set(counts) <= set(range(1, invalid + 1))
         pub.put(encode(Measurement(k=9999, t=99.99, position=None, thrust_prev=[0.0] * 3)))
-        wait_until(lambda: received[-1].k == 9999, 10, "the listener still serving")
+        wait_until(lambda: handled() and received[-1].k == 9999, 10, "the listener still serving")
         pub.undeclare()
 
 
