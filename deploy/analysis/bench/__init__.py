@@ -8,7 +8,8 @@ Sections (the keys of ``--json``):
 * ``learner_vs_are``: the learner's solve time over scipy's ARE solve time.
 * ``latency_ms``: measurement → command latency, p50 and p99, at 50, 100 and 200 Hz in real time; baseline:
   the raw Zenoh round trip between two processes (no codec, no services).
-* ``lockstep``: simulated seconds per wall second of the multi-process run against the in-process run.
+* ``lockstep``: simulated seconds per wall second of the multi-process run against the in-process run and
+  against the bus's floor, a bare chain of three processes relaying 200 B with no work.
 * ``scale_vehicles``: 1, 2, 4 and 8 vehicles on one bus (``adpdock run --vehicles N``): p99 latency, deadline
   misses, CPU per vehicle; baseline: one vehicle.
 * ``scale_learner``: learner time and peak memory as the state dimension n and the exosystem's q grow, on

@@ -16,6 +16,7 @@ import numpy as np
 from deploy import ROOT
 from deploy.analysis.bench.common import Say, Section, Sizes, fmt, table, target
 from deploy.analysis.closed_loop import fly_mission
+from deploy.run.bare_chain import bare_chain
 from deploy.run.ground import latency_figures
 from deploy.run.launcher import run_fleet, run_mission
 from deploy.run.processes import free_port
@@ -87,10 +88,18 @@ def latency_ms(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
                        "met": p99 is not None and p99 <= 2.0}}
 
 
+LOCKSTEP_X = 30.0  # the issue's targets: simulated seconds per wall second at 100 Hz, every service its own process
+OVER_BARE_CHAIN = 2.5  # and a step at most this many bare-chain steps
+
+
 def lockstep(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
-    """The same docking flight in lockstep: every service its own process over Zenoh, and the same cores in one
-    process (the baseline). Start-up is left out of the multi-process time and reported apart."""
+    """The same docking flight in lockstep: every service its own process over Zenoh, the same cores in one
+    process, and the bus's floor (a bare chain of three processes relaying 200 B, no work). Start-up is left out
+    of the multi-process time and reported apart."""
     s = load_scenario("docking")
+    period = 1.0 / s.learning.sample_rate_hz
+    say("the bare chain (the bus's floor)")
+    bare_step = bare_chain()
     say(f"in-process, {sz.lockstep_s:g} s simulated")
     start = time.perf_counter()
     fly_mission(s, duration_s=sz.lockstep_s)
@@ -98,11 +107,16 @@ def lockstep(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     say(f"multi-process over Zenoh, {sz.lockstep_s:g} s simulated")
     bus = run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir)
     multi = sz.lockstep_s / (bus["wall_s"] - bus["startup_s"])
+    step = period / multi
     return {"rate_hz": s.learning.sample_rate_hz, "simulated_s": sz.lockstep_s, "multi_process_x_realtime": multi,
             "in_process_x_realtime": in_process, "ratio_multi_to_in_process": multi / in_process,
-            "startup_s": bus["startup_s"],
-            "target": {"what": "lockstep ≥ 20× real time at 100 Hz (multi-process)", "value": multi, "limit": 20.0,
-                       "met": multi >= 20.0}}
+            "step_us": 1e6 * step, "bare_chain_step_us": 1e6 * bare_step, "bare_chain_x_realtime": period / bare_step,
+            "over_bare_chain": step / bare_step, "startup_s": bus["startup_s"],
+            "target": {"what": f"lockstep ≥ {LOCKSTEP_X:g}× real time at 100 Hz (multi-process)", "value": multi,
+                       "limit": LOCKSTEP_X, "met": multi >= LOCKSTEP_X},
+            "target_bare_chain": {"what": f"a lockstep step at most {OVER_BARE_CHAIN:g}× the bare chain's",
+                                  "value": step / bare_step, "limit": OVER_BARE_CHAIN,
+                                  "met": step / bare_step <= OVER_BARE_CHAIN}}
 
 
 def scale_vehicles(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
@@ -156,13 +170,19 @@ def latency_ms_plot(r: dict[str, Any], plt: Any) -> Any:
 
 
 def lockstep_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
+    rows = [["every service its own process over Zenoh", f"{r['multi_process_x_realtime']:.1f}×",
+             f"{r['step_us']:.0f} µs"],
+            ["the same cores in one process (baseline)", f"{r['in_process_x_realtime']:.0f}×",
+             f"{1e6 / r['rate_hz'] / r['in_process_x_realtime']:.0f} µs"],
+            ["bare chain: three processes relaying 200 B, no work (baseline)", f"{r['bare_chain_x_realtime']:.1f}×",
+             f"{r['bare_chain_step_us']:.0f} µs"]]
+    after = ["", f"Start-up (left out above): {r['startup_s']:.1f} s.", "", target(r["target"]), "",
+             target(r["target_bare_chain"])]
     return (
-        f"Docking at {r['rate_hz']:g} Hz, {r['simulated_s']:g} s simulated, as fast as the processes go.",
-        table(["run", "simulated s per wall s"],
-               [["every service its own process over Zenoh", f"{r['multi_process_x_realtime']:.1f}×"],
-                ["the same cores in one process (baseline)", f"{r['in_process_x_realtime']:.0f}×"],
-                ["ratio", f"{r['ratio_multi_to_in_process']:.3f}"]]),
-        ["", f"Start-up (left out above): {r['startup_s']:.1f} s.", "", target(r["target"])])
+        f"Docking at {r['rate_hz']:g} Hz, {r['simulated_s']:g} s simulated, as fast as the processes go. The bare "
+        "chain is the bus's floor: plant → estimator → controller → plant on the same Zenoh settings, each relay "
+        "taking its sample with recv() on its main thread.",
+        table(["run", "simulated s per wall s", "a step"], rows), after)
 
 
 def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
