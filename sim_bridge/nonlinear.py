@@ -1,9 +1,10 @@
 """The nonlinear truth: chief and deputy as two bodies about an oblate Earth (point mass + J2), in an inertial frame.
 
 The linear CW+J2 model (sim_bridge/model.py) is what the oracle solves; this is what the flight software would
-meet. Both spacecraft are propagated by scipy's solve_ivp (DOP853, tight tolerances) in the Earth-centred
-inertial frame, and the deputy is reported in the chief's Hill frame (x radial, y along-track, z cross-track,
-the rotating frame's velocity), the frame of the linear model. The deputy is integrated as its inertial offset
+meet. Both spacecraft are propagated by a fixed-step classical Runge–Kutta (RK4) in the Earth-centred inertial
+frame, its step at most MAX_PHASE of the orbit (one step per sample at 100 Hz), and the deputy is reported in the
+chief's Hill frame (x radial, y along-track, z cross-track, the rotating frame's velocity), the frame of the linear
+model. The deputy is integrated as its inertial offset
 δ = r_d − r_c from the chief, with δ̈ = g(r_c + δ) − g(r_c) + thrust: the offset is metres on an orbit of
 thousands of kilometres, and integrating r_d itself would lose it to round-off and tolerance.
 
@@ -15,16 +16,20 @@ orbit the scenario's mean motion.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.integrate
 import scipy.linalg
 
 from numerics.kron import Array
 from sim_bridge.model import OutputRegulationModel
 
-RTOL = 1e-12  # relative tolerance of every solve_ivp call
+# The largest orbital phase n·h of one RK4 step. RK4's local error is O((n h)^5): at 2e-3 rad that is ~3e-14 of
+# the state per step, below what the offset's own round-off allows, and energy and h_z hold to 1e-12 over a third
+# of an orbit of 1 s steps (tests/flight/test_nonlinear.py). solve_ivp (DOP853 at rtol 1e-12), which it replaces,
+# cost ~0.5 ms a step in set-up and Python-level calls; a fixed step needs no error control.
+MAX_PHASE = 2e-3
 
 
 @dataclass(frozen=True)
@@ -104,6 +109,8 @@ class TwoBodyPlant:
         self.offset = from_hill(self.chief, np.asarray(x0, dtype=float))
         self._v = np.asarray(v0, dtype=float)
         self.exo_step = scipy.linalg.expm(model.E * dt)
+        n = math.sqrt(orbit.mu / orbit.radius**3)
+        self.substeps = max(1, math.ceil(n * dt / MAX_PHASE))  # RK4 steps per sample
 
     @property
     def t(self) -> float:
@@ -117,34 +124,63 @@ class TwoBodyPlant:
     def v(self) -> Array:
         return self._v.copy()
 
-    def rhs(self, t: float, y: Array, u: Array, v0: Array) -> Array:
-        """d/dt [r_c, v_c, δ, δ̇] with u (and D v) held in the Hill frame; t is relative to the step's start."""
-        rc, vc, d, dv = y[:3], y[3:6], y[6:9], y[9:]
-        R, _ = hill_frame(rc, vc)
-        v = v0 + t * (self.model.E @ v0)  # within one step: the exosystem's ω·dt is ~1e-3, its square negligible
-        push = R.T @ (np.asarray(u) + self.model.D[3:] @ v)  # thrust and the exosystem's disturbance
-        gc = gravity(rc, self.orbit)
-        return np.concatenate([vc, gc, dv, gravity(rc + d, self.orbit) - gc + push])
-
     def step(self, u: Array) -> None:
         """Hold ``u`` (Hill frame) over [t_k, t_{k+1}) and advance to step k+1."""
         u = np.asarray(u, dtype=float)
         if u.shape != (self.m,) or not np.all(np.isfinite(u)):
             raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
-        y0 = np.concatenate([self.chief, self.offset])
-        scale = np.concatenate([np.full(6, self.orbit.radius * 1e-12), np.full(6, 1e-12)])
-        # first_step: one step per sample is within the tolerances here, and skips the step-size guess's evaluations
-        sol = scipy.integrate.solve_ivp(self.rhs, (0.0, self.dt), y0, method="DOP853", rtol=RTOL, atol=scale,
-                                        args=(u, self._v), first_step=self.dt)
-        if not sol.success:
-            raise RuntimeError(f"the nonlinear plant failed to propagate step {self.k}: {sol.message}")
-        y = sol.y[:, -1]
-        self.chief, self.offset = y[:6], y[6:]
+        # Within one step the disturbance is D v0 + t D E v0 (the exosystem's ω·dt is ~1e-3, its square negligible)
+        D = self.model.D[3:]
+        push0, push1 = (u + D @ self._v).tolist(), (D @ (self.model.E @ self._v)).tolist()
+        y = [*self.chief.tolist(), *self.offset.tolist()]
+        h = self.dt / self.substeps
+        for i in range(self.substeps):
+            y = rk4_step(y, i * h, h, push0, push1, self.orbit)
+        self.chief, self.offset = np.array(y[:6]), np.array(y[6:])
         self._v = self.exo_step @ self._v
         self.k += 1
 
     def change_dynamics(self, _A: Array) -> None:
         raise ValueError("the nonlinear plant's dynamics are its orbit's; a mean_motion_error needs the linear plant")
+
+
+def rk4_step(y: list[float], t: float, h: float, push0: list[float], push1: list[float],
+             orbit: Orbit) -> list[float]:
+    """One classical Runge–Kutta step of :func:`rhs` from time t within the sample."""
+    k1 = rhs(y, t, push0, push1, orbit)
+    k2 = rhs([a + 0.5 * h * b for a, b in zip(y, k1, strict=True)], t + 0.5 * h, push0, push1, orbit)
+    k3 = rhs([a + 0.5 * h * b for a, b in zip(y, k2, strict=True)], t + 0.5 * h, push0, push1, orbit)
+    k4 = rhs([a + h * b for a, b in zip(y, k3, strict=True)], t + h, push0, push1, orbit)
+    return [a + h / 6.0 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True)]
+
+
+def rhs(y: list[float], t: float, push0: list[float], push1: list[float], orbit: Orbit) -> list[float]:
+    """d/dt [r_c, v_c, δ, δ̇], with the Hill-frame push (thrust and disturbance) push0 + t·push1 turned into the
+    inertial frame. Plain floats: on 3-vectors numpy's per-call cost is most of the work."""
+    x, yy, z, vx, vy, vz, dx, dy, dz, dvx, dvy, dvz = y
+    gcx, gcy, gcz = gravity_xyz(x, yy, z, orbit)
+    gdx, gdy, gdz = gravity_xyz(x + dx, yy + dy, z + dz, orbit)
+    # the Hill frame's unit vectors: radial r/|r|, cross-track h/|h| (h = r × v), along-track ẑ × x̂
+    rn = math.sqrt(x * x + yy * yy + z * z)
+    ax, ay, az = x / rn, yy / rn, z / rn
+    hx, hy, hz = yy * vz - z * vy, z * vx - x * vz, x * vy - yy * vx
+    hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+    cx, cy, cz = hx / hn, hy / hn, hz / hn
+    bx, by, bz = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax
+    p0, p1, p2 = (push0[0] + t * push1[0], push0[1] + t * push1[1], push0[2] + t * push1[2])
+    return [vx, vy, vz, gcx, gcy, gcz, dvx, dvy, dvz,
+            gdx - gcx + ax * p0 + bx * p1 + cx * p2,
+            gdy - gcy + ay * p0 + by * p1 + cy * p2,
+            gdz - gcz + az * p0 + bz * p1 + cz * p2]
+
+
+def gravity_xyz(x: float, y: float, z: float, orbit: Orbit) -> tuple[float, float, float]:
+    """:func:`gravity` on plain floats."""
+    rn2 = x * x + y * y + z * z
+    mu_r3 = orbit.mu / (rn2 * math.sqrt(rn2))
+    k = 1.5 * orbit.j2 * orbit.mu * orbit.earth_radius**2 / (rn2 * rn2 * math.sqrt(rn2))
+    zz = 5.0 * z * z / rn2
+    return (-mu_r3 * x - k * x * (1.0 - zz), -mu_r3 * y - k * y * (1.0 - zz), -mu_r3 * z - k * z * (3.0 - zz))
 
 
 def energy(state: Array, orbit: Orbit) -> float:

@@ -82,6 +82,7 @@ MAX_VEHICLES = 16  # five processes each: 80 processes is more than a small flig
 def _run_fleet(args: argparse.Namespace, scenario) -> int:
     """``adpdock run --vehicles N``: N vehicles on one bus, each its own namespace (adpdock/<vehicle>-i/)."""
     from bus_schema.messages import check_vehicle
+    from deploy.run.ground import latency_ms_text
     from deploy.run.launcher import fleet_ids, run_fleet
 
     alone = [flag for flag, on in (("--mavlink", args.mavlink is not None), ("--secure", args.secure),
@@ -107,9 +108,9 @@ def _run_fleet(args: argparse.Namespace, scenario) -> int:
         print(f"  {Path(r['run_dir']).name}: {docked}, final mode {r['mode']}"
               + (f", report {r['report']}" if r.get("report") else ""))
     if "latency_ms_p99" in fleet:
-        print(f"  measurement → command latency over every vehicle: p50 {fleet['latency_ms_p50']:.3f} ms, "
-              f"p99 {fleet['latency_ms_p99']:.3f} ms; {fleet['deadline_misses']} deadline misses in {fleet['steps']} "
-              "steps")
+        print(f"  measurement → command latency over every vehicle and step: p50 {latency_ms_text(fleet, 'p50')}, "
+              f"p99 {latency_ms_text(fleet, 'p99')}; {fleet['deadline_misses']} deadline misses in {fleet['steps']} "
+              "steps (each counted as its deadline)")
     print(f"  CPU per vehicle {fleet['cpu_s_per_vehicle']:.1f} s ({fleet['cpu_per_sim_s_per_vehicle']:.3f} s per "
           "simulated second)")
     return 0

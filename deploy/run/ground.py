@@ -213,14 +213,35 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
 
 def latency_figures(record_path: Path) -> dict[str, Any]:
     """A run's measurement → command latency per step (the plant's record; NaN where a deadline was missed)."""
-    lat = np.load(record_path)["latency"]
-    return latency_stats(lat)
+    record = np.load(record_path)
+    return latency_stats(record["latency"], deadline_s(record["t"]))
 
 
-def latency_stats(lat: np.ndarray) -> dict[str, Any]:
-    ok = lat[np.isfinite(lat)]
-    stats: dict[str, Any] = {"steps": int(lat.size), "deadline_misses": int(lat.size - ok.size)}
-    if ok.size:
-        stats.update(latency_ms_p50=1e3 * float(np.percentile(ok, 50)),
-                     latency_ms_p99=1e3 * float(np.percentile(ok, 99)), latency_ms_max=1e3 * float(ok.max()))
+def deadline_s(t: np.ndarray) -> float:
+    """A step's deadline in real time: its period (the next step's measurement is due then)."""
+    return float(t[1] - t[0]) if t.size > 1 else float("nan")
+
+
+def latency_stats(lat: np.ndarray, deadline: float) -> dict[str, Any]:
+    """p50, p99 and max over every step, a missed deadline counted as the deadline itself: a lower bound on
+    what that step took, so a percentile that falls on a miss is one too (``p99_is_miss``). Leaving the misses
+    out would report a fleet that missed 13 % of its deadlines with a p99 inside them."""
+    missed = ~np.isfinite(lat)
+    stats: dict[str, Any] = {"steps": int(lat.size), "deadline_misses": int(missed.sum()),
+                             "deadline_ms": 1e3 * deadline}
+    if lat.size:
+        counted = np.where(missed, deadline, lat)
+        p50, p99 = np.percentile(counted, [50, 99], method="inverted_cdf")  # a step's own value, never between two
+        stats.update(latency_ms_p50=1e3 * float(p50), latency_ms_p99=1e3 * float(p99),
+                     latency_ms_max=1e3 * float(counted.max()),
+                     p50_is_miss=bool(missed.any() and p50 >= deadline),
+                     p99_is_miss=bool(missed.any() and p99 >= deadline))
     return stats
+
+
+def latency_ms_text(stats: dict[str, Any], which: str, spec: str = ".3f") -> str:
+    """``stats``' p50 or p99 in ms; "≥" where it falls on a missed deadline (what that step took is unknown)."""
+    value = stats.get(f"latency_ms_{which}")
+    if value is None:
+        return "–"
+    return f"{'≥ ' if stats.get(f'{which}_is_miss') else ''}{format(value, spec)} ms"

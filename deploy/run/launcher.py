@@ -292,7 +292,7 @@ def run_fleet(s: Scenario, n: int, *, vehicle: str = "deputy", runs_dir: Path = 
     runs = [results[vid] for vid in ids]
     lat = np.concatenate([np.load(Path(r["run_dir"]) / "record.npz")["latency"] for r in runs])
     cpu = [sum(r["cpu_flight_s"].values()) for r in runs]
-    return {"scenario": s.name, "vehicles": n, "ids": ids, **latency_stats(lat),
+    return {"scenario": s.name, "vehicles": n, "ids": ids, **latency_stats(lat, s.dt),
             "cpu_s_per_vehicle": float(np.mean(cpu)),
             # CPU seconds of flight (start-up left out) per simulated second: in real time, the share of one core
             # each vehicle takes

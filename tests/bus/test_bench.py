@@ -95,7 +95,10 @@ def test_two_vehicles_fly_on_one_bus_each_in_its_own_namespace(tmp_path):
     folders = {Path(r["run_dir"]).name.split("-2026")[0] for r in fleet["runs"]}
     assert len(folders) == 2 and len({r["run_dir"] for r in fleet["runs"]}) == 2
     lat = np.concatenate([np.load(Path(r["run_dir"]) / "record.npz")["latency"] for r in fleet["runs"]])
-    assert fleet["latency_ms_p99"] == pytest.approx(1e3 * np.percentile(lat[np.isfinite(lat)], 99))
+    # every step counted, a missed deadline (NaN in the record) as the deadline itself
+    counted = np.where(np.isfinite(lat), lat, 0.01)
+    assert fleet["latency_ms_p99"] == pytest.approx(1e3 * np.percentile(counted, 99, method="inverted_cdf"))
+    assert fleet["p99_is_miss"] == (fleet["deadline_misses"] > 0 and fleet["latency_ms_p99"] >= 10.0)
 
 
 def test_render_refuses_json_that_is_no_bench_report(tmp_path):

@@ -11,7 +11,7 @@ import pytest
 from deploy.analysis.closed_loop import fly_mission
 from deploy.scenario import ScenarioError, derive, load_scenario, orbit_of
 from sim_bridge.model import OutputRegulationModel
-from sim_bridge.nonlinear import Orbit, TwoBodyPlant, energy, from_hill, to_hill
+from sim_bridge.nonlinear import Orbit, TwoBodyPlant, energy, from_hill, rhs, to_hill
 from sim_bridge.plant.core import Plant
 
 pytestmark = pytest.mark.xdist_group("nonlinear")  # make test: one worker builds its module-scoped fixture once
@@ -41,6 +41,28 @@ def test_energy_and_polar_angular_momentum_are_conserved_without_thrust(docking)
     for (e0, h0), (e1, h1) in zip(start, invariants(), strict=True):
         assert abs(e1 - e0) <= 1e-12 * abs(e0) and abs(h1 - h0) <= 1e-12 * abs(h0)
     assert np.linalg.norm(plant.chief[:3]) == pytest.approx(orbit.radius, rel=2e-3)  # J2 keeps it near-circular
+
+
+def test_the_fixed_step_follows_a_tight_adaptive_solver(docking):
+    """Ten seconds of thrusting at 100 Hz: the RK4 truth against scipy's DOP853 at rtol 1e-13 on the same
+    equations, step by step: measured here 3.6e-14 m apart on the 30 m offset (the chief 1e-18 of its radius),
+    asserted at 1e-12 m and 1e-15."""
+    import scipy.integrate
+
+    s, orbit = docking
+    plant = TwoBodyPlant(s.model(), orbit, s.dt, s.x0, s.v0)
+    y = np.concatenate([plant.chief, plant.offset])
+    D, E = s.model().D[3:], s.model().E
+    for k in range(1000):
+        u = 0.01 * np.sin([0.1 * k * s.dt, 0.2 * k * s.dt, 0.3 * k * s.dt])
+        push0, push1 = (u + D @ plant.v).tolist(), (D @ (E @ plant.v)).tolist()
+        sol = scipy.integrate.solve_ivp(lambda t, z, p0=push0, p1=push1: rhs(list(z), t, p0, p1, orbit),
+                                        (0.0, s.dt), y, method="DOP853", rtol=1e-13,
+                                        atol=np.concatenate([np.full(6, orbit.radius * 1e-14), np.full(6, 1e-14)]))
+        y = sol.y[:, -1]
+        plant.step(u)
+    assert np.abs(plant.offset[:3] - y[6:9]).max() < 1e-12
+    assert np.abs(plant.chief[:3] - y[:3]).max() < 1e-15 * orbit.radius
 
 
 def test_the_hill_frame_round_trip_is_exact(docking):

@@ -17,7 +17,7 @@ from deploy import ROOT
 from deploy.analysis.bench.common import Say, Section, Sizes, fmt, table, target
 from deploy.analysis.closed_loop import fly_mission
 from deploy.run.bare_chain import bare_chain
-from deploy.run.ground import latency_figures
+from deploy.run.ground import latency_figures, latency_ms_text
 from deploy.run.launcher import run_fleet, run_mission
 from deploy.run.processes import free_port
 from deploy.scenario import derive, load_scenario
@@ -67,6 +67,9 @@ def raw_zenoh_round_trip(samples: int = 3000) -> dict[str, float]:
     return {"p50": 1e3 * float(np.median(rtt)), "p99": 1e3 * float(np.percentile(rtt, 99))}
 
 
+P99_MS_100HZ = 1.5  # the issue's target, one vehicle in real time
+
+
 def latency_ms(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     """The docking mission in real time at each rate: wall time from the plant publishing step k's measurement to
     holding command k (plant → estimator → controller → plant: three hops)."""
@@ -82,10 +85,13 @@ def latency_ms(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
         three_hops = 1.5 * floor["p50"]  # a round trip is two hops
         rates[f"{hz:g}"] = {**stats, "deadline_s": 1.0 / hz,
                             "p50_over_raw_floor": stats.get("latency_ms_p50", np.nan) / three_hops}
-    p99 = rates.get("100", {}).get("latency_ms_p99")
+    at_100 = rates.get("100", {})
+    p99, misses = at_100.get("latency_ms_p99"), at_100.get("deadline_misses")
     return {"rates_hz": rates, "raw_zenoh_round_trip_ms": floor,
-            "target": {"what": "p99 ≤ 2 ms at 100 Hz, one vehicle", "value": p99, "limit": 2.0,
-                       "met": p99 is not None and p99 <= 2.0}}
+            "target": {"what": f"p99 ≤ {P99_MS_100HZ:g} ms at 100 Hz, one vehicle, misses counted", "value": p99,
+                       "limit": P99_MS_100HZ, "met": p99 is not None and p99 <= P99_MS_100HZ},
+            "target_misses": {"what": f"no deadline missed at 100 Hz in {at_100.get('steps')} steps",
+                              "value": misses, "limit": 0, "met": misses == 0}}
 
 
 LOCKSTEP_X = 30.0  # the issue's targets: simulated seconds per wall second at 100 Hz, every service its own process
@@ -128,6 +134,7 @@ def scale_vehicles(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
         fleet = run_fleet(s, n, duration_s=sz.fleet_s, realtime=True, runs_dir=runs_dir)
         rows.append({"vehicles": n, "steps": fleet["steps"], "deadline_misses": fleet["deadline_misses"],
                      "latency_ms_p50": fleet.get("latency_ms_p50"), "latency_ms_p99": fleet.get("latency_ms_p99"),
+                     "p50_is_miss": fleet.get("p50_is_miss"), "p99_is_miss": fleet.get("p99_is_miss"),
                      "cpu_s_per_vehicle": fleet["cpu_s_per_vehicle"],
                      "cpu_per_sim_s_per_vehicle": fleet["cpu_per_sim_s_per_vehicle"]})
     one = rows[0]["latency_ms_p99"]
@@ -143,14 +150,15 @@ def latency_ms_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
     z = r["raw_zenoh_round_trip_ms"]
     return (
         "Real time: wall time from the plant publishing step k's measurement to holding command k "
-        "(plant → estimator → controller → plant, three hops). Baseline: the raw Zenoh round trip "
+        "(plant → estimator → controller → plant, three hops), over every step: a step whose command missed its "
+        "deadline counts as the deadline (≥: a percentile that falls on a miss). Baseline: the raw Zenoh round trip "
         f"(two hops, 120 B, no codec): p50 {z['p50']:.3f} ms, p99 {z['p99']:.3f} ms.",
         table(["rate", "steps", "p50", "p99", "max", "deadline misses", "p50 ÷ raw 3-hop floor"],
-               [[f"{hz} Hz", str(row["steps"]), f"{fmt(row.get('latency_ms_p50'))} ms",
-                 f"{fmt(row.get('latency_ms_p99'))} ms", f"{fmt(row.get('latency_ms_max'))} ms",
+               [[f"{hz} Hz", str(row["steps"]), latency_ms_text(row, "p50", ".3g"),
+                 latency_ms_text(row, "p99", ".3g"), f"{fmt(row.get('latency_ms_max'))} ms",
                  str(row["deadline_misses"]), f"{fmt(row['p50_over_raw_floor'], '.1f')}×"]
                 for hz, row in r["rates_hz"].items()]),
-        ["", target(r["target"])])
+        ["", target(r["target"]), "", target(r["target_misses"])])
 
 
 def latency_ms_plot(r: dict[str, Any], plt: Any) -> Any:
@@ -162,7 +170,7 @@ def latency_ms_plot(r: dict[str, Any], plt: Any) -> Any:
     ax.bar(at + 0.2, [rates[h].get("latency_ms_p99", np.nan) for h in names], 0.4, label="p99")
     ax.axhline(1.5 * r["raw_zenoh_round_trip_ms"]["p50"], color="k", linestyle="--",
                label="raw Zenoh 3-hop floor (p50)")
-    ax.axhline(2.0, color="r", linestyle=":", label="target p99 at 100 Hz")
+    ax.axhline(P99_MS_100HZ, color="r", linestyle=":", label="target p99 at 100 Hz")
     ax.set_xticks(at, [f"{h} Hz" for h in names])
     ax.set(ylabel="measurement → command latency [ms]", title="Closed-loop latency in real time")
     ax.legend(fontsize="small")
@@ -189,11 +197,12 @@ def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
     return (
         f"N vehicles on one bus in real time at {r['rate_hz']:g} Hz for {r['wall_s']:g} s "
         "(`adpdock run --vehicles N`, each its own processes under adpdock/<vehicle>-i/). CPU is each "
-        "vehicle's processes' own, start-up left out; per simulated second it is the share of one core.",
+        "vehicle's processes' own, start-up left out; per simulated second it is the share of one core. "
+        "Percentiles over every step, a missed deadline counted as the deadline (≥: one falls on a miss).",
         table(["vehicles", "steps", "p50", "p99", "p99 ÷ 1 vehicle", "deadline misses", "CPU per vehicle",
                 "CPU s per sim s"],
-               [[str(row["vehicles"]), str(row["steps"]), f"{fmt(row['latency_ms_p50'])} ms",
-                 f"{fmt(row['latency_ms_p99'])} ms", fmt(row["p99_over_one_vehicle"], ".2f"),
+               [[str(row["vehicles"]), str(row["steps"]), latency_ms_text(row, "p50", ".3g"),
+                 latency_ms_text(row, "p99", ".3g"), fmt(row["p99_over_one_vehicle"], ".2f"),
                  str(row["deadline_misses"]), f"{row['cpu_s_per_vehicle']:.2f} s",
                  f"{row['cpu_per_sim_s_per_vehicle']:.3f}"] for row in r["rows"]]),
         ["", target(r["target"])])
