@@ -14,6 +14,8 @@ Sections (the keys of ``--json``):
   misses, CPU per vehicle; baseline: one vehicle.
 * ``scale_learner``: learner time and peak memory as the state dimension n and the exosystem's q grow, on
   synthetic plants; baseline: scipy's ARE at the same n.
+* ``truth_step_us``: a step of the nonlinear truth; baselines: the linear plant's step, and an adaptive DOP853
+  on the same equations.
 * ``fidelity``: what learning bought on the nominal scenarios flown on the bus; baselines: gains designed with
   no model, with the nominal model, and identified from the learner's own window.
 
@@ -34,10 +36,11 @@ from deploy.analysis.bench.bus import LATENCY_MS, LOCKSTEP, SCALE_VEHICLES
 from deploy.analysis.bench.common import FULL, QUICK, Section, Sizes, machine
 from deploy.analysis.bench.fidelity import FIDELITY
 from deploy.analysis.bench.learning import LEARNER_VS_ARE, LEARNING_VS_NOISE, SCALE_LEARNER, VI
+from deploy.analysis.bench.truth import TRUTH_STEP_US
 
 # every section, in the order they are measured and shown
 SECTION: dict[str, Section] = {s.name: s for s in (LEARNING_VS_NOISE, VI, LEARNER_VS_ARE, LATENCY_MS, LOCKSTEP,
-                                                   SCALE_VEHICLES, SCALE_LEARNER, FIDELITY)}
+                                                   SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, FIDELITY)}
 SECTIONS = tuple(SECTION)
 __all__ = ["FULL", "QUICK", "SECTION", "SECTIONS", "Sizes", "markdown", "plots", "render", "run_bench"]
 
