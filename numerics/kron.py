@@ -69,3 +69,21 @@ def upper_rows(M: Array) -> Array:
     """vecv-ordered entries of stacked n×n matrices M (…, n, n): ∫vecv(a) from ∫a aᵀ."""
     rows, cols, _, _ = _sym_layout(M.shape[-1])
     return M[..., rows, cols]
+
+
+@lru_cache(maxsize=32)
+def vecs_to_vec(n: int) -> Array:
+    """The n²×n(n+1)/2 matrix taking vecs(P) to vec(P) for symmetric P."""
+    _, _, weights, position = _sym_layout(n)
+    M = np.zeros((n * n, sym_size(n)))
+    M[np.arange(n * n), position] = 1.0 / weights[position]
+    return M
+
+
+@lru_cache(maxsize=32)
+def vec_to_vecs(n: int) -> Array:
+    """The n(n+1)/2×n² matrix taking vec(P) to vecs(P) for symmetric P."""
+    rows, cols, weights, _ = _sym_layout(n)
+    M = np.zeros((sym_size(n), n * n))
+    M[np.arange(rows.size), cols * n + rows] = weights
+    return M

@@ -16,11 +16,12 @@ so its least-squares solution is one matrix applied to vecs(P_k) at every iterat
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.linalg
 
-from numerics.kron import Array, sym_size, unvec, unvecs, upper_rows, vec, vecs
+from numerics.kron import Array, sym_size, unvec, unvecs, upper_rows, vec, vec_to_vecs, vecs, vecs_to_vec
 from numerics.lsq import InconsistentConstraintsError, equality_constrained_least_squares
 from numerics.metrics import nis_bound, nis_fits
 from numerics.value_iteration import (
@@ -230,6 +231,111 @@ class LeastSquares:
         return self.Vt.T @ ((self.U.T @ rhs) / scale) / norms
 
 
+class JointLeastSquares:
+    """Θ_j⁺ for every basis matrix X_j from one QR of Θ_0, instead of an SVD of each Θ_j.
+
+    x̄_j = x − X_j v changes only how the same integrals combine: with Ŵ = W − X_jᵀH (W = (D − S(X_j))ᵀP),
+
+        Θ_j [vecs H; vec K; vec W] = Θ_0 ỹ + Φ_v E_j ỹ,   ỹ = [vecs H; vec K; vec Ŵ],
+        E_j ỹ = [vecs(−X_jᵀHX_j − ŴX_j − X_jᵀŴᵀ); −2 vec(RKX_j)],
+
+    Φ_v = [∫vecv(v), ∫v⊗u] the q(q+1)/2 + qm integrals of v alone. Split Φ_v = Θ_0 A + B G, B an orthonormal
+    basis of what Φ_v adds to the columns of Θ_0 (its columns are dependent by construction: each oscillator's
+    v_c² + v_s² is constant, and the state carries the exosystem's modes). Then Θ_j ỹ = [Θ_0, B] a with
+    a = [(I + AE_j) ỹ; G E_j ỹ], and Θ_j's least squares is that of [Θ_0, B] under the linear constraint
+    a_2 = G (I + E_jA)⁻¹ E_j a_1: one QR of Θ_0 serves every j, and each X_j costs triangular solves with at
+    most q(q+1)/2 + qm right-hand sides (the range-space method). Exact up to round-off ((QM)⁺ = M⁺Qᵀ for
+    orthonormal Q; directions of Φ_v within the rank tolerance of Θ_0's columns count as theirs).
+
+    Θ_j has full column rank when Θ_0 has and I + E_jA is invertible (``joins``); a basis matrix that fails that
+    gets an SVD of its own Θ_j. At n = 24 (26 basis matrices, 1,272 intervals) the SVDs of every Θ_j took 4.3 s
+    of a 5.6 s learning step and 647 MB.
+    """
+
+    def __init__(self, ints: IntervalIntegrals, theta0: Array, R: Array) -> None:
+        n, m = ints.n, ints.zu.shape[2]
+        q = ints.zz.shape[1] - n
+        self.n, self.m, self.q, self.R = n, m, q, R
+        self.cols = theta0.shape[1]
+        norms = np.linalg.norm(theta0, axis=0)
+        norms = np.where(norms > 0, norms, 1.0)
+        Q0, R0 = np.linalg.qr(theta0 / norms)
+        s0 = np.linalg.svd(R0, compute_uv=False)
+        self.rank = int(np.count_nonzero(s0 > RANK_RTOL * s0[0])) if s0[0] > 0 else 0
+        Phi_v = np.hstack([upper_rows(ints.zz[:, n:, n:]), ints.zu[:, n:, :].reshape(ints.intervals, -1)])
+        self.extra = Phi_v.shape[1]
+        inside = Q0.T @ Phi_v
+        self.A = scipy.linalg.solve_triangular(R0, inside) / norms[:, None] if self.full_rank else None
+        norms_v = np.linalg.norm(Phi_v, axis=0)
+        norms_v = np.where(norms_v > 0, norms_v, 1.0)
+        U, sv, Vt = np.linalg.svd((Phi_v - Q0 @ inside) / norms_v, full_matrices=False)
+        r = int(np.count_nonzero(sv > RANK_RTOL))  # against Φ_v's unit-norm columns
+        self.G = sv[:r, None] * Vt[:r] * norms_v  # what Φ_v s adds outside Θ_0, in B's coordinates
+        self.Q = np.hstack([Q0, U[:, :r]])
+        self.Rf = scipy.linalg.block_diag(R0, np.eye(r))
+        self.norms = np.concatenate([norms, np.ones(r)])
+        self.theta0, self.Phi_v = theta0, Phi_v  # for the refinement's residual
+
+    @property
+    def full_rank(self) -> bool:
+        return self.rank == self.cols
+
+    def joins(self, Xj: Array) -> bool:
+        """Whether X_j's Θ_j is served here: full column rank, by I + E_jA invertible (LAPACK's condition
+        estimate of its LU factors within the rank tolerance)."""
+        if not self.full_rank:
+            return False
+        IEA = np.eye(self.extra) + self.constraint(Xj) @ self.A
+        lu, _ = scipy.linalg.lu_factor(IEA, check_finite=False)
+        rcond, info = scipy.linalg.lapack.dgecon(lu, np.abs(IEA).sum(axis=0).max(), norm="1")
+        return info == 0 and rcond > RANK_RTOL
+
+    def constraint(self, Xj: Array) -> Array:
+        """E_j: s as a linear map of [vecs H; vec K; vec Ŵ] (rows: vecs of the vv part, then vec of the vu part)."""
+        n, m, q = self.n, self.m, self.q
+        to_vecs = vec_to_vecs(q)
+        E_h = -to_vecs @ np.kron(Xj.T, Xj.T) @ vecs_to_vec(n)  # vec(XᵀHX) = (Xᵀ⊗Xᵀ) vec H
+        swap = np.eye(q * q)[np.arange(q * q).reshape(q, q).T.reshape(-1)]  # vec(Mᵀ) = swap · vec(M)
+        E_w = -to_vecs @ (np.eye(q * q) + swap) @ np.kron(Xj.T, np.eye(q))  # vec(ŴX) = (Xᵀ⊗I) vec Ŵ
+        E_k = -2.0 * np.kron(Xj.T, self.R)  # vec(RKX) = (Xᵀ⊗R) vec K
+        return np.block([[E_h, np.zeros((E_h.shape[0], m * n)), E_w],
+                         [np.zeros((E_k.shape[0], sym_size(n))), E_k, np.zeros((E_k.shape[0], q * n))]])
+
+    def solve(self, Xj: Array, rhs: Array) -> Array:
+        """Θ_j⁺ rhs in Θ_j's own unknowns [vecs H; vec K; vec W] (rhs may have several columns)."""
+        single = rhs.ndim == 1
+        b = rhs[:, None] if single else rhs
+        E = self.constraint(Xj)
+        IEA = scipy.linalg.lu_factor(np.eye(self.extra) + E @ self.A, check_finite=False)
+        C = np.hstack([-self.G @ scipy.linalg.lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
+        Y = self._tri(self.Rf, C.T, trans="T")
+        Ry = scipy.linalg.qr(Y, mode="r", check_finite=False)[0][: Y.shape[1]]  # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ
+        y = self._constrained(b, E, IEA, C, Y, Ry)
+        # one step of iterative refinement: the range-space method loses accuracy with Θ's conditioning
+        # (measured on the paper's window: L 6.9e-9 from the optimum after PI, 9.8e-10 by an SVD of each Θ_j)
+        y = y + self._constrained(b - self.theta0 @ y - self.Phi_v @ (E @ y), E, IEA, C, Y, Ry)
+        n, m, q = self.n, self.m, self.q
+        ns = sym_size(n)
+        if np.any(Xj):  # back from Ŵ to W = Ŵ + X_jᵀH, column by column
+            for c in range(y.shape[1]):
+                W = unvec(y[ns + m * n:, c], q, n) + Xj.T @ unvecs(y[:ns, c], n)
+                y[ns + m * n:, c] = vec(W)
+        return y[:, 0] if single else y
+
+    @staticmethod
+    def _tri(R: Array, b: Array, trans: str = "N") -> Array:
+        return scipy.linalg.solve_triangular(R, b, trans=trans, check_finite=False)
+
+    def _constrained(self, b: Array, E: Array, IEA: Any, C: Array, Y: Array, Ry: Array) -> Array:
+        """ỹ minimising ‖Θ_0 ỹ + Φ_v E ỹ − b‖: min ‖Rf a − Qᵀb‖ over the scaled a subject to C a = 0 (the
+        range-space method), then ỹ = (I + AE)⁻¹ a_1 = a_1 − A (I + EA)⁻¹ E a_1."""
+        a = self._tri(self.Rf, self.Q.T @ b)
+        if C.shape[0]:
+            a = a - self._tri(self.Rf, Y @ self._tri(Ry, self._tri(Ry, C @ a, trans="T")))
+        a1 = (a / self.norms[:, None])[: self.cols]
+        return a1 - self.A @ scipy.linalg.lu_solve(IEA, E @ a1)
+
+
 def tracking_basis(C: Array, F: Array) -> list[Array]:
     """X_0 = 0, X_1 with C X_1 + F = 0, and X_2..X_{h+1} whose vecs span ker(I_q⊗C), h = (n−p)q."""
     n = C.shape[1]
@@ -262,7 +368,36 @@ class LearnedController:
     pi_iterations: int | None = None  # set when algorithm = "pi"
 
 
-def _check_rank(solvers: list[LeastSquares], rho: int, n: int, m: int, q: int) -> int:
+class Solver(Protocol):
+    """Θ_j⁺ applied to a right-hand side, and Θ_j's numerical rank."""
+
+    rank: int
+
+    def solve(self, rhs: Array) -> Array: ...
+
+
+@dataclass(frozen=True)
+class BasisSolver:
+    """Θ_j⁺ for one X_j through the shared :class:`JointLeastSquares` (every Θ_j has full column rank then)."""
+
+    joint: JointLeastSquares
+    Xj: Array
+    rank: int
+
+    def solve(self, rhs: Array) -> Array:
+        return self.joint.solve(self.Xj, rhs)
+
+
+def basis_solvers(ints: IntervalIntegrals, dm0: DataMatrices, basis: list[Array], R: Array) -> list[Solver]:
+    """A least-squares solver of Θ_j for every X_j: the shared :class:`JointLeastSquares` where it serves, else an
+    SVD of that Θ_j (whose rank then says whether it fails the rank condition)."""
+    theta0 = theta(dm0, R)
+    joint = JointLeastSquares(ints, theta0, R)
+    return [BasisSolver(joint, Xj, joint.cols) if joint.joins(Xj) else
+            LeastSquares(theta0 if j == 0 else theta(data_matrices(ints, Xj), R)) for j, Xj in enumerate(basis)]
+
+
+def _check_rank(solvers: list[Solver], rho: int, n: int, m: int, q: int) -> int:
     required = rank_required(n, m, q)
     if rho < required:
         raise LearningError(
@@ -276,7 +411,7 @@ def _check_rank(solvers: list[LeastSquares], rho: int, n: int, m: int, q: int) -
     return rank
 
 
-def vi_map_from_data(ls: LeastSquares, delta: Array, n: int, m: int, Q: Array, R: Array) -> tuple[ViMap, LinearParts]:
+def vi_map_from_data(ls: Solver, delta: Array, n: int, m: int, Q: Array, R: Array) -> tuple[ViMap, LinearParts]:
     """The data-driven VI map: P ↦ (H + Q − KᵀRK, K) with [vecs H; vec K; …] = Θ⁺ δ vecs(P), and its linear parts
     P ↦ (H, K).
 
@@ -328,10 +463,10 @@ def value_iteration_from_data(
     n, m, q = traj.x.shape[1], traj.u.shape[1], traj.v.shape[1]
     basis = tracking_basis(C, F)
     ints = interval_integrals(traj, interval_steps)
-    dms = [data_matrices(ints, Xj) for Xj in basis]
-    solvers = [LeastSquares(theta(dm, R)) for dm in dms]
+    dm0 = data_matrices(ints, basis[0])
+    solvers = basis_solvers(ints, dm0, basis, R)
     rank = _check_rank(solvers, ints.intervals, n, m, q)
-    vi_map, linear = vi_map_from_data(solvers[0], dms[0].delta, n, m, Q, R)
+    vi_map, linear = vi_map_from_data(solvers[0], dm0.delta, n, m, Q, R)
     vi = value_iteration(vi_map, P0, Q=Q, R=R, threshold=threshold, step=step, reset_bound=reset_bound,
                          max_evaluations=max_evaluations, callback=callback)
     if not vi.converged and step == "adaptive":
@@ -347,9 +482,9 @@ def value_iteration_from_data(
     pi_iterations = None
     if algorithm == "pi":
         K_start = vi.K if pi_initial_gain is None else pi_initial_gain
-        P, K, pi_iterations = policy_iteration_from_data(dms[0], K_start, Q, R, threshold=pi_threshold or threshold,
+        P, K, pi_iterations = policy_iteration_from_data(dm0, K_start, Q, R, threshold=pi_threshold or threshold,
                                                          max_iterations=pi_max_iterations)
-    W = [_disturbance_block(ls, dm.delta, P, n, m, q) for ls, dm in zip(solvers, dms, strict=True)]
+    W = [_disturbance_block(ls, value_change(ints, Xj, P), n, m, q) for ls, Xj in zip(solvers, basis, strict=True)]
     # W_j = (D − S(X_j))ᵀP, so D̂ = P⁻¹W_0ᵀ (X_0 = 0) and S(X_j) = D̂ − P⁻¹W_jᵀ.
     D_hat = np.linalg.solve(P, W[0].T)
     S = [D_hat - np.linalg.solve(P, Wj.T) for Wj in W]
@@ -357,7 +492,7 @@ def value_iteration_from_data(
     X, U = regulator_equations_from_data(basis, S, B_hat, D_hat, Qbar, Rbar)
     return LearnedController(K=K, L=U + K @ X, P=P, X=X, U=U, B_hat=B_hat, D_hat=D_hat, vi=vi, rank=rank,
                              rank_required=rank_required(n, m, q), intervals=ints.intervals,
-                             pi_iterations=pi_iterations, prediction=solvers[0].solve(dms[0].delta @ vecs(P)))
+                             pi_iterations=pi_iterations, prediction=solvers[0].solve(dm0.delta @ vecs(P)))
 
 
 @dataclass(frozen=True)
@@ -386,9 +521,16 @@ def bellman_residual(traj: Trajectory, P: Array, prediction: Array, R: Array, in
     return BellmanCheck(residual=miss / scale if scale > 0 else 0.0, observed=scale)
 
 
-def _disturbance_block(ls: LeastSquares, delta: Array, P: Array, n: int, m: int, q: int) -> Array:
-    """vec((D − S(X_j))ᵀP) from the third block of Θ_j⁺ δ_j vecs(P), reshaped to q×n."""
-    y = ls.solve(delta @ vecs(P))
+def value_change(ints: IntervalIntegrals, Xj: Array, P: Array) -> Array:
+    """δ_{x̄_j} vecs(P): x̄ᵀPx̄ at each interval's end minus at its start, x̄ = x − X_j v."""
+    T = np.hstack([np.eye(ints.n), -Xj])
+    xs, xe = ints.z_start @ T.T, ints.z_end @ T.T
+    return np.einsum("li,ij,lj->l", xe, P, xe) - np.einsum("li,ij,lj->l", xs, P, xs)
+
+
+def _disturbance_block(ls: Solver, change: Array, n: int, m: int, q: int) -> Array:
+    """(D − S(X_j))ᵀP from the third block of Θ_j⁺ δ_j vecs(P) (``change``), reshaped to q×n."""
+    y = ls.solve(change)
     return unvec(y[sym_size(n) + m * n :], q, n)
 
 
