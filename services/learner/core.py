@@ -168,10 +168,11 @@ def interval_integrals(traj: Trajectory, interval_steps: int) -> IntervalIntegra
     for g in range(segments):
         W[g, g * hold : (g + 1) * hold + 1] = w_seg
     Z = z[np.arange(rho)[:, None] * interval_steps + np.arange(interval_steps + 1)]  # (ρ, s+1, nz)
-    zz = np.einsum("i,lia,lib->lab", W.sum(axis=0), Z, Z)
-    z_seg = np.einsum("gi,lia->lga", W, Z)  # ∫ z over each held segment
+    # batched matrix products, not einsum: the same sums at BLAS speed (einsum was a fifth of the paper's learning)
+    zz = (Z.transpose(0, 2, 1) * W.sum(axis=0)) @ Z
+    z_seg = W @ Z  # ∫ z over each held segment
     u_seg = traj.u[: rho * interval_steps : hold].reshape(rho, segments, -1)
-    zu = np.einsum("lga,lgb->lab", z_seg, u_seg)
+    zu = z_seg.transpose(0, 2, 1) @ u_seg
     return IntervalIntegrals(zz=zz, zu=zu, z_start=Z[:, 0], z_end=Z[:, -1], n=n)
 
 
@@ -525,7 +526,7 @@ def value_change(ints: IntervalIntegrals, Xj: Array, P: Array) -> Array:
     """δ_{x̄_j} vecs(P): x̄ᵀPx̄ at each interval's end minus at its start, x̄ = x − X_j v."""
     T = np.hstack([np.eye(ints.n), -Xj])
     xs, xe = ints.z_start @ T.T, ints.z_end @ T.T
-    return np.einsum("li,ij,lj->l", xe, P, xe) - np.einsum("li,ij,lj->l", xs, P, xs)
+    return ((xe @ P) * xe).sum(axis=1) - ((xs @ P) * xs).sum(axis=1)
 
 
 def _disturbance_block(ls: Solver, change: Array, n: int, m: int, q: int) -> Array:
