@@ -50,7 +50,9 @@ from bus_schema.messages import (
 )
 
 HEARTBEAT_PERIOD_S = 0.2
-TEARDOWN_TIMEOUT_S = 3.0  # undeclaring waits for running callbacks (Zenoh ≥ 1.8); never wait forever
+# Undeclaring waits for running callbacks (Zenoh ≥ 1.8): never wait forever. Measured here a teardown takes
+# 30–120 ms; a process must end within 2 s of its SIGTERM (tests/bus/test_stops.py), its counts written first.
+TEARDOWN_TIMEOUT_S = 1.0
 RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params")  # lossless: BLOCK, not DROP
 TX_QUEUE_BATCHES = 16  # Zenoh's largest transmit queue per link and priority
 DRAIN_CAPACITY = 8192  # samples a drained subscription holds: 2.7 s of a 100 Hz stream at 30× real time
@@ -415,7 +417,7 @@ class Node:
         controller to a shutdown that never finished.
         """
         self.stop.set()
-        self._beat.join(timeout=2.0)
+        self._beat.join(timeout=0.5)  # it wakes on the stop; a put it is in cannot hold the stop back
         counts = {"cpu_s": round(time.process_time(), 3), "cpu_ready_s": round(self.ready_cpu_s, 3), **self.counts()}
         self._log("info", "stopped", **counts)
         if self._counts_file:  # replaced whole: a restarted service's counts replace its predecessor's

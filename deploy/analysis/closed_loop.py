@@ -82,6 +82,9 @@ def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
     """Tracking error and relative speed against the reference −Fv, whether and when docked, delta-v."""
     model = s.model()
     x, v, u, t = log["x"], log["v"], log["u"], log["t"]
+    if not len(t):  # stopped before the first step was flown
+        return {"docked": False, "docked_at_s": None, "final_tracking_error": None, "final_relative_speed": None,
+                "max_thrust": 0.0, "delta_v": 0.0}
     ref_pos = -(v @ model.F.T)
     ref_vel = -(v @ (model.F @ model.E).T)
     pos_err = np.linalg.norm(x[:, :3] - ref_pos, axis=1)

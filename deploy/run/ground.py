@@ -204,6 +204,8 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
         "events": [f"[{e.source}] {e.text}" for e in tm.events],
         "pids": {name: p.pid for name, p in group.procs.items()},
         "exit_codes": codes,
+        "stop_s": group.stop_s,  # seconds from SIGTERM to exit, per process still running at the stop
+        "killed_at_stop": group.killed,
         "wall_s": wall_s,
         "startup_s": live_s,
         "sim_s": len(record["t"]) * s.dt,  # the steps flown

@@ -42,6 +42,8 @@ class ProcessGroup:
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
         self.argv: dict[str, list[str]] = {}
+        self.stop_s: dict[str, float] = {}  # by stop(): seconds from SIGTERM to exit
+        self.killed: list[str] = []  # by stop(): those that did not end within its grace
 
     def start(self, name: str, argv: list[str], log_path: Path) -> None:
         self.logs[name], self.argv[name] = log_path, argv
@@ -67,11 +69,15 @@ class ProcessGroup:
     def stop_one(self, name: str, grace_s: float = 10.0) -> int:
         """SIGTERM one process and wait for it (SIGKILL after ``grace_s``)."""
         p = self.procs[name]
+        sent = time.monotonic()
         p.send_signal(signal.SIGTERM)
         try:
-            return p.wait(timeout=grace_s)
+            code = p.wait(timeout=grace_s)
+            self.stop_s[name] = round(time.monotonic() - sent, 3)
+            return code
         except subprocess.TimeoutExpired:
             p.kill()
+            self.killed.append(name)
             return p.wait()
 
     def dead(self) -> dict[str, int]:
@@ -79,22 +85,27 @@ class ProcessGroup:
 
     def stop(self, grace_s: float = 10.0, last: tuple[str, ...] = ("recorder", "router")) -> dict[str, int]:
         """End every process: SIGTERM, SIGKILL after ``grace_s``. Those in ``last`` are ended after the others,
-        one by one in that order: the recorder hears everything the others said, through the router."""
+        one by one in that order: the recorder hears everything the others said, through the router.
+
+        ``stop_s`` says how long each process that was still running took to end after its SIGTERM, ``killed``
+        which ones had to be killed."""
         deadline = time.monotonic() + grace_s
         stages = [[n for n in self.procs if n not in last], *[[n] for n in last if n in self.procs]]
         for group in stages:
-            procs = [self.procs[n] for n in group]
-            for p in procs:
-                if p.poll() is None:
-                    p.send_signal(signal.SIGCONT)  # a stopped (hung) process cannot act on SIGTERM
-                    p.send_signal(signal.SIGTERM)
-            for p in procs:
+            running = [n for n in group if self.procs[n].poll() is None]
+            sent = time.monotonic()
+            for n in running:
+                self.procs[n].send_signal(signal.SIGCONT)  # a stopped (hung) process cannot act on SIGTERM
+                self.procs[n].send_signal(signal.SIGTERM)
+            for n in running:
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
-            for p in procs:
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
+                    self.procs[n].wait(timeout=max(0.0, deadline - time.monotonic()))
+                    self.stop_s[n] = round(time.monotonic() - sent, 3)  # an upper bound: reaped in turn
+            for n in running:
+                if self.procs[n].poll() is None:
+                    self.procs[n].kill()
+                    self.procs[n].wait()
+                    self.killed.append(n)
         return {n: p.returncode for n, p in self.procs.items()}
 
 

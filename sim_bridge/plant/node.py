@@ -37,6 +37,8 @@ def run(args) -> int:
         node.subscribe_queue("cmd/thrust", ThrustCommand, inbox)
         node.ready()
         missing = node.wait_for(cfg.wait_for, cfg.start_timeout_s)
+        if node.stop.is_set():  # stopped while the others were starting: no step flown, nothing wrong
+            return fly(node, cfg, plant, sensor, faults, inbox)
         if missing:
             log(SERVICE, "error", "services never came up", missing=missing)
             return 1
