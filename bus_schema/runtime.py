@@ -138,6 +138,25 @@ class NoAnswerError(QueryRefusedError):
     """Nobody answered the query in time: the serving service is not (yet) on the bus."""
 
 
+_NODES: list[Node] = []  # every node this process opened (a composed host stops them all at once)
+_SHARED = threading.Event()  # set by a host of several services: CPU time is the process's, not a node's
+
+
+def stop_all_nodes() -> None:
+    """Stop every node of this process (a composed host's SIGTERM)."""
+    for node in list(_NODES):
+        node.stop.set()
+
+
+def share_process() -> None:
+    """This process hosts several services: their counts leave out CPU time, which is the host's to report."""
+    _SHARED.set()
+
+
+def nodes() -> list[Node]:
+    return list(_NODES)
+
+
 class Node:
     """A service's presence on the bus. Use as a context manager so the session is always closed."""
 
@@ -174,6 +193,7 @@ class Node:
             # ground session, a test) keeps its own signal handling.
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, lambda *_: self.stop.set())
+        _NODES.append(self)
         self._log("info", "started", vehicle=vehicle, pid=os.getpid())
 
     def ready(self) -> None:
@@ -418,7 +438,9 @@ class Node:
         """
         self.stop.set()
         self._beat.join(timeout=0.5)  # it wakes on the stop; a put it is in cannot hold the stop back
-        counts = {"cpu_s": round(time.process_time(), 3), "cpu_ready_s": round(self.ready_cpu_s, 3), **self.counts()}
+        cpu = ({"cpu_s": None, "cpu_ready_s": None} if _SHARED.is_set() else
+               {"cpu_s": round(time.process_time(), 3), "cpu_ready_s": round(self.ready_cpu_s, 3)})
+        counts = {**cpu, **self.counts()}
         self._log("info", "stopped", **counts)
         if self._counts_file:  # replaced whole: a restarted service's counts replace its predecessor's
             try:

@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--vehicles", type=int, default=1, metavar="N",
                      help="fly N vehicles at once on one bus, ids <vehicle>-1 … <vehicle>-N, each with its own "
                           "processes and run folder")
+    run.add_argument("--compose", action="store_true",
+                     help="host each vehicle's flight services (params, estimator, controller, learner) in one "
+                          "process, each still its own Zenoh node; the plant, bridge and recorder apart")
     run.add_argument("--runs-dir", default="runs", help="where run folders are written (default: runs)")
     run.add_argument("--record", action="store_true",
                      help="also run the recorder: every message on every key into recording.mcap (Foxglove opens "

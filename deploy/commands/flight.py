@@ -19,6 +19,7 @@ from deploy.security.roles import Keys
 def run(args: argparse.Namespace) -> int:
     from bus_schema.messages import check_vehicle
     from deploy.run.launcher import run_mission
+    from deploy.run.process_faults import ProcessFault
 
     scenario = load_scenario(args.scenario)
     try:
@@ -29,6 +30,12 @@ def run(args: argparse.Namespace) -> int:
         raise ScenarioError("--duration must be a positive number of simulated seconds")
     if not 1 <= args.vehicles <= MAX_VEHICLES:
         raise ScenarioError(f"--vehicles must be a whole number from 1 to {MAX_VEHICLES}")
+    if args.compose and args.netns:
+        raise ScenarioError("--compose hosts the flight services in one process, --netns puts each on a host of "
+                            "its own; drop one of them")
+    if args.compose and any(isinstance(f, ProcessFault) for f in scenario.faults):
+        raise ScenarioError(f"scenario {scenario.name} kills or hangs single services, which --compose hosts in one "
+                            "process; fly it without --compose")
     if args.vehicles > 1:
         return _run_fleet(args, scenario)
     if args.mavlink is not None:
@@ -40,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     summary = _launch(args, lambda progress: run_mission(
         scenario, duration_s=args.duration, realtime=args.realtime or None, vehicle=args.vehicle,
         runs_dir=Path(args.runs_dir), on_progress=progress, mavlink=args.mavlink, record=args.record, secure=keys,
-        router=args.router, netns=args.netns,
+        router=args.router, netns=args.netns, compose=args.compose,
         signing_passphrase_file=str(Path(args.mavlink_passphrase_file).resolve())
         if args.mavlink_passphrase_file else ""))
     if summary is None:
@@ -96,7 +103,7 @@ def _run_fleet(args: argparse.Namespace, scenario) -> int:
             from None
     fleet = _launch(args, lambda progress: run_fleet(
         scenario, args.vehicles, vehicle=args.vehicle, runs_dir=Path(args.runs_dir), duration_s=args.duration,
-        realtime=args.realtime or None, record=args.record, on_progress=progress))
+        realtime=args.realtime or None, record=args.record, compose=args.compose, on_progress=progress))
     if fleet is None:
         return 1
     if args.json:

@@ -165,7 +165,7 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
     record = dict(np.load(run_dir / "record.npz"))
     g = tm.gains
     K, L = (np.array(g.K).reshape(3, 6), np.array(g.L).reshape(3, g.q)) if g is not None else (None, None)
-    counts = {name: service_counts(counts_file(run_dir, name)) for name in group.logs}
+    counts = {name: service_counts(counts_file(run_dir, name)) for name in group.services()}
     docking = docking_summary(s, record)
     facts = RunFacts(events=[(e.source, e.text) for e in tm.events], restarts={n: len(r) for n, r in restarts.items()},
                      counts={name: {t: v for t, v in c.items() if isinstance(v, dict)} for name, c in counts.items()})

@@ -47,7 +47,7 @@ from deploy.run.processes import (
     last_error,
 )
 from deploy.scenario import Scenario, scenario_json
-from deploy.scenario.configs import bus_fault_plan, service_configs
+from deploy.scenario.configs import FLIGHT_SERVICES, bus_fault_plan, service_configs
 from deploy.security.keys import write_private
 from deploy.security.roles import Keys, client_settings, router_settings, zenoh_file
 
@@ -56,6 +56,7 @@ MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator"
            "mavlink_bridge": "services.mavlink_bridge", "recorder": "services.recorder"}
 
 
+HOST = "flight"  # the process that hosts the flight services with compose (deploy/run/compose.py)
 ROUTER_START_S = 15.0  # the router process has this long to accept the launcher's own session
 
 
@@ -91,8 +92,9 @@ def _check_hung(group: ProcessGroup, telemetry: Telemetry, services: tuple[str, 
     hung = telemetry.stale(services, HEARTBEAT_STALE_S)
     if hung:
         name, silent = next(iter(hung.items()))
+        owner = group.owner(name)
         raise LaunchError(f"service {name} is hung: alive but no heartbeat for {silent:.1f} s "
-                          f"(pid {group.procs[name].pid}); see {group.logs[name]}")
+                          f"(pid {group.procs[owner].pid}); see {group.logs[owner]}")
 
 
 def _wait_live(ground: Node, group: ProcessGroup, telemetry: Telemetry, services: tuple[str, ...],
@@ -118,7 +120,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 signing_passphrase_file: str = "", stop: threading.Event | None = None,
                 record: bool = False, secure: Keys | None = None, router: str | None = None,
                 netns: bool = False, command_timeout_s: float | None = None, join: str | None = None,
-                gate: threading.Barrier | None = None) -> dict[str, Any]:
+                gate: threading.Barrier | None = None, compose: bool = False) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
@@ -130,9 +132,16 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     authenticates every process and checks every message against the access-control list. ``netns`` (with
     ``secure``): every service on a host of its own, a network namespace reaching the router over a veth pair.
     ``join``: meet the bus at this endpoint (another process listens there, see :func:`run_fleet`) instead of
-    opening it here; ``gate``: once every service but the plant is live, wait there before starting the plant."""
+    opening it here; ``gate``: once every service but the plant is live, wait there before starting the plant.
+    ``compose``: the flight services hosted in one process (deploy/run/compose.py), the plant and the rest apart."""
     if netns and secure is None:
         raise ValueError("netns runs go through the secure router: give secure= credentials")
+    if compose and netns:
+        raise ValueError("--compose hosts the flight services in one process, --netns each on a host of its own; "
+                         "choose one")
+    if compose and any(isinstance(f, ProcessFault) for f in s.faults):
+        raise ValueError(f"scenario {s.name} kills or hangs single services, which --compose hosts in one process; "
+                         "fly it without --compose")
     realtime = s.run.realtime if realtime is None else realtime
     duration = duration_s or s.run.duration_s
     steps = round(duration * s.learning.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
@@ -188,7 +197,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
             def bus_args(name: str) -> list[str]:
                 return ["--zenoh-config", str(zenoh_dir / f"{name}.json5")]
         telemetry = Telemetry()
-        supervisor = Supervisor(group, telemetry, services)
+        plan: list[dict[str, Any]] = []  # with compose: the flight services' command lines, for their host
+        supervisor = Supervisor(group, telemetry, services if not compose else
+                                (*(n for n in services if n not in FLIGHT_SERVICES), HOST))
         injector = ProcessFaultInjector([f for f in s.faults if isinstance(f, ProcessFault)], group, telemetry)
         say = on_progress or (lambda _text: None)
         started = time.monotonic()
@@ -209,9 +220,20 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                         _wait_live(session, group, telemetry, services[:-1], start_timeout_s)
                         say("waiting for the other vehicles")
                         gate.wait(timeout=start_timeout_s)
-                    argv = [sys.executable, "-m", MODULES[name], "--vehicle", vehicle, *bus_args(name),
-                            "--config", str(run_dir / f"{name}.json"), "--counts", str(counts_file(run_dir, name)),
-                            *bus_faults]
+                    args = ["--vehicle", vehicle, *bus_args(name), "--config", str(run_dir / f"{name}.json"),
+                            "--counts", str(counts_file(run_dir, name)), *bus_faults]
+                    if compose and name in FLIGHT_SERVICES:
+                        plan.append({"service": name, "argv": args})
+                        if len(plan) < len(FLIGHT_SERVICES):
+                            continue
+                        (run_dir / "flight-plan.json").write_text(json.dumps(
+                            {"counts": str(counts_file(run_dir, HOST)), "services": plan}))
+                        group.host(HOST, [sys.executable, "-m", "deploy.run.compose",
+                                          str(run_dir / "flight-plan.json")], run_dir / f"{HOST}.log",
+                                   [entry["service"] for entry in plan])
+                        say("starting services")
+                        continue
+                    argv = [sys.executable, "-m", MODULES[name], *args]
                     if netns:
                         argv = hosts[name].wrap(argv)
                     group.start(name, argv, run_dir / f"{name}.log")

@@ -44,10 +44,24 @@ class ProcessGroup:
         self.argv: dict[str, list[str]] = {}
         self.stop_s: dict[str, float] = {}  # by stop(): seconds from SIGTERM to exit
         self.killed: list[str] = []  # by stop(): those that did not end within its grace
+        self.hosted: dict[str, str] = {}  # service -> the process hosting it (compose)
 
     def start(self, name: str, argv: list[str], log_path: Path) -> None:
         self.logs[name], self.argv[name] = log_path, argv
         self._spawn(name, "wb")
+
+    def host(self, name: str, argv: list[str], log_path: Path, services: list[str]) -> None:
+        """Start a process that hosts several services (deploy/run/compose.py)."""
+        self.hosted.update(dict.fromkeys(services, name))
+        self.start(name, argv, log_path)
+
+    def owner(self, service: str) -> str:
+        """The process a service runs in: its own, or its host's."""
+        return self.hosted.get(service, service)
+
+    def services(self) -> list[str]:
+        """Every service with a process of its own or in a host (whose counts files the run has)."""
+        return [*self.logs, *self.hosted]
 
     def restart(self, name: str) -> int:
         """Start the service again with the same arguments, its log continued; returns the new pid."""

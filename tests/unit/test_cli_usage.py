@@ -17,6 +17,8 @@ USAGE_ERRORS = [
     (["run", "docking", "--duration", "-1"], "--duration must be a positive number"),
     (["run", "docking", "--duration", "soon"], "invalid float value: 'soon'"),
     (["run", "nosuch"], "no built-in scenario named 'nosuch'"),
+    (["run", "fault-service-kill", "--compose"], "kills or hangs single services, which --compose hosts"),
+    (["run", "docking", "--compose", "--netns"], "--compose hosts the flight services in one process, --netns"),
     (["run", "docking", "--mavlink", "udp://localhost"], "--mavlink 'udp://localhost' is not a link; give udpout:"),
     (["run", "docking", "--mavlink", "udpout:127.0.0.1:99999"], "is not a link"),
     (["run", "docking", "--mavlink-passphrase-file", "/etc/hostname"], "add --mavlink as well"),

@@ -125,13 +125,16 @@ def lockstep(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
                                   "met": step / bare_step <= OVER_BARE_CHAIN}}
 
 
-def scale_vehicles(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
-    """N vehicles at once on one bus in real time at 100 Hz, each its own processes under adpdock/<vehicle>-i/."""
-    s = load_scenario("docking")
+VEHICLES_P99_MS = 5.0  # the issue's targets for fleets: p99 with misses counted
+COMPOSED_MISSED = 0.001  # and at most this share of deadlines missed by the largest composed fleet
+
+
+def _fleet_rows(s: Any, counts: tuple[int, ...], wall_s: float, say: Say, runs_dir: Path, compose: bool
+                ) -> list[dict[str, Any]]:
     rows = []
-    for n in sz.vehicles:
-        say(f"{n} vehicle{'s' if n > 1 else ''}, {sz.fleet_s:g} s in real time")
-        fleet = run_fleet(s, n, duration_s=sz.fleet_s, realtime=True, runs_dir=runs_dir)
+    for n in counts:
+        say(f"{n} vehicle{'s' if n > 1 else ''}{' composed' if compose else ''}, {wall_s:g} s in real time")
+        fleet = run_fleet(s, n, duration_s=wall_s, realtime=True, runs_dir=runs_dir, compose=compose)
         rows.append({"vehicles": n, "steps": fleet["steps"], "deadline_misses": fleet["deadline_misses"],
                      "latency_ms_p50": fleet.get("latency_ms_p50"), "latency_ms_p99": fleet.get("latency_ms_p99"),
                      "p50_is_miss": fleet.get("p50_is_miss"), "p99_is_miss": fleet.get("p99_is_miss"),
@@ -140,10 +143,29 @@ def scale_vehicles(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     one = rows[0]["latency_ms_p99"]
     for r in rows:
         r["p99_over_one_vehicle"] = None if not one or r["latency_ms_p99"] is None else r["latency_ms_p99"] / one
-    most = rows[-1]
-    return {"rate_hz": s.learning.sample_rate_hz, "wall_s": sz.fleet_s, "rows": rows,
-            "target": {"what": f"p99 ≤ 5 ms for {most['vehicles']} vehicles", "value": most["latency_ms_p99"],
-                       "limit": 5.0, "met": most["latency_ms_p99"] is not None and most["latency_ms_p99"] <= 5.0}}
+    return rows
+
+
+def scale_vehicles(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
+    """N vehicles at once on one bus in real time at 100 Hz, each its own processes under adpdock/<vehicle>-i/;
+    then composed (each vehicle's flight services in one process, the plant apart)."""
+    s = load_scenario("docking")
+    rows = _fleet_rows(s, sz.vehicles, sz.fleet_s, say, runs_dir, compose=False)
+    composed = _fleet_rows(s, sz.composed_vehicles, sz.fleet_s, say, runs_dir, compose=True)
+    most, big = rows[-1], composed[-1]
+    clean = [r["vehicles"] for r in composed if r["deadline_misses"] == 0]
+    missed = big["deadline_misses"] / big["steps"]
+    return {"rate_hz": s.learning.sample_rate_hz, "wall_s": sz.fleet_s, "rows": rows, "composed": composed,
+            "largest_composed_without_miss": max(clean, default=0),
+            "target": {"what": f"p99 ≤ {VEHICLES_P99_MS:g} ms for {most['vehicles']} vehicles (misses counted)",
+                       "value": most["latency_ms_p99"], "limit": VEHICLES_P99_MS,
+                       "met": most["latency_ms_p99"] is not None and most["latency_ms_p99"] <= VEHICLES_P99_MS},
+            "target_composed": {
+                "what": f"{big['vehicles']} composed vehicles: p99 ≤ {VEHICLES_P99_MS:g} ms, at most "
+                        f"{100 * COMPOSED_MISSED:g} % of deadlines missed (p99 shown)",
+                "value": big["latency_ms_p99"], "limit": VEHICLES_P99_MS,
+                "met": big["latency_ms_p99"] is not None and big["latency_ms_p99"] <= VEHICLES_P99_MS
+                and missed <= COMPOSED_MISSED}}
 
 
 def latency_ms_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
@@ -194,18 +216,26 @@ def lockstep_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
 
 
 def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
+    def rows(table_rows: list[dict[str, Any]]) -> list[list[str]]:
+        return [[str(row["vehicles"]), str(row["steps"]), latency_ms_text(row, "p50", ".3g"),
+                 latency_ms_text(row, "p99", ".3g"), fmt(row["p99_over_one_vehicle"], ".2f"),
+                 str(row["deadline_misses"]), f"{row['cpu_s_per_vehicle']:.2f} s",
+                 f"{row['cpu_per_sim_s_per_vehicle']:.3f}"] for row in table_rows]
+
+    head = ["vehicles", "steps", "p50", "p99", "p99 ÷ 1 vehicle", "deadline misses", "CPU per vehicle",
+            "CPU s per sim s"]
+    after = ["", target(r["target"])]
+    if "composed" in r:
+        after += ["", "Composed (`--compose`): each vehicle's flight services in one process, each still its own "
+                  "Zenoh node; the plant apart.", "", *table(head, rows(r["composed"])), "",
+                  f"Largest composed fleet with no deadline missed: {r['largest_composed_without_miss']} "
+                  "vehicle(s).", "", target(r["target_composed"])]
     return (
         f"N vehicles on one bus in real time at {r['rate_hz']:g} Hz for {r['wall_s']:g} s "
         "(`adpdock run --vehicles N`, each its own processes under adpdock/<vehicle>-i/). CPU is each "
         "vehicle's processes' own, start-up left out; per simulated second it is the share of one core. "
         "Percentiles over every step, a missed deadline counted as the deadline (≥: one falls on a miss).",
-        table(["vehicles", "steps", "p50", "p99", "p99 ÷ 1 vehicle", "deadline misses", "CPU per vehicle",
-                "CPU s per sim s"],
-               [[str(row["vehicles"]), str(row["steps"]), latency_ms_text(row, "p50", ".3g"),
-                 latency_ms_text(row, "p99", ".3g"), fmt(row["p99_over_one_vehicle"], ".2f"),
-                 str(row["deadline_misses"]), f"{row['cpu_s_per_vehicle']:.2f} s",
-                 f"{row['cpu_per_sim_s_per_vehicle']:.3f}"] for row in r["rows"]]),
-        ["", target(r["target"])])
+        table(head, rows(r["rows"])), after)
 
 
 def scale_vehicles_plot(r: dict[str, Any], plt: Any) -> Any:

@@ -114,8 +114,8 @@ def vi(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
 
 
 def learner_vs_are(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
-    """The data-driven VI solve (what replaces the ARE) and the whole learning step (integrals, one least-squares
-    factorisation per basis matrix X_j, Problem 1 from data), each over scipy's ARE on the same model."""
+    """The data-driven VI solve (what replaces the ARE) and the whole learning step (integrals, the least squares
+    of every basis matrix X_j, Problem 1 from data), each over scipy's ARE on the same model."""
     rows = []
     for name in ("paper", "docking"):
         say(name)
@@ -134,8 +134,15 @@ def learner_vs_are(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
                          for k, v in gains_report(lc.K, lc.L, optimum(model, s.Q, s.R, s.Qbar, s.Rbar))[
                              "relative_errors"].items()}})
     worst = max(r["vi_solve_over_are"] for r in rows)
+    whole = max(r["learn_total_over_are"] for r in rows)
     return {"rows": rows, "target": {"what": "the learner's VI solve within 10× of the ARE solve", "value": worst,
-                                     "limit": 10.0, "met": worst <= 10.0}}
+                                     "limit": 10.0, "met": worst <= 10.0},
+            "target_total": {"what": f"the whole learning step within {LEARN_OVER_ARE:g}× the ARE, paper and docking",
+                             "value": whole, "limit": LEARN_OVER_ARE, "met": whole <= LEARN_OVER_ARE}}
+
+
+LEARN_24_S, LEARN_24_MB = 1.0, 100.0  # the issue's targets for the learner at n = 24
+LEARN_OVER_ARE = 50.0  # and for the whole learning step over the ARE
 
 
 def synthetic_problem(n: int, q: int, seed: int = 0) -> tuple[Trajectory, dict[str, Array], Array, Array]:
@@ -179,7 +186,7 @@ def scale_learner(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
     """Algorithm 2 on synthetic plants as n grows (q = 2) and as q grows (n = 6): the whole learning step's wall
     time and peak memory (tracemalloc, a second run), the gains' error against the ARE's, and the ARE's time."""
     rows = []
-    for n, q in [*((n, 2) for n in sz.learner_n), *((6, q) for q in sz.learner_q if q != 2)]:
+    for n, q in [*((n, 2) for n in sz.learner_n), *((6, q) for q in sz.learner_q if q != 2), *sz.learner_nq]:
         say(f"n = {n}, q = {q}")
         traj, mats, A, B = synthetic_problem(n, q)
 
@@ -198,7 +205,13 @@ def scale_learner(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
                      "evaluations": lc.vi.evaluations, "converged": lc.vi.converged, "learn_s": learn_s,
                      "peak_mb": peak / 2**20, "are_s": are_s, "learn_over_are": learn_s / are_s,
                      "relative_K_error": relative_error(lc.K, K_star)})
-    return {"rows": rows}
+    big = next((r for r in rows if r["n"] == 24 and r["q"] == 2), None)
+    out: dict[str, Any] = {"rows": rows}
+    if big is not None:
+        out["target"] = {"what": f"learner at n = 24 within {LEARN_24_S:g} s and {LEARN_24_MB:g} MB (time shown)",
+                         "value": big["learn_s"], "limit": LEARN_24_S,
+                         "met": big["learn_s"] <= LEARN_24_S and big["peak_mb"] <= LEARN_24_MB}
+    return out
 
 
 def learning_vs_noise_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
@@ -250,7 +263,7 @@ def vi_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
 def learner_vs_are_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
     return (
         "The data-driven VI solve (what replaces the ARE) and the whole learning step (interval integrals, "
-        "a least-squares factorisation per basis matrix X_j, Problem 1 from data), over scipy's "
+        "the least squares of every basis matrix X_j, Problem 1 from data), over scipy's "
         "`solve_continuous_are` on the same model (medians).",
         table(["scenario", "ARE", "VI solve", "÷ ARE", "learning step", "÷ ARE", "intervals", "rel K err",
                 "rel L err"],
@@ -258,7 +271,7 @@ def learner_vs_are_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
                  f"{row['vi_solve_over_are']:.1f}×", f"{row['learn_total_s'] * 1e3:.0f} ms",
                  f"{row['learn_total_over_are']:.0f}×", str(row["intervals"]),
                  f"{row['relative_K_error']:.1e}", f"{row['relative_L_error']:.1e}"] for row in r["rows"]]),
-        ["", target(r["target"])])
+        ["", target(r["target"]), "", target(r["target_total"])])
 
 
 def scale_learner_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
@@ -272,7 +285,7 @@ def scale_learner_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
                  str(row["evaluations"]), f"{row['learn_s'] * 1e3:.0f} ms", f"{row['peak_mb']:.1f} MB",
                  f"{row['are_s'] * 1e3:.2f} ms", f"{row['learn_over_are']:.0f}×",
                  f"{row['relative_K_error']:.1e}"] for row in r["rows"]]),
-        [])
+        ["", target(r["target"])] if "target" in r else [])
 
 
 def scale_learner_plot(r: dict[str, Any], plt: Any) -> Any:
