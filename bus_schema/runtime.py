@@ -450,12 +450,15 @@ class Node:
         finished = threading.Event()
 
         def teardown() -> None:
-            for sub in self._subscribers:
-                sub.undeclare()
-            if self._token is not None:
-                self._token.undeclare()
-            self.session.close()
-            finished.set()
+            try:
+                for sub in self._subscribers:
+                    sub.undeclare()
+                if self._token is not None:
+                    self._token.undeclare()
+                self.session.close()
+                finished.set()
+            except zenoh.ZError as exc:  # measured with 16 vehicles' ground sessions in one process, under load
+                self._log("warning", "Zenoh teardown failed; leaving it", reason=str(exc).split(" at /")[0])
 
         threading.Thread(target=teardown, name=f"{self.service}-teardown", daemon=True).start()
         if not finished.wait(TEARDOWN_TIMEOUT_S):

@@ -28,6 +28,7 @@ from typing import Any
 
 import msgspec
 import numpy as np
+import zenoh
 
 from bus_schema.messages import ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, StateEstimate, Truth, ViTrace
 from bus_schema.runtime import BusConfig, BusUnavailableError, Node
@@ -302,12 +303,18 @@ def run_fleet(s: Scenario, n: int, *, vehicle: str = "deputy", runs_dir: Path = 
             errors[vid] = str(exc)
             gate.abort()  # the others stop waiting for this one
     started = time.monotonic()
-    with BusConfig(listen=(hub,)).open():
+    session = BusConfig(listen=(hub,)).open()
+    try:
         threads = [threading.Thread(target=fly_one, args=(vid,), name=f"fleet-{vid}") for vid in ids]
         for t in threads:
             t.start()
         for t in threads:
             t.join()
+    finally:
+        # the flights are over and written: a hub that cannot close in time (Zenoh's own deadline, reached with 16
+        # composed vehicles on 2 cores) changes none of them
+        with contextlib.suppress(zenoh.ZError):
+            session.close()
     if errors:
         first = next(vid for vid in ids if vid in errors and not errors[vid].startswith("stopped:"))
         raise LaunchError(f"vehicle {first}: {errors[first]}")
