@@ -79,7 +79,10 @@ def markdown(report: dict[str, Any], figures: dict[str, str] | None = None) -> s
 
     for name, sec in SECTION.items():
         if name in report:
-            section(name, *sec.table(report[name]))
+            text, rows, after = sec.table(report[name])
+            if "measured" in report[name]:  # a section measured apart from the run and merged into its results
+                text += f" Measured {report[name]['measured']}."
+            section(name, text, rows, after)
     return "\n".join(out) + "\n"
 
 

@@ -19,7 +19,7 @@ from deploy.analysis.closed_loop import fly_mission
 from deploy.run.bare_chain import bare_chain
 from deploy.run.ground import latency_figures, latency_ms_text
 from deploy.run.launcher import run_fleet, run_mission
-from deploy.run.processes import free_port
+from deploy.run.processes import LaunchError, free_port
 from deploy.scenario import derive, load_scenario
 
 
@@ -134,15 +134,20 @@ def _fleet_rows(s: Any, counts: tuple[int, ...], wall_s: float, say: Say, runs_d
     rows = []
     for n in counts:
         say(f"{n} vehicle{'s' if n > 1 else ''}{' composed' if compose else ''}, {wall_s:g} s in real time")
-        fleet = run_fleet(s, n, duration_s=wall_s, realtime=True, runs_dir=runs_dir, compose=compose)
+        try:
+            fleet = run_fleet(s, n, duration_s=wall_s, realtime=True, runs_dir=runs_dir, compose=compose)
+        except LaunchError as exc:  # a fleet this machine cannot carry is a figure too: say why
+            rows.append({"vehicles": n, "failed": str(exc)})
+            continue
         rows.append({"vehicles": n, "steps": fleet["steps"], "deadline_misses": fleet["deadline_misses"],
                      "latency_ms_p50": fleet.get("latency_ms_p50"), "latency_ms_p99": fleet.get("latency_ms_p99"),
                      "p50_is_miss": fleet.get("p50_is_miss"), "p99_is_miss": fleet.get("p99_is_miss"),
                      "cpu_s_per_vehicle": fleet["cpu_s_per_vehicle"],
                      "cpu_per_sim_s_per_vehicle": fleet["cpu_per_sim_s_per_vehicle"]})
-    one = rows[0]["latency_ms_p99"]
+    one = rows[0].get("latency_ms_p99")
     for r in rows:
-        r["p99_over_one_vehicle"] = None if not one or r["latency_ms_p99"] is None else r["latency_ms_p99"] / one
+        p99 = r.get("latency_ms_p99")
+        r["p99_over_one_vehicle"] = None if not one or p99 is None else p99 / one
     return rows
 
 
@@ -153,19 +158,18 @@ def scale_vehicles(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     rows = _fleet_rows(s, sz.vehicles, sz.fleet_s, say, runs_dir, compose=False)
     composed = _fleet_rows(s, sz.composed_vehicles, sz.fleet_s, say, runs_dir, compose=True)
     most, big = rows[-1], composed[-1]
-    clean = [r["vehicles"] for r in composed if r["deadline_misses"] == 0]
-    missed = big["deadline_misses"] / big["steps"]
+    clean = [r["vehicles"] for r in composed if r.get("deadline_misses") == 0]
+    missed = big["deadline_misses"] / big["steps"] if "steps" in big else 1.0
     return {"rate_hz": s.learning.sample_rate_hz, "wall_s": sz.fleet_s, "rows": rows, "composed": composed,
             "largest_composed_without_miss": max(clean, default=0),
             "target": {"what": f"p99 ≤ {VEHICLES_P99_MS:g} ms for {most['vehicles']} vehicles (misses counted)",
-                       "value": most["latency_ms_p99"], "limit": VEHICLES_P99_MS,
-                       "met": most["latency_ms_p99"] is not None and most["latency_ms_p99"] <= VEHICLES_P99_MS},
+                       "value": most.get("latency_ms_p99"), "limit": VEHICLES_P99_MS,
+                       "met": (most.get("latency_ms_p99") or np.inf) <= VEHICLES_P99_MS},
             "target_composed": {
                 "what": f"{big['vehicles']} composed vehicles: p99 ≤ {VEHICLES_P99_MS:g} ms, at most "
                         f"{100 * COMPOSED_MISSED:g} % of deadlines missed (p99 shown)",
-                "value": big["latency_ms_p99"], "limit": VEHICLES_P99_MS,
-                "met": big["latency_ms_p99"] is not None and big["latency_ms_p99"] <= VEHICLES_P99_MS
-                and missed <= COMPOSED_MISSED}}
+                "value": big.get("latency_ms_p99"), "limit": VEHICLES_P99_MS,
+                "met": (big.get("latency_ms_p99") or np.inf) <= VEHICLES_P99_MS and missed <= COMPOSED_MISSED}}
 
 
 def latency_ms_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
@@ -217,7 +221,8 @@ def lockstep_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
 
 def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
     def rows(table_rows: list[dict[str, Any]]) -> list[list[str]]:
-        return [[str(row["vehicles"]), str(row["steps"]), latency_ms_text(row, "p50", ".3g"),
+        return [[str(row["vehicles"]), f"failed: {row['failed']}", *["–"] * 6] if "failed" in row else
+                [str(row["vehicles"]), str(row["steps"]), latency_ms_text(row, "p50", ".3g"),
                  latency_ms_text(row, "p99", ".3g"), fmt(row["p99_over_one_vehicle"], ".2f"),
                  str(row["deadline_misses"]), f"{row['cpu_s_per_vehicle']:.2f} s",
                  f"{row['cpu_per_sim_s_per_vehicle']:.3f}"] for row in table_rows]
@@ -239,20 +244,16 @@ def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
 
 
 def scale_vehicles_plot(r: dict[str, Any], plt: Any) -> Any:
-    rows = r["rows"]
-    n = [row["vehicles"] for row in rows]
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    ax.plot(n, [row["latency_ms_p99"] for row in rows], "o-", label="p99 latency")
-    ax.plot(n, [row["latency_ms_p50"] for row in rows], "s-", label="p50 latency")
-    ax.axhline(5.0, color="r", linestyle=":", label="target p99 for 8 vehicles")
-    ax.set(xlabel="vehicles on one bus", ylabel="latency [ms]", title="Vehicles on one bus (real time, 100 Hz)")
-    ax.set_xticks(n)
-    right = ax.twinx()
-    right.bar(n, [row["deadline_misses"] / row["steps"] * 100 for row in rows], alpha=0.25, color="C3",
-              label="deadline misses")
-    right.set_ylabel("deadline misses [% of steps]")
+    for label, rows, style in (("separate", r["rows"], "-"), ("composed", r.get("composed", []), "--")):
+        flown = [row for row in rows if "failed" not in row]
+        n = [row["vehicles"] for row in flown]
+        ax.plot(n, [row["latency_ms_p99"] for row in flown], "o" + style, label=f"p99, {label}")
+        ax.plot(n, [row["latency_ms_p50"] for row in flown], "s" + style, label=f"p50, {label}")
+    ax.axhline(VEHICLES_P99_MS, color="r", linestyle=":", label="target p99")
+    ax.set(xlabel="vehicles on one bus", ylabel="latency [ms] (misses counted as the deadline)",
+           title="Vehicles on one bus (real time, 100 Hz)")
     ax.legend(loc="upper left", fontsize="small")
-    right.legend(loc="upper center", fontsize="small")
     return fig
 
 

@@ -52,7 +52,7 @@ class Sizes:
 
 
 FULL = Sizes(sigmas=(0.001, 0.003, 0.01, 0.03, 0.1), paper_cap=100_000, repeats=20, rates_hz=(50.0, 100.0, 200.0),
-             realtime_s=30.0, lockstep_s=100.0, vehicles=(1, 2, 4, 8), composed_vehicles=(1, 4, 8, 16),
+             realtime_s=30.0, lockstep_s=100.0, vehicles=(1, 2, 4, 8), composed_vehicles=(1, 2, 4, 8, 16),
              fleet_s=20.0, learner_n=(6, 12, 18, 24), learner_q=(2, 4, 8, 16), learner_nq=((24, 16),),
              fidelity_scenarios=("paper", "docking", "docking-nonlinear", "approach"))
 QUICK = Sizes(sigmas=(0.003, 0.01, 0.03), paper_cap=10_000, repeats=5, rates_hz=(50.0, 100.0, 200.0),

@@ -59,12 +59,11 @@ def _pair(e: dict[str, Any] | None) -> str:
 
 
 def fidelity_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
-    measured = f" Measured {r['measured']}." if "measured" in r else ""
     return ("Each built-in nominal scenario flown on the bus (lockstep): the relative Frobenius error (K / L) of the "
             "learned gains and of three designed without learning, against the optimum of the plant as flown (on the "
             "nonlinear truth, the linear CW+J2 model's: the truth has no matrices). no_model: a double integrator's "
             "optimum; nominal: the nominal CW+J2 model's; identified: least squares on the learner's own window, "
-            "then the ARE and the regulator equations." + measured,
+            "then the ARE and the regulator equations.",
             table(["scenario", "docked", "learned", "no_model", "nominal", "identified", "learned ÷ identified"],
                   [[row["scenario"], "yes" if row["docked"] else "**no**", *(_pair(row[c]) for c in CONTROLLERS),
                     fmt(row["learned_over_identified"], ".2g")] for row in r["rows"]]),
