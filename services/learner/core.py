@@ -310,7 +310,8 @@ class JointLeastSquares:
         IEA = scipy.linalg.lu_factor(np.eye(self.extra) + E @ self.A, check_finite=False)
         C = np.hstack([-self.G @ scipy.linalg.lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
         Y = self._tri(self.Rf, C.T, trans="T")
-        Ry = scipy.linalg.qr(Y, mode="r", check_finite=False)[0][: Y.shape[1]]  # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ
+        # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ; no constraint at all when Φ_v adds nothing to Θ_0's columns
+        Ry = scipy.linalg.qr(Y, mode="r", check_finite=False)[0][: Y.shape[1]] if C.shape[0] else Y
         y = self._constrained(b, E, IEA, C, Y, Ry)
         # one step of iterative refinement: the range-space method loses accuracy with Θ's conditioning
         # (measured on the paper's window: L 6.9e-9 from the optimum after PI, 9.8e-10 by an SVD of each Θ_j)

@@ -10,7 +10,9 @@ from deploy.scenario import derive
 from numerics.kron import vec, vecs
 from numerics.metrics import relative_error
 from services.learner.core import (
+    JointLeastSquares,
     LearningError,
+    LeastSquares,
     Trajectory,
     data_matrices,
     hold_weights,
@@ -224,3 +226,26 @@ def test_the_windows_innovation_test_passes_a_consistent_filter_and_names_a_wron
     said = model_mismatch(1.18, 1200)
     assert said and "1.18 per degree of freedom over 1200 measurements, beyond 1.12" in said
     assert model_mismatch(50.0, 0) is None  # no measurement fused: nothing to test
+
+
+@pytest.mark.parametrize("name", ["paper", "docking"])
+def test_one_qr_gives_every_basis_matrix_s_least_squares(name):
+    """JointLeastSquares against an SVD of each Θ_j on the scenario's window: the same solution for every X_j,
+    relative to its size (the paper's Φ_v depends on Θ_0's columns at 1e-16, docking's does not)."""
+    from deploy.analysis.learn import fly_learning_window
+    from deploy.scenario import load_scenario
+
+    s = load_scenario(name)
+    m = s.model()
+    ints = interval_integrals(fly_learning_window(s), s.learning.interval_steps)
+    basis = tracking_basis(m.C, m.F)
+    joint = JointLeastSquares(ints, theta(data_matrices(ints, basis[0]), s.R), s.R)
+    P = optimum(m, s.Q, s.R, s.Qbar, s.Rbar).P
+    worst = 0.0
+    for Xj in basis:
+        dm = data_matrices(ints, Xj)
+        assert joint.joins(Xj)
+        rhs = dm.delta @ vecs(P)
+        y, y_svd = joint.solve(Xj, rhs), LeastSquares(theta(dm, s.R)).solve(rhs)
+        worst = max(worst, float(np.linalg.norm(y - y_svd) / np.linalg.norm(y_svd)))
+    assert worst < 1e-10, worst  # measured: 3.2e-12 (paper), 1.3e-12 (docking)
