@@ -18,6 +18,7 @@ Zenoh callbacks run on Zenoh's threads; services hand work to their main thread 
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import itertools
 import json
@@ -50,8 +51,9 @@ from bus_schema.messages import (
 )
 
 HEARTBEAT_PERIOD_S = 0.2
-# Undeclaring waits for running callbacks (Zenoh ≥ 1.8): never wait forever. Measured here a teardown takes
-# 30–120 ms; a process must end within 2 s of its SIGTERM (tests/bus/test_stops.py), its counts written first.
+# Undeclaring waits for running callbacks (Zenoh ≥ 1.8): never wait forever. A whole stop, SIGTERM to exit,
+# measured 0.03–0.12 s here; a process must end within 2 s of its SIGTERM (tests/bus/test_stops.py), its counts
+# written first.
 TEARDOWN_TIMEOUT_S = 1.0
 RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params")  # lossless: BLOCK, not DROP
 TX_QUEUE_BATCHES = 16  # Zenoh's largest transmit queue per link and priority
@@ -138,7 +140,7 @@ class NoAnswerError(QueryRefusedError):
     """Nobody answered the query in time: the serving service is not (yet) on the bus."""
 
 
-_NODES: list[Node] = []  # every node this process opened (a composed host stops them all at once)
+_NODES: list[Node] = []  # the nodes of this process not yet closed (a composed host stops them all at once)
 _SHARED = threading.Event()  # set by a host of several services: CPU time is the process's, not a node's
 
 
@@ -154,6 +156,7 @@ def share_process() -> None:
 
 
 def nodes() -> list[Node]:
+    """The nodes of this process not yet closed."""
     return list(_NODES)
 
 
@@ -437,6 +440,8 @@ class Node:
         controller to a shutdown that never finished.
         """
         self.stop.set()
+        with contextlib.suppress(ValueError):  # closed twice
+            _NODES.remove(self)
         self._beat.join(timeout=0.5)  # it wakes on the stop; a put it is in cannot hold the stop back
         cpu = ({"cpu_s": None, "cpu_ready_s": None} if _SHARED.is_set() else
                {"cpu_s": round(time.process_time(), 3), "cpu_ready_s": round(self.ready_cpu_s, 3)})

@@ -43,16 +43,6 @@ class Orbit:
     earth_radius: float
 
 
-def gravity(r: Array, orbit: Orbit) -> Array:
-    """Point mass plus J2 (the Earth's oblateness, z the pole) at inertial position r."""
-    x, y, z = r
-    rn2 = float(r @ r)
-    rn = np.sqrt(rn2)
-    k = 1.5 * orbit.j2 * orbit.mu * orbit.earth_radius**2 / rn2**2.5
-    zz = 5.0 * z * z / rn2
-    return -orbit.mu * r / rn**3 - k * np.array([x * (1.0 - zz), y * (1.0 - zz), z * (3.0 - zz)])
-
-
 def potential(r: Array, orbit: Orbit) -> float:
     """The gravitational potential whose gradient is :func:`gravity` (for the energy invariant)."""
     rn = float(np.linalg.norm(r))
@@ -61,7 +51,7 @@ def potential(r: Array, orbit: Orbit) -> float:
 
 
 def cross(a: Array, b: Array) -> Array:
-    """a × b of two 3-vectors (np.cross costs ten times as much on arrays this small, inside every ODE step)."""
+    """a × b of two 3-vectors (np.cross costs ten times as much on arrays this small)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
@@ -158,8 +148,8 @@ def rhs(y: list[float], t: float, push0: list[float], push1: list[float], orbit:
     """d/dt [r_c, v_c, δ, δ̇], with the Hill-frame push (thrust and disturbance) push0 + t·push1 turned into the
     inertial frame. Plain floats: on 3-vectors numpy's per-call cost is most of the work."""
     x, yy, z, vx, vy, vz, dx, dy, dz, dvx, dvy, dvz = y
-    gcx, gcy, gcz = gravity_xyz(x, yy, z, orbit)
-    gdx, gdy, gdz = gravity_xyz(x + dx, yy + dy, z + dz, orbit)
+    gcx, gcy, gcz = gravity(x, yy, z, orbit)
+    gdx, gdy, gdz = gravity(x + dx, yy + dy, z + dz, orbit)
     # the Hill frame's unit vectors: radial r/|r|, cross-track h/|h| (h = r × v), along-track ẑ × x̂
     rn = math.sqrt(x * x + yy * yy + z * z)
     ax, ay, az = x / rn, yy / rn, z / rn
@@ -174,8 +164,9 @@ def rhs(y: list[float], t: float, push0: list[float], push1: list[float], orbit:
             gdz - gcz + az * p0 + bz * p1 + cz * p2]
 
 
-def gravity_xyz(x: float, y: float, z: float, orbit: Orbit) -> tuple[float, float, float]:
-    """:func:`gravity` on plain floats."""
+def gravity(x: float, y: float, z: float, orbit: Orbit) -> tuple[float, float, float]:
+    """Point mass plus J2 (the Earth's oblateness, z the pole) at inertial position (x, y, z), on plain floats:
+    on 3-vectors numpy's per-call cost is most of the work, and this runs eight times a step."""
     rn2 = x * x + y * y + z * z
     mu_r3 = orbit.mu / (rn2 * math.sqrt(rn2))
     k = 1.5 * orbit.j2 * orbit.mu * orbit.earth_radius**2 / (rn2 * rn2 * math.sqrt(rn2))

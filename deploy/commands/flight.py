@@ -18,8 +18,7 @@ from deploy.security.roles import Keys
 
 def run(args: argparse.Namespace) -> int:
     from bus_schema.messages import check_vehicle
-    from deploy.run.launcher import run_mission
-    from deploy.run.process_faults import ProcessFault
+    from deploy.run.launcher import compose_refusal, run_mission
 
     scenario = load_scenario(args.scenario)
     try:
@@ -30,12 +29,9 @@ def run(args: argparse.Namespace) -> int:
         raise ScenarioError("--duration must be a positive number of simulated seconds")
     if not 1 <= args.vehicles <= MAX_VEHICLES:
         raise ScenarioError(f"--vehicles must be a whole number from 1 to {MAX_VEHICLES}")
-    if args.compose and args.netns:
-        raise ScenarioError("--compose hosts the flight services in one process, --netns puts each on a host of "
-                            "its own; drop one of them")
-    if args.compose and any(isinstance(f, ProcessFault) for f in scenario.faults):
-        raise ScenarioError(f"scenario {scenario.name} kills or hangs single services, which --compose hosts in one "
-                            "process; fly it without --compose")
+    refusal = compose_refusal(scenario, args.netns) if args.compose else None
+    if refusal:
+        raise ScenarioError(refusal)
     if args.vehicles > 1:
         return _run_fleet(args, scenario)
     if args.mavlink is not None:

@@ -24,32 +24,31 @@ import time
 import zenoh
 
 from bus_schema.runtime import BusConfig
+from deploy import ROOT
 
 PAYLOAD = b"x" * 200
 HOPS = ("bare/sensor", "bare/estimate", "bare/cmd")  # the chain's keys, in order
 START_TIMEOUT_S = 30.0
 
 
-def _put(session: zenoh.Session, where: zenoh.KeyExpr, payload: bytes) -> None:
-    reliable = str(where) == HOPS[-1]
-    session.put(where, payload, express=True,
-                congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP)
+def _congestion(key: str) -> zenoh.CongestionControl:
+    return zenoh.CongestionControl.BLOCK if key == HOPS[-1] else zenoh.CongestionControl.DROP
 
 
 def relay(inbound: str, outbound: str, endpoint: str) -> None:
     # as the launcher starts a service: a loopback port of its own, connected to the hub; gossip meshes them
     with BusConfig(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)).open() as session:
-        out = zenoh.KeyExpr(outbound)
+        out, congestion = zenoh.KeyExpr(outbound), _congestion(outbound)
         sub = session.declare_subscriber(inbound, zenoh.handlers.FifoChannel(64))
-        token = session.liveliness().declare_token(f"bare/alive/{outbound}")  # kept: dropped, it is undeclared
+        _token = session.liveliness().declare_token(f"bare/alive/{outbound}")  # bound: dropped, it is undeclared
 
         def until_stdin_closes() -> None:
             sys.stdin.read()
             os._exit(0)  # the blocked recv() and Zenoh's threads cannot keep a relay past its bench
 
         threading.Thread(target=until_stdin_closes, daemon=True).start()
-        while token is not None:
-            _put(session, out, sub.recv().payload.to_bytes())
+        while True:
+            session.put(out, sub.recv().payload.to_bytes(), express=True, congestion_control=congestion)
 
 
 def bare_chain(steps: int = 5000, warmup: int = 500) -> float:
@@ -57,7 +56,7 @@ def bare_chain(steps: int = 5000, warmup: int = 500) -> float:
     from deploy.run.processes import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     relays: list[subprocess.Popen] = []
     with BusConfig(listen=(endpoint,)).open() as session:
         sub = session.declare_subscriber(HOPS[-1], zenoh.handlers.FifoChannel(64))
@@ -65,12 +64,15 @@ def bare_chain(steps: int = 5000, warmup: int = 500) -> float:
             for inbound, outbound in itertools.pairwise(HOPS):
                 relays.append(subprocess.Popen([sys.executable, "-m", "deploy.run.bare_chain", inbound, outbound,
                                                 endpoint], stdin=subprocess.PIPE, env=env))
-            where = zenoh.KeyExpr(HOPS[0])
+            where, congestion = zenoh.KeyExpr(HOPS[0]), _congestion(HOPS[0])
+
+            def put() -> None:
+                session.put(where, PAYLOAD, express=True, congestion_control=congestion)
             deadline = time.monotonic() + START_TIMEOUT_S
             while sub.try_recv() is None:  # start-up: until a step goes round (a relay may not be meshed yet)
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the bare chain did not go round within {START_TIMEOUT_S:g} s")
-                _put(session, where, PAYLOAD)
+                put()
                 time.sleep(0.01)
             time.sleep(0.1)
             while sub.try_recv() is not None:  # the start-up's extra rounds
@@ -78,7 +80,7 @@ def bare_chain(steps: int = 5000, warmup: int = 500) -> float:
             for i in range(warmup + steps):
                 if i == warmup:
                     start = time.perf_counter()
-                _put(session, where, PAYLOAD)
+                put()
                 sub.recv()
             return (time.perf_counter() - start) / steps
         finally:

@@ -5,9 +5,8 @@ PLAN is JSON: ``{"counts": FILE, "services": [{"service": name, "argv": [...]}, 
 ``python -m <that service>`` would be given, FILE where the host writes its CPU time as it stops (the services'
 own counts leave CPU out: it is the process's). Every service runs its own ``run(args)`` on a thread of its own
 and is still its own Zenoh node: its own session, keys, liveliness token, heartbeat, counts file and
-access-control role. What they share is the
-interpreter (one start-up instead of four, one GIL) and the process's fate: a crash or a kill takes them all, so
-a scenario's process faults need separate processes.
+access-control role. What they share is the interpreter (one start-up instead of four, one GIL) and the
+process's fate: a crash or a kill takes them all, so a scenario's process faults need separate processes.
 
 SIGTERM or SIGINT stops every node; the host ends once each service's ``run`` has returned (each closes its own
 session), with the worst exit code among them. A service that fails its configuration exits the host with 2.
@@ -36,10 +35,10 @@ from bus_schema.runtime import (
     write_atomic,
 )
 
-# the flight services a host may carry, and where each one's run(args) is
+# the flight services a host carries, and where each one's run(args) is
 RUNS = {"params": "services.params.node", "estimator": "services.estimator.node",
         "controller": "services.controller.node", "learner": "services.learner.node"}
-SERVICE = "flight"
+HOST = "flight"  # the host's own name: its process, log and counts file
 
 
 def parse(plan: list[dict[str, Any]]) -> list[tuple[str, argparse.Namespace]]:
@@ -49,7 +48,7 @@ def parse(plan: list[dict[str, Any]]) -> list[tuple[str, argparse.Namespace]]:
         name = entry["service"]
         if name not in RUNS:
             raise ConfigError(f"a composed host carries {', '.join(RUNS)}, not {name!r}")
-        parser = argparse.ArgumentParser(prog=f"{SERVICE}:{name}", exit_on_error=False)
+        parser = argparse.ArgumentParser(prog=f"{HOST}:{name}", exit_on_error=False)
         bus_arguments(parser)
         try:
             out.append((name, parser.parse_args(entry["argv"])))
@@ -82,12 +81,13 @@ def host(services: list[tuple[str, argparse.Namespace]], counts_path: str) -> in
     threads = [threading.Thread(target=serve, args=(name, args), name=name) for name, args in services]
     for t in threads:
         t.start()
+    ready = 0.0  # CPU time once the last service was ready (a node leaves nodes() as it closes)
     while any(t.is_alive() for t in threads):
         for t in threads:
             t.join(timeout=0.1)  # short joins: the main thread stays free to run the signal handler
-    ready = max((n.ready_cpu_s for n in nodes()), default=0.0)  # once the last service was ready
+        ready = max([ready, *(n.ready_cpu_s for n in nodes())])
     counts = {"cpu_s": round(time.process_time(), 3), "cpu_ready_s": round(ready, 3), "codes": codes}
-    log(SERVICE, "info", "stopped", **counts)
+    log(HOST, "info", "stopped", **counts)
     if counts_path:
         write_atomic(counts_path, json.dumps(counts).encode())
     return max(codes.values(), default=0)
@@ -103,9 +103,9 @@ def main(argv: list[str] | None = None) -> None:
             plan = json.load(fh)
         code = host(parse(plan["services"]), plan.get("counts", ""))
     except (ConfigError, OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-        sys.stderr.write(f"{SERVICE}: {exc}\n")
+        sys.stderr.write(f"{HOST}: {exc}\n")
         code = 2
-    log(SERVICE, "info", "exiting", code=code, uptime_s=round(time.monotonic() - started, 3))
+    log(HOST, "info", "exiting", code=code, uptime_s=round(time.monotonic() - started, 3))
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)  # as service_main: no Zenoh thread left behind keeps the host alive

@@ -213,15 +213,10 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
     }
 
 
-def latency_figures(record_path: Path) -> dict[str, Any]:
-    """A run's measurement → command latency per step (the plant's record; NaN where a deadline was missed)."""
-    record = np.load(record_path)
-    return latency_stats(record["latency"], deadline_s(record["t"]))
-
-
-def deadline_s(t: np.ndarray) -> float:
-    """A step's deadline in real time: its period (the next step's measurement is due then)."""
-    return float(t[1] - t[0]) if t.size > 1 else float("nan")
+def latency_figures(record_path: Path, deadline: float) -> dict[str, Any]:
+    """A run's measurement → command latency per step (the plant's record; NaN where a deadline was missed), a
+    step's deadline being its period."""
+    return latency_stats(np.load(record_path)["latency"], deadline)
 
 
 def latency_stats(lat: np.ndarray, deadline: float) -> dict[str, Any]:

@@ -34,6 +34,7 @@ from bus_schema.messages import ControllerMode, Event, GainSet, Heartbeat, Learn
 from bus_schema.runtime import BusConfig, BusUnavailableError, Node
 from deploy import ROOT
 from deploy.run import ground
+from deploy.run.compose import HOST, RUNS
 from deploy.run.ground import Telemetry, latency_stats, progress_line, save_telemetry
 from deploy.run.netns import Hosts, NamespaceError
 from deploy.run.process_faults import ProcessFault
@@ -48,7 +49,7 @@ from deploy.run.processes import (
     last_error,
 )
 from deploy.scenario import Scenario, scenario_json
-from deploy.scenario.configs import FLIGHT_SERVICES, bus_fault_plan, service_configs
+from deploy.scenario.configs import bus_fault_plan, service_configs
 from deploy.security.keys import write_private
 from deploy.security.roles import Keys, client_settings, router_settings, zenoh_file
 
@@ -57,7 +58,6 @@ MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator"
            "mavlink_bridge": "services.mavlink_bridge", "recorder": "services.recorder"}
 
 
-HOST = "flight"  # the process that hosts the flight services with compose (deploy/run/compose.py)
 ROUTER_START_S = 15.0  # the router process has this long to accept the launcher's own session
 
 
@@ -115,6 +115,16 @@ def _wait_live(ground: Node, group: ProcessGroup, telemetry: Telemetry, services
             raise LaunchError(f"services {', '.join(missing)} did not come up within {timeout_s:g} s")
 
 
+def compose_refusal(s: Scenario, netns: bool) -> str | None:
+    """Why ``s`` cannot fly with its flight services hosted in one process (one sentence), or None."""
+    if netns:
+        return "--compose hosts the flight services in one process, --netns puts each on a host of its own; drop one"
+    if any(isinstance(f, ProcessFault) for f in s.faults):
+        return (f"scenario {s.name} kills or hangs single services, which --compose hosts in one process; "
+                "fly it without --compose")
+    return None
+
+
 def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool | None = None, vehicle: str = "deputy",
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
@@ -137,12 +147,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     ``compose``: the flight services hosted in one process (deploy/run/compose.py), the plant and the rest apart."""
     if netns and secure is None:
         raise ValueError("netns runs go through the secure router: give secure= credentials")
-    if compose and netns:
-        raise ValueError("--compose hosts the flight services in one process, --netns each on a host of its own; "
-                         "choose one")
-    if compose and any(isinstance(f, ProcessFault) for f in s.faults):
-        raise ValueError(f"scenario {s.name} kills or hangs single services, which --compose hosts in one process; "
-                         "fly it without --compose")
+    refusal = compose_refusal(s, netns) if compose else None
+    if refusal:
+        raise ValueError(refusal)
     realtime = s.run.realtime if realtime is None else realtime
     duration = duration_s or s.run.duration_s
     steps = round(duration * s.learning.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
@@ -200,7 +207,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         telemetry = Telemetry()
         plan: list[dict[str, Any]] = []  # with compose: the flight services' command lines, for their host
         supervisor = Supervisor(group, telemetry, services if not compose else
-                                (*(n for n in services if n not in FLIGHT_SERVICES), HOST))
+                                (*(n for n in services if n not in RUNS), HOST))
         injector = ProcessFaultInjector([f for f in s.faults if isinstance(f, ProcessFault)], group, telemetry)
         say = on_progress or (lambda _text: None)
         started = time.monotonic()
@@ -223,9 +230,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                         gate.wait(timeout=start_timeout_s)
                     args = ["--vehicle", vehicle, *bus_args(name), "--config", str(run_dir / f"{name}.json"),
                             "--counts", str(counts_file(run_dir, name)), *bus_faults]
-                    if compose and name in FLIGHT_SERVICES:
+                    if compose and name in RUNS:
                         plan.append({"service": name, "argv": args})
-                        if len(plan) < len(FLIGHT_SERVICES):
+                        if len(plan) < len(RUNS):
                             continue
                         (run_dir / "flight-plan.json").write_text(json.dumps(
                             {"counts": str(counts_file(run_dir, HOST)), "services": plan}))

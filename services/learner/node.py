@@ -119,7 +119,8 @@ def run(args) -> int:
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         learner = LearnerNode(node, cfg)
         reloaded, restored = learner.reload()
-        # The only per-step input, drained here in batches: a callback per exostate cost 0.15 ms of CPU a step.
+        # The only per-step input, drained here in batches: with a callback per exostate the learner took 1.85 s
+        # of CPU over 10,000 lockstep steps, drained 1.4 s.
         node.subscribe_drained("exostate", Exostate, learner.on_exostate)
         node.subscribe_queue("learner/request", RelearnRequest, inbox)
         ParamsFollower(node, lambda values: inbox.put(("params", values)))  # applied between windows

@@ -81,10 +81,9 @@ def latency_ms(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
         say(f"{hz:g} Hz in real time for {sz.realtime_s:g} s")
         s = derive(base, {"learning.sample_rate_hz": hz})
         r = run_mission(s, duration_s=sz.realtime_s, realtime=True, runs_dir=runs_dir)
-        stats = latency_figures(Path(r["run_dir"]) / "record.npz")
+        stats = latency_figures(Path(r["run_dir"]) / "record.npz", s.dt)
         three_hops = 1.5 * floor["p50"]  # a round trip is two hops
-        rates[f"{hz:g}"] = {**stats, "deadline_s": 1.0 / hz,
-                            "p50_over_raw_floor": stats.get("latency_ms_p50", np.nan) / three_hops}
+        rates[f"{hz:g}"] = {**stats, "p50_over_raw_floor": stats.get("latency_ms_p50", np.nan) / three_hops}
     at_100 = rates.get("100", {})
     p99, misses = at_100.get("latency_ms_p99"), at_100.get("deadline_misses")
     return {"rates_hz": rates, "raw_zenoh_round_trip_ms": floor,
@@ -115,7 +114,7 @@ def lockstep(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     multi = sz.lockstep_s / (bus["wall_s"] - bus["startup_s"])
     step = period / multi
     return {"rate_hz": s.learning.sample_rate_hz, "simulated_s": sz.lockstep_s, "multi_process_x_realtime": multi,
-            "in_process_x_realtime": in_process, "ratio_multi_to_in_process": multi / in_process,
+            "in_process_x_realtime": in_process,
             "step_us": 1e6 * step, "bare_chain_step_us": 1e6 * bare_step, "bare_chain_x_realtime": period / bare_step,
             "over_bare_chain": step / bare_step, "startup_s": bus["startup_s"],
             "target": {"what": f"lockstep ≥ {LOCKSTEP_X:g}× real time at 100 Hz (multi-process)", "value": multi,
@@ -229,12 +228,10 @@ def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
 
     head = ["vehicles", "steps", "p50", "p99", "p99 ÷ 1 vehicle", "deadline misses", "CPU per vehicle",
             "CPU s per sim s"]
-    after = ["", target(r["target"])]
-    if "composed" in r:
-        after += ["", "Composed (`--compose`): each vehicle's flight services in one process, each still its own "
-                  "Zenoh node; the plant apart.", "", *table(head, rows(r["composed"])), "",
-                  f"Largest composed fleet with no deadline missed: {r['largest_composed_without_miss']} "
-                  "vehicle(s).", "", target(r["target_composed"])]
+    after = ["", target(r["target"]), "", "Composed (`--compose`): each vehicle's flight services in one process, "
+             "each still its own Zenoh node; the plant apart.", "", *table(head, rows(r["composed"])), "",
+             f"Largest composed fleet with no deadline missed: {r['largest_composed_without_miss']} vehicle(s).", "",
+             target(r["target_composed"])]
     return (
         f"N vehicles on one bus in real time at {r['rate_hz']:g} Hz for {r['wall_s']:g} s "
         "(`adpdock run --vehicles N`, each its own processes under adpdock/<vehicle>-i/). CPU is each "
@@ -245,7 +242,7 @@ def scale_vehicles_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
 
 def scale_vehicles_plot(r: dict[str, Any], plt: Any) -> Any:
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for label, rows, style in (("separate", r["rows"], "-"), ("composed", r.get("composed", []), "--")):
+    for label, rows, style in (("separate", r["rows"], "-"), ("composed", r["composed"], "--")):
         flown = [row for row in rows if "failed" not in row]
         n = [row["vehicles"] for row in flown]
         ax.plot(n, [row["latency_ms_p99"] for row in flown], "o" + style, label=f"p99, {label}")
