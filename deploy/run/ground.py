@@ -14,7 +14,8 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from bus_schema.messages import MODES, Event, GainSet, Heartbeat, LearnerStatus, StateEstimate, Truth, ViTrace
+from bus_schema.columns import ColumnLog
+from bus_schema.messages import MODES, Event, GainSet, Heartbeat, LearnerStatus, Truth, ViTrace
 from deploy.analysis.closed_loop import (
     docking_summary,
     expectations_report,
@@ -45,7 +46,10 @@ class Telemetry:
     learner: LearnerStatus | None = None
     events: list[Event] = field(default_factory=list)
     beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, when it last advanced)
-    estimates: dict[int, StateEstimate] = field(default_factory=dict)  # by step: a step sent again is kept once
+    # every step's estimate (k, x̂, √diag P) as it is heard, streamed to estimates.npz (None: not kept); a step
+    # sent again is kept once, the first time (an estimate sent again is the same message)
+    estimates: ColumnLog | None = None
+    last_estimate_k: int = -1
     releases: dict[int, GainSet] = field(default_factory=dict)  # every gains release, by version
     traces: list[ViTrace] = field(default_factory=list)
 
@@ -78,7 +82,9 @@ class Telemetry:
                 elif attr == "traces":
                     self.traces.append(msg)
                 elif attr == "estimates":
-                    self.estimates[msg.k] = msg
+                    if self.estimates is not None and msg.k > self.last_estimate_k:
+                        self.last_estimate_k = msg.k
+                        self.estimates.append(k=msg.k, x=msg.x, sigma=np.sqrt(np.diag(np.reshape(msg.P, (6, 6)))))
                 elif attr == "gains":
                     self.gains = msg
                     self.releases[msg.version] = msg
@@ -89,17 +95,20 @@ class Telemetry:
         return store
 
 
+def estimates_log(run_dir: Path) -> ColumnLog:
+    """Where the ground streams the estimates it hears: run_dir/estimates.npz once save_telemetry closes it."""
+    return ColumnLog(run_dir / "estimates.npz", {"k": (), "x": (6,), "sigma": (6,)})
+
+
 def save_telemetry(run_dir: Path, tm: Telemetry) -> None:
     """What the report needs beside the plant's record, as the ground heard it: every step's estimate (x̂ and
     √diag P) in estimates.npz, every learning's value iterates in vi_trace.json, every gains release in
     releases.json and every event (with its time) in events.json."""
     with tm.lock:
-        est = [tm.estimates[k] for k in sorted(tm.estimates)]
+        if tm.estimates is not None:
+            tm.estimates.close()
         traces, events = list(tm.traces), list(tm.events)
         releases = [tm.releases[v] for v in sorted(tm.releases)]
-    np.savez(run_dir / "estimates.npz", k=np.array([e.k for e in est], dtype=int).reshape(-1),
-             x=np.array([e.x for e in est], dtype=float).reshape(-1, 6),
-             sigma=np.sqrt(np.array([np.diag(np.reshape(e.P, (6, 6))) for e in est], dtype=float).reshape(-1, 6)))
     for name, items in (("vi_trace", traces), ("releases", releases), ("events", events)):
         (run_dir / f"{name}.json").write_bytes(msgspec.json.encode(items))
 

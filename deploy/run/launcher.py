@@ -35,12 +35,13 @@ from bus_schema.runtime import BusConfig, BusUnavailableError, Node
 from deploy import ROOT
 from deploy.run import ground
 from deploy.run.compose import HOST, RUNS
-from deploy.run.ground import Telemetry, latency_stats, progress_line, save_telemetry
+from deploy.run.ground import Telemetry, estimates_log, latency_stats, progress_line, save_telemetry
 from deploy.run.netns import Hosts, NamespaceError
 from deploy.run.process_faults import ProcessFault
 from deploy.run.processes import (
     HEARTBEAT_STALE_S,
     LaunchError,
+    MemoryTrack,
     ProcessFaultInjector,
     ProcessGroup,
     Supervisor,
@@ -131,7 +132,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 signing_passphrase_file: str = "", stop: threading.Event | None = None,
                 record: bool = False, secure: Keys | None = None, router: str | None = None,
                 netns: bool = False, command_timeout_s: float | None = None, join: str | None = None,
-                gate: threading.Barrier | None = None, compose: bool = False) -> dict[str, Any]:
+                gate: threading.Barrier | None = None, compose: bool = False,
+                memory_every_s: float | None = None) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
@@ -144,7 +146,9 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     ``secure``): every service on a host of its own, a network namespace reaching the router over a veth pair.
     ``join``: meet the bus at this endpoint (another process listens there, see :func:`run_fleet`) instead of
     opening it here; ``gate``: once every service but the plant is live, wait there before starting the plant.
-    ``compose``: the flight services hosted in one process (deploy/run/compose.py), the plant and the rest apart."""
+    ``compose``: the flight services hosted in one process (deploy/run/compose.py), the plant and the rest apart.
+    ``memory_every_s``: sample every process's resident memory that often during the flight, into memory.json
+    (:class:`MemoryTrack`'s samples)."""
     if netns and secure is None:
         raise ValueError("netns runs go through the secure router: give secure= credentials")
     refusal = compose_refusal(s, netns) if compose else None
@@ -204,7 +208,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
 
             def bus_args(name: str) -> list[str]:
                 return ["--zenoh-config", str(zenoh_dir / f"{name}.json5")]
-        telemetry = Telemetry()
+        telemetry = Telemetry(estimates=estimates_log(run_dir))
         plan: list[dict[str, Any]] = []  # with compose: the flight services' command lines, for their host
         supervisor = Supervisor(group, telemetry, services if not compose else
                                 (*(n for n in services if n not in RUNS), HOST))
@@ -248,6 +252,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                     say("starting services")
                 _wait_live(session, group, telemetry, services, start_timeout_s)
                 live_s = time.monotonic() - started
+                memory = MemoryTrack(memory_every_s) if memory_every_s else None
                 while group.procs["plant"].poll() is None:
                     if stop is not None and stop.is_set():
                         group.stop_one("plant")
@@ -258,6 +263,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                     session.drain()
                     injector.check()
                     supervisor.check()
+                    if memory is not None:
+                        memory.check(group, telemetry.sim_t())
                     say(progress_line(telemetry, s, steps))
                     time.sleep(0.1)  # the supervisor's polling period; the run itself is paced by the plant
                 if group.procs["plant"].returncode != 0:
@@ -267,6 +274,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 codes = group.stop()
                 session.drain()  # what came in since the last look
     wall_s = time.monotonic() - started
+    if memory is not None:
+        (run_dir / "memory.json").write_text(json.dumps(memory.samples))
     save_telemetry(run_dir, telemetry)
     summary = ground.summary(s, run_dir, group, telemetry, codes, wall_s=wall_s, live_s=live_s,
                        restarts=supervisor.restarts, injected=injector.fired)

@@ -185,6 +185,39 @@ class ProcessFaultInjector:
                     p.send_signal(signal.SIGCONT)
 
 
+def rss_mb(pid: int) -> float | None:
+    """A process's resident memory (VmRSS) in MB, None if it has ended."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+class MemoryTrack:
+    """Every process's resident memory (and the launcher's own, as "ground") every ``every_s`` of wall time:
+    what a soak checks for growth. ``samples``: [{"wall_s", "sim_t", "rss_mb": {process: MB}}, …]."""
+
+    def __init__(self, every_s: float) -> None:
+        self.every_s = every_s
+        self.started = time.monotonic()
+        self.next = self.started
+        self.samples: list[dict[str, Any]] = []
+
+    def check(self, group: ProcessGroup, sim_t: float) -> None:
+        now = time.monotonic()
+        if now < self.next:
+            return
+        self.next = now + self.every_s
+        rss = {name: rss_mb(p.pid) for name, p in group.procs.items() if p.poll() is None}
+        rss["ground"] = rss_mb(os.getpid())
+        self.samples.append({"wall_s": round(now - self.started, 3), "sim_t": sim_t,
+                             "rss_mb": {name: round(mb, 2) for name, mb in rss.items() if mb is not None}})
+
+
 def service_counts(counts_path: Path) -> dict[str, Any]:
     """The message counts and CPU time a service wrote as it last stopped ({} if it never did: killed, or not a
     node)."""

@@ -22,6 +22,7 @@ from typing import NoReturn
 
 import numpy as np
 
+from bus_schema.columns import ColumnLog
 from bus_schema.messages import Exostate, Measurement, Severity, ThrustCommand, Truth
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from sim_bridge.faults import WorldFaults
@@ -49,16 +50,17 @@ def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faul
         inbox: queue.Queue) -> int:
     # u: commanded; u_applied: what the (possibly faulty) thrusters delivered; mode: the controller's, per step;
     # latency: wall seconds from publishing step k's measurement to holding its command (NaN: deadline missed)
-    record: dict[str, list] = {"t": [], "x": [], "v": [], "u": [], "u_applied": [], "mode": [], "latency": []}
+    n, m, q = plant.n, plant.m, len(plant.v)
+    record = ColumnLog(cfg.record_path or None, {"t": (), "x": (n,), "v": (q,), "u": (m,), "u_applied": (m,),
+                                                 "mode": (), "latency": ()})
     try:
         return _steps(node, cfg, plant, sensor, faults, inbox, record)
     finally:
-        if cfg.record_path:
-            np.savez(cfg.record_path, **{name: np.array(values) for name, values in record.items()})
+        record.close()
 
 
 def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faults: WorldFaults,
-           inbox: queue.Queue, record: dict[str, list]) -> int:
+           inbox: queue.Queue, record: ColumnLog) -> int:
     C, F = plant.model.C, plant.model.F
     u = np.zeros(plant.m)
     mode = 0
@@ -111,13 +113,8 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
         else:
             u, mode = command
         applied = faults.actuate(plant.t, u)
-        record["latency"].append(time.perf_counter() - sent if on_time is not None else float("nan"))
-        record["t"].append(plant.t)
-        record["x"].append(x)
-        record["v"].append(v)
-        record["u"].append(u)
-        record["u_applied"].append(applied)
-        record["mode"].append(mode)
+        record.append(t=plant.t, x=x, v=v, u=u, u_applied=applied, mode=mode,
+                      latency=time.perf_counter() - sent if on_time is not None else float("nan"))
         if cfg.realtime:
             wait = start + (k + 1) * cfg.dt - time.monotonic()
             if wait > 0:

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import msgspec
@@ -204,13 +205,18 @@ def test_a_hung_service_is_caught_by_its_heartbeat_and_replaced(tmp_path):
     kills the hung learner, starts it again, and the run goes on to its end with nothing left behind."""
     s = load_scenario("docking")
     port = free_port()
-    thread, result = fly(s, duration_s=20.0, runs_dir=tmp_path, hub_port=port)
+    stop = threading.Event()  # the flight ends once the learner is replaced: its length is no race with the hang
+    thread, result = fly(s, duration_s=300.0, runs_dir=tmp_path, hub_port=port, stop=stop)
     with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
         wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
                    "every service live")
-    learner = next(pid for pid in children_of(os.getpid())
-                   if b"services.learner" in cmdline(pid))
+    def learners() -> list[int]:
+        return [pid for pid in children_of(os.getpid()) if b"services.learner" in cmdline(pid)]
+
+    (learner,) = learners()
     os.kill(learner, signal.SIGSTOP)
+    wait_until(lambda: learners() and learner not in learners(), 60, "the hung learner replaced")
+    stop.set()
     thread.join(timeout=90)
     assert not thread.is_alive() and "error" not in result, result.get("error")
     (restart,) = result["restarts"]["learner"]

@@ -1,0 +1,70 @@
+"""A per-step record that streams to disk: memory stays flat however long the run, the file is an ordinary .npz.
+
+The plant's record and the ground's estimates gain one row a step. Kept as lists they grew ~100 B a value for
+the whole run (a soak of 200,000 steps held hundreds of MB); here rows gather in one block per column and each
+full block is appended to a raw file beside the target. ``close`` writes the .npz from those files through
+memory maps (numpy writes an array into a zip in buffered chunks) and removes them, so the numbers are the same
+bits the lists would have given.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+BLOCK = 4096  # rows per write: a write every ~40 s of a 100 Hz run, ~1 MB held per column at most
+
+
+class ColumnLog:
+    """Rows of named columns, written to ``path`` (None: counted, not kept). ``columns`` gives each column's row
+    shape (() for a scalar); its dtype is the one np.array gives its first block (float64 if it has no rows)."""
+
+    def __init__(self, path: str | Path | None, columns: dict[str, tuple[int, ...]]) -> None:
+        self.path = None if path is None else Path(path)
+        self.parts = None if self.path is None else self.path.with_name(self.path.name + ".parts")
+        if self.parts is not None:
+            shutil.rmtree(self.parts, ignore_errors=True)  # a killed writer's blocks: not this run's rows
+            self.parts.mkdir(parents=True)
+        self.columns = tuple(columns)
+        self.shapes = dict(columns)
+        self.rows = 0
+        self._pending: dict[str, list] = {c: [] for c in columns}
+        self._layout: dict[str, np.dtype] = {}
+
+    def append(self, **values: object) -> None:
+        """One row: a value for every column (scalars or arrays of the column's shape)."""
+        for c in self.columns:
+            self._pending[c].append(values[c])
+        self.rows += 1
+        if len(self._pending[self.columns[0]]) >= BLOCK:
+            self._spill()
+
+    def _spill(self) -> None:
+        if self.parts is None:
+            self._pending = {c: [] for c in self.columns}
+            return
+        for c in self.columns:
+            block = np.array(self._pending[c])  # the dtype np.array gives the whole column's list
+            if block.shape[1:] != self.shapes[c]:
+                raise ValueError(f"column {c} holds rows of shape {block.shape[1:]}, not {self.shapes[c]}")
+            self._layout.setdefault(c, block.dtype)
+            with open(self.parts / f"{c}.bin", "ab") as fh:
+                block.astype(self._layout[c], copy=False).tofile(fh)
+            self._pending[c] = []
+
+    def close(self) -> None:
+        """Write the .npz (an empty column for a log without rows) and remove the block files."""
+        if self._pending[self.columns[0]]:
+            self._spill()
+        if self.parts is None:
+            return
+        arrays = {}
+        for c in self.columns:
+            shape = (self.rows, *self.shapes[c])
+            arrays[c] = (np.memmap(self.parts / f"{c}.bin", dtype=self._layout[c], mode="r", shape=shape)
+                         if self.rows else np.zeros(shape))
+        np.savez(self.path, **arrays)
+        del arrays
+        shutil.rmtree(self.parts, ignore_errors=True)
