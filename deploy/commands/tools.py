@@ -63,7 +63,7 @@ def learn(args: argparse.Namespace) -> int:
 
 
 def bench(args: argparse.Namespace) -> int:
-    from deploy.analysis.bench import SECTIONS, markdown, render, run_bench
+    from deploy.analysis.bench import SECTION, SECTIONS, markdown, render, run_bench
 
     if args.render:
         try:
@@ -83,6 +83,9 @@ def bench(args: argparse.Namespace) -> int:
     unknown = [name for name in args.only or () if name not in SECTIONS]
     if unknown:
         raise ScenarioError(f"--only {unknown[0]} is no section; choose from {', '.join(SECTIONS)}")
+    long = [name for name in args.only or () if args.quick and not SECTION[name].in_quick]
+    if long:
+        raise ScenarioError(f"--only {long[0]} is not measured with --quick (it is long by nature); drop --quick")
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     try:
         report = run_bench(args.quick, tuple(s for s in SECTIONS if not args.only or s in args.only),

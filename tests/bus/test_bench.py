@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from deploy.analysis import bench
+from deploy.analysis.bench import soak
 from deploy.scenario import load_scenario
 from tests.conftest import ROOT, run_cli
 from tests.support import alive
@@ -142,3 +143,37 @@ def test_long_commands_show_a_live_line_on_a_terminal_and_nothing_when_piped():
     piped = run_cli("bench", "--quick", "--only", "vi", "--json")
     assert piped.returncode == 0 and piped.stderr == ""
     assert set(json.loads(piped.stdout)) >= {"machine", "vi"}
+
+
+def test_a_short_soak_judges_memory_recording_and_restarts_of_every_process(tmp_path, monkeypatch):
+    """The soak section on a 400 s flight at 10 Hz (~6 s): memory judged from 2 s in, every stream recorded."""
+    monkeypatch.setattr(soak, "SETTLED_S", 2.0)
+    monkeypatch.setattr(soak, "SAMPLE_S", 0.5)
+    r = soak.soak(replace(bench.FULL, soak_s=400.0), lambda _text: None, tmp_path)
+    assert r["simulated_s"] == 400.0 and r["steps"] == 4000 and r["docked"] is True  # at ~214 s, as at 100 Hz
+    assert {"plant", "estimator", "controller", "learner", "params", "recorder", "ground"} <= set(r["memory"])
+    assert all(g["departure"] >= 0 and g["max_mb"] >= g["at_settled_mb"] > 10 for g in r["memory"].values())
+    assert r["streams"]["truth"] == {"published": 4000, "recorded": 4000}
+    assert r["target_recorded"]["met"] and r["target_restarts"]["met"]
+
+
+def test_memory_growth_tells_a_flat_process_from_a_growing_one():
+    samples = [{"wall_s": t, "sim_t": 10 * t, "rss_mb": {"flat": 100.0 + (t % 2), "leak": 100.0 + 5 * t}}
+               for t in range(0, 10)]
+    growth = soak.memory_growth(samples, 3.0)
+    assert growth["flat"] == {"at_settled_mb": 101.0, "last_mb": 101.0, "max_mb": 101.0,
+                              "departure": pytest.approx(1 / 101)}
+    assert growth["leak"]["at_settled_mb"] == 115.0 and growth["leak"]["departure"] == pytest.approx(30 / 115)
+    assert soak.memory_growth(samples, 60.0) == {}  # nothing judged before the minute
+
+
+def test_recorded_against_published_sums_the_publishers_and_leaves_heartbeats_out():
+    summary = {"messages": {"plant": {"truth": 10, "events": 1}, "learner": {"events": 2}},
+               "recorded": {"truth": 9, "events": 3, "heartbeat/<service>": 40}}
+    assert soak.recorded_vs_published(summary) == {"events": {"published": 3, "recorded": 3},
+                                                   "truth": {"published": 10, "recorded": 9}}
+
+
+def test_the_soak_is_refused_with_quick():
+    proc = run_cli("bench", "--quick", "--only", "soak")
+    assert proc.returncode == 2 and "is not measured with --quick" in proc.stderr

@@ -16,6 +16,8 @@ Sections (the keys of ``--json``):
   synthetic plants; baseline: scipy's ARE at the same n.
 * ``truth_step_us``: a step of the nonlinear truth; baselines: the linear plant's step, and an adaptive DOP853
   on the same equations.
+* ``soak`` (not in ``--quick``): a 20,000 s lockstep flight over the bus with the recorder on; every process's
+  resident memory against its own level one minute in, recorded against published, restarts.
 * ``fidelity``: what learning bought on the nominal scenarios flown on the bus; baselines: gains designed with
   no model, with the nominal model, and identified from the learner's own window.
 
@@ -36,23 +38,26 @@ from deploy.analysis.bench.bus import LATENCY_MS, LOCKSTEP, SCALE_VEHICLES
 from deploy.analysis.bench.common import FULL, QUICK, Section, Sizes, machine
 from deploy.analysis.bench.fidelity import FIDELITY
 from deploy.analysis.bench.learning import LEARNER_VS_ARE, LEARNING_VS_NOISE, SCALE_LEARNER, VI
+from deploy.analysis.bench.soak import SOAK
 from deploy.analysis.bench.truth import TRUTH_STEP_US
 
 # every section, in the order they are measured and shown
 SECTION: dict[str, Section] = {s.name: s for s in (LEARNING_VS_NOISE, VI, LEARNER_VS_ARE, LATENCY_MS, LOCKSTEP,
-                                                   SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, FIDELITY)}
+                                                   SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SOAK, FIDELITY)}
 SECTIONS = tuple(SECTION)
 __all__ = ["FULL", "QUICK", "SECTION", "SECTIONS", "Sizes", "markdown", "plots", "render", "run_bench"]
 
 
 def run_bench(quick: bool, sections: tuple[str, ...] = SECTIONS, on_progress: Callable[[str], None] | None = None,
               runs_dir: Path | None = None, sizes: Sizes | None = None) -> dict[str, Any]:
-    """Every asked section, in order; the JSON ``adpdock bench --json`` prints. ``sizes`` overrides QUICK/FULL."""
+    """Every asked section, in order (with ``quick``, those that are in it); the JSON ``adpdock bench --json``
+    prints. ``sizes`` overrides QUICK/FULL."""
     sz = sizes or (QUICK if quick else FULL)
     say = on_progress or (lambda _text: None)
     report: dict[str, Any] = {"machine": machine(), "quick": quick, "sizes": asdict(sz)}
     with tempfile.TemporaryDirectory(prefix="adpdock-bench-") as tmp:
         folder = runs_dir or Path(tmp)
+        sections = tuple(name for name in sections if SECTION[name].in_quick or not quick)
         for i, name in enumerate(sections):
             def progress(text: str, i: int = i, name: str = name) -> None:
                 say(f"[{i + 1}/{len(sections)}] {name}: {text}")

@@ -30,6 +30,7 @@ class Section:
     measure: Callable[[Sizes, Say, Path], dict[str, Any]]
     table: Callable[[dict[str, Any]], tuple[str, list[str], list[str]]]
     plot: Callable[[dict[str, Any], Any], Any] | None = None
+    in_quick: bool = True  # measured by --quick too (the soak is not: it is long by nature)
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,8 @@ class Sizes:
     learner_q: tuple[int, ...]  # exosystem dimensions (n = 6)
     learner_nq: tuple[tuple[int, int], ...] = ()  # (n, q) pairs besides those
     fidelity_scenarios: tuple[str, ...] = ("docking",)  # flown on the bus for the fidelity section
+    soak_s: float = 20_000.0  # simulated seconds of the soak
+    soak_rate_hz: float = 10.0  # its sample rate (see deploy/analysis/bench/soak.py)
 
 
 FULL = Sizes(sigmas=(0.001, 0.003, 0.01, 0.03, 0.1), paper_cap=100_000, repeats=20, rates_hz=(50.0, 100.0, 200.0),
