@@ -228,9 +228,13 @@ def implicit_value_iteration(
             E[i, j] = E[j, i] = 1.0
             basis.append((E, *linear(E)))
     iu = np.triu_indices(n)
+    Hs = np.array([H for _E, H, _dK in basis])  # (b, n, n): the parts that do not depend on K, stacked
+    dKs = np.array([dK for _E, _H, dK in basis])  # (b, m, n)
 
     def jacobian(K: Array) -> Array:
-        return np.array([(H - dK.T @ R @ K - K.T @ R @ dK)[iu] for _E, H, dK in basis]).T
+        # every basis matrix at once: H − dKᵀRK − KᵀR dK, stacked (a Python loop over b matrices cost 0.2 ms)
+        J = Hs - (dKs.transpose(0, 2, 1) @ R) @ K - (K.T @ R) @ dKs
+        return J[:, iu[0], iu[1]].T
 
     def relative(G: Array, K: Array) -> float:
         return spectral_norm(G) / max(spectral_norm(Q + K.T @ R @ K), np.finfo(float).tiny)
@@ -243,6 +247,7 @@ def implicit_value_iteration(
     h = 0.5 * spectral_norm(P) / max(spectral_norm(G), np.finfo(float).tiny)
     # The step solves for the upper triangle of ΔP; the basis's E_ij carry both (i, j) and (j, i).
     to_matrix = np.array([E for E, _H, _dK in basis])
+    J: Array | None = None
     while True:
         if callback is not None:
             callback(evaluations, P, res)
@@ -254,7 +259,8 @@ def implicit_value_iteration(
             return ViResult(P, K, k, evaluations, 0, res, False,
                             f"linearly-implicit steps stopped at the cap of {max_evaluations} evaluations with "
                             f"|G(P)| = {res:.3g} |Q + KᵀRK|, above the threshold {threshold:g}", np.asarray(history))
-        J = jacobian(K)
+        if J is None:
+            J = jacobian(K)  # once per accepted step: a refused step shortens h at the same P
         dp = np.linalg.solve(np.eye(J.shape[0]) - h * J, h * G[iu])
         P_try = P + np.tensordot(dp, to_matrix, axes=1)
         P_try = 0.5 * (P_try + P_try.T)
@@ -268,6 +274,7 @@ def implicit_value_iteration(
             h *= IMPLICIT_SHRINK
             continue
         P, G, K, res = P_try, G_try, K_try, res_try
+        J = None
         k += 1
         history.append(res)
         h *= IMPLICIT_GROW

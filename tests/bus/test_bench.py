@@ -18,7 +18,8 @@ from tests.support import alive
 
 pytestmark = pytest.mark.xdist_group("bench")  # make test: one worker builds its module-scoped fixture once
 
-SMALL = replace(bench.QUICK, sigmas=(0.01,), paper_cap=2000, repeats=2, learner_n=(6,), learner_q=(2, 3))
+SMALL = replace(bench.QUICK, sigmas=(0.01,), paper_cap=2000, repeats=2, learner_n=(6,), learner_q=(2, 3),
+                learning_cap=5000)  # the smoothed states converge in ~110 evaluations, the filtered ones never
 
 
 @pytest.fixture(scope="module")

@@ -50,6 +50,7 @@ class Sizes:
     learner_q: tuple[int, ...]  # exosystem dimensions (n = 6)
     learner_nq: tuple[tuple[int, int], ...] = ()  # (n, q) pairs besides those
     fidelity_scenarios: tuple[str, ...] = ("docking",)  # flown on the bus for the fidelity section
+    learning_cap: int | None = None  # learning_vs_noise: VI evaluations allowed (None: the scenario's 100,000)
     soak_s: float = 20_000.0  # simulated seconds of the soak
     soak_rate_hz: float = 10.0  # its sample rate (see deploy/analysis/bench/soak.py)
 

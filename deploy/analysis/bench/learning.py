@@ -42,7 +42,9 @@ def learning_vs_noise(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
     rows = []
     for i, sigma in enumerate(sz.sigmas):
         say(f"σ = {sigma:g} ({i + 1}/{len(sz.sigmas)})")
-        s = derive(base, {"sensor.sigma": sigma})
+        # the filtered estimates never converge: they run VI to its cap, which a test may lower
+        s = derive(base, {"sensor.sigma": sigma, **({"learning.max_evaluations": sz.learning_cap}
+                                                   if sz.learning_cap else {})})
         r = fly_mission(s, duration_s=(k1 + 2) * s.dt)
         log = r["log"]
         cfg = service_configs(s, steps=k1 + 2).learner
