@@ -54,6 +54,7 @@ class EventCode(StrEnum):
     LEARNER_REFUSED = "learner_refused"  # a learning window gave no gains
     PLANT_CHANGE = "plant_change"  # the learner's value function no longer fits fresh data
     MODEL_MISMATCH = "model_mismatch"  # the estimator's innovations over a learning window fail their χ² test
+    SAFETY = "safety"  # the run-time assurance filter engaged or released
 
 
 MODES = tuple(m.name for m in Mode)  # names by value: scenario keys and ground tools speak these
@@ -138,6 +139,7 @@ class ThrustCommand(Message, frozen=True):
     t: Seconds
     u: Vec3  # length/s² per axis, already saturated
     mode: Annotated[int, msgspec.Meta(ge=0, le=3)]  # a Mode
+    intervened: bool = False  # the run-time assurance filter changed the controller's command
     schema: int = SCHEMA_VERSION
 
 
@@ -229,6 +231,7 @@ class ControllerTelemetry(Message, frozen=True):
     u: Vec3  # the command held over [t_k, t_k+1)
     mode: Annotated[int, msgspec.Meta(ge=0, le=3)]
     gains_version: Annotated[int, msgspec.Meta(ge=0)]  # 0 while no gains are held
+    interventions: Annotated[int, msgspec.Meta(ge=0)] = 0  # commands the run-time assurance filter changed so far
     schema: int = SCHEMA_VERSION
 
 

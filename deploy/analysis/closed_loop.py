@@ -42,6 +42,7 @@ from numerics.metrics import max_abs, relative_error
 from services.controller.spec import build as build_controller
 from services.estimator.spec import build_stream
 from services.learner.windows import WindowLearner
+from services.safety.core import margins
 from sim_bridge.faults import WorldFault
 from sim_bridge.oracle import Optimum, gain_cost, optimum
 from sim_bridge.plant.spec import build as build_plant
@@ -60,12 +61,13 @@ class MissionLog:
     u: list[Array] = field(default_factory=list)
     u_applied: list[Array] = field(default_factory=list)
     mode: list[int] = field(default_factory=list)
+    intervened: list[bool] = field(default_factory=list)  # the run-time assurance filter changed the command
     events: list[Event] = field(default_factory=list)  # stamped with the step at which they were said
     releases: list[GainSet] = field(default_factory=list)
 
     def arrays(self) -> dict[str, Array]:
         return {name: np.asarray(getattr(self, name))
-                for name in ("t", "x", "x_hat", "x_sigma", "v", "u", "u_applied", "mode")}
+                for name in ("t", "x", "x_hat", "x_sigma", "v", "u", "u_applied", "mode", "intervened")}
 
 
 UNKNOWN_SIGMA = 1e5  # σ at or above this is the estimator's "nothing known yet" (√1e12)
@@ -76,6 +78,22 @@ def within_3sigma(err: Array, sigma: Array) -> float | None:
     3σ: 99.7 % for a consistent filter. None when it never knew anything."""
     known = np.all(sigma < UNKNOWN_SIGMA, axis=1)
     return float(np.mean(np.abs(err[known]) <= 3.0 * sigma[known])) if known.any() else None
+
+
+def safety_report(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
+    """Each constraint the scenario declares, judged on the truth: its smallest margin, the steps that broke it and
+    when first; and how many steps flew on a command the run-time assurance filter changed."""
+    report: dict[str, Any] = {"enabled": s.safety.enabled,
+                              "intervened_steps": int(np.sum(log["intervened"])) if "intervened" in log else 0}
+    if not len(log["t"]):
+        return report
+    for name, m in margins(s.safety, log["x"], s.orbit.mean_motion).items():
+        judged = ~np.isnan(m)
+        broken = judged & (m < 0)
+        report[name] = {"min_margin": float(np.min(m[judged])) if judged.any() else None,
+                        "violated_steps": int(broken.sum()),
+                        "first_violation_s": float(log["t"][np.argmax(broken)]) if broken.any() else None}
+    return report
 
 
 def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
@@ -112,7 +130,7 @@ def expectations_report(s: Scenario, record: dict[str, Array], docked_at_s: floa
                         facts: RunFacts) -> dict[str, Any]:
     """The scenario's faults and whether each expected response held (empty without [[expect]])."""
     outcomes = evaluate(s.expectations, s.faults, record, reference_F=s.F, thrust_limit=s.controller.thrust_limit,
-                        docked_at_s=docked_at_s, facts=facts)
+                        docked_at_s=docked_at_s, facts=facts, safety=s.safety, mean_motion=s.orbit.mean_motion)
     return {"faults": [f.kind for f in s.faults], "expectations": [o.as_json() for o in outcomes],
             "passed": all(o.passed for o in outcomes)}
 
@@ -203,17 +221,18 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     u_prev = np.zeros(3)
     command = np.zeros(3)
     mode = int(Mode.STANDBY)
+    intervened = False
 
     def take(source: str, out: Outputs) -> None:
         """What a core said: to the other core, as the bus would carry it, and into the log."""
-        nonlocal command, mode
+        nonlocal command, mode, intervened
         log.events += [Event(k=k, t=k * s.dt, source=source, severity=int(e.severity), text=e.text, code=e.code,
                              version=e.version) for e in out.events]
         for name, m in out.messages:
             if name == "estimate":
                 estimates.append(m)
             elif name == "cmd/thrust":
-                command, mode = np.array(m.u), m.mode
+                command, mode, intervened = np.array(m.u), m.mode, m.intervened
             elif name == "learner/request":
                 requests.append(m)
             elif name in ("gains", "learner/status"):
@@ -245,6 +264,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         applied = faults.actuate(t, command)
         log.u_applied.append(applied)
         log.mode.append(mode)
+        log.intervened.append(intervened)
         change_dynamics(plant, cfg.plant.dynamics_changes)
         plant.step(applied)
         u_prev = command
@@ -258,7 +278,8 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
                if s.learning.monitor_s > 0 else {}),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
             **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
-            **docking, **expectations_report(s, arrays, docking["docked_at_s"], facts),
+            **docking, "safety": safety_report(s, arrays),
+            **expectations_report(s, arrays, docking["docked_at_s"], facts),
             "estimator": {"within_3sigma": within_3sigma(arrays["x_hat"] - arrays["x"], arrays["x_sigma"])},
             "mode": Mode(mode).name,
             "events": [f"[{e.source}] {e.text}" for e in log.events], "sim_s": steps * s.dt, "log": arrays}

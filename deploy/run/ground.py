@@ -23,6 +23,7 @@ from deploy.analysis.closed_loop import (
     relearn_report,
     relearn_times,
     release_gains,
+    safety_report,
     truth_report,
     within_3sigma,
 )
@@ -186,6 +187,7 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
         **({"nonlinear": truth_report(s, K, L)} if s.plant.truth == "nonlinear" else {}),
         "reference": {"K": best.K.tolist(), "L": best.L.tolist()},
         **docking,
+        "safety": safety_report(s, record),
         "estimator": {"within_3sigma": _within_3sigma(run_dir, record)},
         **expectations_report(s, record, docking["docked_at_s"], facts),
         "restarts": restarts,  # service -> [{at_s (simulated), reason, pid}]

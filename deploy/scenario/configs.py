@@ -97,7 +97,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         dt=s.dt, hold=s.learning.samples_per_command, q=model.E.shape[0], limits=s.controller,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),
         exploration_frequencies=eta.frequencies.tolist(), exploration_phases=eta.phases.tolist(),
-        barrier_k=k1, lockstep=not realtime, relearn_window_s=s.learning.relearn_duration_s)
+        barrier_k=k1, lockstep=not realtime, relearn_window_s=s.learning.relearn_duration_s, safety=s.safety,
+        mean_motion=s.orbit.mean_motion)
     lrn = s.learning
     learner = LearnerConfig(
         dt=s.dt, hold=lrn.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),

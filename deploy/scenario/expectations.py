@@ -19,6 +19,7 @@ from msgspec import Meta
 from bus_schema.messages import MODES
 from deploy.run.process_faults import RESTARTABLE
 from numerics.kron import Array
+from services.safety.core import CONSTRAINTS, SafetyLimits, margins
 
 Mode = Literal[MODES]
 NonNegative = Annotated[float, Meta(ge=0)]
@@ -56,6 +57,8 @@ class Judged:
     thrust_limit: float
     docked_at_s: float | None
     facts: RunFacts
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
+    mean_motion: float = 0.0
 
     @property
     def end_t(self) -> float:
@@ -215,16 +218,49 @@ class RejectionsCounted(Expectation, tag="rejections_counted"):
         return Outcome(self.name, garbled > 0 and bool(takers) and all(n == garbled for n in takers.values()), seen)
 
 
+class ConstraintNeverViolated(Expectation, tag="constraint_never_violated"):
+    """The [safety] ``constraint`` (keep_out, corridor, speed, passive_safety) held at every step, judged on the
+    truth (the plant's record), whether or not the filter enforced it."""
+
+    constraint: Literal[CONSTRAINTS]
+
+    def judge(self, run: Judged) -> Outcome:
+        m = margins(run.safety, run.record["x"], run.mean_motion).get(self.constraint)
+        if m is None:
+            return Outcome(self.name, False, f"the scenario's [safety] declares no {self.constraint} constraint")
+        judged = ~np.isnan(m)
+        if not judged.any():
+            return Outcome(self.name, True, f"{self.constraint} never applied (outside its range throughout)")
+        broken = judged & (m < 0)
+        t = run.record["t"]
+        seen = (f"violated at {int(broken.sum())} steps, first at t = {float(t[np.argmax(broken)]):.2f} s "
+                f"(margin down to {float(m[judged].min()):.4g})" if broken.any()
+                else f"held; smallest margin {float(m[judged].min()):.4g}")
+        return Outcome(self.name, not broken.any(), seen)
+
+
+class InterventionsBelow(Expectation, tag="interventions_below"):
+    """The run-time assurance filter changed fewer than ``count`` commands (steps of the record)."""
+
+    count: Annotated[int, Meta(ge=1)]
+
+    def judge(self, run: Judged) -> Outcome:
+        flags = run.record.get("intervened")
+        n = 0 if flags is None else int(np.sum(flags))
+        return Outcome(self.name, n < self.count, f"{n} steps flown on a changed command")
+
+
 KINDS: dict[str, type[Expectation]] = {c.__struct_config__.tag: c for c in (
     ModeWithin, ModeNever, TrackingErrorBelow, ThrustWithin, Docked, DeadlinesMet, Restarted, EventSeen,
-    RejectionsCounted)}
+    RejectionsCounted, ConstraintNeverViolated, InterventionsBelow)}
 EXPECTATIONS = tuple(KINDS)
 
 
 def evaluate(expectations: tuple[Expectation, ...], faults: tuple[Any, ...], record: dict[str, Array],
-             *, reference_F: Array, thrust_limit: float, docked_at_s: float | None, facts: RunFacts) -> list[Outcome]:
+             *, reference_F: Array, thrust_limit: float, docked_at_s: float | None, facts: RunFacts,
+             safety: SafetyLimits | None = None, mean_motion: float = 0.0) -> list[Outcome]:
     """Each expectation judged on the record, so that a failure says which and by how much."""
-    run = Judged(record, faults, reference_F, thrust_limit, docked_at_s, facts)
+    run = Judged(record, faults, reference_F, thrust_limit, docked_at_s, facts, safety or SafetyLimits(), mean_motion)
     return [e.judge(run) for e in expectations]
 
 

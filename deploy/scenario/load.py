@@ -33,6 +33,7 @@ from services.estimator.core import disturbance_model
 from services.estimator.spec import EstimatorSettings
 from services.learner.spec import LearningSettings
 from services.mavlink_bridge.spec import MavlinkSettings
+from services.safety.core import SafetyLimits
 from sim_bridge.faults import DYNAMICS_FAULTS
 from sim_bridge.model import (
     ModelError,
@@ -63,6 +64,7 @@ class Scenario:
     sensor: SensorSettings
     estimator: EstimatorSettings
     controller: ControllerLimits
+    safety: SafetyLimits
     units: Units
     mavlink: MavlinkSettings
     run: Run
@@ -299,6 +301,8 @@ def _array(section: str, struct: Any, name: str) -> Array:
 
 def _check_across_sections(s: Scenario) -> None:
     lrn = s.learning
+    if (why := s.safety.check()) is not None:
+        raise ScenarioError(why)
     low, high = s.exploration.band_rad_s
     if not 0.0 < low < high:
         raise ScenarioError(f"exploration.band_rad_s = {[low, high]} must be [low, high] with 0 < low < high")

@@ -19,6 +19,7 @@ from services.controller.core import ControllerLimits
 from services.estimator.spec import EstimatorSettings
 from services.learner.spec import LearningSettings
 from services.mavlink_bridge.spec import MavlinkSettings
+from services.safety.core import SafetyLimits
 from sim_bridge.plant.spec import PlantSettings, SensorSettings
 
 MATRIX = {"kind": "matrix"}  # its shape depends on q: read by the scenario, which knows it
@@ -88,8 +89,8 @@ class Success(Section):
 SECTIONS: dict[str, type] = {
     "orbit": Orbit, "exosystem": Exosystem, "model": Model, "plant": PlantSettings, "cost": Cost,
     "exploration": ExplorationSettings, "learning": LearningSettings, "sensor": SensorSettings,
-    "estimator": EstimatorSettings, "controller": ControllerLimits, "units": Units, "mavlink": MavlinkSettings,
-    "run": Run, "success": Success,
+    "estimator": EstimatorSettings, "controller": ControllerLimits, "safety": SafetyLimits, "units": Units,
+    "mavlink": MavlinkSettings, "run": Run, "success": Success,
 }
 TOP_LEVEL = {
     "description": "one line saying what the scenario is for",

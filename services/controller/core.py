@@ -41,6 +41,7 @@ from bus_schema.messages import (
     ThrustCommand,
 )
 from numerics.kron import Array
+from services.safety.core import SafetyFilter
 
 __all__ = ["Controller", "ControllerLimits", "Gains", "Mode", "ModeMachine", "Timing",
            "validate_gains"]
@@ -110,8 +111,13 @@ def validate_gains(g: Gains, q: int, max_gain: float) -> str | None:
 class ModeMachine:
     """Feed it one estimate (or None when none is fresh) per step; it returns the thrust command."""
 
-    def __init__(self, limits: ControllerLimits, K0: Array, exploration: Callable[[float], Array], q: int) -> None:
+    def __init__(self, limits: ControllerLimits, K0: Array, exploration: Callable[[float], Array], q: int,
+                 safety: SafetyFilter | None = None) -> None:
         self.limits = limits
+        self.safety = safety  # run-time assurance: every command with an estimate passes it (None: off)
+        self.interventions = 0  # commands the filter changed
+        self.assuring: tuple[str, ...] = ()  # the constraints it is keeping now (an episode: said when it starts/ends)
+        self.intervened = False  # whether the last command was changed by it
         self.K0 = np.asarray(K0, dtype=float)
         self.exploration = exploration
         self.q = q
@@ -212,8 +218,28 @@ class ModeMachine:
         if self.mode is not Mode.TRACK:
             self.transfer = None  # SAFE or exploring again: nothing left to fade
         u = np.clip(u, -self.limits.thrust_limit, self.limits.thrust_limit)
+        if self.safety is not None and x_hat is not None:
+            u = self._assure(t, x_hat, u, events)
         self.last_u = u
         return StepResult(u=u, mode=self.mode, events=events)
+
+    def _assure(self, t: float, x_hat: Array, u: Array, events: list[EventRecord]) -> Array:
+        """The command through the run-time assurance filter, in every mode (SAFE's zero thrust too: a free drift
+        may close on the chief). An episode of interventions is said when it starts and when it ends."""
+        assert self.safety is not None
+        out = self.safety.filter(x_hat, u, self.limits.thrust_limit)
+        self.intervened = out.intervened
+        self.interventions += out.intervened
+        if out.active and not self.assuring:
+            unkept = f"; beyond the thrust limit: {', '.join(out.unkept)}" if out.unkept else ""
+            events.append(EventRecord.warning(f"safety filter engaged at t = {t:.2f} s: {', '.join(out.active)} "
+                                              f"(command changed by {np.max(np.abs(out.u - u)):.3g}){unkept}",
+                                              EventCode.SAFETY))
+        elif self.assuring and not out.active:
+            events.append(EventRecord.info(f"safety filter released at t = {t:.2f} s "
+                                           f"({self.interventions} commands changed so far)", EventCode.SAFETY))
+        self.assuring = out.active
+        return out.u
 
     def _bumpless(self, t: float, u: Array) -> Array:
         """Bumpless transfer: at the first command of new gains, the difference to the last command (the old
@@ -450,7 +476,8 @@ class Controller:
             g = self.machine.gains
             out.messages.append(("telemetry", ControllerTelemetry(
                 k=k, t=est.t, x=est.x, sigma=np.sqrt(np.diag(P)).tolist(), v=exo.v, u=self.command.tolist(),
-                mode=int(self.machine.mode), gains_version=0 if g is None else g.version)))
+                mode=int(self.machine.mode), gains_version=0 if g is None else g.version,
+                interventions=self.machine.interventions)))
 
     def _drop_through(self, k: int) -> None:
         """Forget the inputs of step k and of every step before it: they have been acted on."""
@@ -461,7 +488,8 @@ class Controller:
         self.acted_k = max(self.acted_k, k)
         self.last_k, self.sim_t = k, t
         out.messages.append(("cmd/thrust", ThrustCommand(k=k, t=t, u=self.command.tolist(),
-                                                         mode=int(self.machine.mode))))
+                                                         mode=int(self.machine.mode),
+                                                         intervened=self.machine.intervened)))
 
     def _report(self, events: list[EventRecord], k: int, t: float, out: Outputs) -> None:
         out.events.extend(events)

@@ -10,6 +10,7 @@ from bus_schema.messages import Role
 from services.common.exploration import ExplorationSignal
 from services.common.params import Param
 from services.controller.core import Controller, ControllerLimits, ModeMachine, Timing
+from services.safety.core import SafetyFilter, SafetyLimits
 
 SERVICE = "controller"
 ROLE = Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
@@ -57,6 +58,8 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     relearn_window_s: float  # length of a window opened by an operator's re-learn
     barrier_timeout_s: float = 120.0
     gains_path: str = ""  # the learner's last release: a restarted controller flies it instead of exploring
+    safety: SafetyLimits = msgspec.field(default_factory=SafetyLimits)  # the run-time assurance filter's constraints
+    mean_motion: float = 0.0  # the nominal orbit's, which the filter predicts the drift with (as the estimator)
 
 
 def build(cfg: ControllerConfig) -> Controller:
@@ -65,4 +68,5 @@ def build(cfg: ControllerConfig) -> Controller:
     timing = Timing(dt=cfg.dt, hold=cfg.hold, barrier_k=cfg.barrier_k, lockstep=cfg.lockstep,
                     relearn_window_s=cfg.relearn_window_s, barrier_timeout_s=cfg.barrier_timeout_s,
                     telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)))
-    return Controller(ModeMachine(cfg.limits, np.array(cfg.K0), eta, cfg.q), timing, LIMIT_PARAMS)
+    safety = SafetyFilter(cfg.safety, cfg.mean_motion, cfg.dt * cfg.hold) if cfg.safety.enabled else None
+    return Controller(ModeMachine(cfg.limits, np.array(cfg.K0), eta, cfg.q, safety), timing, LIMIT_PARAMS)

@@ -49,10 +49,11 @@ def run(args) -> int:
 def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faults: WorldFaults,
         inbox: queue.Queue) -> int:
     # u: commanded; u_applied: what the (possibly faulty) thrusters delivered; mode: the controller's, per step;
+    # intervened: the controller's run-time assurance filter changed that command;
     # latency: wall seconds from publishing step k's measurement to holding its command (NaN: deadline missed)
     n, m, q = plant.n, plant.m, len(plant.v)
     record = ColumnLog(cfg.record_path or None, {"t": (), "x": (n,), "v": (q,), "u": (m,), "u_applied": (m,),
-                                                 "mode": (), "latency": ()})
+                                                 "mode": (), "intervened": (), "latency": ()})
     try:
         return _steps(node, cfg, plant, sensor, faults, inbox, record)
     finally:
@@ -63,7 +64,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
            inbox: queue.Queue, record: ColumnLog) -> int:
     C, F = plant.model.C, plant.model.F
     u = np.zeros(plant.m)
-    mode = 0
+    mode, intervened = 0, False
     misses = 0
     resent = 0
     start = time.monotonic()
@@ -111,9 +112,9 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
                 break
             # real time: nothing new came; hold the last command
         else:
-            u, mode = command
+            u, mode, intervened = command
         applied = faults.actuate(plant.t, u)
-        record.append(t=plant.t, x=x, v=v, u=u, u_applied=applied, mode=mode,
+        record.append(t=plant.t, x=x, v=v, u=u, u_applied=applied, mode=mode, intervened=intervened,
                       latency=time.perf_counter() - sent if on_time is not None else float("nan"))
         if cfg.realtime:
             wait = start + (k + 1) * cfg.dt - time.monotonic()
@@ -127,10 +128,14 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
     return 0
 
 
+Command = tuple[np.ndarray, int, bool]  # u, the controller's mode, whether its safety filter changed u
+
+
 def await_command(node: Node, inbox: queue.Queue, k: int,
-                  deadline: float) -> tuple[tuple[np.ndarray, int] | None, tuple[np.ndarray, int] | None]:
-    """The command stamped k with the controller's mode (None if the deadline passes first), and the newest
-    command for an earlier step that came in meanwhile (late; None if none did)."""
+                  deadline: float) -> tuple[Command | None, Command | None]:
+    """The command stamped k with the controller's mode and whether its safety filter changed it (None if the
+    deadline passes first), and the newest command for an earlier step that came in meanwhile (late; None if none
+    did)."""
     late = None
     while not node.stop.is_set():
         remaining = deadline - time.monotonic()
@@ -141,11 +146,11 @@ def await_command(node: Node, inbox: queue.Queue, k: int,
         except queue.Empty:
             continue
         if msg.k == k:
-            return (np.array(msg.u), msg.mode), late
+            return (np.array(msg.u), msg.mode, msg.intervened), late
         if msg.k > k:
             node.reject("cmd/thrust", f"command for future step {msg.k} while at step {k}")
         else:
-            late = np.array(msg.u), msg.mode
+            late = np.array(msg.u), msg.mode, msg.intervened
     return None, late
 
 

@@ -182,7 +182,7 @@ def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavprox
     positions = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
     assert positions and abs(positions[0].x - (-30.0)) < 1.0  # north = along-track: 30 m behind
     values = {m.name for m in got if m.get_type() == "NAMED_VALUE_FLOAT"}
-    assert {"trk_err", "thrust", "gains_ver", "lrn_evals", "lrn_resid"} <= values
+    assert {"trk_err", "thrust", "gains_ver", "rta_int", "lrn_evals", "lrn_resid"} <= values
 
     # The bridge's own .tlog holds what it sent, as many as it counted.
     sent = result["mavlink"]

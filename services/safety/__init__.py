@@ -1,0 +1,1 @@
+"""Run-time assurance: the safety constraints and the filter that keeps them (services/safety/core.py)."""

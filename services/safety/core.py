@@ -1,0 +1,218 @@
+"""Run-time assurance: the constraints that keep the deputy off the chief, and the filter every command passes.
+
+The chief's centre is the origin of the relative frame (x radial, y along-track, z cross-track); r and ṙ are the
+deputy's position and velocity, the first and last three states. The constraints (the scenario's [safety]):
+
+* **keep-out**: ‖r‖ ≥ ρ, a sphere about the chief;
+* **corridor**: inside the range r_c the deputy is inside the cone of half-angle θ about the docking axis a
+  (a unit vector from the chief's centre out through its port): r·a ≥ ‖r‖ cos θ;
+* **speed**: ‖ṙ‖ ≤ ν₀ + ν₁‖r‖, the speed limit that shrinks with range of Dunlap, Hibbard, Mote and Hobbs,
+  "Comparing Run Time Assurance Approaches for Safe Spacecraft Docking", IEEE Control Systems Letters 6, 2022
+  (ν₀ = 0.2 m/s, ν₁ = 4n̄ in 3-D; ν₁ = 2n̄ in their 2-D case);
+* **thrust**: |u_i| ≤ the controller's per-axis thrust limit;
+* **passive safety**: outside the corridor's range, the thrust-free drift from the state (the nominal CW
+  model) does not enter the keep-out sphere within a horizon. Judged and reported; the filter does not
+  enforce it (inside r_c, where a final approach is never passively safe, the corridor takes over).
+
+**The filter** (``SafetyFilter``) changes the desired command as little as possible, min ½‖u − u_d‖², subject
+to one control barrier function constraint per active constraint and the thrust box. Keep-out and corridor have
+relative degree two in u, so they enter as exponential CBFs, ḧ + (α₁+α₂)ḣ + α₁α₂h ≥ 0 (α₁ = α₂ = α, the
+``barrier_rate``); the speed limit has relative degree one, ḣ + αh ≥ 0. h's derivatives use the nominal CW
+drift for the mean motion the vehicle holds, as the estimator does (no J2, no unknown drag); the filter acts on
+the estimate, never the truth. Each CBF row has a slack, weighed 1e6 against the command's change: where the
+thrust box cannot keep a constraint the QP is still solved, keeps it as nearly as the thrusters allow, and the
+result says so (``unkept``).
+
+**Why quadprog** (Goldfarb–Idnani, dense, active set): the QP has three unknowns plus one slack per CBF row,
+and its matrix changes every step. Measured here on 2,000 random problems of this shape: quadprog 26 µs p50,
+85 µs p99; DAQP 34 / 76 µs; Clarabel 255 / 420 µs; OSQP 750 / 1,270 µs. The sparse solvers pay a new
+factorisation every step; the issue's target is 200 µs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Annotated
+
+import msgspec
+import numpy as np
+import quadprog
+from msgspec import Meta
+
+from numerics.kron import Array
+
+CONSTRAINTS = ("keep_out", "corridor", "speed", "passive_safety")
+SLACK_WEIGHT = 1e6  # a unit of slack (in h's units) against a unit of command change: keep the constraint first
+UNKEPT = 1e-9  # slack beyond this: the thrust box could not keep the constraint this step
+PASSIVE_SAMPLES = 50  # points of the drift checked over the horizon
+CORRIDOR_REACH = 1.5  # inside the cone the wall's barrier acts from this multiple of r_c inward
+
+
+class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scenario's [safety] section: the constraints, and whether the filter enforces them."""
+
+    enabled: Annotated[bool, Meta(description="the run-time assurance filter acts on every command")] = False
+    keep_out_radius: Annotated[float, Meta(ge=0, description="radius ρ of the keep-out sphere about the chief's "
+                                                             "centre, scenario length (0: none)")] = 0.0
+    docking_axis: Annotated[list[float], Meta(min_length=3, max_length=3,
+                                              description="direction from the chief's centre out through its "
+                                                          "port (normalised)")] = msgspec.field(
+        default_factory=lambda: [0.0, -1.0, 0.0])
+    corridor_half_angle_deg: Annotated[float, Meta(gt=0, lt=90, description="half-angle θ of the approach "
+                                                                            "cone, degrees")] = 20.0
+    corridor_range: Annotated[float, Meta(ge=0, description="inside this range the deputy must be inside the "
+                                                            "cone, scenario length (0: no corridor)")] = 0.0
+    speed_base: Annotated[float, Meta(ge=0, description="ν₀ of the speed limit ‖ṙ‖ ≤ ν₀ + ν₁‖r‖, scenario "
+                                                        "length/s (0 with ν₁ 0: no limit)")] = 0.0
+    speed_slope: Annotated[float, Meta(ge=0, description="ν₁ of the speed limit, 1/s")] = 0.0
+    passive_horizon_s: Annotated[float, Meta(ge=0, description="passive safety: the thrust-free drift may not "
+                                                               "enter the keep-out sphere within this long, s "
+                                                               "(0: not judged)")] = 0.0
+    barrier_rate: Annotated[float, Meta(gt=0, description="α of the barrier constraints, 1/s: how fast the "
+                                                          "filter lets a constraint's margin close")] = 0.1
+
+    @property
+    def axis(self) -> Array:
+        a = np.asarray(self.docking_axis, dtype=float)
+        return a / np.linalg.norm(a)
+
+    @property
+    def speeds(self) -> bool:
+        return self.speed_base > 0 or self.speed_slope > 0
+
+    def check(self) -> str | None:
+        """Why the section cannot be flown, or None (what msgspec's bounds cannot say)."""
+        if not np.all(np.isfinite(self.docking_axis)) or np.linalg.norm(self.docking_axis) == 0:
+            return "safety.docking_axis must be a non-zero direction"
+        if self.corridor_range and self.corridor_range <= self.keep_out_radius:
+            return "safety.corridor_range must exceed safety.keep_out_radius (the corridor leads into the sphere)"
+        return None
+
+
+def cw_drift(x: Array, n: float) -> Array:
+    """The nominal CW acceleration with no thrust at states x (..., 6)."""
+    r, v = x[..., :3], x[..., 3:]
+    return np.stack([3 * n * n * r[..., 0] + 2 * n * v[..., 1], -2 * n * v[..., 0], -n * n * r[..., 2]], axis=-1)
+
+
+def cw_transition(n: float, t: Array) -> Array:
+    """The CW state transition matrices Φ(t) (len(t), 6, 6): the thrust-free drift, x(t) = Φ(t) x(0)."""
+    s, c = np.sin(n * t), np.cos(n * t)
+    Phi = np.zeros((len(t), 6, 6))
+    Phi[:, 0, 0], Phi[:, 0, 3], Phi[:, 0, 4] = 4 - 3 * c, s / n, 2 * (1 - c) / n
+    Phi[:, 1, 0], Phi[:, 1, 1] = 6 * (s - n * t), 1
+    Phi[:, 1, 3], Phi[:, 1, 4] = -2 * (1 - c) / n, (4 * s - 3 * n * t) / n
+    Phi[:, 2, 2], Phi[:, 2, 5] = c, s / n
+    Phi[:, 3, 0], Phi[:, 3, 3], Phi[:, 3, 4] = 3 * n * s, c, 2 * s
+    Phi[:, 4, 0], Phi[:, 4, 1], Phi[:, 4, 3], Phi[:, 4, 4] = 6 * n * (c - 1), 0, -2 * s, 4 * c - 3
+    Phi[:, 5, 2], Phi[:, 5, 5] = -n * s, c
+    return Phi
+
+
+def margins(limits: SafetyLimits, x: Array, n: float) -> dict[str, Array]:
+    """Each constraint's margin at states x (N, 6), in its own units (< 0: violated; NaN where it does not
+    apply): keep-out ‖r‖ − ρ, corridor r·a − ‖r‖cos θ inside r_c, speed ν₀ + ν₁‖r‖ − ‖ṙ‖, passive safety the
+    closest the thrust-free drift comes over the horizon minus ρ, outside r_c."""
+    x = np.atleast_2d(x)
+    r, v = x[:, :3], x[:, 3:]
+    dist = np.linalg.norm(r, axis=1)
+    out: dict[str, Array] = {}
+    if limits.keep_out_radius > 0:
+        out["keep_out"] = dist - limits.keep_out_radius
+    if limits.corridor_range > 0:
+        cone = r @ limits.axis - dist * math.cos(math.radians(limits.corridor_half_angle_deg))
+        out["corridor"] = np.where(dist <= limits.corridor_range, cone, np.nan)
+    if limits.speeds:
+        out["speed"] = limits.speed_base + limits.speed_slope * dist - np.linalg.norm(v, axis=1)
+    if limits.passive_horizon_s > 0 and limits.keep_out_radius > 0:
+        t = np.linspace(0.0, limits.passive_horizon_s, PASSIVE_SAMPLES)
+        drift = np.einsum("tij,nj->nti", cw_transition(n, t), x)[:, :, :3]  # (N, samples, 3)
+        closest = np.linalg.norm(drift, axis=2).min(axis=1) - limits.keep_out_radius
+        outside = dist > max(limits.corridor_range, limits.keep_out_radius)
+        out["passive_safety"] = np.where(outside, closest, np.nan)
+    return out
+
+
+@dataclass(frozen=True)
+class Filtered:
+    """One command through the filter: what the thrusters get, the constraints the desired command would have
+    broken (empty: it passed unchanged), and those the thrust limits could not keep."""
+
+    u: Array
+    active: tuple[str, ...]
+    unkept: tuple[str, ...]
+
+    @property
+    def intervened(self) -> bool:
+        return bool(self.active)
+
+
+class SafetyFilter:
+    """The CBF quadratic program of the module docstring, for the vehicle's nominal mean motion ``n`` and a
+    command held ``hold_s`` seconds."""
+
+    def __init__(self, limits: SafetyLimits, n: float, hold_s: float) -> None:
+        self.limits, self.n, self.hold_s = limits, n, hold_s
+
+    def rows(self, x: Array, thrust_limit: float) -> list[tuple[str, Array, float]]:
+        """The barrier constraints at the estimate x as rows g·u ≥ b: (constraint, g, b). Each is tightened by
+        what one hold of full thrust can add between two commands (the barriers hold at the command steps)."""
+        lim, n, alpha = self.limits, self.n, self.limits.barrier_rate
+        dv = math.sqrt(3) * thrust_limit * self.hold_s  # speed one hold can add
+        margin = 0.5 * dv * self.hold_s + float(np.linalg.norm(x[3:])) * self.hold_s  # and distance
+        r, v = x[:3], x[3:]
+        a0 = cw_drift(x, n)  # the drift's acceleration: ṙ' = a0 + u
+        dist = float(np.linalg.norm(r))
+        out: list[tuple[str, Array, float]] = []
+        if dist == 0:
+            return out  # at the chief's centre no direction is defined; nothing the filter can do
+        rhat = r / dist
+        d_dist = float(rhat @ v)  # d‖r‖/dt
+        curv = (float(v @ v) - d_dist**2) / dist  # ‖r‖'' = rhat·r'' + curv
+        if lim.keep_out_radius > 0:
+            h, dh = dist - lim.keep_out_radius - margin, d_dist
+            # h'' = rhat·(a0 + u) + curv ≥ −2α h' − α² h
+            out.append(("keep_out", rhat, -(float(rhat @ a0) + curv + 2 * alpha * dh + alpha**2 * h)))
+        if lim.corridor_range > 0:
+            # The safe set is the union of the cone and the outside of the ball of radius r_c: outside the cone
+            # the barrier is the ball (the deputy slides along it to the cone, the one way in); inside the cone,
+            # near or within r_c, it is the cone's wall.
+            a, cos = lim.axis, math.cos(math.radians(lim.corridor_half_angle_deg))
+            h_cone = float(r @ a) - dist * cos
+            if h_cone < 0:
+                h = dist - lim.corridor_range - margin
+                out.append(("corridor", rhat, -(float(rhat @ a0) + curv + 2 * alpha * d_dist + alpha**2 * h)))
+            elif dist <= CORRIDOR_REACH * lim.corridor_range:
+                h, dh = h_cone - margin, float(v @ a) - cos * d_dist
+                g = a - cos * rhat  # h'' = g·(a0 + u) − cos·curv
+                out.append(("corridor", g, -(float(g @ a0) - cos * curv + 2 * alpha * dh + alpha**2 * h)))
+        if lim.speeds:
+            cap = max(0.0, lim.speed_base + lim.speed_slope * dist - dv)
+            h = cap**2 - float(v @ v)
+            # h' = 2 cap ν₁ ‖r‖' − 2 v·(a0 + u) ≥ −α h  ⇔  −2v·u ≥ −α h − 2 cap ν₁ ‖r‖' + 2 v·a0
+            out.append(("speed", -2 * v, -alpha * h - 2 * cap * lim.speed_slope * d_dist + 2 * float(v @ a0)))
+        return out
+
+    def filter(self, x: Array, u_desired: Array, thrust_limit: float) -> Filtered:
+        """The command nearest ``u_desired`` that keeps every barrier constraint within the thrust box."""
+        u_d = np.clip(np.asarray(u_desired, dtype=float), -thrust_limit, thrust_limit)
+        rows = self.rows(np.asarray(x, dtype=float), thrust_limit)
+        broken = [(name, g, b) for name, g, b in rows if g @ u_d < b]
+        if not broken:
+            return Filtered(u_d, (), ())  # the desired command keeps every constraint: nothing to solve
+        k = len(rows)
+        # unknowns z = (u, s): ½‖u − u_d‖² + ½ w‖s‖², s.t. g_i·u + s_i ≥ b_i, s ≥ 0, −limit ≤ u ≤ limit
+        H = np.diag(np.concatenate([np.ones(3), np.full(k, SLACK_WEIGHT)]))
+        a = np.concatenate([u_d, np.zeros(k)])
+        G = np.zeros((k, 3 + k))
+        for i, (_name, g, _b) in enumerate(rows):
+            G[i, :3], G[i, 3 + i] = g, 1.0
+        box = np.hstack([np.eye(3), np.zeros((3, k))])
+        C = np.vstack([G, np.hstack([np.zeros((k, 3)), np.eye(k)]), -box, box])
+        b = np.concatenate([[b for _name, _g, b in rows], np.zeros(k), np.full(3, -thrust_limit),
+                            np.full(3, -thrust_limit)])
+        z = quadprog.solve_qp(H, a, C.T, b)[0]
+        u = np.clip(z[:3], -thrust_limit, thrust_limit)  # the solver's last ulp outside the box
+        unkept = tuple(name for (name, _g, _b), s in zip(rows, z[3:], strict=True) if s > UNKEPT)
+        return Filtered(u, tuple(name for name, _g, _b in broken), unkept)

@@ -1,0 +1,45 @@
+"""Run-time assurance in flight (in-process, the same cores as the bus): docking-assured keeps every constraint it
+enforces and docks; the same flight without the filter breaks the speed limit, so the expectation can fail."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deploy.analysis.closed_loop import fly_mission
+from deploy.scenario import load_scenario
+from deploy.scenario.load import derive
+
+pytestmark = pytest.mark.xdist_group("safety")
+
+
+@pytest.fixture(scope="module")
+def flights():
+    s = load_scenario("docking-assured")
+    return fly_mission(s), fly_mission(derive(s, {"safety.enabled": False}))
+
+
+def test_with_the_filter_every_enforced_constraint_holds_on_the_truth_and_the_deputy_docks(flights):
+    on, _off = flights
+    assert on["passed"], [e for e in on["expectations"] if not e["passed"]]
+    for name in ("keep_out", "corridor", "speed"):
+        assert on["safety"][name]["violated_steps"] == 0 and on["safety"][name]["min_margin"] >= 0
+    assert on["safety"]["intervened_steps"] > 0 and on["log"]["intervened"].sum() == on["safety"]["intervened_steps"]
+    assert any("safety filter engaged" in e and "speed" in e for e in on["events"])
+
+
+def test_without_it_the_learned_approach_breaks_the_speed_limit(flights):
+    _on, off = flights
+    failed = {e["name"]: e["observed"] for e in off["expectations"] if not e["passed"]}
+    assert list(failed) == ["within the speed limit"] and "violated at" in failed["within the speed limit"]
+    assert off["safety"]["intervened_steps"] == 0 and not off["log"]["intervened"].any()
+
+
+def test_the_filter_leaves_the_learning_alone_and_costs_time_not_fuel(flights):
+    """It engages only once tracking begins (exploration stays inside every limit here), so both flights learn
+    the same gains; capping the speed makes the approach longer and, here, cheaper in delta-v."""
+    on, off = flights
+    assert on["K"] == off["K"] and on["L"] == off["L"]
+    first = int(np.argmax(on["log"]["intervened"]))
+    assert on["log"]["mode"][first] == 2  # TRACK
+    assert on["docked_at_s"] > off["docked_at_s"] and on["delta_v"] < off["delta_v"]

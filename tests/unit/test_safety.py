@@ -1,0 +1,125 @@
+"""Run-time assurance core: the constraints' margins, the CW drift they are judged on, and the filter that keeps
+the deputy off the chief where the desired command would not."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from services.safety.core import SafetyFilter, SafetyLimits, cw_drift, cw_transition, margins
+
+N = 0.0011314  # docking's mean motion, 1/s
+LIMITS = SafetyLimits(enabled=True, keep_out_radius=1.5, corridor_range=10.0, corridor_half_angle_deg=20.0,
+                      speed_base=0.2, speed_slope=4 * N, passive_horizon_s=600.0, barrier_rate=0.1)
+
+
+def cw_matrix(n: float) -> np.ndarray:
+    A = np.zeros((6, 6))
+    A[:3, 3:] = np.eye(3)
+    A[3:] = np.array([[3 * n * n, 0, 0, 0, 2 * n, 0], [0, 0, 0, -2 * n, 0, 0], [0, 0, -n * n, 0, 0, 0]])
+    return A
+
+
+def test_the_drift_is_the_cw_flow():
+    A = cw_matrix(N)
+    x = np.array([1.0, -30.0, 0.5, 0.01, 0.02, -0.01])
+    np.testing.assert_allclose(cw_drift(x, N), (A @ x)[3:], rtol=1e-14)
+    t = np.array([0.0, 10.0, 700.0, 5000.0])
+    for Phi, tk in zip(cw_transition(N, t), t, strict=True):
+        np.testing.assert_allclose(Phi, scipy.linalg.expm(A * tk), rtol=1e-9, atol=1e-12)
+
+
+def test_margins_say_which_constraint_a_state_breaks():
+    states = np.array([[0.0, -5.0, 0.0, 0.0, 0.0, 0.0],     # on the axis, at rest: every margin kept
+                       [0.0, -1.0, 0.0, 0.0, 0.0, 0.0],     # inside the keep-out sphere
+                       [4.0, -5.0, 0.0, 0.0, 0.0, 0.0],     # inside r_c, 39° off the axis
+                       [0.0, -5.0, 0.0, 0.0, 0.5, 0.0],     # 0.5 m/s where 0.22 is allowed
+                       [0.0, 0.0, -30.0, 0.0, 0.0, 0.2]])   # outside r_c, drifting cross-track into the chief
+    m = margins(LIMITS, states, N)
+    assert m["keep_out"][0] == 3.5 and m["keep_out"][1] == -0.5
+    assert m["corridor"][0] > 0 > m["corridor"][2] and np.isnan(m["corridor"][4])
+    assert m["speed"][3] == pytest.approx(0.2 + 4 * N * 5.0 - 0.5)
+    assert np.isnan(m["passive_safety"][0]) and m["passive_safety"][4] < 0  # inside r_c it is not judged
+
+
+def fly(limits: SafetyLimits | None, x0, u_desired, seconds: float, dt: float = 0.1) -> np.ndarray:
+    """The CW plant (exact discretisation of the drift, thrust held) from x0 under u_desired(x), filtered."""
+    A = cw_matrix(N)
+    M = scipy.linalg.expm(np.block([[A, np.vstack([np.zeros((3, 3)), np.eye(3)])], [np.zeros((3, 9))]]) * dt)
+    Ad, Bd = M[:6, :6], M[:6, 6:]
+    f = SafetyFilter(limits, N, dt) if limits else None
+    x, xs = np.array(x0, dtype=float), []
+    for _ in range(round(seconds / dt)):
+        u = u_desired(x)
+        if f is not None:
+            u = f.filter(x, u, 0.05).u
+        x = Ad @ x + Bd @ u
+        xs.append(x)
+    return np.array(xs)
+
+
+def test_a_command_that_keeps_every_constraint_passes_unchanged():
+    f = SafetyFilter(LIMITS, N, 0.02)
+    out = f.filter(np.array([0.0, -20.0, 0.0, 0.0, 0.01, 0.0]), np.array([0.001, 0.002, -0.003]), 0.05)
+    assert not out.intervened and out.u.tolist() == [0.001, 0.002, -0.003]
+
+
+def test_a_deputy_thrusting_at_the_chief_is_stopped_at_the_keep_out_sphere():
+    """Full thrust toward the chief from 30 m: without the filter it passes through the sphere; with it the
+    deputy stops outside, and the speed limit holds on the way."""
+    at_chief = lambda x: np.clip(-x[:3] * 10, -0.05, 0.05)  # noqa: E731 (a desired command aimed at the centre)
+    x0 = [0.0, -30.0, 0.0, 0.0, 0.0, 0.0]
+    free = margins(LIMITS, fly(None, x0, at_chief, 200.0), N)
+    held = margins(LIMITS, fly(LIMITS, x0, at_chief, 200.0), N)
+    assert free["keep_out"].min() < -1.0 and free["speed"].min() < -0.3
+    assert held["keep_out"].min() > 0 and held["speed"].min() > 0
+    assert np.nanmin(held["corridor"]) > 0  # it came in along the axis
+
+
+def test_a_deputy_that_cuts_the_corner_never_enters_the_corridor_s_range_outside_the_cone():
+    """A desired command that homes on the port from the side would enter r_c 60° off the axis; the filter holds
+    it at the ball of radius r_c instead. (It stays there: the min-norm filter keeps it safe, not on its way —
+    reaching the corridor's mouth is guidance's job, and docking's approach starts 2° off the axis.)"""
+    lim = SafetyLimits(enabled=True, keep_out_radius=1.5, corridor_range=10.0, corridor_half_angle_deg=20.0)
+    to_port = lambda x: np.clip(0.02 * (np.array([0.0, -2.0, 0.0]) - x[:3]) - 0.3 * x[3:], -0.05, 0.05)  # noqa: E731
+    x0 = [12.0, -6.0, 0.0, 0.0, 0.0, 0.0]
+    free = margins(lim, fly(None, x0, to_port, 400.0), N)["corridor"]
+    held = fly(lim, x0, to_port, 400.0)
+    assert np.nanmin(free) < -1.0
+    assert np.isnan(margins(lim, held, N)["corridor"]).all() and np.linalg.norm(held[:, :3], axis=1).min() > 10.0
+
+
+def test_where_the_thrusters_cannot_keep_a_constraint_the_filter_brakes_as_hard_as_it_can_and_says_so():
+    f = SafetyFilter(LIMITS, N, 0.02)
+    out = f.filter(np.array([0.0, -2.0, 0.0, 0.0, 1.0, 0.0]), np.zeros(3), 0.05)  # 1 m/s, 0.5 m from the sphere
+    assert "keep_out" in out.active and "keep_out" in out.unkept
+    assert out.u[1] == pytest.approx(-0.05)  # full braking away from the chief
+
+
+def judge(kind: dict, x: np.ndarray, intervened: np.ndarray | None = None):
+    from deploy.scenario.entries import expectations
+    from deploy.scenario.expectations import RunFacts, evaluate
+
+    record = {"t": 0.1 * np.arange(len(x)), "x": x, "u": np.zeros((len(x), 3)), "mode": np.zeros(len(x), int),
+              **({"intervened": intervened} if intervened is not None else {})}
+    (outcome,) = evaluate(expectations([{"name": "it", **kind}], ()), (), record, reference_F=np.zeros((3, 1)),
+                          thrust_limit=0.05, docked_at_s=None, facts=RunFacts(events=[]), safety=LIMITS,
+                          mean_motion=N)
+    return outcome
+
+
+def test_constraint_never_violated_is_judged_on_the_record_and_can_fail():
+    approach = np.array([[0.0, -y, 0.0, 0.0, 0.05, 0.0] for y in np.linspace(20.0, 2.0, 50)])
+    assert judge({"kind": "constraint_never_violated", "constraint": "keep_out"}, approach).passed
+    through = np.vstack([approach, [[0.0, -1.0, 0.0, 0.0, 0.05, 0.0]]])
+    bad = judge({"kind": "constraint_never_violated", "constraint": "keep_out"}, through)
+    assert not bad.passed and "violated at 1 steps, first at t = 5.00 s" in bad.observed
+    far = judge({"kind": "constraint_never_violated", "constraint": "corridor"}, approach[:1] * [1, 2, 1, 1, 1, 1])
+    assert far.passed and "never applied" in far.observed
+
+
+def test_interventions_below_counts_the_steps_flown_on_a_changed_command():
+    x = np.tile([0.0, -5.0, 0.0, 0.0, 0.0, 0.0], (4, 1))
+    assert judge({"kind": "interventions_below", "count": 3}, x, np.array([0, 1, 1, 0], bool)).passed
+    assert not judge({"kind": "interventions_below", "count": 2}, x, np.array([0, 1, 1, 0], bool)).passed
