@@ -90,12 +90,6 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return None
 
 
-def cw_drift(x: Array, n: float) -> Array:
-    """The nominal CW acceleration with no thrust at states x (..., 6)."""
-    r, v = x[..., :3], x[..., 3:]
-    return np.stack([3 * n * n * r[..., 0] + 2 * n * v[..., 1], -2 * n * v[..., 0], -n * n * r[..., 2]], axis=-1)
-
-
 def cw_transition(n: float, t: Array) -> Array:
     """The CW state transition matrices Φ(t) (len(t), 6, 6): the thrust-free drift, x(t) = Φ(t) x(0)."""
     s, c = np.sin(n * t), np.cos(n * t)
@@ -148,57 +142,71 @@ class Filtered:
         return bool(self.active)
 
 
+Vec = tuple[float, float, float]
+
+
+def _dot(a: Vec, b: Vec) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 class SafetyFilter:
     """The CBF quadratic program of the module docstring, for the vehicle's nominal mean motion ``n`` and a
     command held ``hold_s`` seconds."""
 
     def __init__(self, limits: SafetyLimits, n: float, hold_s: float) -> None:
         self.limits, self.n, self.hold_s = limits, n, hold_s
+        self.axis: Vec = tuple(float(c) for c in limits.axis)  # type: ignore[assignment]
+        self.cos = math.cos(math.radians(limits.corridor_half_angle_deg))
 
-    def rows(self, x: Array, thrust_limit: float) -> list[tuple[str, Array, float]]:
+    def rows(self, x: Array, thrust_limit: float) -> list[tuple[str, Vec, float]]:
         """The barrier constraints at the estimate x as rows g·u ≥ b: (constraint, g, b). Each is tightened by
-        what one hold of full thrust can add between two commands (the barriers hold at the command steps)."""
+        what one hold of full thrust can add between two commands (the barriers hold at the command steps).
+        Plain floats: on 3-vectors numpy's per-call overhead was most of the filter's time."""
         lim, n, alpha = self.limits, self.n, self.limits.barrier_rate
+        rx, ry, rz, vx, vy, vz = (float(c) for c in x[:6])
+        r, v = (rx, ry, rz), (vx, vy, vz)
+        a0 = (3 * n * n * rx + 2 * n * vy, -2 * n * vx, -n * n * rz)  # the drift's acceleration: r'' = a0 + u
+        speed2 = vx * vx + vy * vy + vz * vz
         dv = math.sqrt(3) * thrust_limit * self.hold_s  # speed one hold can add
-        margin = 0.5 * dv * self.hold_s + float(np.linalg.norm(x[3:])) * self.hold_s  # and distance
-        r, v = x[:3], x[3:]
-        a0 = cw_drift(x, n)  # the drift's acceleration: ṙ' = a0 + u
-        dist = float(np.linalg.norm(r))
-        out: list[tuple[str, Array, float]] = []
+        margin = 0.5 * dv * self.hold_s + math.sqrt(speed2) * self.hold_s  # and distance
+        dist = math.sqrt(rx * rx + ry * ry + rz * rz)
+        out: list[tuple[str, Vec, float]] = []
         if dist == 0:
             return out  # at the chief's centre no direction is defined; nothing the filter can do
-        rhat = r / dist
-        d_dist = float(rhat @ v)  # d‖r‖/dt
-        curv = (float(v @ v) - d_dist**2) / dist  # ‖r‖'' = rhat·r'' + curv
+        rhat = (rx / dist, ry / dist, rz / dist)
+        d_dist = _dot(rhat, v)  # d‖r‖/dt
+        curv = (speed2 - d_dist**2) / dist  # ‖r‖'' = rhat·r'' + curv
         if lim.keep_out_radius > 0:
-            h, dh = dist - lim.keep_out_radius - margin, d_dist
+            h = dist - lim.keep_out_radius - margin
             # h'' = rhat·(a0 + u) + curv ≥ −2α h' − α² h
-            out.append(("keep_out", rhat, -(float(rhat @ a0) + curv + 2 * alpha * dh + alpha**2 * h)))
+            out.append(("keep_out", rhat, -(_dot(rhat, a0) + curv + 2 * alpha * d_dist + alpha**2 * h)))
         if lim.corridor_range > 0:
             # The safe set is the union of the cone and the outside of the ball of radius r_c: outside the cone
             # the barrier is the ball (the deputy slides along it to the cone, the one way in); inside the cone,
             # near or within r_c, it is the cone's wall.
-            a, cos = lim.axis, math.cos(math.radians(lim.corridor_half_angle_deg))
-            h_cone = float(r @ a) - dist * cos
+            a, cos = self.axis, self.cos
+            h_cone = _dot(r, a) - dist * cos
             if h_cone < 0:
                 h = dist - lim.corridor_range - margin
-                out.append(("corridor", rhat, -(float(rhat @ a0) + curv + 2 * alpha * d_dist + alpha**2 * h)))
+                out.append(("corridor", rhat, -(_dot(rhat, a0) + curv + 2 * alpha * d_dist + alpha**2 * h)))
             elif dist <= CORRIDOR_REACH * lim.corridor_range:
-                h, dh = h_cone - margin, float(v @ a) - cos * d_dist
-                g = a - cos * rhat  # h'' = g·(a0 + u) − cos·curv
-                out.append(("corridor", g, -(float(g @ a0) - cos * curv + 2 * alpha * dh + alpha**2 * h)))
+                h, dh = h_cone - margin, _dot(v, a) - cos * d_dist
+                g = (a[0] - cos * rhat[0], a[1] - cos * rhat[1], a[2] - cos * rhat[2])  # h'' = g·(a0 + u) − cos·curv
+                out.append(("corridor", g, -(_dot(g, a0) - cos * curv + 2 * alpha * dh + alpha**2 * h)))
         if lim.speeds:
             cap = max(0.0, lim.speed_base + lim.speed_slope * dist - dv)
-            h = cap**2 - float(v @ v)
+            h = cap**2 - speed2
             # h' = 2 cap ν₁ ‖r‖' − 2 v·(a0 + u) ≥ −α h  ⇔  −2v·u ≥ −α h − 2 cap ν₁ ‖r‖' + 2 v·a0
-            out.append(("speed", -2 * v, -alpha * h - 2 * cap * lim.speed_slope * d_dist + 2 * float(v @ a0)))
+            out.append(("speed", (-2 * vx, -2 * vy, -2 * vz),
+                        -alpha * h - 2 * cap * lim.speed_slope * d_dist + 2 * _dot(v, a0)))
         return out
 
     def filter(self, x: Array, u_desired: Array, thrust_limit: float) -> Filtered:
         """The command nearest ``u_desired`` that keeps every barrier constraint within the thrust box."""
         u_d = np.clip(np.asarray(u_desired, dtype=float), -thrust_limit, thrust_limit)
-        rows = self.rows(np.asarray(x, dtype=float), thrust_limit)
-        broken = [(name, g, b) for name, g, b in rows if g @ u_d < b]
+        rows = self.rows(x, thrust_limit)
+        ud = tuple(float(c) for c in u_d)
+        broken = [(name, g, b) for name, g, b in rows if _dot(g, ud) < b]
         if not broken:
             return Filtered(u_d, (), ())  # the desired command keeps every constraint: nothing to solve
         k = len(rows)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from services.safety.core import SafetyFilter, SafetyLimits, cw_drift, cw_transition, margins
+from services.safety.core import SafetyFilter, SafetyLimits, cw_transition, margins
 
 N = 0.0011314  # docking's mean motion, 1/s
 LIMITS = SafetyLimits(enabled=True, keep_out_radius=1.5, corridor_range=10.0, corridor_half_angle_deg=20.0,
@@ -21,10 +21,8 @@ def cw_matrix(n: float) -> np.ndarray:
     return A
 
 
-def test_the_drift_is_the_cw_flow():
+def test_the_thrust_free_drift_is_the_cw_flow():
     A = cw_matrix(N)
-    x = np.array([1.0, -30.0, 0.5, 0.01, 0.02, -0.01])
-    np.testing.assert_allclose(cw_drift(x, N), (A @ x)[3:], rtol=1e-14)
     t = np.array([0.0, 10.0, 700.0, 5000.0])
     for Phi, tk in zip(cw_transition(N, t), t, strict=True):
         np.testing.assert_allclose(Phi, scipy.linalg.expm(A * tk), rtol=1e-9, atol=1e-12)

@@ -16,6 +16,8 @@ Sections (the keys of ``--json``):
   synthetic plants; baseline: scipy's ARE at the same n.
 * ``truth_step_us``: a step of the nonlinear truth; baselines: the linear plant's step, and an adaptive DOP853
   on the same equations.
+* ``safety``: run-time assurance's cost: the filter's time per command, lockstep speed with and without it,
+  docking time and delta-v with and without it, each constraint's margin on the truth.
 * ``soak`` (not in ``--quick``): a 20,000 s lockstep flight over the bus with the recorder on; every process's
   resident memory against its own level one minute in, recorded against published, restarts.
 * ``fidelity``: what learning bought on the nominal scenarios flown on the bus; baselines: gains designed with
@@ -38,12 +40,14 @@ from deploy.analysis.bench.bus import LATENCY_MS, LOCKSTEP, SCALE_VEHICLES
 from deploy.analysis.bench.common import FULL, QUICK, Section, Sizes, machine
 from deploy.analysis.bench.fidelity import FIDELITY
 from deploy.analysis.bench.learning import LEARNER_VS_ARE, LEARNING_VS_NOISE, SCALE_LEARNER, VI
+from deploy.analysis.bench.safety import SAFETY
 from deploy.analysis.bench.soak import SOAK
 from deploy.analysis.bench.truth import TRUTH_STEP_US
 
 # every section, in the order they are measured and shown
 SECTION: dict[str, Section] = {s.name: s for s in (LEARNING_VS_NOISE, VI, LEARNER_VS_ARE, LATENCY_MS, LOCKSTEP,
-                                                   SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SOAK, FIDELITY)}
+                                                   SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SAFETY, SOAK,
+                                                   FIDELITY)}
 SECTIONS = tuple(SECTION)
 __all__ = ["FULL", "QUICK", "SECTION", "SECTIONS", "Sizes", "markdown", "plots", "render", "run_bench"]
 
