@@ -76,6 +76,9 @@ class ControllerLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                                                         "once)")] = 0.0
 
 
+RELEASE_COMMANDS = 50  # commands passed unchanged before an episode of the safety filter is said to end
+
+
 @dataclass(frozen=True)
 class CommandOutcome:
     """An operator command's answer: accepted, denied (never in this state) or temporarily_rejected (not now)."""
@@ -118,6 +121,7 @@ class ModeMachine:
         self.interventions = 0  # commands the filter changed
         self.assuring: tuple[str, ...] = ()  # the constraints it is keeping now (an episode: said when it starts/ends)
         self.intervened = False  # whether the last command was changed by it
+        self.clean = 0  # commands in a row it passed unchanged
         self.K0 = np.asarray(K0, dtype=float)
         self.exploration = exploration
         self.q = q
@@ -225,20 +229,23 @@ class ModeMachine:
 
     def _assure(self, t: float, x_hat: Array, u: Array, events: list[EventRecord]) -> Array:
         """The command through the run-time assurance filter, in every mode (SAFE's zero thrust too: a free drift
-        may close on the chief). An episode of interventions is said when it starts and when it ends."""
+        may close on the chief). An episode of interventions is said when it starts and once RELEASE_COMMANDS
+        commands in a row have passed unchanged (a filter riding a limit would otherwise say so every step)."""
         assert self.safety is not None
         out = self.safety.filter(x_hat, u, self.limits.thrust_limit)
         self.intervened = out.intervened
         self.interventions += out.intervened
+        self.clean = 0 if out.intervened else self.clean + 1
         if out.active and not self.assuring:
             unkept = f"; beyond the thrust limit: {', '.join(out.unkept)}" if out.unkept else ""
             events.append(EventRecord.warning(f"safety filter engaged at t = {t:.2f} s: {', '.join(out.active)} "
                                               f"(command changed by {np.max(np.abs(out.u - u)):.3g}){unkept}",
                                               EventCode.SAFETY))
-        elif self.assuring and not out.active:
+            self.assuring = out.active
+        elif self.assuring and self.clean >= RELEASE_COMMANDS:
             events.append(EventRecord.info(f"safety filter released at t = {t:.2f} s "
                                            f"({self.interventions} commands changed so far)", EventCode.SAFETY))
-        self.assuring = out.active
+            self.assuring = ()
         return out.u
 
     def _bumpless(self, t: float, u: Array) -> Array:
