@@ -20,7 +20,7 @@ from services.safety import core as safety
 
 FILTER_P99_US = 200.0  # the targets: the filter's p99 per command, and lockstep speed within 10 %
 LOCKSTEP_LOSS = 0.10
-SCENARIOS = ("docking-assured",)  # flown with the filter and without it
+SCENARIOS = ("docking-assured", "exploration-near")  # flown with the filter and without it
 BUS_S = 200.0  # simulated seconds of each lockstep flight on the bus: the filter engages at ~131 s
 
 
