@@ -7,6 +7,9 @@ same fault, and in simulated time (the publisher's ``sim_t``), so a scenario dec
     message_delay    every message on ``key`` is sent ``delay_s`` + U(0, ``jitter_s``) wall seconds late
                      (jitter may reorder them)
     message_garbage  a ``fraction`` of the messages on ``key`` are sent as bytes that no decoder accepts
+    gains_corrupt    every gains release is sent with L times ``L_scale`` and K times ``K_scale``: well formed,
+                     finite, converged, so the controller's checks pass it (a release corrupted between the
+                     learner and the controller, or a learner wrong in a way it cannot see)
 
 Pure and seeded: the same seed, service and sequence of publishes give the same faults.
 """
@@ -21,7 +24,7 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from bus_schema.messages import STREAMS
+from bus_schema.messages import STREAMS, GainSet, decode, encode
 
 FAULTABLE = tuple(s for s in STREAMS if "<" not in s)  # a fault names one stream, not a family of them
 # A byte that msgpack never uses as a type tag: a payload starting with it can never decode as a message.
@@ -57,7 +60,17 @@ class MessageGarbage(BusFault, tag="message_garbage"):
     fraction: Annotated[float, Meta(ge=0, le=1)]
 
 
-AnyBusFault = MessageLoss | MessageDelay | MessageGarbage  # what a plan decodes
+class GainsCorrupt(BusFault, tag="gains_corrupt"):
+    key: Literal["gains"] = "gains"
+    L_scale: float = 1.0
+    K_scale: float = 1.0
+
+    def corrupt(self, payload: bytes) -> bytes:
+        g = decode(payload, GainSet, "gains")
+        return encode(msgspec.structs.replace(g, K=[self.K_scale * k for k in g.K], L=[self.L_scale * v for v in g.L]))
+
+
+AnyBusFault = MessageLoss | MessageDelay | MessageGarbage | GainsCorrupt  # what a plan decodes
 KINDS: dict[str, type[BusFault]] = {c.__struct_config__.tag: c for c in AnyBusFault.__args__}
 BUS_FAULTS = tuple(KINDS)
 
@@ -76,7 +89,7 @@ class Delivery:
 
     payload: bytes | None
     delay_s: float = 0.0
-    fault: str | None = None  # "lost", "delayed" or "garbled"
+    fault: str | None = None  # "lost", "delayed", "garbled" or "corrupted"
 
 
 class BusFaults:
@@ -97,6 +110,9 @@ class BusFaults:
             if f.kind == "message_garbage" and self.rng.uniform() < f.fraction:
                 payload = _NEVER_MSGPACK + self.rng.bytes(max(0, len(payload) - 1))
                 fault = "garbled"
+            elif isinstance(f, GainsCorrupt):
+                payload = f.corrupt(payload)
+                fault = "corrupted"
             elif f.kind == "message_delay":
                 delay += f.delay_s + f.jitter_s * self.rng.uniform()
                 fault = fault or "delayed"

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from bus_schema.faults import GainsCorrupt
 from bus_schema.messages import (
     CommandResult,
     Event,
@@ -32,6 +33,8 @@ from bus_schema.messages import (
     Outputs,
     RelearnRequest,
     StateEstimate,
+    decode,
+    encode,
 )
 from deploy.analysis.fidelity import fidelity
 from deploy.scenario import Scenario, changed_model
@@ -189,8 +192,9 @@ def relearn_report(s: Scenario, releases: list[tuple[int, Array, Array]], detect
 
 def needs_bus(s: Scenario) -> str | None:
     """The first fault the in-process run cannot fly: bus and process faults need the bus and its processes,
-    a clock stall real time. None if there is none."""
-    kinds = [f.kind for f in s.faults if not isinstance(f, WorldFault) or f.kind == "clock_stall"]
+    a clock stall real time. None if there is none. A gains_corrupt fault is a pure change of the release: the
+    in-process run applies it where the learner's gains reach the controller, as the learner's node does."""
+    kinds = [f.kind for f in s.faults if not isinstance(f, WorldFault | GainsCorrupt) or f.kind == "clock_stall"]
     return kinds[0] if kinds else None
 
 
@@ -218,6 +222,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
 
     learner = WindowLearner(cfg.learner, fetch=estimator.smoothed, ask_relearn=relearn)
     log = MissionLog()
+    corrupt = [f for f in s.faults if isinstance(f, GainsCorrupt)]
     u_prev = np.zeros(3)
     command = np.zeros(3)
     mode = int(Mode.STANDBY)
@@ -237,6 +242,9 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
                 requests.append(m)
             elif name in ("gains", "learner/status"):
                 if name == "gains":
+                    for f in corrupt:
+                        if f.at <= m.t and (f.duration is None or m.t < f.at + f.duration):
+                            m = decode(f.corrupt(encode(m)), GainSet, "gains")
                     log.releases.append(m)
                 take("controller", controller.on_message(name, m, 0.0))
 

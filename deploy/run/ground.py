@@ -35,6 +35,8 @@ from services.learner.spec import load_window
 from services.recorder.spec import recording_files
 from sim_bridge.oracle import optimum
 
+BUS_FATES = ("lost", "delayed", "garbled", "corrupted")  # what a bus fault did to a publish (Delivery.fault)
+
 
 @dataclass
 class Telemetry:
@@ -201,8 +203,8 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
         "duplicates": {name: c["duplicates"] for name, c in counts.items() if "duplicates" in c},
         "late": {name: c["late"] for name, c in counts.items() if "late" in c},
         # what the run's bus faults did to each service's publishes
-        "bus_faults": {name: {f: c[f] for f in ("lost", "delayed", "garbled") if f in c}
-                       for name, c in counts.items() if any(f in c for f in ("lost", "delayed", "garbled"))},
+        "bus_faults": {name: {f: c[f] for f in BUS_FATES if f in c}
+                       for name, c in counts.items() if any(f in c for f in BUS_FATES)},
         "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
         "recorded": counts.get("recorder", {}).get("recorded"),  # per stream, None without the recorder
         # a recorder killed mid-run loses at most what arrived within one flush interval

@@ -57,3 +57,4 @@ def test_exploring_at_the_thrust_limit_next_to_the_chief_stays_in_the_corridor_a
     assert explored.sum() > 1000
     for g in ("K", "L"):  # measured: K 3.65e-7 both, L 6.047e-5 against 6.049e-5
         assert on["relative_errors"][g] < 1.01 * off["relative_errors"][g]
+

@@ -121,3 +121,17 @@ def test_interventions_below_counts_the_steps_flown_on_a_changed_command():
     x = np.tile([0.0, -5.0, 0.0, 0.0, 0.0, 0.0], (4, 1))
     assert judge({"kind": "interventions_below", "count": 3}, x, np.array([0, 1, 1, 0], bool)).passed
     assert not judge({"kind": "interventions_below", "count": 2}, x, np.array([0, 1, 1, 0], bool)).passed
+
+
+def test_a_corrupt_gains_release_is_well_formed_and_scaled_only_while_the_fault_is_active():
+    from bus_schema.faults import BusFaultPlan, BusFaults, GainsCorrupt
+    from bus_schema.messages import GainSet, decode, encode
+
+    g = GainSet(k=1, t=130.0, version=1, K=[0.5] * 18, L=[-0.02, 0.1, 0.3], P=[1.0] * 36, q=1, rank=9,
+                rank_required=9, window_k0=0, window_k1=1, algorithm="vi", converged=True)
+    faults = BusFaults(BusFaultPlan(faults=[GainsCorrupt(at=100.0, duration=50.0, L_scale=0.5)]), "learner")
+    hit = faults.apply("gains", 130.0, encode(g))
+    out = decode(hit.payload, GainSet, "gains")
+    assert hit.fault == "corrupted" and out.L == [-0.01, 0.05, 0.15] and out.K == g.K and out.converged
+    assert faults.apply("gains", 160.0, encode(g)).payload == encode(g)  # over
+    assert faults.apply("estimate", 130.0, b"x").payload == b"x"  # its key only
