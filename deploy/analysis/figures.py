@@ -110,6 +110,11 @@ def figures(data: RunData) -> dict[str, tuple[str, Any]]:
     out["thrust"] = ("The commanded thrust per axis (and what the thrusters delivered, where a fault changed it).",
                      fig)
 
+    if s.safety.keep_out_radius > 0 or s.safety.corridor_range > 0 or s.safety.speeds:
+        out["safety"] = ("The run-time assurance constraints against the truth: the approach against the keep-out "
+                         "sphere and the corridor, and speed against range with its limit; red marks the steps "
+                         "flown on a command the safety filter changed.", safety_figure(plt, data, unit))
+
     fig, ax = plt.subplots(figsize=(8, 2.8))
     ax.step(t, data.mode, where="post")
     ax.set_yticks(range(len(MODES)), MODES)
@@ -148,3 +153,45 @@ def figures(data: RunData) -> dict[str, tuple[str, Any]]:
         if not f.get_layout_engine():
             f.tight_layout()
     return out
+
+
+def safety_figure(plt: Any, data: RunData, unit: str) -> Any:
+    """Left: the approach in the plane of the docking axis and the radial direction, with the keep-out circle and
+    the corridor's cone out to its range. Right: speed against range with the limit ν₀ + ν₁‖r‖. The steps flown
+    on a command the filter changed are marked on both."""
+    lim, x = data.scenario.safety, data.x
+    axis = lim.axis
+    radial = np.array([1.0, 0.0, 0.0]) - axis[0] * axis  # the radial direction, made orthogonal to the axis
+    radial = radial / np.linalg.norm(radial) if np.linalg.norm(radial) > 1e-9 else np.array([0.0, 0.0, 1.0])
+    along, across = x[:, :3] @ axis, x[:, :3] @ radial
+    dist, speed = np.linalg.norm(x[:, :3], axis=1), np.linalg.norm(x[:, 3:], axis=1)
+    changed = data.intervened if data.intervened is not None else np.zeros(len(x), bool)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.8))
+    left.plot(along, across, label="deputy (truth)")
+    if changed.any():
+        left.plot(along[changed], across[changed], "r.", markersize=2, label="command changed by the filter")
+    if lim.keep_out_radius > 0:
+        a = np.linspace(0, 2 * np.pi, 200)
+        left.fill(lim.keep_out_radius * np.cos(a), lim.keep_out_radius * np.sin(a), color="r", alpha=0.25,
+                  label="keep-out sphere")
+    if lim.corridor_range > 0:
+        th = np.radians(lim.corridor_half_angle_deg)
+        a = np.linspace(-th, th, 50)
+        left.fill(np.r_[0, lim.corridor_range * np.cos(a), 0], np.r_[0, lim.corridor_range * np.sin(a), 0],
+                  color="g", alpha=0.15, label="approach corridor")
+    left.set(xlabel=f"along the docking axis [{unit}]", ylabel=f"radial, across it [{unit}]",
+             title="Approach, keep-out sphere and corridor")
+    left.set_aspect("equal", adjustable="datalim")
+    left.grid(True, alpha=0.3)
+    left.legend(fontsize="small")
+    right.plot(dist, speed, label="deputy (truth)")
+    if changed.any():
+        right.plot(dist[changed], speed[changed], "r.", markersize=2, label="command changed by the filter")
+    if lim.speeds:
+        r = np.linspace(0, dist.max(), 100)
+        right.plot(r, lim.speed_base + lim.speed_slope * r, "k--", label="speed limit ν₀ + ν₁‖r‖")
+    right.set(xlabel=f"range ‖r‖ [{unit}]", ylabel=f"speed ‖ṙ‖ [{unit}/s]", title="Speed against range")
+    right.grid(True, alpha=0.3)
+    right.legend(fontsize="small")
+    fig.tight_layout()
+    return fig

@@ -59,6 +59,7 @@ class RunData:
     u: Array  # (N, 3) commanded thrust, held per step
     mode: Array  # (N,) index into MODES
     u_applied: Array | None = None  # (N, 3) what the thrusters delivered (run folder only)
+    intervened: Array | None = None  # (N,) the run-time assurance filter changed the command (None: not known)
     est_k: Array = field(default_factory=lambda: np.zeros(0, dtype=int))  # steps with an estimate
     est_x: Array = field(default_factory=lambda: np.zeros((0, 6)))
     est_sigma: Array = field(default_factory=lambda: np.zeros((0, 6)))  # √diag P
@@ -102,7 +103,8 @@ def load_run_dir(folder: Path) -> RunData:
     rec = np.load(folder / "record.npz")
     data = RunData(scenario=s, source=str(folder), t=rec["t"], x=rec["x"], v=rec["v"], u=rec["u"],
                    mode=rec["mode"] if "mode" in rec.files else np.zeros(len(rec["t"]), dtype=int),
-                   u_applied=rec["u_applied"] if "u_applied" in rec.files else None)
+                   u_applied=rec["u_applied"] if "u_applied" in rec.files else None,
+                   intervened=rec["intervened"].astype(bool) if "intervened" in rec.files else None)
     if (folder / "estimates.npz").is_file():
         est = np.load(folder / "estimates.npz")
         data.est_k, data.est_x, data.est_sigma = est["k"], est["x"], est["sigma"]
@@ -166,10 +168,13 @@ def load_recording(path: Path) -> RunData:
     commands = by_stream.get("cmd/thrust", {})
     u = _per_step(steps, commands, "u", 3, hold=True)
     mode = _per_step(steps, {k: {"mode": [c["mode"]]} for k, c in commands.items()}, "mode", 1, hold=True)[:, 0]
+    changed = _per_step(steps, {k: {"i": [float(c.get("intervened", False))]} for k, c in commands.items()}, "i", 1,
+                        hold=True)[:, 0]
     est = by_stream.get("estimate", {})
     est_k = np.array(sorted(k for k in est if k < len(steps)), dtype=int)
     data = RunData(scenario=s, source=str(path), t=steps * s.dt, x=x, v=v, u=u, mode=mode.astype(int),
-                   est_k=est_k, est_x=np.array([est[k]["x"] for k in est_k]).reshape(-1, 6),
+                   intervened=np.nan_to_num(changed) > 0, est_k=est_k,
+                   est_x=np.array([est[k]["x"] for k in est_k]).reshape(-1, 6),
                    est_sigma=np.sqrt(np.array([np.diag(np.reshape(est[k]["P"], (6, 6))) for k in est_k])
                                      ).reshape(-1, 6),
                    traces=traces, releases=[releases[v] for v in sorted(releases)], events=events)

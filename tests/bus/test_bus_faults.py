@@ -119,10 +119,11 @@ def _failed(r: dict) -> dict[str, str]:
 
 
 def test_negative_a_hang_shorter_than_the_heartbeat_limit_is_not_a_restart(tmp_path):
-    """SIGCONT after 0.5 s: the process was never replaced, and the expectation says so."""
+    """SIGCONT after 0.5 s: the process was never replaced, and the expectation says so. (At 15 s, not the
+    scenario's 180 s: whether a process is replaced does not depend on the phase of the flight; CI time.)"""
     s = _variant(tmp_path, "fault-service-hang",
-                 '[[faults]]\nkind = "service_hang"\nservice = "estimator"\nat = 180.0\nduration = 0.5\n')
-    r = run_mission(s, duration_s=190.0, runs_dir=tmp_path)
+                 '[[faults]]\nkind = "service_hang"\nservice = "estimator"\nat = 15.0\nduration = 0.5\n')
+    r = run_mission(s, duration_s=25.0, runs_dir=tmp_path)
     assert _failed(r)["the estimator restarted once"] == "estimator restarted 0 times"
 
 

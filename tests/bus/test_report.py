@@ -17,7 +17,8 @@ from tests.conftest import run_cli
 
 pytestmark = pytest.mark.xdist_group("docking_run")  # make test: one worker flies docking_run once
 
-FIGURES = {"vi_convergence", "positions", "y_against_x", "deputy_vs_chief", "thrust", "modes", "estimation_error"}
+FIGURES = {"vi_convergence", "positions", "y_against_x", "deputy_vs_chief", "thrust", "safety", "modes",
+           "estimation_error"}
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +32,7 @@ def both(docking_run):
 def test_the_recording_gives_the_run_folder_s_data_exactly(both):
     """An old run re-plotted from its recording alone shows what its folder shows: every step, bit for bit."""
     _, a, b = both
-    for name in ("t", "x", "v", "u", "mode", "est_k", "est_x", "est_sigma", "K", "L"):
+    for name in ("t", "x", "v", "u", "mode", "intervened", "est_k", "est_x", "est_sigma", "K", "L"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert len(a.x) == 30000 and len(a.est_k) == 30000  # every step truth and estimate, none lost
     assert [t.version for t in a.traces] == [t.version for t in b.traces] == [1]
