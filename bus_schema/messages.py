@@ -18,7 +18,8 @@ import msgspec
 SCHEMA_VERSION = 1
 
 # Every float on the bus is finite: the bounds reject NaN and ±inf during decoding.
-Finite = Annotated[float, msgspec.Meta(ge=-1e15, le=1e15)]
+FINITE_LIMIT = 1e15  # the largest magnitude any number on the bus may have: beyond it a message is invalid
+Finite = Annotated[float, msgspec.Meta(ge=-FINITE_LIMIT, le=FINITE_LIMIT)]
 Step = Annotated[int, msgspec.Meta(ge=0)]
 Seconds = Annotated[float, msgspec.Meta(ge=0.0, le=1e9)]
 Vec3 = Annotated[list[Finite], msgspec.Meta(min_length=3, max_length=3)]

@@ -19,6 +19,7 @@ answered; every other command is MAV_RESULT_UNSUPPORTED.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -166,7 +167,10 @@ class CommandAction:
 
 
 def interpret_command(command: int, param1: float, param2: float) -> CommandAction:
-    """The meaning of a COMMAND_LONG (see the module docstring for the mapping)."""
+    """The meaning of a COMMAND_LONG (see the module docstring for the mapping). A parameter that is not a finite
+    number is denied before it is read (int(NaN) raised, and ended the bridge)."""
+    if not (math.isfinite(param1) and math.isfinite(param2)):
+        return CommandAction("denied", reason="command parameters must be finite numbers")
     if command == mavlink.MAV_CMD_DO_SET_MODE:
         if not int(param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return CommandAction("denied", reason="set a custom mode: param1 = 1 (CUSTOM_MODE_ENABLED)")

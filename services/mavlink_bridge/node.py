@@ -32,6 +32,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from bus_schema.messages import (
+    FINITE_LIMIT,
     MODES,
     SEVERITIES,
     ControllerMode,
@@ -50,6 +51,7 @@ from services.mavlink_bridge.spec import ROLE, SERVICE, BridgeConfig
 HEALTH_STALE_S = 2.0  # a service whose heartbeat has not advanced for this long is unhealthy
 QUERY_TIMEOUT_S = 1.0
 MAX_EVENTS = 512  # events waiting for the link; beyond this the oldest are dropped and counted
+PARAM_SETS_PER_S = 20  # PARAM_SETs passed to the store per second at most (a ground tool sets a few at a time)
 
 
 def signing_key(passphrase: str) -> bytes:
@@ -131,6 +133,7 @@ class Bridge:
             raise ConfigError(f"cannot open the MAVLink link {cfg.url!r} or its passphrase file: {exc}") from None
         self.mav = self.link.mav
         self.counts: dict[str, int] = {}
+        self.set_tokens, self.set_refill, self.flood_said = float(PARAM_SETS_PER_S), time.monotonic(), 0.0
         self.tlog = open(cfg.tlog_path, "ab")  # noqa: SIM115  (closed in close())
         self.mav.set_send_callback(self.on_sent)
         if key is not None:
@@ -261,16 +264,32 @@ class Bridge:
             self.send_value(params, name)
 
     def set_param(self, name: str, value: float) -> None:
-        """PARAM_SET through the store; PARAM_VALUE with the value now held (the old one when refused)."""
+        """PARAM_SET through the store; PARAM_VALUE with the value now held (the old one when refused). At most
+        PARAM_SETS_PER_S reach the store (a token bucket): a flood is dropped, counted and said once a second,
+        so what the controller is told to change stays at a rate it can take."""
+        now = time.monotonic()
+        self.set_tokens = min(PARAM_SETS_PER_S, self.set_tokens + (now - self.set_refill) * PARAM_SETS_PER_S)
+        self.set_refill = now
+        if self.set_tokens < 1:
+            self.bump("param_rate_limited")
+            if now >= self.flood_said + 1.0:
+                self.flood_said = now
+                self.say("warning", f"PARAM_SET flood: more than {PARAM_SETS_PER_S} a second; "
+                                    f"{self.counts['param_rate_limited']} dropped so far")
+            return
+        self.set_tokens -= 1
         params = self.params()
+        # a value no message may carry is refused here: sent on, the store would drop the query as invalid and
+        # the bridge wait out the query's timeout (measured: 1 s a PARAM_SET of 3.4e38, the link stalled)
+        sendable = bool(np.isfinite(value)) and abs(value) <= FINITE_LIMIT
         try:
             result = self.node.query("params/set", ParamSet(name=name, value=value, source="mavlink"),
-                                     QUERY_TIMEOUT_S) if np.isfinite(value) else None
+                                     QUERY_TIMEOUT_S) if sendable else None
         except QueryRefusedError as exc:
             self.say("error", f"PARAM_SET {name}: parameter store unreachable ({exc})")
             return
         if result is None or not result.accepted:
-            reason = "value is not finite" if result is None else result.reason
+            reason = f"{value:g} is not a finite number within ±{FINITE_LIMIT:g}" if result is None else result.reason
             self.say("warning", f"PARAM_SET {name} refused: {reason}")
             self.bump("param_refused")
         if name in params:
@@ -283,6 +302,7 @@ class Bridge:
             result = mavlink.MAV_RESULT_ACCEPTED
         elif action.kind == "denied":
             result = mavlink.MAV_RESULT_DENIED
+            self.bump("command_denied")
             self.say("warning", f"command {msg.command} denied: {action.reason}")
         elif action.kind == "operator":
             try:

@@ -6,6 +6,8 @@ Every wait is on what the ground tool printed or received, with a deadline; ever
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import re
 import socket
@@ -360,3 +362,59 @@ def test_a_link_that_cannot_open_ends_the_bridge_with_one_line(tmp_path):
     last = bridge.log_path.read_text().strip().splitlines()[-1]
     assert last.startswith("mavlink_bridge: cannot open the MAVLink link 'udpout:no-such-host.invalid:14550'")
     assert "Traceback" not in bridge.log_path.read_text()
+
+
+def test_hostile_values_from_the_ground_are_refused_counted_and_leave_every_parameter_in_range(tmp_path):
+    """Well-formed MAVLink with hostile values: NaN, ±inf, huge and negative PARAM_SET values on every parameter,
+    odd and unknown param ids, COMMAND_LONG with NaN and inf parameters, unknown command ids, then a flood of
+    10,000 PARAM_SETs as fast as the socket takes them. The bridge keeps answering, every parameter stays in its
+    range, and what it refused or dropped is counted."""
+    port = free_udp_port()
+    ground = Ground(port)
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    cfgs = service_configs(load_scenario("docking"), steps=100, mavlink_url=f"udpout:127.0.0.1:{port}")
+    cfgs.mavlink_bridge.tlog_path = str(tmp_path / "bridge.tlog")
+    store = ServiceProcess("services.params", cfgs.params, tmp_path, hub)
+    bridge = ServiceProcess("services.mavlink_bridge", cfgs.mavlink_bridge, tmp_path, hub)
+    ranges = {name: (lo, hi) for name, _value, lo, hi in cfgs.params.params}
+    with Node("hub", "deputy", BusConfig(listen=(hub,)), quiet=True), store, bridge:
+        ground.expect("HEARTBEAT", timeout_s=30)
+        mav = ground.link.mav
+        sysid = cfgs.mavlink_bridge.settings.system_id
+
+        def params() -> dict:
+            mav.param_request_list_send(sysid, 1)
+            return {m.param_id: m.param_value for m in ground.drain("PARAM_VALUE")}
+
+        wait_until(lambda: len(params()) == len(ranges), 20, "the parameter list")
+        before = params()
+        hostile = [math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, -1.0, 0.0]
+        for name in ranges:
+            for value in hostile:
+                mav.param_set_send(sysid, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
+                time.sleep(0.06)  # pacing, not waiting: under the bridge's 20 PARAM_SETs a second
+        for odd in (b"", b"\xff\xfe\xfd", b"A" * 16, b"EXP_AMP\x00junk", b"NO_SUCH_PARAM"):
+            mav.param_set_send(sysid, 1, odd, 1.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        for p1, p2 in ((math.nan, 3.0), (1.0, math.nan), (math.inf, math.inf)):
+            mav.command_long_send(sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, p1, p2, 0, 0, 0, 0, 0)
+        mav.command_long_send(sysid, 1, 65000, 0, math.nan, 0, 0, 0, 0, 0, 0)  # no such command
+        for i in range(10_000):
+            mav.param_set_send(sysid, 1, b"EXP_AMP", 0.01 + 1e-6 * i, mavlink.MAV_PARAM_TYPE_REAL32)
+        acks = ground.drain("COMMAND_ACK", quiet_s=1.0)
+        assert len(acks) == 4 and all(a.result == mavlink.MAV_RESULT_DENIED for a in acks)  # NaN: not even read
+        after = params()  # still answering, and every value inside its range
+        assert set(after) == set(before)
+        for name, value in after.items():
+            lo, hi = ranges[name]
+            assert lo <= value <= hi, (name, value)
+    ground.link.close()
+    assert bridge.proc.returncode == 0 and store.proc.returncode == 0
+    counts = json.loads(re.findall(r'"mavlink": (\{[^}]*\})', bridge.log_path.read_text())[-1])
+    tlog = mavutil.mavlink_connection(str(tmp_path / "bridge.tlog"))  # what the bridge said (UDP may drop some)
+    said = []
+    while (m := tlog.recv_match(type="STATUSTEXT")) is not None:
+        said.append(m.text)
+    assert any(t.startswith("PARAM_SET flood: more than 20 a second") for t in said)
+    assert counts["command_denied"] == 4 and counts["param_rate_limited"] > 5000
+    # NaN, ±inf and ±3.4e38 at least, on every parameter: refused, or dropped if a loaded bridge read them in a burst
+    assert counts["param_refused"] + counts["param_rate_limited"] >= 5 * len(ranges) + 5000

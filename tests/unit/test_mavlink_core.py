@@ -3,6 +3,8 @@ mapping; and signing: a signed message parses with the key, not without it."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -131,3 +133,13 @@ def test_a_signed_message_parses_with_its_key_and_not_with_another():
     heartbeat = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
     assert wire(heartbeat, parse_key=key,
                 allow_unsigned=lambda _mav, i: i in core.UNSIGNED_ALLOWED).get_type() == "HEARTBEAT"
+
+
+@pytest.mark.parametrize("param1, param2", [(math.nan, 3.0), (1.0, math.nan), (math.inf, 3.0), (1.0, -math.inf),
+                                            (1e300, 3.0)])
+def test_a_command_with_a_parameter_that_is_no_finite_number_is_denied_not_read(param1, param2):
+    action = core.interpret_command(mavlink.MAV_CMD_DO_SET_MODE, param1, param2)
+    if math.isfinite(param1) and math.isfinite(param2):
+        assert action.kind in ("denied", "operator")  # huge but finite: read as an int, no mode of ours
+    else:
+        assert action.kind == "denied" and "finite" in action.reason
