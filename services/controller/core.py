@@ -9,8 +9,10 @@
 Operator commands: ``abort`` enters SAFE and holds it until ``resume`` (then healthy for recover_s hands
 back as above); ``relearn`` from TRACK explores again on the held gains until the learner's next gains.
 
-Every command is saturated per axis at the thrust limit. What must never happen: TRACK on gains that were
-not validated, a command beyond the limit, and leaving an operator's abort without a resume.
+Every command is saturated per axis at the thrust limit and, with run-time assurance on (the scenario's
+[safety]), passes the safety filter (services/safety/core.py) whenever an estimate is at hand, SAFE's zero
+thrust included. What must never happen: TRACK on gains that were not validated, a command beyond the limit,
+and leaving an operator's abort without a resume.
 """
 
 from __future__ import annotations
@@ -222,6 +224,7 @@ class ModeMachine:
         if self.mode is not Mode.TRACK:
             self.transfer = None  # SAFE or exploring again: nothing left to fade
         u = np.clip(u, -self.limits.thrust_limit, self.limits.thrust_limit)
+        self.intervened = False
         if self.safety is not None and x_hat is not None:
             u = self._assure(t, x_hat, u, events)
         self.last_u = u
