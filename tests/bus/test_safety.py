@@ -1,5 +1,6 @@
 """Run-time assurance on the bus: the controller process filters every command as the in-process cores do, bit
-for bit, and says so on the bus (the command's flag, the telemetry's count, the events)."""
+for bit, and says so on the bus (the command's flag, the events); a corrupt gains release made by the learner's
+node is the one the in-process run makes where the release reaches the controller."""
 
 from __future__ import annotations
 
@@ -13,9 +14,9 @@ from deploy.scenario import load_scenario
 from tests.support import alive
 
 
-def test_the_assured_flight_on_the_bus_is_the_in_process_one_bit_for_bit(tmp_path):
-    """150 s: the filter engages at ~131 s, once tracking begins."""
-    s = load_scenario("docking-assured")
+def test_the_assured_flight_with_a_corrupt_release_on_the_bus_is_the_in_process_one_bit_for_bit(tmp_path):
+    """fault-gains-corrupt for 150 s: the release (L halved) at ~130 s, the filter engaged from ~131 s."""
+    s = load_scenario("fault-gains-corrupt")
     r = run_mission(s, duration_s=150.0, runs_dir=tmp_path)
     baseline = fly_mission(s, duration_s=150.0)
     record = np.load(Path(r["run_dir"]) / "record.npz")
@@ -23,5 +24,6 @@ def test_the_assured_flight_on_the_bus_is_the_in_process_one_bit_for_bit(tmp_pat
     np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
     np.testing.assert_array_equal(record["intervened"], baseline["log"]["intervened"])
     assert r["safety"] == baseline["safety"] and r["safety"]["intervened_steps"] > 0
+    assert r["bus_faults"] == {"learner": {"corrupted": {"gains": 1}}} and r["L"] == baseline["L"]
     assert any("[controller] safety filter engaged" in e for e in r["events"])
     assert not [pid for pid in r["pids"].values() if alive(pid)]
