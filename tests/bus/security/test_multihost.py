@@ -34,7 +34,8 @@ REASON = _namespaces_permitted()
 def test_the_namespaced_run_docks_with_the_local_runs_gains(tmp_path):
     s = load_scenario("docking")
     keys = init(tmp_path / "keys", tls=True)
-    thread, r = fly(s, runs_dir=tmp_path, secure=keys, netns=True)
+    # 240 s: docked at ~214.5 s plus the 10 s dwell; the scenario's last 60 s would check nothing more (CI time)
+    thread, r = fly(s, duration_s=240.0, runs_dir=tmp_path, secure=keys, netns=True)
     ours = os.stat("/proc/self/ns/net").st_ino
     services = {"plant", "params", "estimator", "controller", "learner"}
 
@@ -56,7 +57,7 @@ def test_the_namespaced_run_docks_with_the_local_runs_gains(tmp_path):
     endpoints = {json.loads((Path(r["run_dir"]) / "zenoh" / f"{n}.json5").read_text())["connect"]["endpoints"][0]
                  for n in services}
     assert len(endpoints) == len(services) and all(e.startswith("tls/10.77.") for e in endpoints)
-    local = fly_mission(s)
+    local = fly_mission(s, duration_s=240.0)
     assert r["K"] == local["K"] and r["L"] == local["L"] and r["docked_at_s"] == local["docked_at_s"]
     assert not [pid for pid in r["pids"].values() if alive(pid)]
     left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=False).stdout
