@@ -160,6 +160,17 @@ def check_passphrase_file(path: str, url: str | None) -> None:
         raise ScenarioError(f"--mavlink-passphrase-file {path} is empty; write the signing passphrase in it")
 
 
+def safety_line(safety: dict | None) -> str:
+    """The declared [safety] constraints as the run met them on the truth, in one line ("" if none declared)."""
+    judged = {name: v for name, v in (safety or {}).items() if isinstance(v, dict)}
+    if not judged:
+        return ""
+    said = [f"{name} broken at {v['violated_steps']} steps from t = {v['first_violation_s']:.1f} s"
+            if v["violated_steps"] else f"{name} held" for name, v in judged.items()]
+    return (f"safety (filter {'on' if safety['enabled'] else 'off'}): {', '.join(said)}; "
+            f"{safety['intervened_steps']} steps flown on a changed command")
+
+
 def print_run_summary(r: dict) -> None:
     print(f"adpdock run {r['scenario']}: {r['sim_s']:g} s simulated in {r['wall_s']:.1f} s wall "
           f"(start-up {r['startup_s']:.1f} s), final mode {r['mode']}")
@@ -171,6 +182,8 @@ def print_run_summary(r: dict) -> None:
     docked = f"docked at t = {r['docked_at_s']:.1f} s" if r["docked"] else "NOT docked"
     print(f"  {docked}; final tracking error {r['final_tracking_error']:.4g}, relative speed "
           f"{r['final_relative_speed']:.3g}, delta-v {r['delta_v']:.4g}")
+    if safety_line(r.get("safety")):
+        print(f"  {safety_line(r['safety'])}")
     for name in r["messages"]:
         bad = sum(r["invalid"][name].values())
         print(f"  {name:<14} pid {r['pids'][name]:<7} published {sum(r['messages'][name].values()):>7}, "

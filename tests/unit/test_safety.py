@@ -135,3 +135,14 @@ def test_a_corrupt_gains_release_is_well_formed_and_scaled_only_while_the_fault_
     assert hit.fault == "corrupted" and out.L == [-0.01, 0.05, 0.15] and out.K == g.K and out.converged
     assert faults.apply("gains", 160.0, encode(g)).payload == encode(g)  # over
     assert faults.apply("estimate", 130.0, b"x").payload == b"x"  # its key only
+
+
+def test_the_run_summary_says_each_declared_constraint_in_one_line():
+    from deploy.commands.flight import safety_line
+
+    report = {"enabled": False, "intervened_steps": 0,
+              "keep_out": {"min_margin": 0.42, "violated_steps": 0, "first_violation_s": None},
+              "speed": {"min_margin": -0.58, "violated_steps": 3703, "first_violation_s": 134.43}}
+    assert safety_line(report) == ("safety (filter off): keep_out held, speed broken at 3703 steps from t = 134.4 s; "
+                                   "0 steps flown on a changed command")
+    assert safety_line({"enabled": False, "intervened_steps": 0}) == ""  # nothing declared: nothing said
