@@ -4,9 +4,8 @@ The plant's record and the ground's estimates gain one row a step. Kept as Pytho
 run: ~0.7 kB a step in the plant (six small arrays and two floats) and ~1.6 kB in the ground (a whole estimate
 with its covariance), by the objects' sizes, so 130 and 320 MB over a soak's 200,000 steps (estimated, not
 measured). Here rows gather in one block per column and each full block is appended to a raw file beside the
-target. ``close`` writes the .npz from those files through
-memory maps (numpy writes an array into a zip in buffered chunks) and removes them, so the numbers are the same
-bits the lists would have given.
+target. ``close`` writes the .npz from those files through memory maps (numpy writes an array into a zip in
+buffered chunks) and removes them, so the numbers are the same bits the lists would have given.
 """
 
 from __future__ import annotations
@@ -29,43 +28,42 @@ class ColumnLog:
         if self.parts is not None:
             shutil.rmtree(self.parts, ignore_errors=True)  # a killed writer's blocks: not this run's rows
             self.parts.mkdir(parents=True)
-        self.columns = tuple(columns)
-        self.shapes = dict(columns)
+        self.shapes = dict(columns)  # in row order
         self.rows = 0
-        self._pending: dict[str, list] = {c: [] for c in columns}
-        self._layout: dict[str, np.dtype] = {}
+        self._pending: dict[str, list] = {c: [] for c in self.shapes}
+        self._dtypes: dict[str, np.dtype] = {}
 
     def append(self, **values: object) -> None:
         """One row: a value for every column (scalars or arrays of the column's shape)."""
-        for c in self.columns:
-            self._pending[c].append(values[c])
+        for c, pending in self._pending.items():
+            pending.append(values[c])
         self.rows += 1
-        if len(self._pending[self.columns[0]]) >= BLOCK:
+        if self.rows % BLOCK == 0:
             self._spill()
 
     def _spill(self) -> None:
         if self.parts is None:
-            self._pending = {c: [] for c in self.columns}
+            self._pending = {c: [] for c in self.shapes}
             return
-        for c in self.columns:
+        for c in self.shapes:
             block = np.array(self._pending[c])  # the dtype np.array gives the whole column's list
             if block.shape[1:] != self.shapes[c]:
                 raise ValueError(f"column {c} holds rows of shape {block.shape[1:]}, not {self.shapes[c]}")
-            self._layout.setdefault(c, block.dtype)
+            self._dtypes.setdefault(c, block.dtype)
             with open(self.parts / f"{c}.bin", "ab") as fh:
-                block.astype(self._layout[c], copy=False).tofile(fh)
+                block.astype(self._dtypes[c], copy=False).tofile(fh)
             self._pending[c] = []
 
     def close(self) -> None:
         """Write the .npz (an empty column for a log without rows) and remove the block files."""
-        if self._pending[self.columns[0]]:
+        if self.rows % BLOCK:
             self._spill()
         if self.parts is None:
             return
         arrays = {}
-        for c in self.columns:
-            shape = (self.rows, *self.shapes[c])
-            arrays[c] = (np.memmap(self.parts / f"{c}.bin", dtype=self._layout[c], mode="r", shape=shape)
+        for c, row in self.shapes.items():
+            shape = (self.rows, *row)
+            arrays[c] = (np.memmap(self.parts / f"{c}.bin", dtype=self._dtypes[c], mode="r", shape=shape)
                          if self.rows else np.zeros(shape))
         np.savez(self.path, **arrays)
         del arrays

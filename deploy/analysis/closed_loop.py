@@ -45,7 +45,7 @@ from numerics.metrics import max_abs, relative_error
 from services.controller.spec import build as build_controller
 from services.estimator.spec import build_stream
 from services.learner.windows import WindowLearner
-from services.safety.core import margins
+from services.safety.core import judged
 from sim_bridge.faults import WorldFault
 from sim_bridge.oracle import Optimum, gain_cost, optimum
 from sim_bridge.plant.spec import build as build_plant
@@ -90,13 +90,7 @@ def safety_report(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
                               "intervened_steps": int(np.sum(log["intervened"])) if "intervened" in log else 0}
     if not len(log["t"]):
         return report
-    for name, m in margins(s.safety, log["x"], s.orbit.mean_motion).items():
-        judged = ~np.isnan(m)
-        broken = judged & (m < 0)
-        report[name] = {"min_margin": float(np.min(m[judged])) if judged.any() else None,
-                        "violated_steps": int(broken.sum()),
-                        "first_violation_s": float(log["t"][np.argmax(broken)]) if broken.any() else None}
-    return report
+    return {**report, **judged(s.safety, log["t"], log["x"], s.orbit.mean_motion)}
 
 
 def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
@@ -243,7 +237,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
             elif name in ("gains", "learner/status"):
                 if name == "gains":
                     for f in corrupt:
-                        if f.at <= m.t and (f.duration is None or m.t < f.at + f.duration):
+                        if f.active("gains", m.t):
                             m = decode(f.corrupt(encode(m)), GainSet, "gains")
                     log.releases.append(m)
                 take("controller", controller.on_message(name, m, 0.0))

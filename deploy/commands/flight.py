@@ -182,8 +182,8 @@ def print_run_summary(r: dict) -> None:
     docked = f"docked at t = {r['docked_at_s']:.1f} s" if r["docked"] else "NOT docked"
     print(f"  {docked}; final tracking error {r['final_tracking_error']:.4g}, relative speed "
           f"{r['final_relative_speed']:.3g}, delta-v {r['delta_v']:.4g}")
-    if safety_line(r.get("safety")):
-        print(f"  {safety_line(r['safety'])}")
+    if said := safety_line(r.get("safety")):
+        print(f"  {said}")
     for name in r["messages"]:
         bad = sum(r["invalid"][name].values())
         print(f"  {name:<14} pid {r['pids'][name]:<7} published {sum(r['messages'][name].values()):>7}, "

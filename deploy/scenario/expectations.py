@@ -19,7 +19,7 @@ from msgspec import Meta
 from bus_schema.messages import MODES
 from deploy.run.process_faults import RESTARTABLE
 from numerics.kron import Array
-from services.safety.core import CONSTRAINTS, SafetyLimits, margins
+from services.safety.core import CONSTRAINTS, SafetyLimits, judged
 
 Mode = Literal[MODES]
 NonNegative = Annotated[float, Meta(ge=0)]
@@ -57,8 +57,8 @@ class Judged:
     thrust_limit: float
     docked_at_s: float | None
     facts: RunFacts
-    safety: SafetyLimits = field(default_factory=SafetyLimits)
-    mean_motion: float = 0.0
+    safety: SafetyLimits
+    mean_motion: float
 
     @property
     def end_t(self) -> float:
@@ -225,18 +225,15 @@ class ConstraintNeverViolated(Expectation, tag="constraint_never_violated"):
     constraint: Literal[CONSTRAINTS]
 
     def judge(self, run: Judged) -> Outcome:
-        m = margins(run.safety, run.record["x"], run.mean_motion).get(self.constraint)
-        if m is None:
+        c = judged(run.safety, run.record["t"], run.record["x"], run.mean_motion).get(self.constraint)
+        if c is None:
             return Outcome(self.name, False, f"the scenario's [safety] declares no {self.constraint} constraint")
-        judged = ~np.isnan(m)
-        if not judged.any():
+        if c["min_margin"] is None:
             return Outcome(self.name, True, f"{self.constraint} never applied (outside its range throughout)")
-        broken = judged & (m < 0)
-        t = run.record["t"]
-        seen = (f"violated at {int(broken.sum())} steps, first at t = {float(t[np.argmax(broken)]):.2f} s "
-                f"(margin down to {float(m[judged].min()):.4g})" if broken.any()
-                else f"held; smallest margin {float(m[judged].min()):.4g}")
-        return Outcome(self.name, not broken.any(), seen)
+        seen = (f"violated at {c['violated_steps']} steps, first at t = {c['first_violation_s']:.2f} s "
+                f"(margin down to {c['min_margin']:.4g})" if c["violated_steps"]
+                else f"held; smallest margin {c['min_margin']:.4g}")
+        return Outcome(self.name, not c["violated_steps"], seen)
 
 
 class InterventionsBelow(Expectation, tag="interventions_below"):

@@ -121,7 +121,7 @@ class ModeMachine:
         self.limits = limits
         self.safety = safety  # run-time assurance: every command with an estimate passes it (None: off)
         self.interventions = 0  # commands the filter changed
-        self.assuring: tuple[str, ...] = ()  # the constraints it is keeping now (an episode: said when it starts/ends)
+        self.assuring = False  # an episode of interventions is open (said when it starts and when it ends)
         self.intervened = False  # whether the last command was changed by it
         self.clean = 0  # commands in a row it passed unchanged
         self.K0 = np.asarray(K0, dtype=float)
@@ -244,11 +244,11 @@ class ModeMachine:
             events.append(EventRecord.warning(f"safety filter engaged at t = {t:.2f} s: {', '.join(out.active)} "
                                               f"(command changed by {np.max(np.abs(out.u - u)):.3g}){unkept}",
                                               EventCode.SAFETY))
-            self.assuring = out.active
+            self.assuring = True
         elif self.assuring and self.clean >= RELEASE_COMMANDS:
             events.append(EventRecord.info(f"safety filter released at t = {t:.2f} s "
                                            f"({self.interventions} commands changed so far)", EventCode.SAFETY))
-            self.assuring = ()
+            self.assuring = False
         return out.u
 
     def _bumpless(self, t: float, u: Array) -> Array:

@@ -99,7 +99,7 @@ def cw_transition(n: float, t: Array) -> Array:
     Phi[:, 1, 3], Phi[:, 1, 4] = -2 * (1 - c) / n, (4 * s - 3 * n * t) / n
     Phi[:, 2, 2], Phi[:, 2, 5] = c, s / n
     Phi[:, 3, 0], Phi[:, 3, 3], Phi[:, 3, 4] = 3 * n * s, c, 2 * s
-    Phi[:, 4, 0], Phi[:, 4, 1], Phi[:, 4, 3], Phi[:, 4, 4] = 6 * n * (c - 1), 0, -2 * s, 4 * c - 3
+    Phi[:, 4, 0], Phi[:, 4, 3], Phi[:, 4, 4] = 6 * n * (c - 1), -2 * s, 4 * c - 3
     Phi[:, 5, 2], Phi[:, 5, 5] = -n * s, c
     return Phi
 
@@ -125,6 +125,19 @@ def margins(limits: SafetyLimits, x: Array, n: float) -> dict[str, Array]:
         closest = np.linalg.norm(drift, axis=2).min(axis=1) - limits.keep_out_radius
         outside = dist > max(limits.corridor_range, limits.keep_out_radius)
         out["passive_safety"] = np.where(outside, closest, np.nan)
+    return out
+
+
+def judged(limits: SafetyLimits, t: Array, x: Array, n: float) -> dict[str, dict[str, float | int | None]]:
+    """Each declared constraint over a flight's states x at times t: its smallest margin where it applies (None:
+    it never did), the steps that broke it and when it was first broken (None: never)."""
+    out: dict[str, dict[str, float | int | None]] = {}
+    for name, m in margins(limits, x, n).items():
+        applies = ~np.isnan(m)
+        broken = applies & (m < 0)
+        out[name] = {"min_margin": float(np.min(m[applies])) if applies.any() else None,
+                     "violated_steps": int(broken.sum()),
+                     "first_violation_s": float(t[np.argmax(broken)]) if broken.any() else None}
     return out
 
 
@@ -176,10 +189,14 @@ class SafetyFilter:
         rhat = (rx / dist, ry / dist, rz / dist)
         d_dist = _dot(rhat, v)  # d‖r‖/dt
         curv = (speed2 - d_dist**2) / dist  # ‖r‖'' = rhat·r'' + curv
+
+        def outside(name: str, radius: float) -> tuple[str, Vec, float]:
+            """Stay outside the ball of this radius: h = ‖r‖ − radius, h'' = rhat·(a0 + u) + curv ≥ −2α h' − α² h."""
+            h = dist - radius - margin
+            return name, rhat, -(_dot(rhat, a0) + curv + 2 * alpha * d_dist + alpha**2 * h)
+
         if lim.keep_out_radius > 0:
-            h = dist - lim.keep_out_radius - margin
-            # h'' = rhat·(a0 + u) + curv ≥ −2α h' − α² h
-            out.append(("keep_out", rhat, -(_dot(rhat, a0) + curv + 2 * alpha * d_dist + alpha**2 * h)))
+            out.append(outside("keep_out", lim.keep_out_radius))
         if lim.corridor_range > 0:
             # The safe set is the union of the cone and the outside of the ball of radius r_c: outside the cone
             # the barrier is the ball (the deputy slides along it to the cone, the one way in); inside the cone,
@@ -187,8 +204,7 @@ class SafetyFilter:
             a, cos = self.axis, self.cos
             h_cone = _dot(r, a) - dist * cos
             if h_cone < 0:
-                h = dist - lim.corridor_range - margin
-                out.append(("corridor", rhat, -(_dot(rhat, a0) + curv + 2 * alpha * d_dist + alpha**2 * h)))
+                out.append(outside("corridor", lim.corridor_range))
             elif dist <= CORRIDOR_REACH * lim.corridor_range:
                 h, dh = h_cone - margin, _dot(v, a) - cos * d_dist
                 g = (a[0] - cos * rhat[0], a[1] - cos * rhat[1], a[2] - cos * rhat[2])  # h'' = g·(a0 + u) − cos·curv

@@ -135,11 +135,13 @@ def test_a_signed_message_parses_with_its_key_and_not_with_another():
                 allow_unsigned=lambda _mav, i: i in core.UNSIGNED_ALLOWED).get_type() == "HEARTBEAT"
 
 
-@pytest.mark.parametrize("param1, param2", [(math.nan, 3.0), (1.0, math.nan), (math.inf, 3.0), (1.0, -math.inf),
-                                            (1e300, 3.0)])
+@pytest.mark.parametrize("param1, param2", [(math.nan, 3.0), (1.0, math.nan), (math.inf, 3.0), (1.0, -math.inf)])
 def test_a_command_with_a_parameter_that_is_no_finite_number_is_denied_not_read(param1, param2):
     action = core.interpret_command(mavlink.MAV_CMD_DO_SET_MODE, param1, param2)
-    if math.isfinite(param1) and math.isfinite(param2):
-        assert action.kind in ("denied", "operator")  # huge but finite: read as an int, no mode of ours
-    else:
-        assert action.kind == "denied" and "finite" in action.reason
+    assert action.kind == "denied" and "finite" in action.reason
+
+
+def test_a_huge_finite_parameter_is_read_and_denied_for_what_it_says():
+    """1e300 is an even integer: CUSTOM_MODE_ENABLED (bit 0) is not set in it."""
+    action = core.interpret_command(mavlink.MAV_CMD_DO_SET_MODE, 1e300, 3.0)
+    assert action.kind == "denied" and "custom mode" in action.reason

@@ -45,6 +45,11 @@ def _timed_flight(s: Any) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
     return r, 1e6 * np.array(spent), np.array(changed)
 
 
+def _per_constraint(summary: dict[str, Any], key: str) -> dict[str, Any]:
+    """One figure of every constraint in a run's ``safety`` report (its other entries are the run's own)."""
+    return {c: v[key] for c, v in summary["safety"].items() if isinstance(v, dict)}
+
+
 def safety_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     rows = []
     timing: dict[str, Any] = {}
@@ -60,10 +65,8 @@ def safety_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
         rows.append({"scenario": name, **{f"{k}_{tag}": r[k] for tag, r in (("on", on), ("off", off))
                                           for k in ("docked_at_s", "delta_v")},
                      "intervened_steps": on["safety"]["intervened_steps"],
-                     "margins_on": {c: v["min_margin"] for c, v in on["safety"].items() if isinstance(v, dict)},
-                     "margins_off": {c: v["min_margin"] for c, v in off["safety"].items() if isinstance(v, dict)},
-                     "violated_off": {c: v["violated_steps"] for c, v in off["safety"].items() if isinstance(v, dict)},
-                     "violated_on": {c: v["violated_steps"] for c, v in on["safety"].items() if isinstance(v, dict)},
+                     **{f"{figure}_{tag}": _per_constraint(r, key) for tag, r in (("on", on), ("off", off))
+                        for figure, key in (("margins", "min_margin"), ("violated", "violated_steps"))},
                      "relative_errors_on": on["relative_errors"], "relative_errors_off": off["relative_errors"]})
     s = load_scenario(SCENARIOS[0])
     speed = {}
