@@ -47,14 +47,15 @@ def test_the_filter_leaves_the_learning_alone_and_costs_time_not_fuel(flights):
 
 def test_exploring_at_the_thrust_limit_next_to_the_chief_stays_in_the_corridor_and_learns_as_well():
     """exploration-near: without the filter the exploration leaves the corridor and breaks the speed limit; with
-    it neither, the filter changes thousands of exploring commands, and the gains are learned as accurately."""
+    it neither, the filter changes thousands of exploring steps' commands (measured 3,698), and the gains are
+    learned as accurately."""
     s = load_scenario("exploration-near")
     on, off = fly_mission(s), fly_mission(derive(s, {"safety.enabled": False}))
     assert on["passed"], [e for e in on["expectations"] if not e["passed"]]
     failed = {e["name"] for e in off["expectations"] if not e["passed"]}
     assert failed == {"inside the corridor within its range", "within the speed limit"}
     explored = on["log"]["intervened"] & (on["log"]["mode"] == 1)  # EXPLORE
-    assert explored.sum() > 1000
+    assert explored.sum() > 3500
     for g in ("K", "L"):  # measured: K 3.65e-7 both, L 6.047e-5 against 6.049e-5
         assert on["relative_errors"][g] < 1.01 * off["relative_errors"][g]
 
