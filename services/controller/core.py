@@ -332,6 +332,8 @@ class Controller:
         self.last_estimate_at: float | None = None  # wall time of the last estimate heard (None: none yet)
         self.measured_t = 0.0  # time of the last estimate that fused a measurement: its age is the staleness
         self.acted_k = -1  # the last step commanded
+        self.heard_k, self.heard_at = -1, 0.0  # the newest step whose estimate or exostate came in, and when
+        self.ahead_k = -1  # a step commanded SAFE before its inputs came (a stalled clock): they are absorbed
         self.last_k, self.sim_t = 0, 0.0  # the step and time of the last command: what events are stamped with
 
     # -- inputs ----------------------------------------------------------------------------------------------
@@ -407,6 +409,12 @@ class Controller:
 
     # -- the step ----------------------------------------------------------------------------------------------
     def _take(self, stream: str, msg: Message, now: float, out: Outputs) -> None:
+        if stream == "estimate":
+            self.last_estimate_at = now  # any estimate, even one already answered: the path is alive
+        if stream in ("estimate", "exostate"):
+            self.heard_k, self.heard_at = max(self.heard_k, msg.k), now
+        if stream in ("estimate", "exostate") and msg.k == self.ahead_k:
+            return  # commanded SAFE while the clock stood still; the plant has that command
         if stream in ("estimate", "exostate") and msg.k <= self.acted_k:
             # Already commanded. The plant sends a step again when its command is late (lost on the way, or
             # this controller restarted): the answer is the command it was given, again. Older ones are late.
@@ -417,7 +425,6 @@ class Controller:
                 out.notes.append(("late", stream))
             return
         if stream == "estimate":
-            self.last_estimate_at = now
             self.estimates[msg.k] = msg
         elif stream == "exostate":
             self.exostates[msg.k] = msg
@@ -452,17 +459,24 @@ class Controller:
             self._act(k, out)
 
     def _check_stale(self, now: float, out: Outputs) -> None:
-        """Real time: the plant's exostate keeps stepping; with no estimate for the stale limit, fly SAFE on it."""
-        if (not self.exostates or self.last_estimate_at is None
-                or now - self.last_estimate_at <= self.machine.limits.stale_s):
+        """Real time: with no estimate for the stale limit, fly SAFE. The exostate still stepping (a dead sensor
+        path) gives the step; with nothing at all (a stalled clock) the step the plant sends next is commanded
+        now, once, so the plant finds SAFE waiting when its clock runs on."""
+        if self.last_estimate_at is None or now - self.last_estimate_at <= self.machine.limits.stale_s:
             return
-        k = max(self.exostates)
-        exo = self.exostates[k]
+        if self.exostates:
+            k = max(self.exostates)
+            t, v = self.exostates[k].t, np.array(self.exostates[k].v)
+        elif self.acted_k == self.heard_k >= 0 and now - self.heard_at > self.machine.limits.stale_s:
+            k, t, v = self.acted_k + 1, self.sim_t + self.timing.dt, None
+            self.ahead_k = k
+        else:
+            return
         self._drop_through(k)
-        result = self.machine.step(exo.t, None, None, None, np.array(exo.v))  # no estimate: SAFE, zero thrust
+        result = self.machine.step(t, None, None, None, v)  # no estimate: SAFE, zero thrust
         self.command = result.u
-        self._report(result.events, k, exo.t, out)
-        self._publish_command(k, exo.t, out)
+        self._report(result.events, k, t, out)
+        self._publish_command(k, t, out)
 
     def _ready_step(self) -> int | None:
         """The oldest step with both its estimate and its exostate, else None."""

@@ -91,8 +91,7 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
 def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_path):
     """17 s of the real-time scenario (its stall is at 12 s; the whole scenario flies 130 s of wall time)."""
     r = run_mission(load_scenario("fault-clock-stall"), duration_s=17.0, runs_dir=tmp_path)
-    outcomes = {e["name"]: e for e in r["expectations"]}
-    assert all(e["passed"] for e in outcomes.values()), outcomes
+    assert not _failed(r), _failed(r)
     assert [e for e in r["events"] if "clock stalled" in e] == ["[plant] clock stalled at t = 12.00 s for 2 s (fault)"]
     record = np.load(Path(r["run_dir"]) / "record.npz")
     assert len(record["t"]) == 1700  # no step skipped

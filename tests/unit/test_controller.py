@@ -307,6 +307,32 @@ def test_untuned_stale_limit_still_applies():
     assert modes == [Mode.SAFE]
 
 
+def commands(out):
+    return [(m.k, m.mode) for name, m in out.messages if name == "cmd/thrust"]
+
+
+@pytest.mark.parametrize("order", [("exostate", "estimate"), ("estimate", "exostate")])
+def test_a_stalled_clock_finds_safe_waiting_whichever_input_comes_first_after_it(order):
+    """The plant's clock stops after step 1: nothing comes in at all. Past the stale limit the controller commands
+    step 2, the one the plant sends next, SAFE, once; when the clock runs on, step 2's inputs are absorbed in
+    either order (CI once saw the estimate first, which flew step 2 as if nothing had happened), and the
+    controller hands back after recover_s of healthy estimates."""
+    ctl = realtime_controller(stale_s=0.5)
+    fly_to(ctl, 0, now=100.0)
+    fly_to(ctl, 1, now=100.01)
+    assert commands(ctl.tick(100.4)) == []  # within the stale limit
+    assert commands(ctl.tick(100.6)) == [(2, Mode.SAFE)]
+    assert commands(ctl.tick(101.5)) == []  # said once; the plant holds it
+    inputs = {"exostate": Exostate(k=2, t=0.02, v=V.tolist()),
+              "estimate": StateEstimate(k=2, t=0.02, x=X.tolist(), P=P_OK.reshape(-1).tolist(), measured=True)}
+    for stream in order:
+        out = ctl.on_message(stream, inputs[stream], 102.01)
+        assert commands(out) == [] and out.notes == []
+    modes = [fly_to(ctl, k, now=102.01 + 0.01 * (k - 2)) for k in range(3, 110)]
+    assert modes[0] == [Mode.SAFE] and modes[-1] == [Mode.EXPLORE]
+    assert modes.index([Mode.EXPLORE]) + 3 == 103  # 1 s after the first healthy step (3)
+
+
 def test_a_repeated_step_is_answered_with_the_same_command_and_counted():
     ctl = realtime_controller()
     first = fly_to(ctl, 0, now=0.0)
