@@ -27,6 +27,7 @@ Vec6 = Annotated[list[Finite], msgspec.Meta(min_length=6, max_length=6)]
 Mat6 = Annotated[list[Finite], msgspec.Meta(min_length=36, max_length=36)]  # 6×6 row-major
 Name = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
 Text = Annotated[str, msgspec.Meta(max_length=2000)]
+ModeIndex = Annotated[int, msgspec.Meta(ge=0, le=4)]  # a Mode
 ParamName = Annotated[str, msgspec.Meta(pattern=r"^[A-Z][A-Z0-9_]{0,15}$")]  # a MAVLink param_id: ≤ 16 chars
 
 
@@ -37,6 +38,7 @@ class Mode(IntEnum):
     EXPLORE = 1
     TRACK = 2
     SAFE = 3
+    ABORT = 4  # the retreat from the chief, then SAFE held until an operator resumes
 
 
 class Severity(IntEnum):
@@ -139,7 +141,7 @@ class ThrustCommand(Message, frozen=True):
     k: Step
     t: Seconds
     u: Vec3  # length/s² per axis, already saturated
-    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]  # a Mode
+    mode: ModeIndex
     intervened: bool = False  # the run-time assurance filter changed the controller's command
     schema: int = SCHEMA_VERSION
 
@@ -230,9 +232,10 @@ class ControllerTelemetry(Message, frozen=True):
     sigma: Vec6  # its standard deviations √diag(P)
     v: Annotated[list[Finite], msgspec.Meta(min_length=1, max_length=64)]  # the exostate
     u: Vec3  # the command held over [t_k, t_k+1)
-    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]
+    mode: ModeIndex
     gains_version: Annotated[int, msgspec.Meta(ge=0)]  # 0 while no gains are held
     interventions: Annotated[int, msgspec.Meta(ge=0)] = 0  # commands the run-time assurance filter changed so far
+    aborts: Annotated[int, msgspec.Meta(ge=0)] = 0  # retreats ordered so far (the abort monitor's and operators')
     schema: int = SCHEMA_VERSION
 
 
@@ -241,8 +244,20 @@ class ControllerMode(Message, frozen=True):
 
     k: Step
     t: Seconds
-    mode: Annotated[int, msgspec.Meta(ge=0, le=3)]
+    mode: ModeIndex
     reason: Text
+    schema: int = SCHEMA_VERSION
+
+
+class AbortVerdict(Message, frozen=True):
+    """abort/verdict: the independent abort monitor's judgement of step k, from the estimate and the command of
+    that step; the controller heeds it from step k + ``every`` (the monitor's period), so a lockstep run is exact."""
+
+    k: Step
+    t: Seconds
+    abort: bool  # a retreat begun after the reaction time would come within the margin of the keep-out sphere
+    closest: Finite  # how close that retreat would come to the sphere's surface, scenario length
+    mode: ModeIndex  # the controller's mode the command was given in
     schema: int = SCHEMA_VERSION
 
 
@@ -371,6 +386,7 @@ STREAMS: dict[str, type[Message]] = {
     "learner/request": RelearnRequest,
     "telemetry": ControllerTelemetry,
     "params": ParamTable,
+    "abort/verdict": AbortVerdict,
 }
 # query key -> (request, reply); params/get takes an empty payload
 QUERIES: dict[str, tuple[type[Message] | None, type[Message]]] = {

@@ -42,6 +42,7 @@ from deploy.scenario.configs import service_configs
 from deploy.scenario.expectations import RunFacts, evaluate
 from numerics.kron import Array
 from numerics.metrics import max_abs, relative_error
+from services.abort_monitor.spec import build as build_monitor
 from services.controller.spec import build as build_controller
 from services.estimator.spec import build_stream
 from services.learner.windows import WindowLearner
@@ -215,6 +216,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         return result
 
     learner = WindowLearner(cfg.learner, fetch=estimator.smoothed, ask_relearn=relearn)
+    monitor = build_monitor(cfg.abort_monitor) if cfg.abort_monitor is not None else None
     log = MissionLog()
     corrupt = [f for f in s.faults if isinstance(f, GainsCorrupt)]
     u_prev = np.zeros(3)
@@ -232,6 +234,11 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
                 estimates.append(m)
             elif name == "cmd/thrust":
                 command, mode, intervened = np.array(m.u), m.mode, m.intervened
+                if monitor is not None:  # it hears the estimate and the command of the step, as on the bus
+                    take("abort_monitor", monitor.on_message("estimate", est))
+                    take("abort_monitor", monitor.on_message("cmd/thrust", m))
+            elif name == "abort/verdict":
+                take("controller", controller.on_message(name, m, 0.0))
             elif name == "learner/request":
                 requests.append(m)
             elif name in ("gains", "learner/status"):

@@ -206,6 +206,7 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
         "bus_faults": {name: {f: c[f] for f in BUS_FATES if f in c}
                        for name, c in counts.items() if any(f in c for f in BUS_FATES)},
         "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
+        "abort_verdicts": counts.get("abort_monitor", {}).get("verdicts"),  # clear / abort; None without the monitor
         "recorded": counts.get("recorder", {}).get("recorded"),  # per stream, None without the recorder
         # a recorder killed mid-run loses at most what arrived within one flush interval
         "recording": _recording(run_dir),

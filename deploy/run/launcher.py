@@ -56,7 +56,8 @@ from deploy.security.roles import Keys, client_settings, router_settings, zenoh_
 
 MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",
            "controller": "services.controller", "learner": "services.learner",
-           "mavlink_bridge": "services.mavlink_bridge", "recorder": "services.recorder"}
+           "abort_monitor": "services.abort_monitor", "mavlink_bridge": "services.mavlink_bridge",
+           "recorder": "services.recorder"}
 
 
 ROUTER_START_S = 15.0  # the router process has this long to accept the launcher's own session

@@ -15,7 +15,7 @@ import msgspec
 from msgspec import Meta
 
 # What the launcher may kill and restart: every service but the plant, which is the world itself.
-RESTARTABLE = ("params", "estimator", "controller", "learner", "mavlink_bridge", "recorder")
+RESTARTABLE = ("params", "estimator", "controller", "learner", "abort_monitor", "mavlink_bridge", "recorder")
 
 
 class ProcessFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True, tag_field="kind"):

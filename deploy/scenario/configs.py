@@ -13,6 +13,7 @@ import msgspec
 
 from bus_schema.faults import BusFault, BusFaultPlan
 from deploy.scenario.load import Scenario, orbit_of, scenario_json
+from services.abort_monitor.spec import AbortMonitorConfig, period_steps
 from services.common.exploration import ExplorationSignal
 from services.common.params import ParamSpec
 from services.controller import spec as controller
@@ -41,11 +42,12 @@ class ServiceConfigs:
     learner: LearnerConfig
     mavlink_bridge: BridgeConfig | None = None
     recorder: RecorderConfig | None = None
+    abort_monitor: AbortMonitorConfig | None = None
 
     def as_dict(self) -> dict[str, msgspec.Struct]:
         configs = {"recorder": self.recorder, "params": self.params, "estimator": self.estimator,
-                   "controller": self.controller, "learner": self.learner, "mavlink_bridge": self.mavlink_bridge,
-                   "plant": self.plant}
+                   "controller": self.controller, "learner": self.learner, "abort_monitor": self.abort_monitor,
+                   "mavlink_bridge": self.mavlink_bridge, "plant": self.plant}
         return {name: cfg for name, cfg in configs.items() if cfg is not None}
 
 
@@ -80,6 +82,10 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     model = s.model()
     k0, k1 = s.window_steps()
     eta = exploration_signal(s)
+    every = period_steps(s.dt, s.learning.samples_per_command) if s.safety.abort else 0
+    monitor = AbortMonitorConfig(dt=s.dt, every=every, safety=s.safety, mean_motion=s.orbit.mean_motion,
+                                 thrust_limit=s.controller.thrust_limit) if every else None
+    flight = [*FLIGHT_SERVICES, *(["abort_monitor"] if monitor else [])]
     # An operator's re-learn may ask for any window up to the longest LRN_WIN_S that ends at the current step.
     history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.learning.sample_rate_hz))
     plant = PlantConfig(
@@ -89,7 +95,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         faults=[f for f in s.faults if isinstance(f, WorldFault)], fault_seed=s.sensor.seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
-        wait_for=[*FLIGHT_SERVICES, *(["mavlink_bridge"] if mavlink_url else []),
+        wait_for=[*flight, *(["mavlink_bridge"] if mavlink_url else []),
                   *(["recorder"] if recording_path else [])])
     estimator = EstimatorConfig(dt=s.dt, mean_motion=s.orbit.mean_motion, sigma=s.sensor.sigma,
                                 exosystem=s.E.tolist(), history=history, settings=s.estimator)
@@ -98,7 +104,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),
         exploration_frequencies=eta.frequencies.tolist(), exploration_phases=eta.phases.tolist(),
         barrier_k=k1, lockstep=not realtime, relearn_window_s=s.learning.relearn_duration_s, safety=s.safety,
-        mean_motion=s.orbit.mean_motion)
+        mean_motion=s.orbit.mean_motion, abort_every=every)
     lrn = s.learning
     learner = LearnerConfig(
         dt=s.dt, hold=lrn.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),
@@ -108,8 +114,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     bridge = None
     if mavlink_url:
         bridge = BridgeConfig(url=mavlink_url, settings=s.mavlink, length_m=s.units.length_m,
-                              C=model.C.tolist(), F=model.F.tolist(), services=["plant", *FLIGHT_SERVICES],
+                              C=model.C.tolist(), F=model.F.tolist(), services=["plant", *flight],
                               tlog_path="",
                               signing_passphrase_file=signing_passphrase_file)
     recorder = RecorderConfig(path=recording_path, scenario=scenario_json(s)) if recording_path else None
-    return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder)
+    return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder, monitor)

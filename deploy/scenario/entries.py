@@ -56,6 +56,9 @@ def faults(value: Any) -> tuple[Fault, ...]:
     return tuple(out)
 
 
+FROM_START = ("mode_never", "abort_within")  # kinds that time from the run's start in a scenario with no faults
+
+
 def expectations(value: Any, declared: tuple[Fault, ...]) -> tuple[Expectation, ...]:
     out = []
     params = {kind: tuple(n for n in fields(cls) if n != "name") for kind, cls in KINDS.items()}
@@ -69,7 +72,8 @@ def expectations(value: Any, declared: tuple[Fault, ...]) -> tuple[Expectation, 
         table["name"] = str(entry.get("name", f"{kind} #{i}"))
         e = decode(f"expect[{i}].", table, cls, docs=f"a {kind} expectation")
         fault = getattr(e, "fault", None)
-        if fault is not None and fault >= len(declared):  # the times refer to a declared fault, the first by default
+        # the times refer to a declared fault, the first by default; with none declared, the default is the start
+        if fault is not None and fault >= len(declared) and (declared or fault or kind not in FROM_START):
             raise ScenarioError(f"expect[{i}] refers to fault {fault} but the scenario declares "
                                 f"{len(declared)} [[faults]]")
         if kind == "rejections_counted" and declared[fault].kind != "message_garbage":

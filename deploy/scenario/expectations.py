@@ -65,6 +65,10 @@ class Judged:
         t = self.record["t"]
         return float(t[-1]) if len(t) else 0.0
 
+    def start(self, fault: int) -> float:
+        """A declared fault's start; with none declared, the run's."""
+        return self.faults[fault].at if self.faults else 0.0
+
     def since(self, fault: int, after: str) -> float:
         """The start or the end of a declared fault, in simulated time."""
         f = self.faults[fault]
@@ -109,7 +113,8 @@ class ModeWithin(Expectation, tag="mode_within"):
 
 
 class ModeNever(Expectation, tag="mode_never"):
-    """The controller is never in ``mode`` from ``after_s`` past the fault's start to the end."""
+    """The controller is never in ``mode`` from ``after_s`` past the fault's start (with no [[faults]], the run's)
+    to the end."""
 
     mode: Mode
     fault: FaultIndex = 0
@@ -117,7 +122,7 @@ class ModeNever(Expectation, tag="mode_never"):
 
     def judge(self, run: Judged) -> Outcome:
         t, mode = run.record["t"], run.record["mode"]
-        start = run.faults[self.fault].at + self.after_s
+        start = run.start(self.fault) + self.after_s
         hits = np.nonzero((t >= start) & (mode == MODES.index(self.mode)))[0]
         seen = (f"{self.mode} at t = {float(t[hits[0]]):.2f} s" if hits.size
                 else f"never {self.mode} from t = {start:.1f} s")
@@ -247,9 +252,27 @@ class InterventionsBelow(Expectation, tag="interventions_below"):
         return Outcome(self.name, n < self.count, f"{n} steps flown on a changed command")
 
 
+class AbortWithin(Expectation, tag="abort_within"):
+    """The controller starts the retreat (enters ABORT: the abort monitor's or an operator's) within ``within_s``
+    of the fault's start (with no [[faults]], the run's)."""
+
+    within_s: NonNegative
+    fault: FaultIndex = 0
+
+    def judge(self, run: Judged) -> Outcome:
+        t, mode = run.record["t"], run.record["mode"]
+        start = run.start(self.fault)
+        hits = np.nonzero((t >= start) & (mode == MODES.index("ABORT")))[0]
+        if not hits.size:
+            return Outcome(self.name, False, f"never ABORT from t = {start:.1f} s")
+        when = float(t[hits[0]])
+        return Outcome(self.name, when - start <= self.within_s, f"ABORT at t = {when:.2f} s, {when - start:.2f} s "
+                                                                 f"after t = {start:.1f} s")
+
+
 KINDS: dict[str, type[Expectation]] = {c.__struct_config__.tag: c for c in (
     ModeWithin, ModeNever, TrackingErrorBelow, ThrustWithin, Docked, DeadlinesMet, Restarted, EventSeen,
-    RejectionsCounted, ConstraintNeverViolated, InterventionsBelow)}
+    RejectionsCounted, ConstraintNeverViolated, InterventionsBelow, AbortWithin)}
 EXPECTATIONS = tuple(KINDS)
 
 

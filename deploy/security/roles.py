@@ -20,6 +20,7 @@ from typing import Any
 from bus_schema.messages import Role, key
 from bus_schema.runtime import COMMON_PUBLISHES
 from deploy import DEPLOY
+from services.abort_monitor import spec as abort_monitor_spec
 from services.controller import spec as controller_spec
 from services.estimator import spec as estimator_spec
 from services.learner import spec as learner_spec
@@ -33,7 +34,7 @@ GROUND = Role(subscribes=("truth", "estimate", "controller/mode", "gains", "lear
                           "heartbeat/*"))
 ROLES: dict[str, Role] = {
     **{spec.SERVICE: spec.ROLE for spec in (plant_spec, params_spec, estimator_spec, controller_spec, learner_spec,
-                                            bridge_spec, recorder_spec)},
+                                            abort_monitor_spec, bridge_spec, recorder_spec)},
     "ground": GROUND,
 }
 

@@ -27,6 +27,7 @@ import numpy as np
 from msgspec import Meta
 
 from bus_schema.messages import (
+    AbortVerdict,
     CommandResult,
     ControllerMode,
     ControllerTelemetry,
@@ -43,7 +44,7 @@ from bus_schema.messages import (
     ThrustCommand,
 )
 from numerics.kron import Array
-from services.safety.core import SafetyFilter
+from services.safety.core import Retreat, SafetyFilter
 
 __all__ = ["Controller", "ControllerLimits", "Gains", "Mode", "ModeMachine", "Timing",
            "validate_gains"]
@@ -117,9 +118,13 @@ class ModeMachine:
     """Feed it one estimate (or None when none is fresh) per step; it returns the thrust command."""
 
     def __init__(self, limits: ControllerLimits, K0: Array, exploration: Callable[[float], Array], q: int,
-                 safety: SafetyFilter | None = None) -> None:
+                 safety: SafetyFilter | None = None, retreat: Retreat | None = None) -> None:
         self.limits = limits
         self.safety = safety  # run-time assurance: every command with an estimate passes it (None: off)
+        self.retreat = retreat  # what an abort flies before SAFE is held (None: SAFE at once)
+        self.retreat_line: Array | None = None  # the open retreat's direction, fixed at its first step
+        self.retreat_until = math.inf  # when it ends at the latest, whatever the estimate says
+        self.aborts = 0  # retreats ordered (the monitor's and operators')
         self.interventions = 0  # commands the filter changed
         self.assuring = False  # an episode of interventions is open (said when it starts and when it ends)
         self.intervened = False  # whether the last command was changed by it
@@ -139,10 +144,12 @@ class ModeMachine:
     def command(self, name: str, t: float) -> CommandOutcome:
         """An operator command at time t: "abort", "resume" or "relearn"."""
         if name == "abort":
-            self.operator_hold = True
-            events = self._enter(Mode.SAFE, "operator abort", t)
-            return CommandOutcome("accepted", "SAFE, held until resume", events)
+            events = self.abort("operator abort", t)
+            return CommandOutcome("accepted", "SAFE, held until resume" if self.retreat is None
+                                  else "retreating, then SAFE held until resume", events)
         if name == "resume":
+            if self.mode is Mode.ABORT:
+                return CommandOutcome("temporarily_rejected", "the retreat is under way: resume once it ends")
             if not self.operator_hold:
                 if self.mode is Mode.SAFE:
                     return CommandOutcome("temporarily_rejected", "SAFE on a fault, not an abort: it hands back "
@@ -153,8 +160,8 @@ class ModeMachine:
             return CommandOutcome("accepted", f"hands back after {self.limits.recover_s:g} s healthy",
                                   [EventRecord.info(f"operator resume at t = {t:.2f} s")])
         if name == "relearn":
-            if self.mode is Mode.SAFE:
-                return CommandOutcome("denied", "in SAFE: resume first")
+            if self.mode in (Mode.SAFE, Mode.ABORT):
+                return CommandOutcome("denied", f"in {self.mode.name}: resume first")
             if self.mode is Mode.STANDBY:
                 return CommandOutcome("temporarily_rejected", "no healthy estimate yet")
             if self.awaiting_gains:
@@ -164,6 +171,35 @@ class ModeMachine:
             events = self._enter(Mode.EXPLORE, "re-learn", t)
             return CommandOutcome("accepted", "exploring on the held gains until new ones are validated", events)
         raise ValueError(f"unknown operator command {name!r}")
+
+    def abort(self, why: str, t: float) -> list[EventRecord]:
+        """The collision-avoidance manoeuvre (an operator's or the abort monitor's): the retreat, then SAFE held
+        until an operator resumes. Without a retreat declared, SAFE held at once. A retreat under way goes on."""
+        if self.mode is Mode.ABORT:
+            return []
+        self.operator_hold = True
+        if self.retreat is None:
+            return self._enter(Mode.SAFE, why, t)
+        self.aborts += 1
+        self.retreat_line, self.retreat_until = None, math.inf  # the line is taken from the next estimate
+        return self._enter(Mode.ABORT, why, t)
+
+    def _retreat(self, t: float, x_hat: Array | None, healthy: bool) -> tuple[Array, list[EventRecord]]:
+        """One step of the open retreat: its thrust, and SAFE (held) once it is done. The line is fixed at the
+        first estimate; the burn ends when the estimate moves away at the retreat's speed, or at the latest
+        twice the burn that needed at the start (a lost estimate does not make it burn for ever)."""
+        assert self.retreat is not None
+        limit = self.limits.thrust_limit
+        if self.retreat_line is None:
+            if x_hat is None:
+                return np.zeros(3), self._enter(Mode.SAFE, "no estimate to retreat from", t)
+            self.retreat_line = self.retreat.direction(x_hat[:3])
+            self.retreat_until = t + 2 * self.retreat.burn_s(self.retreat_line, x_hat[3:6], limit)
+        d = self.retreat_line
+        if t >= self.retreat_until or (healthy and x_hat is not None and d @ x_hat[3:6] >= self.retreat.speed):
+            return np.zeros(3), self._enter(Mode.SAFE, f"retreat done, held until resume ({self.retreat.speed:g}/s "
+                                                         "away from the chief)", t)
+        return self.retreat.thrust(d, limit), []
 
     def learner_refused(self, why: str) -> list[EventRecord]:
         """The open window gave no gains: keep flying as now, and accept a new re-learn command."""
@@ -211,6 +247,9 @@ class ModeMachine:
                 target = Mode.TRACK if self.gains is not None else Mode.EXPLORE
                 events += self._enter(target, f"healthy for {self.limits.recover_s:g} s", t)
         u = np.zeros(3)
+        if self.mode is Mode.ABORT:
+            u, said = self._retreat(t, x_hat, problem is None)
+            events += said
         if self.mode is Mode.EXPLORE and self.gains is not None:  # re-learning: explore around the held gains
             # bumpless too: the exploration fades in over transfer_s instead of starting at its full value
             ramp = min(1.0, (t - self.explore_from) / self.limits.transfer_s) if self.limits.transfer_s > 0 else 1.0
@@ -287,7 +326,8 @@ class ModeMachine:
         old, self.mode = self.mode, mode
         if mode is Mode.SAFE:
             self.healthy_since = None  # recovery counts from health after entering SAFE, not before
-        say = EventRecord.error if mode is Mode.SAFE else EventRecord.info  # SAFE: what an operator must not miss
+        # SAFE and ABORT: what an operator must not miss
+        say = EventRecord.error if mode in (Mode.SAFE, Mode.ABORT) else EventRecord.info
         return [say(f"mode {old.name} -> {mode.name} at t = {t:.2f} s: {why}", EventCode.MODE)]
 
 
@@ -303,6 +343,10 @@ class Timing:
     relearn_window_s: float
     barrier_timeout_s: float
     telemetry_every: int
+    abort_every: int = 0  # the abort monitor's period in steps (0: no monitor): its verdict of k is heeded at k + it
+
+
+VERDICT_TIMEOUT_S = 2.0  # lockstep: how long a step waits for the abort monitor's verdict before flying on
 
 
 class Controller:
@@ -335,6 +379,9 @@ class Controller:
         self.heard_k, self.heard_at = -1, 0.0  # the newest step whose estimate or exostate came in, and when
         self.ahead_k = -1  # a step commanded SAFE before its inputs came (a stalled clock): they are absorbed
         self.last_k, self.sim_t = 0, 0.0  # the step and time of the last command: what events are stamped with
+        self.verdicts: dict[int, AbortVerdict] = {}  # the abort monitor's, by the step judged, until heeded
+        self.first_k: int | None = None  # the first step this process commanded (a restart waits for no older verdict)
+        self.verdict_since: float | None = None  # lockstep: when the wait for a verdict began
 
     # -- inputs ----------------------------------------------------------------------------------------------
     def on_message(self, stream: str, msg: Message, now: float) -> Outputs:
@@ -428,6 +475,8 @@ class Controller:
             self.estimates[msg.k] = msg
         elif stream == "exostate":
             self.exostates[msg.k] = msg
+        elif stream == "abort/verdict":
+            self.verdicts[msg.k] = msg
         elif stream == "gains":
             self._report(self.machine.offer_gains(to_gains(msg), msg.t), msg.k, msg.t, out)
         elif stream == "learner/status":
@@ -456,7 +505,31 @@ class Controller:
                 self._report([EventRecord.warning(f"the learner's value check of step {k} gave no word within "
                                                   f"{self.timing.barrier_timeout_s:g} s; flying on")],
                              k, self.sim_t, out)
+            if self.timing.lockstep and self._awaits_verdict(k):
+                self.verdict_since = self.verdict_since if self.verdict_since is not None else now
+                if now - self.verdict_since < VERDICT_TIMEOUT_S:
+                    return  # wait for the abort monitor's verdict of the step a period back
+                j = k - self.timing.abort_every
+                self._report([EventRecord.warning(f"no verdict from the abort monitor on step {j} within "
+                                                  f"{VERDICT_TIMEOUT_S:g} s; flying on")], k, self.sim_t, out)
+            self.verdict_since = None
             self._act(k, out)
+
+    def _awaits_verdict(self, k: int) -> bool:
+        """Lockstep: step k is heeded with the verdict of step k − every, which has not come yet."""
+        every = self.timing.abort_every
+        if not every or k % every or self.first_k is None or k - every < self.first_k:
+            return False
+        return k - every not in self.verdicts
+
+    def _heed_verdicts(self, k: int, t: float, out: Outputs) -> None:
+        """Every verdict due by step k (of k − every or before), oldest first; an abort starts the retreat."""
+        due = sorted(j for j in self.verdicts if j + self.timing.abort_every <= k)
+        for j in due:
+            verdict = self.verdicts.pop(j)
+            if verdict.abort:
+                self._report(self.machine.abort(f"abort monitor: a retreat after step {j} would come "
+                                                f"{verdict.closest:.3g} from the keep-out sphere", t), k, t, out)
 
     def _check_stale(self, now: float, out: Outputs) -> None:
         """Real time: with no estimate for the stale limit, fly SAFE. The exostate still stepping (a dead sensor
@@ -491,6 +564,9 @@ class Controller:
         if est.measured:
             self.measured_t = est.t
         P = np.array(est.P).reshape(6, 6)
+        self.first_k = k if self.first_k is None else self.first_k
+        if self.verdicts and k % self.timing.hold == 0:
+            self._heed_verdicts(k, est.t, out)
         if k % self.timing.hold == 0:
             result = self.machine.step(est.t, np.array(est.x), P, self.measured_t, np.array(exo.v))
             self.command = result.u
@@ -501,7 +577,7 @@ class Controller:
             out.messages.append(("telemetry", ControllerTelemetry(
                 k=k, t=est.t, x=est.x, sigma=np.sqrt(np.diag(P)).tolist(), v=exo.v, u=self.command.tolist(),
                 mode=int(self.machine.mode), gains_version=0 if g is None else g.version,
-                interventions=self.machine.interventions)))
+                interventions=self.machine.interventions, aborts=self.machine.aborts)))
 
     def _drop_through(self, k: int) -> None:
         """Forget the inputs of step k and of every step before it: they have been acted on."""

@@ -1,9 +1,10 @@
 """The guidance/controller process: ``python -m services.controller``.
 
-Consumes estimate, exostate, gains, learner/status and params; publishes cmd/thrust every plant step (a new
-command every ``hold`` steps, the held one between), controller/mode on every change, telemetry at a downlink
-rate, learner/request when an operator commands re-learn, and events. Serves controller/command (abort,
-resume, relearn) for ground tools.
+Consumes estimate, exostate, gains, learner/status, abort/verdict and params; publishes cmd/thrust every plant
+step (a new command every ``hold`` steps, the held one between), controller/mode on every change, telemetry at
+a downlink rate, learner/request when an operator commands re-learn, and events. Serves controller/command
+(abort, resume, relearn) for ground tools. Lockstep also waits, each abort-monitor period, for the monitor's
+verdict of the step a period back.
 
 Lockstep barrier: at the learning window's last step the learner's answer (gains or a refusal) must be
 known before the command of that step is computed, so that the same seed gives the same run. In real time
@@ -18,14 +19,24 @@ import threading
 import time
 from typing import NoReturn
 
-from bus_schema.messages import CommandResult, Exostate, GainSet, LearnerStatus, OperatorCommand, Outputs, StateEstimate
+from bus_schema.messages import (
+    AbortVerdict,
+    CommandResult,
+    Exostate,
+    GainSet,
+    LearnerStatus,
+    OperatorCommand,
+    Outputs,
+    StateEstimate,
+)
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.common.params import ParamsFollower
 from services.common.persist import reload_gains
 from services.controller.core import Controller
 from services.controller.spec import ROLE, SERVICE, ControllerConfig, build
 
-INPUTS = (("estimate", StateEstimate), ("exostate", Exostate), ("gains", GainSet), ("learner/status", LearnerStatus))
+INPUTS = (("estimate", StateEstimate), ("exostate", Exostate), ("gains", GainSet), ("learner/status", LearnerStatus),
+          ("abort/verdict", AbortVerdict))
 
 
 class ControllerNode:

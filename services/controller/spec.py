@@ -10,11 +10,11 @@ from bus_schema.messages import Role
 from services.common.exploration import ExplorationSignal
 from services.common.params import Param
 from services.controller.core import Controller, ControllerLimits, ModeMachine, Timing
-from services.safety.core import SafetyFilter, SafetyLimits
+from services.safety.core import Retreat, SafetyFilter, SafetyLimits
 
 SERVICE = "controller"
 ROLE = Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
-            subscribes=("estimate", "exostate", "gains", "learner/status", "params"),
+            subscribes=("estimate", "exostate", "gains", "learner/status", "abort/verdict", "params"),
             serves=("controller/command",), asks=("params/get",))
 TELEMETRY_PERIOD_S = 0.1  # simulated seconds between telemetry messages; the bridge paces the radio itself
 RELEARN_WINDOW_MAX = 2.0  # LRN_WIN_S may reach this multiple of learning.duration_s
@@ -60,6 +60,7 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     gains_path: str = ""  # the learner's last release: a restarted controller flies it instead of exploring
     safety: SafetyLimits = msgspec.field(default_factory=SafetyLimits)  # the run-time assurance filter's constraints
     mean_motion: float = 0.0  # the nominal orbit's, which the filter predicts the drift with (as the estimator)
+    abort_every: int = 0  # the abort monitor's period in steps (0: none runs); lockstep waits for its verdicts
 
 
 def build(cfg: ControllerConfig) -> Controller:
@@ -67,6 +68,7 @@ def build(cfg: ControllerConfig) -> Controller:
                             np.array(cfg.exploration_phases))
     timing = Timing(dt=cfg.dt, hold=cfg.hold, barrier_k=cfg.barrier_k, lockstep=cfg.lockstep,
                     relearn_window_s=cfg.relearn_window_s, barrier_timeout_s=cfg.barrier_timeout_s,
-                    telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)))
+                    telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)), abort_every=cfg.abort_every)
     safety = SafetyFilter(cfg.safety, cfg.mean_motion, cfg.dt * cfg.hold) if cfg.safety.enabled else None
-    return Controller(ModeMachine(cfg.limits, np.array(cfg.K0), eta, cfg.q, safety), timing, LIMIT_PARAMS)
+    machine = ModeMachine(cfg.limits, np.array(cfg.K0), eta, cfg.q, safety, Retreat.of(cfg.safety))
+    return Controller(machine, timing, LIMIT_PARAMS)

@@ -47,6 +47,7 @@ SLACK_WEIGHT = 1e6  # a unit of slack (in h's units) against a unit of command c
 UNKEPT = 1e-9  # slack beyond this: the thrust box could not keep the constraint this step
 PASSIVE_SAMPLES = 50  # points of the drift checked over the horizon
 CORRIDOR_REACH = 1.5  # inside the cone the wall's barrier acts from this multiple of r_c inward
+ABORT_PERIOD_S = 0.1  # the abort monitor judges every this long (rounded to whole command holds)
 
 
 class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -71,6 +72,22 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                                                                "(0: not judged)")] = 0.0
     barrier_rate: Annotated[float, Meta(gt=0, description="α of the barrier constraints, 1/s: how fast the "
                                                           "filter lets a constraint's margin close")] = 0.1
+    abort: Annotated[bool, Meta(description="the independent abort monitor runs (its own process): it orders the "
+                                            "retreat when one begun after the reaction time would come within "
+                                            "abort_margin of the keep-out sphere")] = False
+    abort_margin: Annotated[float, Meta(ge=0, description="the retreat's predicted closest approach to the keep-out "
+                                                          "sphere's surface below which the monitor aborts, "
+                                                          "scenario length")] = 0.1
+    abort_reaction_s: Annotated[float, Meta(gt=0, description="how long the monitor assumes the command it judged "
+                                                              "is held before a retreat starts, s (at least two "
+                                                              "of its periods)")] = 1.0
+    abort_horizon_s: Annotated[float, Meta(gt=0, le=3600, description="how far ahead the monitor predicts the "
+                                                                      "retreat and its drift, s")] = 120.0
+    retreat_speed: Annotated[float, Meta(ge=0, description="the retreat an abort flies (the monitor's or an "
+                                                           "operator's): full thrust straight away from the chief "
+                                                           "until moving away at this speed, then SAFE held until "
+                                                           "an operator resumes, scenario length/s (0: no retreat, "
+                                                           "an abort holds SAFE at once)")] = 0.0
 
     @property
     def axis(self) -> Array:
@@ -87,7 +104,41 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             return "safety.docking_axis must be a non-zero direction"
         if self.corridor_range and self.corridor_range <= self.keep_out_radius:
             return "safety.corridor_range must exceed safety.keep_out_radius (the corridor leads into the sphere)"
+        if self.abort and self.retreat_speed <= 0:
+            return "safety.abort needs a safety.retreat_speed: the retreat is what the monitor orders"
+        if self.abort and self.keep_out_radius <= 0:
+            return "safety.abort needs a safety.keep_out_radius: the monitor guards the keep-out sphere"
+        if self.abort and self.abort_reaction_s < 2 * ABORT_PERIOD_S:
+            return (f"safety.abort_reaction_s must be at least {2 * ABORT_PERIOD_S:g} s: two of the monitor's "
+                    "periods (it judges, then the controller heeds it one period later)")
         return None
+
+
+@dataclass(frozen=True)
+class Retreat:
+    """The collision-avoidance manoeuvre an abort flies: full thrust straight away from the chief (within the
+    per-axis thrust box) until the deputy moves away at ``speed``. The line from the chief is fixed when the
+    retreat starts. Along V-bar (docking's axis) the coast that follows drifts below the chief and clears it."""
+
+    speed: float
+    axis: Array  # the direction at the chief's centre, where the line from it is undefined
+
+    @classmethod
+    def of(cls, limits: SafetyLimits) -> Retreat | None:
+        return cls(limits.retreat_speed, limits.axis) if limits.retreat_speed > 0 else None
+
+    def direction(self, r: Array) -> Array:
+        dist = float(np.linalg.norm(r))
+        return np.asarray(r, dtype=float) / dist if dist > 0 else self.axis
+
+    @staticmethod
+    def thrust(d: Array, thrust_limit: float) -> Array:
+        return thrust_limit * d / np.max(np.abs(d))
+
+    def burn_s(self, d: Array, v: Array, thrust_limit: float) -> float:
+        """How long the thrust lasts from velocity v (the drift's own acceleration neglected: tens of seconds
+        against an orbit of an hour and a half)."""
+        return max(0.0, (self.speed - float(d @ v)) / float(d @ self.thrust(d, thrust_limit)))
 
 
 def cw_transition(n: float, t: Array) -> Array:

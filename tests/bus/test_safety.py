@@ -27,3 +27,21 @@ def test_the_assured_flight_with_a_corrupt_release_on_the_bus_is_the_in_process_
     assert r["bus_faults"] == {"learner": {"corrupted": {"gains": 1}}} and r["L"] == baseline["L"]
     assert any("[controller] safety filter engaged" in e for e in r["events"])
     assert not [pid for pid in r["pids"].values() if alive(pid)]
+
+
+def test_the_abort_monitor_process_orders_the_retreat_on_the_bus_as_in_process_bit_for_bit(tmp_path):
+    """fault-gains-corrupt-abort for 185 s (the filter off): the monitor, its own process, orders the retreat at
+    177.4 s; the controller heeds it a period later, retreats and holds SAFE. Lockstep waits for every verdict, so
+    the record is the in-process one."""
+    s = load_scenario("fault-gains-corrupt-abort")
+    r = run_mission(s, duration_s=185.0, runs_dir=tmp_path)
+    baseline = fly_mission(s, duration_s=185.0)
+    record = np.load(Path(r["run_dir"]) / "record.npz")
+    np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
+    np.testing.assert_array_equal(record["mode"], baseline["log"]["mode"])
+    assert r["passed"], [e for e in r["expectations"] if not e["passed"]]
+    assert [e for e in r["events"] if e.startswith("[abort_monitor] abort ordered")] == \
+        [e for e in baseline["events"] if e.startswith("[abort_monitor] abort ordered")] != []
+    verdicts = r["abort_verdicts"]
+    assert verdicts["clear"] + verdicts["abort"] == 1850 and verdicts["abort"] > 0  # one every 0.1 s
+    assert "abort_monitor" in r["pids"] and not [pid for pid in r["pids"].values() if alive(pid)]

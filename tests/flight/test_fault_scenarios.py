@@ -31,8 +31,10 @@ NEGATIVE = {
     "fault-thrust-efficiency": ('[[faults]]\nkind = "thrust_efficiency"\nat = 140.0\naxis = 0\nefficiency = 0.0\n',
                                 "docked by the end"),
     "fault-mass-change": ('[[faults]]\nkind = "mass_change"\nat = 140.0\nratio = 10.0\n', "docked by the end"),
-    # run-time assurance off: the halved L's port, ~1 m from the chief's centre, is tracked (measured: 0.92 m)
-    "fault-gains-corrupt": ("[safety]\nenabled = false\n", "never inside the keep-out sphere"),
+    # run-time assurance off, filter and abort monitor: the halved L's port, ~1 m from the chief's centre, is
+    # tracked (measured: 0.92 m)
+    "fault-gains-corrupt": ("[safety]\nenabled = false\nabort = false\n", "never inside the keep-out sphere"),
+    "fault-gains-corrupt-abort": ("[safety]\nabort = false\n", "never inside the keep-out sphere"),
     # 8× the nominal mean motion with the refit off (with it, the fit at the range's 2× docked at 249.8 s)
     "fault-mean-motion-error": ('[estimator]\nrefit_mean_motion = false\n[[faults]]\nkind = "mean_motion_error"\n'
                                 'at = 0.0\nratio = 8.0\n', "docked by the end"),

@@ -1,0 +1,174 @@
+"""The independent abort monitor and the retreat it orders: the worst case it predicts, when it orders the retreat
+and when not, and the controller flying the retreat (the monitor's or an operator's) and waiting, in lockstep, for
+each verdict before the step it is heeded at."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bus_schema.messages import AbortVerdict, Exostate, Mode, StateEstimate, ThrustCommand
+from numerics.discretise import zoh
+from services.abort_monitor.core import AbortMonitor
+from services.abort_monitor.spec import period_steps
+from services.common.exploration import ExplorationSignal
+from services.controller.core import VERDICT_TIMEOUT_S, Controller, ControllerLimits, ModeMachine, Timing
+from services.controller.spec import LIMIT_PARAMS
+from services.safety.core import Retreat, SafetyLimits
+
+N = 0.0011314  # docking's mean motion, 1/s
+LIMITS = SafetyLimits(keep_out_radius=1.5, abort=True, retreat_speed=0.1, abort_margin=0.1)
+THRUST = 0.05
+P_OK = 0.01 * np.eye(6)
+
+
+def simulated(x, u, react_s, retreat: Retreat, step=0.01, horizon_s=120.0):
+    """The worst case flown step by step (0.01 s, ten times finer than the monitor's table): u held for react_s,
+    then full thrust away from the chief until moving away at the retreat's speed, then the drift; its closest
+    approach to the sphere's surface."""
+    A = np.zeros((6, 6))
+    A[0:3, 3:6] = np.eye(3)
+    A[3, 0], A[3, 4], A[4, 3], A[5, 2] = 3 * N * N, 2 * N, -2 * N, -N * N
+    Phi, Psi = zoh(A, np.vstack([np.zeros((3, 3)), np.eye(3)]), step)
+    x, closest, d = np.array(x, float), np.inf, None
+    for i in range(round((react_s + horizon_s) / step)):
+        if i * step >= react_s - 1e-12:
+            d = retreat.direction(x[:3]) if d is None else d
+            u = retreat.thrust(d, THRUST) if d @ x[3:] < retreat.speed else np.zeros(3)
+        x = Phi @ x + Psi @ u
+        closest = min(closest, np.linalg.norm(x[:3]))
+    return closest - LIMITS.keep_out_radius
+
+
+@pytest.mark.parametrize("x", [[0.0, -3.0, 0.0, 0.0, 0.2, 0.0],    # closing along V-bar at 0.2 m/s
+                               [0.3, -4.0, 0.2, 0.0, 0.5, -0.05],  # faster, off the axis
+                               [0.0, -2.0, 0.0, 0.0, 0.0, 0.0]])   # at rest at the port
+def test_the_predicted_worst_case_is_the_one_flown_step_by_step(x):
+    monitor = AbortMonitor(LIMITS, N, THRUST, dt=0.01, every=10)
+    u = np.array([0.0, -0.01, 0.0])
+    got = monitor.closest(np.array(x), u)
+    want = simulated(x, u, LIMITS.abort_reaction_s, Retreat.of(LIMITS))
+    assert got == pytest.approx(want, abs=0.02)  # the table's 0.1 s sampling and its whole-sample burn
+
+
+def verdicts(monitor, steps):
+    """Estimate and command of each (k, x, mode), in the order the bus may bring them; the verdicts and events."""
+    out_v, out_e = [], []
+    for k, x, mode in steps:
+        for stream, msg in (("cmd/thrust", ThrustCommand(k=k, t=0.01 * k, u=[0.0, 0.0, 0.0], mode=mode)),
+                            ("estimate", StateEstimate(k=k, t=0.01 * k, x=list(x), P=P_OK.ravel().tolist(),
+                                                       measured=True))):
+            out = monitor.on_message(stream, msg)
+            out_v += [m for _name, m in out.messages]
+            out_e += [e.text for e in out.events]
+    return out_v, out_e
+
+
+def test_it_orders_the_retreat_at_the_last_moment_once_and_never_before_flight_or_during_a_retreat():
+    monitor = AbortMonitor(LIMITS, N, THRUST, dt=0.01, every=10)
+    far, close = [0.0, -20.0, 0.0, 0.0, 0.05, 0.0], [0.0, -2.0, 0.0, 0.0, 0.3, 0.0]  # the second cannot stop
+    steps = [(5, close, Mode.TRACK),  # not a judged step (every 10)
+             (10, close, Mode.STANDBY), (20, far, Mode.TRACK), (30, close, Mode.TRACK), (40, close, Mode.TRACK),
+             (50, close, Mode.ABORT)]
+    got, events = verdicts(monitor, steps)
+    assert [(v.k, v.abort) for v in got] == [(10, False), (20, False), (30, True), (40, True), (50, False)]
+    assert got[1].closest > 10 and got[2].closest < 0
+    assert len(events) == 1 and events[0].startswith("abort ordered at t = 0.30 s: a retreat after 1 s would come")
+
+
+def test_the_period_is_a_whole_number_of_command_holds():
+    assert period_steps(0.01, 2) == 10 and period_steps(0.01, 3) == 9 and period_steps(1.0, 1) == 1
+
+
+def retreating_machine():
+    limits = ControllerLimits(thrust_limit=THRUST, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
+    return ModeMachine(limits, np.zeros((3, 6)), lambda t: np.zeros(3), q=3, retreat=Retreat.of(LIMITS))
+
+
+def test_an_abort_retreats_along_the_line_from_the_chief_then_holds_safe_until_resumed():
+    m = retreating_machine()
+    x = np.array([0.0, -2.0, 0.0, 0.0, 0.05, 0.0])  # closing at 0.05 m/s
+    m.step(0.0, x, P_OK, 0.0, np.zeros(3))
+    outcome = m.command("abort", 1.0)
+    assert outcome.result == "accepted" and m.mode is Mode.ABORT and m.aborts == 1
+    r = m.step(1.0, x, P_OK, 1.0, np.zeros(3))
+    np.testing.assert_allclose(r.u, [0.0, -THRUST, 0.0])  # away from the chief, full thrust
+    assert m.command("resume", 1.5).result == "temporarily_rejected"
+    x_away = np.array([0.0, -2.1, 0.0, 0.0, -0.1, 0.0])  # moving away at the retreat's speed
+    r = m.step(4.0, x_away, P_OK, 4.0, np.zeros(3))
+    assert r.mode is Mode.SAFE and np.all(r.u == 0) and "retreat done" in r.events[0].text
+    assert m.step(10.0, x_away, P_OK, 10.0, np.zeros(3)).mode is Mode.SAFE  # held: healthy is not enough
+    assert m.command("resume", 10.0).result == "accepted"
+    m.step(10.0, x_away, P_OK, 10.0, np.zeros(3))
+    assert m.step(11.0, x_away, P_OK, 11.0, np.zeros(3)).mode is Mode.EXPLORE
+
+
+def test_a_retreat_that_loses_its_estimate_burns_no_longer_than_twice_the_burn_it_needed():
+    m = retreating_machine()
+    x = np.array([0.0, -2.0, 0.0, 0.0, 0.05, 0.0])
+    m.step(0.0, x, P_OK, 0.0, np.zeros(3))
+    m.abort("test", 0.0)
+    m.step(0.0, x, P_OK, 0.0, np.zeros(3))  # the line fixed: 0.15 m/s to gain at 0.05 m/s², 3 s
+    assert m.step(5.9, None, None, None, None).mode is Mode.ABORT
+    assert m.step(6.01, None, None, None, None).mode is Mode.SAFE
+
+
+def test_without_a_retreat_an_abort_holds_safe_at_once():
+    limits = ControllerLimits(thrust_limit=THRUST, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
+    m = ModeMachine(limits, np.zeros((3, 6)), lambda t: np.zeros(3), q=3)
+    m.step(0.0, np.zeros(6), P_OK, 0.0, np.zeros(3))
+    assert m.command("abort", 1.0).reason == "SAFE, held until resume" and m.mode is Mode.SAFE
+
+
+def lockstep_controller(every=10):
+    timing = Timing(dt=0.01, hold=2, barrier_k=10**9, lockstep=True, relearn_window_s=10.0, barrier_timeout_s=1.0,
+                    telemetry_every=10, abort_every=every)
+    eta = ExplorationSignal.sum_of_sines(axes=3, tones=2, band=(0.1, 1.0), peak=0.01, seed=1)
+    return Controller(ModeMachine(retreating_machine().limits, np.zeros((3, 6)), eta, 3,
+                                  retreat=Retreat.of(LIMITS)), timing, LIMIT_PARAMS)
+
+
+def step_inputs(ctl, k, now=0.0):
+    x = [0.0, -2.0, 0.0, 0.0, 0.0, 0.0]
+    out = ctl.on_message("exostate", Exostate(k=k, t=0.01 * k, v=[1.0, 0.0, 0.0]), now)
+    out2 = ctl.on_message("estimate", StateEstimate(k=k, t=0.01 * k, x=x, P=P_OK.ravel().tolist(), measured=True),
+                          now)
+    return [(m.k, Mode(m.mode)) for name, m in out.messages + out2.messages if name == "cmd/thrust"]
+
+
+def verdict(k, abort):
+    return AbortVerdict(k=k, t=0.01 * k, abort=abort, closest=-0.5 if abort else 5.0, mode=int(Mode.EXPLORE))
+
+
+def test_lockstep_waits_for_each_verdict_a_period_back_and_heeds_an_abort_at_that_step():
+    ctl = lockstep_controller()
+    for k in range(10):
+        assert step_inputs(ctl, k) == [(k, Mode.EXPLORE)]  # the first period: no verdict is owed yet
+    assert step_inputs(ctl, 10) == []  # waits for the verdict of step 0
+    out = ctl.on_message("abort/verdict", verdict(0, False), 0.0)
+    assert [(m.k, Mode(m.mode)) for name, m in out.messages if name == "cmd/thrust"] == [(10, Mode.EXPLORE)]
+    ctl.on_message("abort/verdict", verdict(10, True), 0.0)  # heard early; heeded at step 20, not before
+    for k in range(11, 20):
+        assert step_inputs(ctl, k) == [(k, Mode.EXPLORE)]
+    assert step_inputs(ctl, 20) == [(20, Mode.ABORT)]
+
+
+def test_a_silent_monitor_holds_a_step_no_longer_than_the_timeout_and_a_restart_owes_nothing_older():
+    ctl = lockstep_controller()
+    for k in range(100, 110):  # a controller (re)started at step 100 owes no verdict of the steps before it
+        assert step_inputs(ctl, k) == [(k, Mode.EXPLORE)]
+    assert step_inputs(ctl, 110, now=50.0) == []
+    out = ctl.tick(50.0 + VERDICT_TIMEOUT_S)
+    assert [m.k for name, m in out.messages if name == "cmd/thrust"] == [110]
+    assert any("no verdict from the abort monitor on step 100" in e.text for e in out.events)
+
+
+@pytest.mark.parametrize(("change", "why"), [
+    ({"retreat_speed": 0.0}, "safety.abort needs a safety.retreat_speed"),
+    ({"keep_out_radius": 0.0}, "safety.abort needs a safety.keep_out_radius"),
+    ({"abort_reaction_s": 0.1}, "safety.abort_reaction_s must be at least 0.2 s"),
+])
+def test_an_abort_monitor_that_cannot_guard_is_refused_with_a_reason(change, why):
+    import msgspec
+
+    assert msgspec.structs.replace(LIMITS, **change).check().startswith(why)
