@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bus_schema.messages import MODES
+from bus_schema.messages import MODES, Mode
 from deploy.analysis.closed_loop import UNKNOWN_SIGMA, within_3sigma
 from deploy.scenario import Scenario
 from numerics.kron import Array
@@ -158,7 +158,7 @@ def figures(data: RunData) -> dict[str, tuple[str, Any]]:
 def safety_figure(plt: Any, data: RunData, unit: str) -> Any:
     """Left: the approach in the plane of the docking axis and the radial direction, with the keep-out circle and
     the corridor's cone out to its range. Right: speed against range with the limit ν₀ + ν₁‖r‖. The steps flown
-    on a command the filter changed are marked on both."""
+    on a command the filter changed are marked on both, and the retreat (ABORT) with its start."""
     lim, x = data.scenario.safety, data.x
     axis = lim.axis
     radial = np.array([1.0, 0.0, 0.0]) - axis[0] * axis  # the radial direction, made orthogonal to the axis
@@ -166,10 +166,15 @@ def safety_figure(plt: Any, data: RunData, unit: str) -> Any:
     along, across = x[:, :3] @ axis, x[:, :3] @ radial
     dist, speed = np.linalg.norm(x[:, :3], axis=1), np.linalg.norm(x[:, 3:], axis=1)
     changed = data.intervened if data.intervened is not None else np.zeros(len(x), bool)
+    retreat = data.mode == Mode.ABORT
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.8))
     left.plot(along, across, label="deputy (truth)")
     if changed.any():
         left.plot(along[changed], across[changed], "r.", markersize=2, label="command changed by the filter")
+    if retreat.any():
+        first = int(np.argmax(retreat))
+        left.plot(along[retreat], across[retreat], "m.", markersize=2, label="retreat (ABORT)")
+        left.plot(along[first], across[first], "mx", markersize=9, label=f"abort at t = {data.t[first]:.1f} s")
     if lim.keep_out_radius > 0:
         a = np.linspace(0, 2 * np.pi, 200)
         left.fill(lim.keep_out_radius * np.cos(a), lim.keep_out_radius * np.sin(a), color="r", alpha=0.25,
@@ -187,6 +192,8 @@ def safety_figure(plt: Any, data: RunData, unit: str) -> Any:
     right.plot(dist, speed, label="deputy (truth)")
     if changed.any():
         right.plot(dist[changed], speed[changed], "r.", markersize=2, label="command changed by the filter")
+    if retreat.any():
+        right.plot(dist[retreat], speed[retreat], "m.", markersize=2, label="retreat (ABORT)")
     if lim.speeds:
         r = np.linspace(0, dist.max(), 100)
         right.plot(r, lim.speed_base + lim.speed_slope * r, "k--", label="speed limit ν₀ + ν₁‖r‖")

@@ -167,8 +167,11 @@ def safety_line(safety: dict | None) -> str:
         return ""
     said = [f"{name} broken at {v['violated_steps']} steps from t = {v['first_violation_s']:.1f} s"
             if v["violated_steps"] else f"{name} held" for name, v in judged.items()]
-    return (f"safety (filter {'on' if safety['enabled'] else 'off'}): {', '.join(said)}; "
-            f"{safety['intervened_steps']} steps flown on a changed command")
+    retreat = (f"retreat from t = {safety['retreat_at_s']:.1f} s" if safety.get("retreat_at_s") is not None
+               else "no retreat")
+    return (f"safety (filter {'on' if safety['enabled'] else 'off'}, abort monitor "
+            f"{'on' if safety.get('abort_monitor') else 'off'}): {', '.join(said)}; "
+            f"{safety['intervened_steps']} steps flown on a changed command; {retreat}")
 
 
 def print_run_summary(r: dict) -> None:

@@ -7,14 +7,16 @@ LOCAL_POSITION_NED is metres in a right-handed frame that ground tools draw with
 
 so a map view shows the approach along V-bar as north and the altitude readout is the radial offset.
 
-Modes. HEARTBEAT carries the controller's mode in custom_mode (STANDBY 0, EXPLORE 1, TRACK 2, SAFE 3), base_mode
-CUSTOM_MODE_ENABLED plus SAFETY_ARMED while the thrusters act (EXPLORE, TRACK), and system_status STANDBY,
-ACTIVE (EXPLORE, TRACK) or CRITICAL (SAFE); BOOT until the controller has reported a mode.
+Modes. HEARTBEAT carries the controller's mode in custom_mode (STANDBY 0, EXPLORE 1, TRACK 2, SAFE 3, ABORT 4),
+base_mode CUSTOM_MODE_ENABLED plus SAFETY_ARMED while the thrusters act (EXPLORE, TRACK, ABORT's retreat), and
+system_status STANDBY, ACTIVE (EXPLORE, TRACK), CRITICAL (SAFE) or EMERGENCY (ABORT); BOOT until the controller
+has reported a mode.
 
 Commands (COMMAND_LONG MAV_CMD_DO_SET_MODE, param1 = CUSTOM_MODE_ENABLED, param2 = custom mode):
-SAFE = abort (held until resume), TRACK = resume (hands back to TRACK with gains, else EXPLORE), EXPLORE =
-re-learn. MAV_CMD_REQUEST_MESSAGE for AUTOPILOT_VERSION (and the older REQUEST_AUTOPILOT_CAPABILITIES) is
-answered; every other command is MAV_RESULT_UNSUPPORTED.
+SAFE or ABORT = abort (the scenario's retreat if it declares one, then SAFE held until resume), TRACK = resume
+(hands back to TRACK with gains, else EXPLORE), EXPLORE = re-learn. MAV_CMD_REQUEST_MESSAGE for
+AUTOPILOT_VERSION (and the older REQUEST_AUTOPILOT_CAPABILITIES) is answered; every other command is
+MAV_RESULT_UNSUPPORTED.
 """
 
 from __future__ import annotations
@@ -44,12 +46,13 @@ SERVICE_BITS: dict[int, tuple[str, ...]] = {
     mavlink.MAV_SYS_STATUS_PREARM_CHECK: ("learner", "params"),
 }
 ALL_STATUS_BITS = mavlink.MAV_SYS_STATUS_EXTENSION_USED - 1  # every subsystem bit below the extension flag
-THRUSTING = {"EXPLORE", "TRACK"}
+THRUSTING = {"EXPLORE", "TRACK", "ABORT"}
 SYSTEM_STATUS = {"STANDBY": mavlink.MAV_STATE_STANDBY, "EXPLORE": mavlink.MAV_STATE_ACTIVE,
-                 "TRACK": mavlink.MAV_STATE_ACTIVE, "SAFE": mavlink.MAV_STATE_CRITICAL}
+                 "TRACK": mavlink.MAV_STATE_ACTIVE, "SAFE": mavlink.MAV_STATE_CRITICAL,
+                 "ABORT": mavlink.MAV_STATE_EMERGENCY}
 MAV_SEVERITY = {"info": mavlink.MAV_SEVERITY_INFO, "warning": mavlink.MAV_SEVERITY_WARNING,
                 "error": mavlink.MAV_SEVERITY_ERROR}
-MODE_COMMANDS = {"SAFE": "abort", "TRACK": "resume", "EXPLORE": "relearn"}
+MODE_COMMANDS = {"SAFE": "abort", "ABORT": "abort", "TRACK": "resume", "EXPLORE": "relearn"}
 COMMAND_RESULT = {"accepted": mavlink.MAV_RESULT_ACCEPTED,
                   "temporarily_rejected": mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
                   "denied": mavlink.MAV_RESULT_DENIED}
@@ -178,7 +181,7 @@ def interpret_command(command: int, param1: float, param2: float) -> CommandActi
         name = MODES[mode] if 0 <= mode < len(MODES) else None
         if name not in MODE_COMMANDS:
             return CommandAction("denied", reason=f"custom mode {param2:g} cannot be commanded; "
-                                                  "SAFE 3 = abort, TRACK 2 = resume, EXPLORE 1 = re-learn")
+                                                  "SAFE 3 or ABORT 4 = abort, TRACK 2 = resume, EXPLORE 1 = re-learn")
         return CommandAction("operator", operator=MODE_COMMANDS[name])
     if command == mavlink.MAV_CMD_REQUEST_MESSAGE and int(param1) == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
         return CommandAction("autopilot_version")

@@ -32,12 +32,12 @@ def wire(msg, *, key: bytes | None = None, parse_key: bytes | None = None, allow
 @pytest.mark.parametrize(("mode", "status", "armed"), [
     (None, mavlink.MAV_STATE_BOOT, False), ("STANDBY", mavlink.MAV_STATE_STANDBY, False),
     ("EXPLORE", mavlink.MAV_STATE_ACTIVE, True), ("TRACK", mavlink.MAV_STATE_ACTIVE, True),
-    ("SAFE", mavlink.MAV_STATE_CRITICAL, False)])
+    ("SAFE", mavlink.MAV_STATE_CRITICAL, False), ("ABORT", mavlink.MAV_STATE_EMERGENCY, True)])
 def test_heartbeat_is_a_vehicle_with_the_controller_mode(mode, status, armed):
     m = wire(core.heartbeat(mode))
     assert m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 7 and m.get_srcComponent() == 1
     assert m.type == mavlink.MAV_TYPE_SPACECRAFT_ORBITER  # not GCS, ONBOARD_CONTROLLER, GIMBAL or ADSB
-    assert m.custom_mode == (0 if mode is None else ["STANDBY", "EXPLORE", "TRACK", "SAFE"].index(mode))
+    assert m.custom_mode == (0 if mode is None else ["STANDBY", "EXPLORE", "TRACK", "SAFE", "ABORT"].index(mode))
     assert m.system_status == status and m.mavlink_version == 3
     assert m.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED) is armed
@@ -106,6 +106,7 @@ def test_autopilot_version_says_mavlink2_and_the_version():
 
 @pytest.mark.parametrize(("command", "p1", "p2", "kind", "operator"), [
     (mavlink.MAV_CMD_DO_SET_MODE, 1, 3, "operator", "abort"),
+    (mavlink.MAV_CMD_DO_SET_MODE, 1, 4, "operator", "abort"),  # ABORT: the same retreat
     (mavlink.MAV_CMD_DO_SET_MODE, 1, 2, "operator", "resume"),
     (mavlink.MAV_CMD_DO_SET_MODE, 1, 1, "operator", "relearn"),
     (mavlink.MAV_CMD_DO_SET_MODE, 1, 0, "denied", ""),
