@@ -9,6 +9,8 @@ Sensor faults change the measurement the flight software receives:
     sensor_noise        the noise σ multiplied by ``factor`` (≥ 1)
 Thruster faults change the thrust the plant applies; the flight software still reports what it commanded:
     thruster_stuck      axis ``axis`` delivers ``value`` whatever is commanded
+    thruster_leak       axis ``axis`` delivers ``value`` on top of the command: one thruster stuck open, the one
+                        opposite still answering (a command of −value cancels it)
     thruster_dead       axis ``axis`` delivers nothing
     thrust_efficiency   axis ``axis`` delivers ``efficiency`` (0…1) of the command
     mass_change         the vehicle's mass is ``ratio`` times what it was (docked cargo, fuel burnt): every axis
@@ -99,6 +101,15 @@ class ThrusterStuck(WorldFault, tag="thruster_stuck"):
         return u
 
 
+class ThrusterLeak(WorldFault, tag="thruster_leak"):
+    axis: Axis
+    value: float  # delivered on top of whatever is commanded
+
+    def actuate(self, u: Array) -> Array:
+        u[self.axis] += self.value
+        return u
+
+
 class ThrusterDead(WorldFault, tag="thruster_dead"):
     axis: Axis
 
@@ -132,11 +143,11 @@ class ClockStall(WorldFault, tag="clock_stall"):
     duration: Annotated[float, Meta(gt=0)]  # wall seconds the clock stops
 
 
-AnyWorldFault = (SensorDropout | SensorBias | SensorOutliers | SensorNoise | ThrusterStuck | ThrusterDead
+AnyWorldFault = (SensorDropout | SensorBias | SensorOutliers | SensorNoise | ThrusterStuck | ThrusterLeak | ThrusterDead
              | ThrustEfficiency | MassChange | MeanMotionError | ClockStall)  # what a configuration decodes
 KINDS: dict[str, type[WorldFault]] = {c.__struct_config__.tag: c for c in AnyWorldFault.__args__}
 SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_outliers", "sensor_noise")
-THRUSTER_FAULTS = ("thruster_stuck", "thruster_dead", "thrust_efficiency", "mass_change")
+THRUSTER_FAULTS = ("thruster_stuck", "thruster_leak", "thruster_dead", "thrust_efficiency", "mass_change")
 DYNAMICS_FAULTS = ("mean_motion_error",)
 PLANT_CHANGES = ("thrust_efficiency", "mass_change", *DYNAMICS_FAULTS)  # faults that change the plant itself
 TIMING_FAULTS = ("clock_stall",)

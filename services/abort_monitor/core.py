@@ -64,11 +64,16 @@ class AbortMonitor:
     def closest(self, x: Array, u: Array) -> float:
         """The worst case's closest approach to the keep-out sphere's surface (< 0: inside it)."""
         Phi, Psi, i1 = self.Phi, self.Psi, self.react
+        # the worst disturbance the scenario declares, toward the chief, while the command is held and the retreat
+        # burns (the coast after it is the filter's and the next verdict's: a steady push would bring any coast in)
+        push = -self.limits.disturbance_bound * self.retreat.direction(x[:3])
+        u = u + push
         held = Phi[: i1 + 1, :3] @ x + Psi[: i1 + 1, :3] @ u  # the command held for the reaction time
         x1 = Phi[i1] @ x + Psi[i1] @ u
         d = self.retreat.direction(x1[:3])
-        u_r = self.retreat.thrust(d, self.thrust_limit)
-        burn = min(len(Phi) - 1 - i1, math.ceil(self.retreat.burn_s(d, x1[3:], self.thrust_limit) / PREDICT_STEP_S))
+        u_r = self.retreat.thrust(d, self.thrust_limit) - self.limits.disturbance_bound * d
+        burn = min(len(Phi) - 1 - i1, math.ceil((self.retreat.speed - float(d @ x1[3:])) / float(d @ u_r)
+                                                / PREDICT_STEP_S) if d @ x1[3:] < self.retreat.speed else 0)
         thrusting = Phi[: burn + 1, :3] @ x1 + Psi[: burn + 1, :3] @ u_r
         x2 = Phi[burn] @ x1 + Psi[burn] @ u_r
         coast = Phi[: len(Phi) - i1 - burn, :3] @ x2

@@ -72,6 +72,10 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                                                                "(0: not judged)")] = 0.0
     barrier_rate: Annotated[float, Meta(gt=0, description="α of the barrier constraints, 1/s: how fast the "
                                                           "filter lets a constraint's margin close")] = 0.1
+    disturbance_bound: Annotated[float, Meta(ge=0, description="an acceleration the filter and the abort monitor "
+                                                               "hold out against in any direction, beyond the "
+                                                               "command (a thruster stuck open, unmodelled "
+                                                               "drag), scenario length/s² (0: none)")] = 0.0
     abort: Annotated[bool, Meta(description="the independent abort monitor runs (its own process): it orders the "
                                             "retreat when one begun after the reaction time would come within "
                                             "abort_margin of the keep-out sphere")] = False
@@ -241,10 +245,13 @@ class SafetyFilter:
         d_dist = _dot(rhat, v)  # d‖r‖/dt
         curv = (speed2 - d_dist**2) / dist  # ‖r‖'' = rhat·r'' + curv
 
+        delta = lim.disturbance_bound  # the worst disturbance d, ‖d‖ ≤ δ, takes g·d = −‖g‖δ from each row
+
         def outside(name: str, radius: float) -> tuple[str, Vec, float]:
-            """Stay outside the ball of this radius: h = ‖r‖ − radius, h'' = rhat·(a0 + u) + curv ≥ −2α h' − α² h."""
+            """Stay outside the ball of this radius: h = ‖r‖ − radius,
+            h'' = rhat·(a0 + u + d) + curv ≥ −2α h' − α² h."""
             h = dist - radius - margin
-            return name, rhat, -(_dot(rhat, a0) + curv + 2 * alpha * d_dist + alpha**2 * h)
+            return name, rhat, -(_dot(rhat, a0) + curv + 2 * alpha * d_dist + alpha**2 * h) + delta
 
         if lim.keep_out_radius > 0:
             out.append(outside("keep_out", lim.keep_out_radius))
@@ -259,13 +266,15 @@ class SafetyFilter:
             elif dist <= CORRIDOR_REACH * lim.corridor_range:
                 h, dh = h_cone - margin, _dot(v, a) - cos * d_dist
                 g = (a[0] - cos * rhat[0], a[1] - cos * rhat[1], a[2] - cos * rhat[2])  # h'' = g·(a0 + u) − cos·curv
-                out.append(("corridor", g, -(_dot(g, a0) - cos * curv + 2 * alpha * dh + alpha**2 * h)))
+                out.append(("corridor", g, -(_dot(g, a0) - cos * curv + 2 * alpha * dh + alpha**2 * h)
+                            + delta * math.sqrt(_dot(g, g))))
         if lim.speeds:
             cap = max(0.0, lim.speed_base + lim.speed_slope * dist - dv)
             h = cap**2 - speed2
             # h' = 2 cap ν₁ ‖r‖' − 2 v·(a0 + u) ≥ −α h  ⇔  −2v·u ≥ −α h − 2 cap ν₁ ‖r‖' + 2 v·a0
             out.append(("speed", (-2 * vx, -2 * vy, -2 * vz),
-                        -alpha * h - 2 * cap * lim.speed_slope * d_dist + 2 * _dot(v, a0)))
+                        -alpha * h - 2 * cap * lim.speed_slope * d_dist + 2 * _dot(v, a0)
+                        + 2 * delta * math.sqrt(speed2)))
         return out
 
     def filter(self, x: Array, u_desired: Array, thrust_limit: float) -> Filtered:

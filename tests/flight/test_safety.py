@@ -59,3 +59,12 @@ def test_exploring_at_the_thrust_limit_next_to_the_chief_stays_in_the_corridor_a
     for g in ("K", "L"):  # measured: K 3.65e-7 both, L 6.047e-5 against 6.049e-5
         assert on["relative_errors"][g] < 1.01 * off["relative_errors"][g]
 
+
+
+def test_a_thruster_stuck_open_toward_the_chief_hits_it_without_assurance():
+    """fault-thruster-leak's negative beyond the one every fault scenario has (the bound not declared: 1.8 cm
+    inside): with neither the filter nor the monitor the push takes the deputy to 0.14 m from the chief's centre
+    (measured), the keep-out sphere being 1.5 m."""
+    s = derive(load_scenario("fault-thruster-leak"), {"safety.enabled": False, "safety.abort": False})
+    r = fly_mission(s)
+    assert r["safety"]["keep_out"]["min_margin"] < -1.3 and r["safety"]["retreat_at_s"] is None

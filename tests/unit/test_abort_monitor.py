@@ -51,6 +51,18 @@ def test_the_predicted_worst_case_is_the_one_flown_step_by_step(x):
     assert got == pytest.approx(want, abs=0.02)  # the table's 0.1 s sampling and its whole-sample burn
 
 
+def test_a_declared_disturbance_makes_the_worst_case_worse_by_what_it_pushes():
+    """0.01 m/s² toward the chief over the second of reaction and the burn, which then brakes at 0.04 m/s², not
+    0.05: from 0.2 m/s at 3 m the stop takes 0.21²/0.08 = 0.551 m, not 0.2²/0.1 = 0.4 (and 5 mm more in the
+    second): 0.156 m closer."""
+    import msgspec
+
+    x, u = np.array([0.0, -3.0, 0.0, 0.0, 0.2, 0.0]), np.zeros(3)
+    plain = AbortMonitor(LIMITS, N, THRUST, dt=0.01, every=10).closest(x, u)
+    pushed = AbortMonitor(msgspec.structs.replace(LIMITS, disturbance_bound=0.01), N, THRUST, 0.01, 10).closest(x, u)
+    assert plain - pushed == pytest.approx(0.156, abs=0.005)
+
+
 def verdicts(monitor, steps):
     """Estimate and command of each (k, x, mode), in the order the bus may bring them; the verdicts and events."""
     out_v, out_e = [], []

@@ -41,8 +41,10 @@ def test_margins_say_which_constraint_a_state_breaks():
     assert np.isnan(m["passive_safety"][0]) and m["passive_safety"][4] < 0  # inside r_c it is not judged
 
 
-def fly(limits: SafetyLimits | None, x0, u_desired, seconds: float, dt: float = 0.1) -> np.ndarray:
-    """The CW plant (exact discretisation of the drift, thrust held) from x0 under u_desired(x), filtered."""
+def fly(limits: SafetyLimits | None, x0, u_desired, seconds: float, dt: float = 0.1, push=(0.0, 0.0, 0.0)
+        ) -> np.ndarray:
+    """The CW plant (exact discretisation of the drift, thrust held) from x0 under u_desired(x), filtered; ``push``
+    an acceleration on top of the command that the filter is not told of."""
     A = cw_matrix(N)
     M = scipy.linalg.expm(np.block([[A, np.vstack([np.zeros((3, 3)), np.eye(3)])], [np.zeros((3, 9))]]) * dt)
     Ad, Bd = M[:6, :6], M[:6, 6:]
@@ -52,7 +54,7 @@ def fly(limits: SafetyLimits | None, x0, u_desired, seconds: float, dt: float = 
         u = u_desired(x)
         if f is not None:
             u = f.filter(x, u, 0.05).u
-        x = Ad @ x + Bd @ u
+        x = Ad @ x + Bd @ (u + np.asarray(push))
         xs.append(x)
     return np.array(xs)
 
@@ -73,6 +75,18 @@ def test_a_deputy_thrusting_at_the_chief_is_stopped_at_the_keep_out_sphere():
     assert free["keep_out"].min() < -1.0 and free["speed"].min() < -0.3
     assert held["keep_out"].min() > 0 and held["speed"].min() > 0
     assert np.nanmin(held["corridor"]) > 0  # it came in along the axis
+
+
+def test_a_declared_disturbance_bound_keeps_the_sphere_against_a_push_the_filter_cannot_see():
+    """A thruster stuck open pushes 0.01 m/s² toward the chief on top of every command. Trusting its commands, the
+    filter lets the deputy into the sphere; told to hold out against 0.01 m/s² in any direction, it does not."""
+    at_chief = lambda x: np.clip(-x[:3] * 10, -0.05, 0.05)  # noqa: E731
+    x0, push = [0.0, -30.0, 0.0, 0.0, 0.0, 0.0], (0.0, 0.01, 0.0)
+    trusting = margins(LIMITS, fly(LIMITS, x0, at_chief, 300.0, push=push), N)
+    robust = SafetyLimits(**{**{f: getattr(LIMITS, f) for f in LIMITS.__struct_fields__}, "disturbance_bound": 0.01})
+    held = margins(robust, fly(robust, x0, at_chief, 300.0, push=push), N)
+    assert trusting["keep_out"].min() < 0 < held["keep_out"].min()
+    assert held["speed"].min() > 0  # with the state known exactly (no estimator lagging the push)
 
 
 def test_a_deputy_that_cuts_the_corner_never_enters_the_corridor_s_range_outside_the_cone():
