@@ -398,11 +398,15 @@ def test_hostile_values_from_the_ground_are_refused_counted_and_leave_every_para
         for p1, p2 in ((math.nan, 3.0), (1.0, math.nan), (math.inf, math.inf)):
             mav.command_long_send(sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, p1, p2, 0, 0, 0, 0, 0)
         mav.command_long_send(sysid, 1, 65000, 0, math.nan, 0, 0, 0, 0, 0, 0)  # no such command
+        flood_from = time.monotonic()
         for i in range(10_000):
             mav.param_set_send(sysid, 1, b"EXP_AMP", 0.01 + 1e-6 * i, mavlink.MAV_PARAM_TYPE_REAL32)
         acks = ground.drain("COMMAND_ACK", quiet_s=1.0)
         assert len(acks) == 4 and all(a.result == mavlink.MAV_RESULT_DENIED for a in acks)  # NaN: not even read
         after = params()  # still answering, and every value inside its range
+        # the bridge reads its link in order: the list it answered came after the flood, so the flood was taken
+        # within this long, and at most the bucket's 20 a second (and its 20 at the start) went through
+        flood_s = time.monotonic() - flood_from
         assert set(after) == set(before)
         for name, value in after.items():
             lo, hi = ranges[name]
@@ -415,6 +419,9 @@ def test_hostile_values_from_the_ground_are_refused_counted_and_leave_every_para
     while (m := tlog.recv_match(type="STATUSTEXT")) is not None:
         said.append(m.text)
     assert any(t.startswith("PARAM_SET flood: more than 20 a second") for t in said)
-    assert counts["command_denied"] == 4 and counts["param_rate_limited"] > 5000
+    paced = len(hostile) * len(ranges) + 5  # every parameter's hostile values and the odd ids, before the flood
+    flooded = counts["received_PARAM_SET"] - paced  # what of the 10,000 reached it (UDP drops what it cannot hold)
+    assert counts["command_denied"] == 4 and flooded > 2000
+    assert counts["param_rate_limited"] >= flooded - 20 * (flood_s + 1)
     # NaN, ±inf and ±3.4e38 at least, on every parameter: refused, or dropped if a loaded bridge read them in a burst
-    assert counts["param_refused"] + counts["param_rate_limited"] >= 5 * len(ranges) + 5000
+    assert counts["param_refused"] + counts["param_rate_limited"] >= 5 * len(ranges) + flooded - 20 * (flood_s + 1)

@@ -39,6 +39,7 @@ from typing import Any
 from deploy.analysis.bench.bus import LATENCY_MS, LOCKSTEP, SCALE_VEHICLES
 from deploy.analysis.bench.common import FULL, QUICK, Section, Sizes, machine
 from deploy.analysis.bench.fidelity import FIDELITY
+from deploy.analysis.bench.ground import MAVLINK_FLOOD
 from deploy.analysis.bench.learning import LEARNER_VS_ARE, LEARNING_VS_NOISE, SCALE_LEARNER, VI
 from deploy.analysis.bench.safety import SAFETY
 from deploy.analysis.bench.soak import SOAK
@@ -46,8 +47,8 @@ from deploy.analysis.bench.truth import TRUTH_STEP_US
 
 # every section, in the order they are measured and shown
 SECTION: dict[str, Section] = {s.name: s for s in (LEARNING_VS_NOISE, VI, LEARNER_VS_ARE, LATENCY_MS, LOCKSTEP,
-                                                   SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SAFETY, SOAK,
-                                                   FIDELITY)}
+                                                   SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SAFETY,
+                                                   MAVLINK_FLOOD, SOAK, FIDELITY)}
 SECTIONS = tuple(SECTION)
 __all__ = ["FULL", "QUICK", "SECTION", "SECTIONS", "Sizes", "markdown", "plots", "render", "run_bench"]
 

@@ -1,6 +1,7 @@
-"""The safety section: what run-time assurance costs. The filter's time per command, timed on every command of a
-whole assured docking flight (in-process); the lockstep speed on the bus with the filter and without it, the same
-flight; and the cost of safety in flight: docking time and delta-v with and without it, beside what each
+"""The safety section: what run-time assurance costs. The filter's time per command and the abort monitor's per
+verdict, timed on every call of a whole assured docking flight (in-process); the lockstep speed on the bus with
+both and with neither (the monitor is one more process and one more subscriber of the estimates and commands),
+the same flight; and the cost of safety in flight: docking time and delta-v with and without it, beside what each
 constraint's margin came to on the truth."""
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from deploy.analysis.closed_loop import fly_mission
 from deploy.run.launcher import run_mission
 from deploy.scenario import load_scenario
 from deploy.scenario.load import derive
+from services.abort_monitor.core import AbortMonitor
 from services.safety import core as safety
 
 FILTER_P99_US = 200.0  # the issue's targets: the filter's p99 per command, and lockstep speed within 10 %
@@ -24,11 +26,16 @@ SCENARIOS = ("docking-assured", "exploration-near")  # flown with the filter and
 BUS_S = 200.0  # simulated seconds of each lockstep flight on the bus: the filter engages at ~131 s
 
 
-def _timed_flight(s: Any) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
-    """The flight in-process with every filter call timed: (summary, µs per call, whether it intervened)."""
+OFF = {"safety.enabled": False, "safety.abort": False}  # no assurance at all: neither the filter nor the monitor
+
+
+def _timed_flight(s: Any) -> tuple[dict[str, Any], np.ndarray, np.ndarray, np.ndarray]:
+    """The flight in-process with every filter call and every abort-monitor verdict timed: (summary, µs per
+    filter call, whether it intervened, µs per verdict)."""
     spent: list[float] = []
     changed: list[bool] = []
-    plain = safety.SafetyFilter.filter
+    judged: list[float] = []
+    plain, judge = safety.SafetyFilter.filter, AbortMonitor.closest
 
     def timed(self: safety.SafetyFilter, x: Any, u: Any, limit: float) -> safety.Filtered:
         start = time.perf_counter()
@@ -37,12 +44,20 @@ def _timed_flight(s: Any) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
         changed.append(out.intervened)
         return out
 
+    def timed_judge(self: AbortMonitor, x: Any, u: Any) -> float:
+        start = time.perf_counter()
+        out = judge(self, x, u)
+        judged.append(time.perf_counter() - start)
+        return out
+
     safety.SafetyFilter.filter = timed  # type: ignore[method-assign]
+    AbortMonitor.closest = timed_judge  # type: ignore[method-assign]
     try:
         r = fly_mission(s)
     finally:
         safety.SafetyFilter.filter = plain  # type: ignore[method-assign]
-    return r, 1e6 * np.array(spent), np.array(changed)
+        AbortMonitor.closest = judge  # type: ignore[method-assign]
+    return r, 1e6 * np.array(spent), np.array(changed), 1e6 * np.array(judged)
 
 
 def _per_constraint(summary: dict[str, Any], key: str) -> dict[str, Any]:
@@ -56,12 +71,15 @@ def safety_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     for name in SCENARIOS:
         s = load_scenario(name)
         say(f"{name} in-process, the filter timed")
-        on, us, changed = _timed_flight(s)
-        off = fly_mission(derive(s, {"safety.enabled": False}))
+        on, us, changed, verdict_us = _timed_flight(s)
+        off = fly_mission(derive(s, OFF))
         if not timing:
             timing = {"calls": len(us), "p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)),
                       "max_us": float(us.max()), "intervening_calls": int(changed.sum()),
-                      "intervening_p99_us": float(np.percentile(us[changed], 99)) if changed.any() else None}
+                      "intervening_p99_us": float(np.percentile(us[changed], 99)) if changed.any() else None,
+                      "verdicts": len(verdict_us),
+                      "verdict_p50_us": float(np.percentile(verdict_us, 50)) if len(verdict_us) else None,
+                      "verdict_p99_us": float(np.percentile(verdict_us, 99)) if len(verdict_us) else None}
         rows.append({"scenario": name, **{f"{k}_{tag}": r[k] for tag, r in (("on", on), ("off", off))
                                           for k in ("docked_at_s", "delta_v")},
                      "intervened_steps": on["safety"]["intervened_steps"],
@@ -70,8 +88,8 @@ def safety_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
                      "relative_errors_on": on["relative_errors"], "relative_errors_off": off["relative_errors"]})
     s = load_scenario(SCENARIOS[0])
     speed = {}
-    for tag, variant in (("on", s), ("off", derive(s, {"safety.enabled": False}))):
-        say(f"{SCENARIOS[0]} on the bus in lockstep, filter {tag}, {BUS_S:g} s simulated")
+    for tag, variant in (("on", s), ("off", derive(s, OFF))):
+        say(f"{SCENARIOS[0]} on the bus in lockstep, assurance {tag}, {BUS_S:g} s simulated")
         r = run_mission(variant, duration_s=BUS_S, runs_dir=runs_dir)
         speed[tag] = BUS_S / (r["wall_s"] - r["startup_s"])
     loss = 1.0 - speed["on"] / speed["off"]
@@ -79,8 +97,8 @@ def safety_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
             "lockstep_loss": loss, "bus_s": BUS_S,
             "target": {"what": f"the filter's p99 per command ≤ {FILTER_P99_US:g} µs", "value": timing["p99_us"],
                        "limit": FILTER_P99_US, "met": timing["p99_us"] <= FILTER_P99_US},
-            "target_lockstep": {"what": f"lockstep speed with the filter within {LOCKSTEP_LOSS:.0%} of without it "
-                                        "(share lost)", "value": loss, "limit": LOCKSTEP_LOSS,
+            "target_lockstep": {"what": f"lockstep speed with the filter and the monitor within {LOCKSTEP_LOSS:.0%} "
+                                        "of without them (share lost)", "value": loss, "limit": LOCKSTEP_LOSS,
                                 "met": loss <= LOCKSTEP_LOSS}}
 
 
@@ -98,12 +116,16 @@ def safety_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
                          "steps on a changed command", "learned gains' rel. error (with)"], cost), "",
              f"The filter per command, {t['calls']} commands of the first scenario: p50 {t['p50_us']:.1f} µs, p99 "
              f"{t['p99_us']:.1f} µs, max {t['max_us']:.0f} µs; on the {t['intervening_calls']} commands it changed, "
-             f"p99 {fmt(t['intervening_p99_us'], '.1f')} µs. Lockstep on the bus, {r['bus_s']:g} s simulated: "
-             f"{r['lockstep_x_on']:.1f}× real time with the filter, {r['lockstep_x_off']:.1f}× without "
-             f"({r['lockstep_loss']:+.1%} lost; the machine's noise is ±10 %).", "", target(r["target"]), "",
+             f"p99 {fmt(t['intervening_p99_us'], '.1f')} µs. The abort monitor per verdict ({t.get('verdicts', 0)} "
+             f"verdicts, one every 0.1 s): p50 {fmt(t.get('verdict_p50_us'), '.1f')} µs, p99 "
+             f"{fmt(t.get('verdict_p99_us'), '.1f')} µs. Lockstep on the bus, {r['bus_s']:g} s simulated: "
+             f"{r['lockstep_x_on']:.1f}× real time with the filter and the monitor, {r['lockstep_x_off']:.1f}× "
+             f"with neither ({r['lockstep_loss']:+.1%} lost; the machine's noise is ±10 %).", "",
+             target(r["target"]), "",
              target(r["target_lockstep"])]
-    return ("Run-time assurance on and off, the same seeds. Each constraint's smallest margin on the truth (< 0: "
-            "broken) and the steps that broke it; passive safety is judged, not enforced.",
+    return ("Run-time assurance on (the filter, and the abort monitor where the scenario runs it) and off (neither), "
+            "the same seeds. Each constraint's smallest margin on the truth (< 0: broken) and the steps that broke "
+            "it; passive safety is judged, not enforced.",
             table(["scenario", "constraint", "margin without", "steps broken", "margin with", "steps broken"], rows),
             after)
 
