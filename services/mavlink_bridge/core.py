@@ -67,6 +67,33 @@ ASCII = str.maketrans({"σ": "sigma", "ε": "eps", "Θ": "Theta", "Δ": "d", "�
                        "\u0302": "_hat", "‖": "|"})
 
 
+@dataclass
+class TokenBucket:
+    """At most ``rate`` a second, in bursts of up to ``rate``: what a flood from the ground may make the bridge do
+    (each request is a query on the bus and an answer on the link). ``said_at``: when a flood was last said."""
+
+    rate: float
+    tokens: float = -1.0  # full at the first take
+    refilled: float = 0.0
+    said_at: float = -math.inf
+
+    def take(self, now: float) -> bool:
+        self.tokens = self.rate if self.tokens < 0 else min(self.rate,
+                                                              self.tokens + (now - self.refilled) * self.rate)
+        self.refilled = now
+        if self.tokens < 1:
+            return False
+        self.tokens -= 1
+        return True
+
+    def say_now(self, now: float) -> bool:
+        """Whether to say the flood (once a second)."""
+        if now < self.said_at + 1.0:
+            return False
+        self.said_at = now
+        return True
+
+
 def hill_to_ned(x: np.ndarray, length_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Position and velocity in metres (per s), NED, from a Hill-frame state [x, y, z, ẋ, ẏ, ż]."""
     x = np.asarray(x, dtype=float)

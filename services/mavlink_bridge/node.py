@@ -52,6 +52,8 @@ HEALTH_STALE_S = 2.0  # a service whose heartbeat has not advanced for this long
 QUERY_TIMEOUT_S = 1.0
 MAX_EVENTS = 512  # events waiting for the link; beyond this the oldest are dropped and counted
 PARAM_SETS_PER_S = 20  # PARAM_SETs passed to the store per second at most (a ground tool sets a few at a time)
+COMMANDS_PER_S = 20  # COMMAND_LONGs taken per second at most (each may be a query to the controller and an answer)
+NICE = 10  # the bridge yields the CPU to the flight services: a flood on the link must not delay the control loop
 
 
 def signing_key(passphrase: str) -> bytes:
@@ -133,7 +135,7 @@ class Bridge:
             raise ConfigError(f"cannot open the MAVLink link {cfg.url!r} or its passphrase file: {exc}") from None
         self.mav = self.link.mav
         self.counts: dict[str, int] = {}
-        self.set_tokens, self.set_refill, self.flood_said = float(PARAM_SETS_PER_S), time.monotonic(), 0.0
+        self.param_sets, self.commands = core.TokenBucket(PARAM_SETS_PER_S), core.TokenBucket(COMMANDS_PER_S)
         self.tlog = open(cfg.tlog_path, "ab")  # noqa: SIM115  (closed in close())
         self.mav.set_send_callback(self.on_sent)
         if key is not None:
@@ -268,17 +270,8 @@ class Bridge:
         """PARAM_SET through the store; PARAM_VALUE with the value now held (the old one when refused). At most
         PARAM_SETS_PER_S reach the store (a token bucket): a flood is dropped, counted and said once a second,
         so what the controller is told to change stays at a rate it can take."""
-        now = time.monotonic()
-        self.set_tokens = min(PARAM_SETS_PER_S, self.set_tokens + (now - self.set_refill) * PARAM_SETS_PER_S)
-        self.set_refill = now
-        if self.set_tokens < 1:
-            self.bump("param_rate_limited")
-            if now >= self.flood_said + 1.0:
-                self.flood_said = now
-                self.say("warning", f"PARAM_SET flood: more than {PARAM_SETS_PER_S} a second; "
-                                    f"{self.counts['param_rate_limited']} dropped so far")
+        if not self.admitted(self.param_sets, "PARAM_SET", "param_rate_limited"):
             return
-        self.set_tokens -= 1
         params = self.params()
         # a value no message may carry is refused here: sent on, the store would drop the query as invalid and
         # the bridge wait out the query's timeout (measured: 1 s a PARAM_SET of 3.4e38, the link stalled)
@@ -296,7 +289,23 @@ class Bridge:
         if name in params:
             self.send_value(params, name, None if result is None else result.value)
 
+    def admitted(self, bucket: core.TokenBucket, kind: str, dropped: str) -> bool:
+        """Whether the bucket lets one more request of a kind through; a flood is dropped, counted and said once
+        a second."""
+        now = time.monotonic()
+        if bucket.take(now):
+            return True
+        self.bump(dropped)
+        if bucket.say_now(now):
+            self.say("warning", f"{kind} flood: more than {bucket.rate:g} a second; "
+                                f"{self.counts[dropped]} dropped so far")
+        return False
+
     def command(self, msg: Any) -> None:
+        """COMMAND_LONG: at most COMMANDS_PER_S a second are taken (a flood is dropped unanswered, counted and said
+        once a second: the ground retries a command it needs)."""
+        if not self.admitted(self.commands, "COMMAND_LONG", "command_rate_limited"):
+            return
         action = core.interpret_command(msg.command, msg.param1, msg.param2)
         result = mavlink.MAV_RESULT_UNSUPPORTED
         if action.kind == "autopilot_version":
@@ -336,6 +345,7 @@ class Bridge:
 
 def run(args) -> int:
     cfg: BridgeConfig = load_config(args.config, BridgeConfig)
+    os.nice(NICE)  # the ground link is never in the control loop: under load the flight services go first
     view = BusView()
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         for stream, kind, attr in (("telemetry", ControllerTelemetry, "telemetry"),

@@ -146,3 +146,12 @@ def test_a_huge_finite_parameter_is_read_and_denied_for_what_it_says():
     """1e300 is an even integer: CUSTOM_MODE_ENABLED (bit 0) is not set in it."""
     action = core.interpret_command(mavlink.MAV_CMD_DO_SET_MODE, 1e300, 3.0)
     assert action.kind == "denied" and "custom mode" in action.reason
+
+
+def test_a_token_bucket_passes_its_rate_in_bursts_of_its_rate_and_says_a_flood_once_a_second():
+    bucket = core.TokenBucket(20)
+    assert sum(bucket.take(0.0) for _ in range(100)) == 20  # a burst: the first 20
+    assert sum(bucket.take(0.5) for _ in range(100)) == 10  # half a second later, half the rate
+    passed = sum(bucket.take(t / 1000) for t in range(501, 2501))  # 2 s of a flood from there: 20 a second
+    assert 39 <= passed <= 40  # the last token still filling at the end
+    assert bucket.say_now(3.0) and not bucket.say_now(3.9) and bucket.say_now(4.0)
