@@ -9,32 +9,35 @@ is the core's (:class:`services.abort_monitor.core.AbortMonitor`); this node onl
 from __future__ import annotations
 
 import sys
-import threading
 from typing import NoReturn
 
 from bus_schema.messages import StateEstimate, ThrustCommand
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.abort_monitor.spec import ROLE, SERVICE, AbortMonitorConfig, build
 
+DRAIN_S = 0.001  # how often the per-step inputs are taken in: lockstep waits for a verdict a period (10 steps) on
+
 
 def run(args) -> int:
     cfg: AbortMonitorConfig = load_config(args.config, AbortMonitorConfig)
     monitor = build(cfg)
-    lock = threading.Lock()  # inputs arrive on several Zenoh threads
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         def on(stream: str):
-            def callback(msg) -> None:
-                with lock:
-                    out = monitor.on_message(stream, msg)
-                    for _stream, verdict in out.messages:
-                        node.note("verdicts", "abort" if verdict.abort else "clear")
-                    node.emit(out, clock="abort/verdict")
-            return callback
+            def handler(msg) -> None:
+                out = monitor.on_message(stream, msg)
+                for _stream, verdict in out.messages:
+                    node.note("verdicts", "abort" if verdict.abort else "clear")
+                node.emit(out, clock="abort/verdict")
+            return handler
 
-        node.subscribe("estimate", StateEstimate, on("estimate"))
-        node.subscribe("cmd/thrust", ThrustCommand, on("cmd/thrust"))
+        # Both inputs are per-step streams of which a tenth is judged: drained in batches on this thread, not a
+        # Python callback per sample on Zenoh's (each wakes the process and takes the GIL, every step)
+        node.subscribe_drained("estimate", StateEstimate, on("estimate"))
+        node.subscribe_drained("cmd/thrust", ThrustCommand, on("cmd/thrust"))
         node.ready()
-        node.stop.wait()
+        while not node.stop.is_set():
+            if not node.drain():
+                node.stop.wait(DRAIN_S)
     return 0
 
 
