@@ -251,7 +251,7 @@ class ControllerMode(Message, frozen=True):
 
 class AbortVerdict(Message, frozen=True):
     """abort/verdict: the independent abort monitor's judgement of step k, from the estimate and the command of
-    that step; the controller heeds it from step k + ``every`` (the monitor's period), so a lockstep run is exact."""
+    that step; the controller heeds it two of the monitor's periods later, so a lockstep run is exact."""
 
     k: Step
     t: Seconds

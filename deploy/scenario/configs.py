@@ -25,6 +25,7 @@ from services.mavlink_bridge import spec as mavlink_bridge
 from services.mavlink_bridge.spec import BridgeConfig
 from services.params.spec import ParamsConfig
 from services.recorder.spec import RecorderConfig
+from services.safety.core import ABORT_LAG_PERIODS
 from sim_bridge.faults import DYNAMICS_FAULTS, WorldFault
 from sim_bridge.plant.spec import PlantConfig
 
@@ -104,7 +105,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),
         exploration_frequencies=eta.frequencies.tolist(), exploration_phases=eta.phases.tolist(),
         barrier_k=k1, lockstep=not realtime, relearn_window_s=s.learning.relearn_duration_s, safety=s.safety,
-        mean_motion=s.orbit.mean_motion, abort_every=every)
+        mean_motion=s.orbit.mean_motion, abort_every=every, abort_lag=ABORT_LAG_PERIODS * every)
     lrn = s.learning
     learner = LearnerConfig(
         dt=s.dt, hold=lrn.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),

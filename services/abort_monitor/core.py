@@ -9,9 +9,9 @@ forecast of the controller: a fast approach the controller will brake in time is
 a reaction time later would still clear the sphere (measured: the unfiltered docking comes no closer than 0.42 m
 of margin, a release with L halved is caught at 1.85 m from the chief's centre).
 
-Its verdict of step k (``AbortVerdict``) is heeded by the controller from step k + every, the next period, so a
-lockstep run is exact; in real time it is heeded when it arrives, at most a period later. An operator's abort
-flies the same retreat (the controller's ``ABORT`` mode).
+Its verdict of step k (``AbortVerdict``) is heeded by the controller at step k + two periods (0.2 s); lockstep
+waits for it there, so a lockstep run is exact, and in real time one that comes later is heeded when it comes. An
+operator's abort flies the same retreat (the controller's ``ABORT`` mode).
 """
 
 from __future__ import annotations

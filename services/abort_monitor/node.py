@@ -1,7 +1,7 @@
 """The abort monitor process: ``python -m services.abort_monitor``.
 
 Consumes estimate and cmd/thrust; every period publishes abort/verdict, its judgement of that step (the
-controller heeds it a period later; lockstep waits for it), and an event when it orders the retreat. It runs on
+controller heeds it two periods later; lockstep waits for it), and an event when it orders the retreat. It runs on
 its own process with its own liveliness and access-control role: on a vehicle, its own computer. The judging
 is the core's (:class:`services.abort_monitor.core.AbortMonitor`); this node only feeds it.
 """
@@ -15,7 +15,7 @@ from bus_schema.messages import StateEstimate, ThrustCommand
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.abort_monitor.spec import ROLE, SERVICE, AbortMonitorConfig, build
 
-DRAIN_S = 0.001  # how often the per-step inputs are taken in: lockstep waits for a verdict a period (10 steps) on
+DRAIN_S = 0.001  # how often the per-step inputs are taken in: lockstep waits for a verdict two periods on
 
 
 def run(args) -> int:

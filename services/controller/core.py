@@ -343,7 +343,8 @@ class Timing:
     relearn_window_s: float
     barrier_timeout_s: float
     telemetry_every: int
-    abort_every: int = 0  # the abort monitor's period in steps (0: no monitor): its verdict of k is heeded at k + it
+    abort_every: int = 0  # the abort monitor's period in steps (0: no monitor)
+    abort_lag: int = 0  # steps from a step the monitor judged to the step its verdict is heeded at (lockstep waits)
 
 
 VERDICT_TIMEOUT_S = 2.0  # lockstep: how long a step waits for the abort monitor's verdict before flying on
@@ -508,23 +509,23 @@ class Controller:
             if self.timing.lockstep and self._awaits_verdict(k):
                 self.verdict_since = self.verdict_since if self.verdict_since is not None else now
                 if now - self.verdict_since < VERDICT_TIMEOUT_S:
-                    return  # wait for the abort monitor's verdict of the step a period back
-                j = k - self.timing.abort_every
+                    return  # wait for the abort monitor's verdict of the step two periods back
+                j = k - self.timing.abort_lag
                 self._report([EventRecord.warning(f"no verdict from the abort monitor on step {j} within "
                                                   f"{VERDICT_TIMEOUT_S:g} s; flying on")], k, self.sim_t, out)
             self.verdict_since = None
             self._act(k, out)
 
     def _awaits_verdict(self, k: int) -> bool:
-        """Lockstep: step k is heeded with the verdict of step k − every, which has not come yet."""
-        every = self.timing.abort_every
-        if not every or k % every or self.first_k is None or k - every < self.first_k:
+        """Lockstep: step k is heeded with the verdict of step k − lag, which has not come yet."""
+        every, lag = self.timing.abort_every, self.timing.abort_lag
+        if not every or k % every or self.first_k is None or k - lag < self.first_k:
             return False
-        return k - every not in self.verdicts
+        return k - lag not in self.verdicts
 
     def _heed_verdicts(self, k: int, t: float, out: Outputs) -> None:
-        """Every verdict due by step k (of k − every or before), oldest first; an abort starts the retreat."""
-        due = sorted(j for j in self.verdicts if j + self.timing.abort_every <= k)
+        """Every verdict due by step k (of k − lag or before), oldest first; an abort starts the retreat."""
+        due = sorted(j for j in self.verdicts if j + self.timing.abort_lag <= k)
         for j in due:
             verdict = self.verdicts.pop(j)
             if verdict.abort:

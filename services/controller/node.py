@@ -4,7 +4,7 @@ Consumes estimate, exostate, gains, learner/status, abort/verdict and params; pu
 step (a new command every ``hold`` steps, the held one between), controller/mode on every change, telemetry at
 a downlink rate, learner/request when an operator commands re-learn, and events. Serves controller/command
 (abort, resume, relearn) for ground tools. Lockstep also waits, each abort-monitor period, for the monitor's
-verdict of the step a period back.
+verdict of the step two periods back.
 
 Lockstep barrier: at the learning window's last step the learner's answer (gains or a refusal) must be
 known before the command of that step is computed, so that the same seed gives the same run. In real time

@@ -61,6 +61,7 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True):
     safety: SafetyLimits = msgspec.field(default_factory=SafetyLimits)  # the run-time assurance filter's constraints
     mean_motion: float = 0.0  # the nominal orbit's, which the filter predicts the drift with (as the estimator)
     abort_every: int = 0  # the abort monitor's period in steps (0: none runs); lockstep waits for its verdicts
+    abort_lag: int = 0  # steps from a judged step to the one its verdict is heeded at
 
 
 def build(cfg: ControllerConfig) -> Controller:
@@ -68,7 +69,8 @@ def build(cfg: ControllerConfig) -> Controller:
                             np.array(cfg.exploration_phases))
     timing = Timing(dt=cfg.dt, hold=cfg.hold, barrier_k=cfg.barrier_k, lockstep=cfg.lockstep,
                     relearn_window_s=cfg.relearn_window_s, barrier_timeout_s=cfg.barrier_timeout_s,
-                    telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)), abort_every=cfg.abort_every)
+                    telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)), abort_every=cfg.abort_every,
+                    abort_lag=cfg.abort_lag)
     safety = SafetyFilter(cfg.safety, cfg.mean_motion, cfg.dt * cfg.hold) if cfg.safety.enabled else None
     machine = ModeMachine(cfg.limits, np.array(cfg.K0), eta, cfg.q, safety, Retreat.of(cfg.safety))
     return Controller(machine, timing, LIMIT_PARAMS)

@@ -48,6 +48,8 @@ UNKEPT = 1e-9  # slack beyond this: the thrust box could not keep the constraint
 PASSIVE_SAMPLES = 50  # points of the drift checked over the horizon
 CORRIDOR_REACH = 1.5  # inside the cone the wall's barrier acts from this multiple of r_c inward
 ABORT_PERIOD_S = 0.1  # the abort monitor judges every this long (rounded to whole command holds)
+ABORT_LAG_PERIODS = 2  # its verdict is heeded this many periods after the step judged: in lockstep the controller
+# waits for it, and with one period the monitor's own delay held the loop (measured ~8 % slower than two)
 
 
 class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -112,9 +114,10 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             return "safety.abort needs a safety.retreat_speed: the retreat is what the monitor orders"
         if self.abort and self.keep_out_radius <= 0:
             return "safety.abort needs a safety.keep_out_radius: the monitor guards the keep-out sphere"
-        if self.abort and self.abort_reaction_s < 2 * ABORT_PERIOD_S:
-            return (f"safety.abort_reaction_s must be at least {2 * ABORT_PERIOD_S:g} s: two of the monitor's "
-                    "periods (it judges, then the controller heeds it one period later)")
+        least = (ABORT_LAG_PERIODS + 1) * ABORT_PERIOD_S
+        if self.abort and self.abort_reaction_s < least:
+            return (f"safety.abort_reaction_s must be at least {least:g} s: the monitor's period and the "
+                    f"{ABORT_LAG_PERIODS} after it before the controller heeds its verdict")
         return None
 
 

@@ -134,7 +134,7 @@ def test_without_a_retreat_an_abort_holds_safe_at_once():
 
 def lockstep_controller(every=10):
     timing = Timing(dt=0.01, hold=2, barrier_k=10**9, lockstep=True, relearn_window_s=10.0, barrier_timeout_s=1.0,
-                    telemetry_every=10, abort_every=every)
+                    telemetry_every=10, abort_every=every, abort_lag=2 * every)
     eta = ExplorationSignal.sum_of_sines(axes=3, tones=2, band=(0.1, 1.0), peak=0.01, seed=1)
     return Controller(ModeMachine(retreating_machine().limits, np.zeros((3, 6)), eta, 3,
                                   retreat=Retreat.of(LIMITS)), timing, LIMIT_PARAMS)
@@ -152,33 +152,33 @@ def verdict(k, abort):
     return AbortVerdict(k=k, t=0.01 * k, abort=abort, closest=-0.5 if abort else 5.0, mode=int(Mode.EXPLORE))
 
 
-def test_lockstep_waits_for_each_verdict_a_period_back_and_heeds_an_abort_at_that_step():
+def test_lockstep_waits_for_each_verdict_two_periods_back_and_heeds_an_abort_at_that_step():
     ctl = lockstep_controller()
-    for k in range(10):
-        assert step_inputs(ctl, k) == [(k, Mode.EXPLORE)]  # the first period: no verdict is owed yet
-    assert step_inputs(ctl, 10) == []  # waits for the verdict of step 0
+    for k in range(20):
+        assert step_inputs(ctl, k) == [(k, Mode.EXPLORE)]  # the first two periods: no verdict is owed yet
+    assert step_inputs(ctl, 20) == []  # waits for the verdict of step 0
     out = ctl.on_message("abort/verdict", verdict(0, False), 0.0)
-    assert [(m.k, Mode(m.mode)) for name, m in out.messages if name == "cmd/thrust"] == [(10, Mode.EXPLORE)]
-    ctl.on_message("abort/verdict", verdict(10, True), 0.0)  # heard early; heeded at step 20, not before
-    for k in range(11, 20):
+    assert [(m.k, Mode(m.mode)) for name, m in out.messages if name == "cmd/thrust"] == [(20, Mode.EXPLORE)]
+    ctl.on_message("abort/verdict", verdict(10, True), 0.0)  # heard early; heeded at step 30, not before
+    for k in range(21, 30):
         assert step_inputs(ctl, k) == [(k, Mode.EXPLORE)]
-    assert step_inputs(ctl, 20) == [(20, Mode.ABORT)]
+    assert step_inputs(ctl, 30) == [(30, Mode.ABORT)]
 
 
 def test_a_silent_monitor_holds_a_step_no_longer_than_the_timeout_and_a_restart_owes_nothing_older():
     ctl = lockstep_controller()
-    for k in range(100, 110):  # a controller (re)started at step 100 owes no verdict of the steps before it
+    for k in range(100, 120):  # a controller (re)started at step 100 owes no verdict of the steps before it
         assert step_inputs(ctl, k) == [(k, Mode.EXPLORE)]
-    assert step_inputs(ctl, 110, now=50.0) == []
+    assert step_inputs(ctl, 120, now=50.0) == []
     out = ctl.tick(50.0 + VERDICT_TIMEOUT_S)
-    assert [m.k for name, m in out.messages if name == "cmd/thrust"] == [110]
+    assert [m.k for name, m in out.messages if name == "cmd/thrust"] == [120]
     assert any("no verdict from the abort monitor on step 100" in e.text for e in out.events)
 
 
 @pytest.mark.parametrize(("change", "why"), [
     ({"retreat_speed": 0.0}, "safety.abort needs a safety.retreat_speed"),
     ({"keep_out_radius": 0.0}, "safety.abort needs a safety.keep_out_radius"),
-    ({"abort_reaction_s": 0.1}, "safety.abort_reaction_s must be at least 0.2 s"),
+    ({"abort_reaction_s": 0.2}, "safety.abort_reaction_s must be at least 0.3 s"),
 ])
 def test_an_abort_monitor_that_cannot_guard_is_refused_with_a_reason(change, why):
     import msgspec
