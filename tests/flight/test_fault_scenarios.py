@@ -35,7 +35,7 @@ NEGATIVE = {
     # tracked (measured: 0.92 m)
     "fault-gains-corrupt": ("[safety]\nenabled = false\nabort = false\n", "never inside the keep-out sphere"),
     "fault-gains-corrupt-abort": ("[safety]\nabort = false\n", "never inside the keep-out sphere"),
-    # the filter and the monitor not told of the leak: 1.8 cm inside (measured); with no assurance, 0.14 m from
+    # the filter and the monitor not told of the leak: 2.8 cm inside (measured); with no assurance, 0.14 m from
     # the chief's centre
     "fault-thruster-leak": ("[safety]\ndisturbance_bound = 0.0\n", "never inside the keep-out sphere"),
     # 8× the nominal mean motion with the refit off (with it, the fit at the range's 2× docked at 249.8 s)

@@ -7,6 +7,7 @@ with and without the flood, what the bridge refused and dropped, and whether eve
 from __future__ import annotations
 
 import math
+import os
 import socket
 import threading
 import time
@@ -59,6 +60,10 @@ class Ground(threading.Thread):
         self.sent, self.flood_s = 0, 0.0
 
     def run(self) -> None:
+        # The flood stands for one from off board: on a vehicle only receiving it costs the flight computer. Here
+        # the sender shares the two cores, so it runs idle-class (this thread only) and its own CPU is not what
+        # the flight services must yield to; the rate it reached is reported.
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         while not self.stop.is_set() and self.link.recv_match(blocking=True, timeout=0.2) is None:
             pass
         start = time.monotonic()
