@@ -84,7 +84,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     k0, k1 = s.window_steps()
     eta = exploration_signal(s)
     every = period_steps(s.dt, s.learning.samples_per_command) if s.safety.abort else 0
-    monitor = AbortMonitorConfig(dt=s.dt, every=every, safety=s.safety, mean_motion=s.orbit.mean_motion,
+    monitor = AbortMonitorConfig(every=every, safety=s.safety, mean_motion=s.orbit.mean_motion,
                                  thrust_limit=s.controller.thrust_limit) if every else None
     flight = [*FLIGHT_SERVICES, *(["abort_monitor"] if monitor else [])]
     # An operator's re-learn may ask for any window up to the longest LRN_WIN_S that ends at the current step.

@@ -47,19 +47,16 @@ class AbortMonitor:
     """Judge every ``every``-th step from its estimate and command; ``n`` the nominal mean motion, ``thrust_limit``
     the controller's configured one."""
 
-    def __init__(self, limits: SafetyLimits, n: float, thrust_limit: float, dt: float, every: int) -> None:
+    def __init__(self, limits: SafetyLimits, n: float, thrust_limit: float, every: int) -> None:
         retreat = Retreat.of(limits)
         if retreat is None:
             raise ValueError("the abort monitor needs a retreat (safety.retreat_speed)")
         self.limits, self.retreat, self.thrust_limit, self.every = limits, retreat, thrust_limit, every
         self.react = max(1, round(limits.abort_reaction_s / PREDICT_STEP_S))
         self.Phi, self.Psi = cw_flow(n, PREDICT_STEP_S, self.react + round(limits.abort_horizon_s / PREDICT_STEP_S) + 1)
-        self.dt = dt
         self.estimates: dict[int, StateEstimate] = {}
         self.commands: dict[int, ThrustCommand] = {}
         self.aborting = False  # the last verdict ordered the retreat: said once per episode
-        self.aborts = 0  # episodes
-        self.judged = 0
 
     def closest(self, x: Array, u: Array) -> float:
         """The worst case's closest approach to the keep-out sphere's surface (< 0: inside it)."""
@@ -71,9 +68,10 @@ class AbortMonitor:
         held = Phi[: i1 + 1, :3] @ x + Psi[: i1 + 1, :3] @ u  # the command held for the reaction time
         x1 = Phi[i1] @ x + Psi[i1] @ u
         d = self.retreat.direction(x1[:3])
-        u_r = self.retreat.thrust(d, self.thrust_limit) - self.limits.disturbance_bound * d
-        burn = min(len(Phi) - 1 - i1, math.ceil((self.retreat.speed - float(d @ x1[3:])) / float(d @ u_r)
-                                                / PREDICT_STEP_S) if d @ x1[3:] < self.retreat.speed else 0)
+        delta = self.limits.disturbance_bound
+        u_r = self.retreat.thrust(d, self.thrust_limit) - delta * d
+        burn = min(len(Phi) - 1 - i1,
+                   math.ceil(self.retreat.burn_s(d, x1[3:], self.thrust_limit, against=delta) / PREDICT_STEP_S))
         thrusting = Phi[: burn + 1, :3] @ x1 + Psi[: burn + 1, :3] @ u_r
         x2 = Phi[burn] @ x1 + Psi[burn] @ u_r
         coast = Phi[: len(Phi) - i1 - burn, :3] @ x2
@@ -101,12 +99,10 @@ class AbortMonitor:
     def judge(self, est: StateEstimate, cmd: ThrustCommand, out: Outputs) -> AbortVerdict:
         x, u = np.array(est.x), np.array(cmd.u)
         closest = self.closest(x, u)
-        self.judged += 1
         # Nothing to judge before the controller flies (STANDBY), nor against a retreat already flown
         watching = cmd.mode not in (Mode.STANDBY, Mode.ABORT)
         abort = watching and closest < self.limits.abort_margin
         if abort and not self.aborting:
-            self.aborts += 1
             out.events.append(EventRecord.error(
                 f"abort ordered at t = {est.t:.2f} s: a retreat after {self.limits.abort_reaction_s:g} s would come "
                 f"{closest:.3g} from the keep-out sphere (margin {self.limits.abort_margin:g}); estimate "

@@ -15,7 +15,6 @@ ROLE = Role(publishes=("abort/verdict",), subscribes=("estimate", "cmd/thrust"))
 
 
 class AbortMonitorConfig(msgspec.Struct, forbid_unknown_fields=True):
-    dt: float
     every: int  # judge every this many steps (a whole number of command holds)
     safety: SafetyLimits
     mean_motion: float  # the nominal orbit's, as the estimator holds it
@@ -28,4 +27,4 @@ def period_steps(dt: float, hold: int) -> int:
 
 
 def build(cfg: AbortMonitorConfig) -> AbortMonitor:
-    return AbortMonitor(cfg.safety, cfg.mean_motion, cfg.thrust_limit, cfg.dt, cfg.every)
+    return AbortMonitor(cfg.safety, cfg.mean_motion, cfg.thrust_limit, cfg.every)

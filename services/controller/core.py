@@ -187,7 +187,7 @@ class ModeMachine:
     def _retreat(self, t: float, x_hat: Array | None, healthy: bool) -> tuple[Array, list[EventRecord]]:
         """One step of the open retreat: its thrust, and SAFE (held) once it is done. The line is fixed at the
         first estimate; the burn ends when the estimate moves away at the retreat's speed, or at the latest
-        twice the burn that needed at the start (a lost estimate does not make it burn for ever)."""
+        twice the burn needed at the start (a lost estimate does not make it burn for ever)."""
         assert self.retreat is not None
         limit = self.limits.thrust_limit
         if self.retreat_line is None:

@@ -44,6 +44,7 @@ SERVICE_BITS: dict[int, tuple[str, ...]] = {
     mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL: ("controller",),
     mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS: ("controller", "plant"),  # commands reach the thrusters
     mavlink.MAV_SYS_STATUS_PREARM_CHECK: ("learner", "params"),
+    mavlink.MAV_SYS_STATUS_OBSTACLE_AVOIDANCE: ("abort_monitor",),  # present only where a scenario runs it
 }
 ALL_STATUS_BITS = mavlink.MAV_SYS_STATUS_EXTENSION_USED - 1  # every subsystem bit below the extension flag
 THRUSTING = {"EXPLORE", "TRACK", "ABORT"}

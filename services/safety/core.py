@@ -85,8 +85,8 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                                                           "sphere's surface below which the monitor aborts, "
                                                           "scenario length")] = 0.1
     abort_reaction_s: Annotated[float, Meta(gt=0, description="how long the monitor assumes the command it judged "
-                                                              "is held before a retreat starts, s (at least two "
-                                                              "of its periods)")] = 1.0
+                                                              "is held before a retreat starts, s (at least "
+                                                              "three of its periods)")] = 1.0
     abort_horizon_s: Annotated[float, Meta(gt=0, le=3600, description="how far ahead the monitor predicts the "
                                                                       "retreat and its drift, s")] = 120.0
     retreat_speed: Annotated[float, Meta(ge=0, description="the retreat an abort flies (the monitor's or an "
@@ -142,10 +142,10 @@ class Retreat:
     def thrust(d: Array, thrust_limit: float) -> Array:
         return thrust_limit * d / np.max(np.abs(d))
 
-    def burn_s(self, d: Array, v: Array, thrust_limit: float) -> float:
-        """How long the thrust lasts from velocity v (the drift's own acceleration neglected: tens of seconds
-        against an orbit of an hour and a half)."""
-        return max(0.0, (self.speed - float(d @ v)) / float(d @ self.thrust(d, thrust_limit)))
+    def burn_s(self, d: Array, v: Array, thrust_limit: float, against: float = 0.0) -> float:
+        """How long the thrust lasts from velocity v, with ``against`` of it pushed back (the drift's own
+        acceleration neglected: tens of seconds against an orbit of an hour and a half)."""
+        return max(0.0, (self.speed - float(d @ v)) / (float(d @ self.thrust(d, thrust_limit)) - against))
 
 
 def cw_transition(n: float, t: Array) -> Array:

@@ -44,7 +44,7 @@ def simulated(x, u, react_s, retreat: Retreat, step=0.01, horizon_s=120.0):
                                [0.3, -4.0, 0.2, 0.0, 0.5, -0.05],  # faster, off the axis
                                [0.0, -2.0, 0.0, 0.0, 0.0, 0.0]])   # at rest at the port
 def test_the_predicted_worst_case_is_the_one_flown_step_by_step(x):
-    monitor = AbortMonitor(LIMITS, N, THRUST, dt=0.01, every=10)
+    monitor = AbortMonitor(LIMITS, N, THRUST, every=10)
     u = np.array([0.0, -0.01, 0.0])
     got = monitor.closest(np.array(x), u)
     want = simulated(x, u, LIMITS.abort_reaction_s, Retreat.of(LIMITS))
@@ -58,8 +58,8 @@ def test_a_declared_disturbance_makes_the_worst_case_worse_by_what_it_pushes():
     import msgspec
 
     x, u = np.array([0.0, -3.0, 0.0, 0.0, 0.2, 0.0]), np.zeros(3)
-    plain = AbortMonitor(LIMITS, N, THRUST, dt=0.01, every=10).closest(x, u)
-    pushed = AbortMonitor(msgspec.structs.replace(LIMITS, disturbance_bound=0.01), N, THRUST, 0.01, 10).closest(x, u)
+    plain = AbortMonitor(LIMITS, N, THRUST, every=10).closest(x, u)
+    pushed = AbortMonitor(msgspec.structs.replace(LIMITS, disturbance_bound=0.01), N, THRUST, 10).closest(x, u)
     assert plain - pushed == pytest.approx(0.156, abs=0.005)
 
 
@@ -77,7 +77,7 @@ def verdicts(monitor, steps):
 
 
 def test_it_orders_the_retreat_at_the_last_moment_once_and_never_before_flight_or_during_a_retreat():
-    monitor = AbortMonitor(LIMITS, N, THRUST, dt=0.01, every=10)
+    monitor = AbortMonitor(LIMITS, N, THRUST, every=10)
     far, close = [0.0, -20.0, 0.0, 0.0, 0.05, 0.0], [0.0, -2.0, 0.0, 0.0, 0.3, 0.0]  # the second cannot stop
     steps = [(5, close, Mode.TRACK),  # not a judged step (every 10)
              (10, close, Mode.STANDBY), (20, far, Mode.TRACK), (30, close, Mode.TRACK), (40, close, Mode.TRACK),

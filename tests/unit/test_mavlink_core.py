@@ -48,12 +48,16 @@ def test_sys_status_marks_the_bits_of_an_unhealthy_service():
     m = wire(core.sys_status(services, {"plant", "controller", "learner", "params"}, "TRACK", 5, 2))
     ahrs, laser = mavlink.MAV_SYS_STATUS_AHRS, mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION
     motors = mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    assert m.onboard_control_sensors_present == sum(core.SERVICE_BITS)
+    avoidance = mavlink.MAV_SYS_STATUS_OBSTACLE_AVOIDANCE  # the abort monitor: not in this deployment
+    assert m.onboard_control_sensors_present == sum(core.SERVICE_BITS) - avoidance
     assert m.onboard_control_sensors_enabled & motors  # thrusting in TRACK
     assert not m.onboard_control_sensors_health & ahrs  # the estimator is down
     assert m.onboard_control_sensors_health & laser and m.onboard_control_sensors_health & motors
     assert m.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_GEOFENCE  # absent reads healthy
     assert m.errors_count1 == 5 and m.errors_comm == 2 and m.battery_remaining == -1
+    guarded = wire(core.sys_status((*services, "abort_monitor"), set(services), "TRACK", 0, 0))
+    assert guarded.onboard_control_sensors_present & avoidance  # present with the monitor, and it is down
+    assert not guarded.onboard_control_sensors_health & avoidance
     idle = wire(core.sys_status(services, set(services), "SAFE", 0, 0))
     assert not idle.onboard_control_sensors_enabled & motors  # SAFE: the thrusters are off
     assert idle.onboard_control_sensors_health & sum(core.SERVICE_BITS) == sum(core.SERVICE_BITS)
