@@ -189,7 +189,8 @@ def print_run_summary(r: dict) -> None:
         print(f"  {said}")
     for name in r["messages"]:
         bad = sum(r["invalid"][name].values())
-        print(f"  {name:<14} pid {r['pids'][name]:<7} published {sum(r['messages'][name].values()):>7}, "
+        pid = r["pids"].get(name, "hosted")  # --compose: the flight services are nodes of one host process
+        print(f"  {name:<14} pid {pid:<7} published {sum(r['messages'][name].values()):>7}, "
               f"invalid received {bad}")
     if r.get("mavlink"):
         link = r["mavlink"]
