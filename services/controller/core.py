@@ -124,7 +124,8 @@ class ModeMachine:
         self.retreat = retreat  # what an abort flies before SAFE is held (None: SAFE at once)
         self.retreat_line: Array | None = None  # the open retreat's direction, fixed at its first step
         self.retreat_until = math.inf  # when it ends at the latest, whatever the estimate says
-        self.aborts = 0  # retreats ordered (the monitor's and operators')
+        self.aborts = 0  # retreats ordered (the monitor's, operators' and faults' near the chief)
+        self.last_r: Array | None = None  # the last estimated position (a fault near the chief escapes from it)
         self.interventions = 0  # commands the filter changed
         self.assuring = False  # an episode of interventions is open (said when it starts and when it ends)
         self.intervened = False  # whether the last command was changed by it
@@ -184,6 +185,13 @@ class ModeMachine:
         self.retreat_line, self.retreat_until = None, math.inf  # the line is taken from the next estimate
         return self._enter(Mode.ABORT, why, t)
 
+    def _escapes(self) -> bool:
+        """A fault inside the escape range: near the chief, SAFE and a later hand-back would resume an approach
+        on what just failed (a sensor that jumped, a stale estimate); the retreat goes out and holds instead."""
+        r = self.retreat
+        return (r is not None and r.escape_range > 0 and self.last_r is not None
+                and float(np.linalg.norm(self.last_r)) < r.escape_range)
+
     def _retreat(self, t: float, x_hat: Array | None, healthy: bool) -> tuple[Array, list[EventRecord]]:
         """One step of the open retreat: its thrust, and SAFE (held) once it is done. The line is fixed at the
         first estimate; the burn ends when the estimate moves away at the retreat's speed, or at the latest
@@ -231,9 +239,13 @@ class ModeMachine:
         and exostate v."""
         events: list[EventRecord] = []
         problem = self._health_problem(t, x_hat, P, estimate_t, v)
+        if x_hat is not None:
+            self.last_r = np.asarray(x_hat[:3], dtype=float)
         if problem is not None:
             self.healthy_since = None
-            if self.mode in (Mode.EXPLORE, Mode.TRACK):
+            if self.mode in (Mode.EXPLORE, Mode.TRACK) and self._escapes():
+                events += self.abort(f"{problem}, {np.linalg.norm(self.last_r):.3g} from the chief", t)
+            elif self.mode in (Mode.EXPLORE, Mode.TRACK):
                 events += self._enter(Mode.SAFE, problem, t)
         elif self.healthy_since is None:
             self.healthy_since = t

@@ -94,6 +94,10 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                                                            "until moving away at this speed, then SAFE held until "
                                                            "an operator resumes, scenario length/s (0: no retreat, "
                                                            "an abort holds SAFE at once)")] = 0.0
+    escape_range: Annotated[float, Meta(ge=0, description="inside this range of the chief a fault that would send "
+                                                          "the controller to SAFE starts the retreat instead: near "
+                                                          "the chief an approach is not resumed after an anomaly, "
+                                                          "scenario length (0: never; needs retreat_speed)")] = 0.0
 
     @property
     def axis(self) -> Array:
@@ -110,6 +114,8 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             return "safety.docking_axis must be a non-zero direction"
         if self.corridor_range and self.corridor_range <= self.keep_out_radius:
             return "safety.corridor_range must exceed safety.keep_out_radius (the corridor leads into the sphere)"
+        if self.escape_range > 0 and self.retreat_speed <= 0:
+            return "safety.escape_range needs a safety.retreat_speed: the retreat is what a fault near the chief starts"
         if self.abort and self.retreat_speed <= 0:
             return "safety.abort needs a safety.retreat_speed: the retreat is what the monitor orders"
         if self.abort and self.keep_out_radius <= 0:
@@ -129,10 +135,11 @@ class Retreat:
 
     speed: float
     axis: Array  # the direction at the chief's centre, where the line from it is undefined
+    escape_range: float = 0.0  # inside it a fault starts the retreat (0: never)
 
     @classmethod
     def of(cls, limits: SafetyLimits) -> Retreat | None:
-        return cls(limits.retreat_speed, limits.axis) if limits.retreat_speed > 0 else None
+        return cls(limits.retreat_speed, limits.axis, limits.escape_range) if limits.retreat_speed > 0 else None
 
     def direction(self, r: Array) -> Array:
         dist = float(np.linalg.norm(r))

@@ -35,9 +35,13 @@ NEGATIVE = {
     # tracked (measured: 0.92 m)
     "fault-gains-corrupt": ("[safety]\nenabled = false\nabort = false\n", "never inside the keep-out sphere"),
     "fault-gains-corrupt-abort": ("[safety]\nabort = false\n", "never inside the keep-out sphere"),
-    # the filter and the monitor not told of the leak: 2.8 cm inside (measured); with no assurance, 0.14 m from
-    # the chief's centre
-    "fault-thruster-leak": ("[safety]\ndisturbance_bound = 0.0\n", "never inside the keep-out sphere"),
+    # the filter and the monitor not told of the leak, and no escape on the fault the estimator then sees: 2.8 cm
+    # inside (measured); with no assurance, 0.14 m from the chief's centre
+    "fault-thruster-leak": ("[safety]\ndisturbance_bound = 0.0\nescape_range = 0.0\n",
+                            "never inside the keep-out sphere"),
+    # no escape: SAFE, re-initialised on the jumped sensor, handed back, and the approach tracks the port 0.7 m
+    # short, inside the sphere
+    "fault-sensor-bias-chief": ("[safety]\nescape_range = 0.0\n", "never inside the keep-out sphere"),
     # 8× the nominal mean motion with the refit off (with it, the fit at the range's 2× docked at 249.8 s)
     "fault-mean-motion-error": ('[estimator]\nrefit_mean_motion = false\n[[faults]]\nkind = "mean_motion_error"\n'
                                 'at = 0.0\nratio = 8.0\n', "docked by the end"),

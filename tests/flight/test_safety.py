@@ -62,9 +62,10 @@ def test_exploring_at_the_thrust_limit_next_to_the_chief_stays_in_the_corridor_a
 
 
 def test_a_thruster_stuck_open_toward_the_chief_hits_it_without_assurance():
-    """fault-thruster-leak's negative beyond the one every fault scenario has (the bound not declared: 2.8 cm
-    inside): with neither the filter nor the monitor the push takes the deputy to 0.14 m from the chief's centre
-    (measured), the keep-out sphere being 1.5 m."""
-    s = derive(load_scenario("fault-thruster-leak"), {"safety.enabled": False, "safety.abort": False})
+    """fault-thruster-leak's negative beyond the one every fault scenario has (neither the bound nor the escape:
+    2.8 cm inside): with no assurance at all (no filter, no monitor, no escape) the push takes the deputy to
+    0.14 m from the chief's centre (measured), the keep-out sphere being 1.5 m."""
+    s = derive(load_scenario("fault-thruster-leak"),
+               {"safety.enabled": False, "safety.abort": False, "safety.escape_range": 0.0})
     r = fly_mission(s)
     assert r["safety"]["keep_out"]["min_margin"] < -1.3 and r["safety"]["retreat_at_s"] is None

@@ -4,6 +4,7 @@ each verdict before the step it is heeded at."""
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -55,8 +56,6 @@ def test_a_declared_disturbance_makes_the_worst_case_worse_by_what_it_pushes():
     """0.01 m/s² toward the chief over the second of reaction and the burn, which then brakes at 0.04 m/s², not
     0.05: from 0.2 m/s at 3 m the stop takes 0.21²/0.08 = 0.551 m, not 0.2²/0.1 = 0.4 (and 5 mm more in the
     second): 0.156 m closer."""
-    import msgspec
-
     x, u = np.array([0.0, -3.0, 0.0, 0.0, 0.2, 0.0]), np.zeros(3)
     plain = AbortMonitor(LIMITS, N, THRUST, every=10).closest(x, u)
     pushed = AbortMonitor(msgspec.structs.replace(LIMITS, disturbance_bound=0.01), N, THRUST, 10).closest(x, u)
@@ -125,6 +124,20 @@ def test_a_retreat_that_loses_its_estimate_burns_no_longer_than_twice_the_burn_i
     assert m.step(6.01, None, None, None, None).mode is Mode.SAFE
 
 
+@pytest.mark.parametrize(("y", "mode"), [(-8.0, Mode.ABORT), (-12.0, Mode.SAFE)])
+def test_a_fault_inside_the_escape_range_starts_the_retreat_and_outside_it_goes_safe(y, mode):
+    """A stale estimate 8 m out (inside docking-assured's 10 m): the approach is not to be resumed on it, so the
+    retreat starts and SAFE is then held; 12 m out it is SAFE, handed back once healthy."""
+    limits = ControllerLimits(thrust_limit=THRUST, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
+    retreat = Retreat.of(msgspec.structs.replace(LIMITS, escape_range=10.0))
+    m = ModeMachine(limits, np.zeros((3, 6)), lambda t: np.zeros(3), q=3, retreat=retreat)
+    x = np.array([0.0, y, 0.0, 0.0, 0.05, 0.0])
+    m.step(0.0, x, P_OK, 0.0, np.zeros(3))
+    r = m.step(1.0, x, P_OK, 0.0, np.zeros(3))  # no measurement fused for 1 s
+    assert r.mode is mode and m.operator_hold is (mode is Mode.ABORT)
+    assert "no measurement for 1 s" in r.events[0].text
+
+
 def test_without_a_retreat_an_abort_holds_safe_at_once():
     limits = ControllerLimits(thrust_limit=THRUST, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
     m = ModeMachine(limits, np.zeros((3, 6)), lambda t: np.zeros(3), q=3)
@@ -179,8 +192,7 @@ def test_a_silent_monitor_holds_a_step_no_longer_than_the_timeout_and_a_restart_
     ({"retreat_speed": 0.0}, "safety.abort needs a safety.retreat_speed"),
     ({"keep_out_radius": 0.0}, "safety.abort needs a safety.keep_out_radius"),
     ({"abort_reaction_s": 0.2}, "safety.abort_reaction_s must be at least 0.3 s"),
+    ({"abort": False, "retreat_speed": 0.0, "escape_range": 5.0}, "safety.escape_range needs a safety.retreat_speed"),
 ])
 def test_an_abort_monitor_that_cannot_guard_is_refused_with_a_reason(change, why):
-    import msgspec
-
     assert msgspec.structs.replace(LIMITS, **change).check().startswith(why)

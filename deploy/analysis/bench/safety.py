@@ -26,7 +26,8 @@ SCENARIOS = ("docking-assured", "exploration-near")  # flown with the filter and
 BUS_S = 200.0  # simulated seconds of each lockstep flight on the bus: the filter engages at ~131 s
 
 
-OFF = {"safety.enabled": False, "safety.abort": False}  # no assurance at all: neither the filter nor the monitor
+# no assurance at all: neither the filter nor the monitor, nor the escape from a fault near the chief
+OFF = {"safety.enabled": False, "safety.abort": False, "safety.escape_range": 0.0}
 LOCKSTEP_VARIANTS = {"off": "neither the filter nor the monitor", "on": "the filter", "monitor": "the filter and the "
                      "abort monitor"}
 
