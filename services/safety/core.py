@@ -48,8 +48,8 @@ UNKEPT = 1e-9  # slack beyond this: the thrust box could not keep the constraint
 PASSIVE_SAMPLES = 50  # points of the drift checked over the horizon
 CORRIDOR_REACH = 1.5  # inside the cone the wall's barrier acts from this multiple of r_c inward
 ABORT_PERIOD_S = 0.1  # the abort monitor judges every this long (rounded to whole command holds)
-ABORT_LAG_PERIODS = 2  # its verdict is heeded this many periods after the step judged: in lockstep the controller
-# waits for it, and with one period the monitor's own delay held the loop (measured ~8 % slower than two)
+ABORT_LAG_PERIODS = 2  # its verdict is heeded this many periods after the step judged. Lockstep waits for it: with
+# one period that wait cost ~8 % against no wait at all (two 150 s flights each, noisy); with two, 3 %, inside noise
 
 
 class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
