@@ -14,15 +14,20 @@ from deploy.scenario import load_scenario
 from tests.support import alive
 
 
+def bus_and_in_process(name: str, duration_s: float, tmp_path: Path) -> tuple[dict, dict]:
+    """The scenario flown on the bus and in one process; their records equal bit for bit in every column."""
+    s = load_scenario(name)
+    r = run_mission(s, duration_s=duration_s, runs_dir=tmp_path)
+    baseline = fly_mission(s, duration_s=duration_s)
+    record = np.load(Path(r["run_dir"]) / "record.npz")
+    for column in ("x", "u", "mode", "intervened"):
+        np.testing.assert_array_equal(record[column], baseline["log"][column])
+    return r, baseline
+
+
 def test_the_assured_flight_with_a_corrupt_release_on_the_bus_is_the_in_process_one_bit_for_bit(tmp_path):
     """fault-gains-corrupt for 150 s: the release (L halved) at ~130 s, the filter engaged from ~131 s."""
-    s = load_scenario("fault-gains-corrupt")
-    r = run_mission(s, duration_s=150.0, runs_dir=tmp_path)
-    baseline = fly_mission(s, duration_s=150.0)
-    record = np.load(Path(r["run_dir"]) / "record.npz")
-    np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
-    np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
-    np.testing.assert_array_equal(record["intervened"], baseline["log"]["intervened"])
+    r, baseline = bus_and_in_process("fault-gains-corrupt", 150.0, tmp_path)
     assert r["safety"] == baseline["safety"] and r["safety"]["intervened_steps"] > 0
     assert r["bus_faults"] == {"learner": {"corrupted": {"gains": 1}}} and r["L"] == baseline["L"]
     assert any("[controller] safety filter engaged" in e for e in r["events"])
@@ -31,14 +36,9 @@ def test_the_assured_flight_with_a_corrupt_release_on_the_bus_is_the_in_process_
 
 def test_the_abort_monitor_process_orders_the_retreat_on_the_bus_as_in_process_bit_for_bit(tmp_path):
     """fault-gains-corrupt-abort for 185 s (the filter off): the monitor, its own process, orders the retreat at
-    177.4 s; the controller heeds it a period later, retreats and holds SAFE. Lockstep waits for every verdict, so
-    the record is the in-process one."""
-    s = load_scenario("fault-gains-corrupt-abort")
-    r = run_mission(s, duration_s=185.0, runs_dir=tmp_path)
-    baseline = fly_mission(s, duration_s=185.0)
-    record = np.load(Path(r["run_dir"]) / "record.npz")
-    np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
-    np.testing.assert_array_equal(record["mode"], baseline["log"]["mode"])
+    177.4 s; the controller heeds it two periods later, retreats and holds SAFE. Lockstep waits for every verdict,
+    so the record is the in-process one."""
+    r, baseline = bus_and_in_process("fault-gains-corrupt-abort", 185.0, tmp_path)
     assert r["passed"], [e for e in r["expectations"] if not e["passed"]]
     assert [e for e in r["events"] if e.startswith("[abort_monitor] abort ordered")] == \
         [e for e in baseline["events"] if e.startswith("[abort_monitor] abort ordered")] != []
