@@ -85,17 +85,16 @@ def within_3sigma(err: Array, sigma: Array) -> float | None:
 
 
 def safety_report(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:
-    """Each constraint the scenario declares, judged on the truth: its smallest margin, the steps that broke it and
-    when first; how many steps flew on a command the run-time assurance filter changed; whether the abort monitor
-    ran and when the first retreat (ABORT, the monitor's or an operator's) began."""
+    """Whether the filter and the abort monitor flew, how many steps flew on a command the filter changed, when
+    the first retreat (ABORT: the monitor's, an operator's or a fault's near the chief) began, and under
+    ``constraints`` each constraint the scenario declares, judged on the truth: its smallest margin, the steps
+    that broke it and when first."""
     retreat = np.asarray(log["mode"]) == Mode.ABORT
-    report: dict[str, Any] = {"enabled": s.safety.enabled,
-                              "intervened_steps": int(np.sum(log["intervened"])) if "intervened" in log else 0,
-                              "abort_monitor": s.safety.abort,
-                              "retreat_at_s": float(log["t"][np.argmax(retreat)]) if retreat.any() else None}
-    if not len(log["t"]):
-        return report
-    return {**report, **judged(s.safety, log["t"], log["x"], s.orbit.mean_motion)}
+    return {"enabled": s.safety.enabled,
+            "intervened_steps": int(np.sum(log["intervened"])) if "intervened" in log else 0,
+            "abort_monitor": s.safety.abort,
+            "retreat_at_s": float(log["t"][np.argmax(retreat)]) if retreat.any() else None,
+            "constraints": judged(s.safety, log["t"], log["x"], s.orbit.mean_motion) if len(log["t"]) else {}}
 
 
 def docking_summary(s: Scenario, log: dict[str, Array]) -> dict[str, Any]:

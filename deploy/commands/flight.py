@@ -162,7 +162,7 @@ def check_passphrase_file(path: str, url: str | None) -> None:
 
 def safety_line(safety: dict | None) -> str:
     """The declared [safety] constraints as the run met them on the truth, in one line ("" if none declared)."""
-    judged = {name: v for name, v in (safety or {}).items() if isinstance(v, dict)}
+    judged = (safety or {}).get("constraints")
     if not judged:
         return ""
     said = [f"{name} broken at {v['violated_steps']} steps from t = {v['first_violation_s']:.1f} s"

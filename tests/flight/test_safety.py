@@ -23,7 +23,8 @@ def test_with_the_filter_every_enforced_constraint_holds_on_the_truth_and_the_de
     on, _off = flights
     assert on["passed"], [e for e in on["expectations"] if not e["passed"]]
     for name in ("keep_out", "corridor", "speed"):
-        assert on["safety"][name]["violated_steps"] == 0 and on["safety"][name]["min_margin"] >= 0
+        c = on["safety"]["constraints"][name]
+        assert c["violated_steps"] == 0 and c["min_margin"] >= 0
     assert on["safety"]["intervened_steps"] > 0 and on["log"]["intervened"].sum() == on["safety"]["intervened_steps"]
     assert any("safety filter engaged" in e and "speed" in e for e in on["events"])
 
@@ -68,4 +69,4 @@ def test_a_thruster_stuck_open_toward_the_chief_hits_it_without_assurance():
     s = derive(load_scenario("fault-thruster-leak"),
                {"safety.enabled": False, "safety.abort": False, "safety.escape_range": 0.0})
     r = fly_mission(s)
-    assert r["safety"]["keep_out"]["min_margin"] < -1.3 and r["safety"]["retreat_at_s"] is None
+    assert r["safety"]["constraints"]["keep_out"]["min_margin"] < -1.3 and r["safety"]["retreat_at_s"] is None

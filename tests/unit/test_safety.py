@@ -155,8 +155,8 @@ def test_the_run_summary_says_each_declared_constraint_in_one_line():
     from deploy.commands.flight import safety_line
 
     report = {"enabled": False, "intervened_steps": 0, "abort_monitor": True, "retreat_at_s": 177.5,
-              "keep_out": {"min_margin": 0.42, "violated_steps": 0, "first_violation_s": None},
-              "speed": {"min_margin": -0.58, "violated_steps": 3703, "first_violation_s": 134.43}}
+              "constraints": {"keep_out": {"min_margin": 0.42, "violated_steps": 0, "first_violation_s": None},
+                              "speed": {"min_margin": -0.58, "violated_steps": 3703, "first_violation_s": 134.43}}}
     assert safety_line(report) == ("safety (filter off, abort monitor on): keep_out held, speed broken at 3703 steps "
                                    "from t = 134.4 s; 0 steps flown on a changed command; retreat from t = 177.5 s")
-    assert safety_line({"enabled": False, "intervened_steps": 0}) == ""  # nothing declared: nothing said
+    assert safety_line({"enabled": False, "intervened_steps": 0, "constraints": {}}) == ""  # none declared: silent

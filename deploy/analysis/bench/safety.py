@@ -64,8 +64,8 @@ def _timed_flight(s: Any) -> tuple[dict[str, Any], np.ndarray, np.ndarray, np.nd
 
 
 def _per_constraint(summary: dict[str, Any], key: str) -> dict[str, Any]:
-    """One figure of every constraint in a run's ``safety`` report (its other entries are the run's own)."""
-    return {c: v[key] for c, v in summary["safety"].items() if isinstance(v, dict)}
+    """One figure of every constraint in a run's ``safety`` report."""
+    return {c: v[key] for c, v in summary["safety"]["constraints"].items()}
 
 
 def safety_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
