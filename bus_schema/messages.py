@@ -235,7 +235,7 @@ class ControllerTelemetry(Message, frozen=True):
     mode: ModeIndex
     gains_version: Annotated[int, msgspec.Meta(ge=0)]  # 0 while no gains are held
     interventions: Annotated[int, msgspec.Meta(ge=0)] = 0  # commands the run-time assurance filter changed so far
-    aborts: Annotated[int, msgspec.Meta(ge=0)] = 0  # retreats so far (the abort monitor's, operators', faults' near the chief)
+    aborts: Annotated[int, msgspec.Meta(ge=0)] = 0  # retreats so far (the monitor's, operators', a fault's nearby)
     schema: int = SCHEMA_VERSION
 
 

@@ -211,7 +211,7 @@ class Bridge:
             self.send(core.named_value(tm.t, "thrust", float(np.linalg.norm(u)) * self.cfg.length_m))
             self.send(core.named_value(tm.t, "gains_ver", tm.gains_version))
             self.send(core.named_value(tm.t, "rta_int", tm.interventions))  # commands the safety filter changed
-            self.send(core.named_value(tm.t, "rta_abt", tm.aborts))  # retreats: the monitor's, operators', faults' near the chief
+            self.send(core.named_value(tm.t, "rta_abt", tm.aborts))  # retreats, whoever ordered them
             self.send(core.debug_vect(tm.t, "err_ned", core.HILL_TO_NED @ e_hat * self.cfg.length_m))
             self.send(core.debug_vect(tm.t, "thrust_ned", core.HILL_TO_NED @ u * self.cfg.length_m))
         if learner is not None:
