@@ -110,7 +110,7 @@ class BusFaults:
             if f.kind == "message_garbage" and self.rng.uniform() < f.fraction:
                 payload = _NEVER_MSGPACK + self.rng.bytes(max(0, len(payload) - 1))
                 fault = "garbled"
-            elif isinstance(f, GainsCorrupt):
+            elif f.kind == "gains_corrupt":
                 payload = f.corrupt(payload)
                 fault = "corrupted"
             elif f.kind == "message_delay":

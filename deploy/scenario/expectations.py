@@ -65,14 +65,15 @@ class Judged:
         t = self.record["t"]
         return float(t[-1]) if len(t) else 0.0
 
-    def start(self, fault: int) -> float:
-        """A declared fault's start; with none declared, the run's."""
-        return self.faults[fault].at if self.faults else 0.0
-
     def since(self, fault: int, after: str) -> float:
-        """The start or the end of a declared fault, in simulated time."""
+        """The start or the end of a declared fault, in simulated time; with none declared, the run's start."""
+        if not self.faults:
+            return 0.0
         f = self.faults[fault]
         return f.at if after == "start" else fault_end(f, self.end_t)
+
+    def since_text(self, after: str) -> str:
+        return f"the fault's {after}" if self.faults else "the run's start"
 
 
 class Expectation(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True, tag_field="kind"):
@@ -100,7 +101,7 @@ class ModeWithin(Expectation, tag="mode_within"):
 
     def judge(self, run: Judged) -> Outcome:
         t, mode = run.record["t"], run.record["mode"]
-        ref, since = run.since(self.fault, self.after), f"the fault's {self.after}"
+        ref, since = run.since(self.fault, self.after), run.since_text(self.after)
         if self.from_mode is not None:
             entered = np.nonzero((t >= ref) & (mode == MODES.index(self.from_mode)))[0]
             if not entered.size:
@@ -122,7 +123,7 @@ class ModeNever(Expectation, tag="mode_never"):
 
     def judge(self, run: Judged) -> Outcome:
         t, mode = run.record["t"], run.record["mode"]
-        start = run.start(self.fault) + self.after_s
+        start = run.since(self.fault, "start") + self.after_s
         hits = np.nonzero((t >= start) & (mode == MODES.index(self.mode)))[0]
         seen = (f"{self.mode} at t = {float(t[hits[0]]):.2f} s" if hits.size
                 else f"never {self.mode} from t = {start:.1f} s")
@@ -140,7 +141,7 @@ class TrackingErrorBelow(Expectation, tag="tracking_error_below"):
 
     def judge(self, run: Judged) -> Outcome:
         t, x, v = run.record["t"], run.record["x"], run.record["v"]
-        start = (run.since(self.fault, self.after) if run.faults else 0.0) + self.after_s
+        start = run.since(self.fault, self.after) + self.after_s
         window = np.linalg.norm(x[:, :3] + v @ run.reference_F.T, axis=1)[t >= start]
         worst = float(window.max()) if window.size else math.inf
         return Outcome(self.name, worst < self.bound, f"largest error {worst:.4g} from t = {start:.1f} s")
@@ -252,22 +253,11 @@ class InterventionsBelow(Expectation, tag="interventions_below"):
         return Outcome(self.name, n < self.count, f"{n} steps flown on a changed command")
 
 
-class AbortWithin(Expectation, tag="abort_within"):
-    """The controller starts the retreat (enters ABORT: the abort monitor's or an operator's) within ``within_s``
-    of the fault's start (with no [[faults]], the run's)."""
+class AbortWithin(ModeWithin, tag="abort_within", kw_only=True):  # kw_only: mode now has a default
+    """``mode_within`` for the retreat: the controller enters ABORT (the abort monitor's order, an operator's or a
+    fault's near the chief) within ``within_s`` of the fault's start (with no [[faults]], the run's)."""
 
-    within_s: NonNegative
-    fault: FaultIndex = 0
-
-    def judge(self, run: Judged) -> Outcome:
-        t, mode = run.record["t"], run.record["mode"]
-        start = run.start(self.fault)
-        hits = np.nonzero((t >= start) & (mode == MODES.index("ABORT")))[0]
-        if not hits.size:
-            return Outcome(self.name, False, f"never ABORT from t = {start:.1f} s")
-        when = float(t[hits[0]])
-        return Outcome(self.name, when - start <= self.within_s, f"ABORT at t = {when:.2f} s, {when - start:.2f} s "
-                                                                 f"after t = {start:.1f} s")
+    mode: Literal["ABORT"] = "ABORT"
 
 
 KINDS: dict[str, type[Expectation]] = {c.__struct_config__.tag: c for c in (
