@@ -109,13 +109,23 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="BENCHMARKS.md", help="with --render: the Markdown file to write (plots go "
                                                               "to benchmarks/ beside it; default BENCHMARKS.md)")
     bench.set_defaults(func=tools.bench)
-    mc = sub.add_parser("montecarlo", help="fly a scenario many times, dispersed (seeds, initial state, sensor "
-                                           "noise), in-process over every core; statistics and every run saved")
-    mc.add_argument("scenario", help=f"a built-in scenario ({', '.join(builtin_names())}) or a .toml path")
-    mc.add_argument("--runs", type=int, default=20, help="how many runs (default 20)")
-    mc.add_argument("--seed", type=int, default=1, help="the campaign seed: run i's dispersion comes from it and i")
+    mc = sub.add_parser("montecarlo", help="fly a scenario many times, dispersed (its [[dispersion]] tables, or "
+                                           "seeds, initial state and sensor noise), over a Dask cluster; "
+                                           "statistics and every run saved as it finishes")
+    mc.add_argument("scenario", nargs="?",
+                    help=f"a built-in scenario ({', '.join(builtin_names())}) or a .toml path")
+    mc.add_argument("--runs", type=int, help="how many runs (default 20)")
+    mc.add_argument("--seed", type=int, help="the campaign seed: run i's dispersion comes from it and i (default 1)")
     mc.add_argument("--run", type=int, metavar="I", help="fly only run I of the campaign again (with --seed)")
-    mc.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    mc.add_argument("--workers", type=int, help="worker processes of the embedded cluster (default: one per core)")
+    mc.add_argument("--cluster", metavar="tcp://HOST:PORT",
+                    help="run on this Dask scheduler and its workers (`dask scheduler`, `dask worker ADDRESS` on "
+                         "each machine, every one with adpdock installed) instead of an embedded cluster")
+    mc.add_argument("--bus", action="store_true",
+                    help="fly each run as the flight software's processes on real Zenoh on its worker (own ports, "
+                         "namespace and run folder): every scenario, bus and process faults included")
+    mc.add_argument("--resume", metavar="CAMPAIGN_DIR",
+                    help="finish a stopped campaign: fly only the runs its folder does not hold yet")
     mc.add_argument("--position-sigma", type=float, help="1σ per initial position axis, scenario units (default "
                                                          "5 %% of the initial range)")
     mc.add_argument("--velocity-sigma", type=float, help="1σ per initial velocity axis (default: 5 %% of the range "
@@ -123,9 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--noise-scale", type=float, nargs=2, metavar=("LO", "HI"),
                     help="sensor σ is scaled by a uniform factor in [LO, HI] (default 0.5 2)")
     mc.add_argument("--disperse", choices=("around", "wide"), default="around",
-                    help="around: seeds, initial state and sensor σ near the scenario's (default); wide: every run a "
-                         "different mission, start range 30–300 m, R over four decades, disturbance 0.1–10×, sensor "
-                         "σ 1 mm–10 cm at 1–50 Hz (the rates that divide the sample rate)")
+                    help="around: the scenario's [[dispersion]], or seeds, initial state and sensor σ near its own "
+                         "(default); wide: every run a different mission, start range 30–300 m, R over four "
+                         "decades, disturbance 0.1–10×, sensor σ 1 mm–10 cm at 1–50 Hz (the rates that divide the "
+                         "sample rate)")
     mc.add_argument("--json", action="store_true", help="print one JSON object and nothing else on stdout")
     mc.add_argument("--runs-dir", default="runs", help="where the campaign folder is written (default: runs)")
     mc.set_defaults(func=tools.montecarlo)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from deploy.commands.output import LiveLine, format_matrix, print_json
-from deploy.scenario import ScenarioError, load_scenario
+from deploy.scenario import ScenarioError, load_scenario, scenario_json
 
 
 def print_learn_summary(report: dict) -> None:
@@ -99,61 +100,120 @@ def bench(args: argparse.Namespace) -> int:
     return 0
 
 
+CLUSTER_URL = re.compile(r"^(tcp|tls)://[A-Za-z0-9.\-\[\]:]+:\d{1,5}$")
+
+
 def montecarlo(args: argparse.Namespace) -> int:
-    from dataclasses import replace
+    import logging
 
-    from deploy.analysis.montecarlo import LEARNED_WITHIN, STATISTICS, Wide, campaign, default_spread
+    from deploy.analysis.engine import EngineError
+    from deploy.analysis.montecarlo import Folder, fly, plan
 
-    scenario = load_scenario(args.scenario)
-    if args.runs < 1:
-        raise ScenarioError("--runs must be a positive whole number")
-    if args.run is not None and not args.run >= 0:
-        raise ScenarioError("--run must be a run's index (0, 1, …) from campaign.json")
+    if args.cluster is not None:
+        if not CLUSTER_URL.match(args.cluster):
+            raise ScenarioError(f"--cluster {args.cluster!r} must be a Dask scheduler's address, tcp://HOST:PORT")
+        if args.workers is not None:
+            raise ScenarioError("--workers sizes the embedded cluster; a --cluster has its own workers: drop one")
     if args.workers is not None and args.workers < 1:
         raise ScenarioError("--workers must be a positive whole number")
-    spread = default_spread(scenario)
-    if args.position_sigma is not None:
-        spread = replace(spread, position_sigma=args.position_sigma)
-    if args.velocity_sigma is not None:
-        spread = replace(spread, velocity_sigma=args.velocity_sigma)
-    if args.noise_scale is not None:
-        lo, hi = args.noise_scale
-        if not 0 <= lo <= hi:
-            raise ScenarioError("--noise-scale LO HI needs 0 <= LO <= HI")
-        spread = replace(spread, noise_scale=(lo, hi))
-    if spread.position_sigma < 0 or spread.velocity_sigma < 0:
-        raise ScenarioError("--position-sigma and --velocity-sigma must not be negative")
-    if args.disperse == "wide":
-        if any(v is not None for v in (args.position_sigma, args.velocity_sigma, args.noise_scale)):
-            raise ScenarioError("--disperse wide draws the start, R, disturbance and sensor itself; drop "
-                                "--position-sigma, --velocity-sigma and --noise-scale")
-        spread = Wide()
-    stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    logging.getLogger("distributed").setLevel(logging.ERROR)  # a lost worker is reported here, not as a log line
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
+    if args.resume is not None:
+        given = [flag for flag, value in (("a scenario", args.scenario), ("--runs", args.runs), ("--seed", args.seed),
+                                          ("--run", args.run), ("--bus", args.bus or None)) if value is not None]
+        if given:
+            raise ScenarioError(f"--resume finishes the campaign its folder plans; drop {given[0]}")
+        folder = Folder(Path(args.resume))
+        folder.plan()  # a folder that is no campaign's is said before any engine starts
+    else:
+        if args.scenario is None:
+            raise ScenarioError("give a scenario to campaign, or --resume CAMPAIGN_DIR")
+        scenario = load_scenario(args.scenario)
+        runs = 20 if args.runs is None else args.runs
+        if runs < 1:
+            raise ScenarioError("--runs must be a positive whole number")
+        if args.run is not None and not args.run >= 0:
+            raise ScenarioError("--run must be a run's index (0, 1, …) from campaign.json")
+        spread = _spread(args, scenario)
+        seed = 1 if args.seed is None else args.seed
+        planned = plan(scenario, runs, seed, spread, only=args.run, bus=args.bus)
+        stamp = f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+        out = Path(args.runs_dir) / f"montecarlo-{scenario.name}-{stamp}"
+        folder = Folder(out)
+        folder.write_plan(planned, scenario_json(scenario))
+        if not args.json:
+            print(f"adpdock montecarlo {scenario.name}: campaign folder {out} (resume a stopped campaign with "
+                  f"adpdock montecarlo --resume {out})", flush=True)
     try:
-        report = campaign(scenario, args.runs, args.seed, spread, only=args.run, workers=args.workers,
-                          out_dir=Path(args.runs_dir) / f"montecarlo-{scenario.name}-{stamp}", on_progress=line.update)
+        report = fly(folder, workers=args.workers, cluster=args.cluster, on_progress=lambda p: line.update(p.text()))
+    except EngineError as exc:
+        line.close()
+        sys.stderr.write(f"adpdock montecarlo: {exc}\n")
+        return 1
+    except KeyboardInterrupt:
+        line.close()
+        sys.stderr.write(f"adpdock montecarlo: interrupted; the runs finished are kept in {folder.path}: finish "
+                         f"the campaign with adpdock montecarlo --resume {folder.path}\n")
+        return 130
     finally:
         line.close()
     if args.json:
         print_json(report)
         return 0
-    ok = sum(r["success"] for r in report["runs"])
-    print(f"adpdock montecarlo {scenario.name}: {report['count']} run{'s' if report['count'] > 1 else ''} over "
-          f"{report['workers']} workers in {report['wall_s']:.1f} s, seed {report['seed']}")
-    print(f"  success (docked, expectations met): {100 * report['success_rate']:.0f} % ({ok} of {report['count']})")
-    print(f"  learned within {100 * LEARNED_WITHIN:g} % and docked: {100 * report['learned_and_docked_rate']:.0f} %")
+    print_campaign(report)
+    return 0
+
+
+def _spread(args: argparse.Namespace, scenario):
+    """The campaign's spread: --disperse wide, else the scenario's [[dispersion]], else the default around its
+    start (shaped by --position-sigma, --velocity-sigma, --noise-scale)."""
+    from deploy.analysis.montecarlo import Wide, around
+
+    shaping = [flag for flag, value in (("--position-sigma", args.position_sigma),
+                                        ("--velocity-sigma", args.velocity_sigma),
+                                        ("--noise-scale", args.noise_scale)) if value is not None]
+    if args.disperse == "wide":
+        if shaping:
+            raise ScenarioError(f"--disperse wide draws the start, R, disturbance and sensor itself; drop {shaping[0]}")
+        return Wide()
+    if scenario.dispersion:
+        if shaping:
+            raise ScenarioError(f"scenario {scenario.name} declares its [[dispersion]]; drop {shaping[0]} (or change "
+                                "the scenario's tables)")
+        return scenario.dispersion
+    if args.noise_scale is not None and not 0 <= args.noise_scale[0] <= args.noise_scale[1]:
+        raise ScenarioError("--noise-scale LO HI needs 0 <= LO <= HI")
+    if any(v is not None and v < 0 for v in (args.position_sigma, args.velocity_sigma)):
+        raise ScenarioError("--position-sigma and --velocity-sigma must not be negative")
+    return around(scenario, args.position_sigma, args.velocity_sigma,
+                  tuple(args.noise_scale) if args.noise_scale is not None else (0.5, 2.0))
+
+
+def print_campaign(report: dict) -> None:
+    from deploy.analysis.montecarlo import FIGURE, LEARNED_WITHIN, STATISTICS, TABLE
+
+    n, ok = report["count"], sum(bool(r["success"]) for r in report["runs"])
+    lo, hi = report["success_ci95"]
+    engine = report["engine"]
+    where = "an embedded cluster" if engine["cluster"] == "local" else f"the cluster at {engine['cluster']}"
+    print(f"adpdock montecarlo {report['scenario']}: {n} run{'s' if n > 1 else ''}"
+          f"{' on the bus' if report['bus'] else ''} over {where} ({engine['workers']} workers), "
+          f"{report['wall_s']:.1f} s this session, seed {report['seed']}")
+    print(f"  success (docked, expectations met): {100 * report['success_rate']:.1f} % ({ok} of {n}; 95 % "
+          f"interval {100 * lo:.1f}–{100 * hi:.1f} %)")
+    print(f"  learned within {100 * LEARNED_WITHIN:g} % and docked: {100 * report['learned_and_docked_rate']:.1f} %")
     for cause, count in report["failures"].items():
         print(f"    {count} × {cause}")
-    print(f"  {'statistic':<12} {'median':>10} {'p95':>10}")
+    print(f"  {'statistic':<16} {'median':>10} {'p95':>10}")
     for name in STATISTICS:
         st = report[name]
         cells = ["—" if st[k] is None else f"{st[k]:.3g}" for k in ("median", "p95")]
-        print(f"  {name:<12} {cells[0]:>10} {cells[1]:>10}   (of {st['defined_in']} runs)")
-    print(f"  every run's seed and dispersion: {report['folder']}/campaign.json; fly run I alone again with "
-          f"adpdock montecarlo {args.scenario} --seed {report['seed']}"
-          f"{' --disperse wide' if args.disperse == 'wide' else ''} --run I")
-    return 0
+        print(f"  {name:<16} {cells[0]:>10} {cells[1]:>10}   (of {st['defined_in']} runs)")
+    if report["workers_lost"]:
+        print(f"  {report['workers_lost']} worker{'s' if report['workers_lost'] > 1 else ''} lost; runs "
+              f"{', '.join(map(str, report['rescheduled']))} rescheduled (each reported once)")
+    print(f"  {report['folder']}: campaign.json (every run's seed and dispersion), {TABLE}, {FIGURE}; fly run I "
+          f"alone again with adpdock montecarlo {report['scenario']} --seed {report['seed']} --run I")
 
 
 def keys_init(args: argparse.Namespace) -> int:

@@ -22,8 +22,9 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from deploy.scenario import entries
+from deploy.scenario import dispersion, entries
 from deploy.scenario.decode import ScenarioError, array, decode, fields, matrix, vector
+from deploy.scenario.dispersion import Dispersion
 from deploy.scenario.expectations import Expectation
 from deploy.scenario.sections import KEYS, REQUIRED, SECTIONS, Exosystem, Model, Orbit, Run, Success, Units
 from numerics.kron import Array
@@ -82,6 +83,7 @@ class Scenario:
     P0: Array
     faults: tuple[entries.Fault, ...] = ()
     expectations: tuple[Expectation, ...] = ()
+    dispersion: tuple[Dispersion, ...] = ()  # how adpdock montecarlo varies it ([[dispersion]])
     # The flat table (extends resolved) this scenario was validated from: a run folder or a recording keeps it,
     # so a report rebuilds the same scenario. Make variants with derive(), which validates them again.
     table: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
@@ -292,7 +294,8 @@ def _validate(name: str, flat: dict[str, Any]) -> Scenario:
         table=flat,
     )
     _check_across_sections(scenario)
-    return dataclasses.replace(scenario, expectations=entries.expectations(flat.get("expect", []), scenario.faults))
+    return dataclasses.replace(scenario, expectations=entries.expectations(flat.get("expect", []), scenario.faults),
+                               dispersion=dispersion.read(flat.get("dispersion", []), scenario))
 
 
 def _array(section: str, struct: Any, name: str) -> Array:

@@ -99,11 +99,13 @@ TOP_LEVEL = {
               "deploy/run/process_faults.py), at (s), duration (s, default: to the end), and the kind's parameters",
     "expect": "[[expect]] tables: kind (see deploy/scenario/expectations.py), an optional name, and the kind's "
               "parameters",
+    "dispersion": "[[dispersion]] tables: how adpdock montecarlo varies the scenario run by run: key (dotted), "
+                  "distribution, its bounds, apply (see deploy/scenario/dispersion.py)",
 }
 # Every key a scenario may hold, with what it means; the required ones are the fields without a default.
 KEYS: dict[str, str] = {
     "description": TOP_LEVEL["description"], "extends": TOP_LEVEL["extends"],
     **{f"{name}.{f.name}": doc(f) for name, cls in SECTIONS.items() for f in fields(cls).values()},
-    "faults": TOP_LEVEL["faults"], "expect": TOP_LEVEL["expect"],
+    "faults": TOP_LEVEL["faults"], "expect": TOP_LEVEL["expect"], "dispersion": TOP_LEVEL["dispersion"],
 }
 REQUIRED = tuple(f"{name}.{f.name}" for name, cls in SECTIONS.items() for f in fields(cls).values() if f.required)

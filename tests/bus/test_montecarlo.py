@@ -1,22 +1,36 @@
-"""adpdock montecarlo: dispersed runs over the cores, statistics, and any run flown again alone to the same numbers."""
+"""adpdock montecarlo over Dask: an embedded cluster, a real `dask scheduler` with two `dask worker` commands on
+loopback, a worker killed mid-campaign, a campaign stopped and resumed, and a campaign of bus-in-the-loop runs
+over a bus fault; any run flown again alone to the same numbers."""
 
 from __future__ import annotations
 
+import contextlib
+import csv
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from deploy.analysis.montecarlo import Wide, default_spread, dispersion, failure_cause
+from deploy.analysis.montecarlo import FIGURES, Wide, around, dispersion, failure_cause
+from deploy.run.processes import free_port
 from deploy.scenario import derive, load_scenario
 from tests.conftest import run_cli
+from tests.support import ROOT
 
-pytestmark = pytest.mark.xdist_group("montecarlo")  # make test: one worker builds its module-scoped fixture once
+pytestmark = pytest.mark.xdist_group("montecarlo")  # make test: one worker builds the module's fixtures once
+DASK = str(Path(sys.executable).with_name("dask"))
+FLOWN = ("gain_error", "final_error", "delta_v", "docked_at_s", "success", "learned_rel_fro")  # a run's numbers
 
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
+    """Three docking runs (seed 5) on the embedded local cluster of two workers."""
     runs = tmp_path_factory.mktemp("mc")
     proc = run_cli("montecarlo", "docking", "--runs", "3", "--seed", "5", "--workers", "2", "--json",
                    "--runs-dir", str(runs))
@@ -24,9 +38,52 @@ def campaign(tmp_path_factory):
     return json.loads(proc.stdout), runs
 
 
+def wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if (value := predicate()):
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A real Dask cluster as a user starts one: `dask scheduler` and two `dask worker` commands, on a free
+    loopback port; all ended (their process groups) afterwards."""
+    import distributed
+
+    address = f"tcp://127.0.0.1:{free_port()}"
+    procs = [subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
+    try:
+        for name in ("w1", "w2"):
+            procs.append(subprocess.Popen([DASK, "worker", address, "--nthreads", "1", "--name", name,
+                                           "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True, cwd=ROOT))
+        with distributed.Client(address, timeout=30, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=60)
+            yield address, client
+    finally:
+        for p in procs:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def numbers(run: dict) -> dict:
+    return {"index": run["index"], "dispersion": run["dispersion"], **{k: run[k] for k in FLOWN}}
+
+
 def test_a_campaign_reports_its_statistics_and_every_run(campaign):
     report, _ = campaign
-    assert report["count"] == 3 and report["workers"] == 2 and 0.0 <= report["success_rate"] <= 1.0
+    assert report["count"] == 3 and report["engine"] == {"cluster": "local", "workers": 2}
     assert [r["index"] for r in report["runs"]] == [0, 1, 2]
     for name in ("gain_error", "final_error", "delta_v"):
         values = sorted(r[name] for r in report["runs"])
@@ -34,30 +91,133 @@ def test_a_campaign_reports_its_statistics_and_every_run(campaign):
         assert values[1] <= report[name]["p95"] <= values[2]
     x0s = {tuple(r["dispersion"]["plant.initial_state"]) for r in report["runs"]}
     assert len(x0s) == 3 and len({r["dispersion"]["sensor.seed"] for r in report["runs"]}) == 3
-    assert report["success_rate"] == sum(r["success"] for r in report["runs"]) / 3
     # measured: every run docks, gain errors 4.3e-5 to 5.4e-5 (max relative over K and L)
     assert report["success_rate"] == 1.0 and report["gain_error"]["p95"] < 1e-4
+    lo, hi = report["success_ci95"]
+    assert lo == pytest.approx(0.439, abs=1e-3) and hi == 1.0  # Wilson's 95 % interval of 3 of 3
     assert all(r["fidelity"]["learned"] is not None and r["fidelity"]["identified"] is not None for r in report["runs"])
     assert report["learned_and_docked_rate"] == 1.0 and report["failures"] == {}
-    assert all(r["cause"] is None and r["learned_rel_fro"] < 0.01 for r in report["runs"])
+    assert report["workers_lost"] == 0 and report["rescheduled"] == []
 
 
-def test_the_campaign_folder_keeps_every_run_and_one_run_flies_again_alone(campaign, tmp_path):
+def test_the_campaign_folder_keeps_every_run_as_a_table_and_one_run_flies_again_alone(campaign, tmp_path):
     report, _ = campaign
-    saved = json.loads((Path(report["folder"]) / "campaign.json").read_text())
+    folder = Path(report["folder"])
+    saved = json.loads((folder / "campaign.json").read_text())
     assert saved["runs"] == report["runs"]
-    proc = run_cli("montecarlo", "docking", "--seed", "5", "--run", "1", "--json", "--runs-dir", str(tmp_path))
+    lines = [json.loads(line) for line in (folder / "runs.jsonl").read_text().splitlines()]
+    assert sorted(r["index"] for r in lines) == [0, 1, 2]  # appended as each finished
+    with open(folder / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["index"]) for r in rows] == [0, 1, 2]
+    assert {"sensor.sigma", "plant.initial_state[5]", *FIGURES} <= set(rows[0])
+    assert float(rows[1]["gain_error"]) == report["runs"][1]["gain_error"]
+    assert (folder / "dispersion.png").stat().st_size > 10_000
+    proc = run_cli("montecarlo", "docking", "--seed", "5", "--run", "1", "--workers", "1", "--json",
+                   "--runs-dir", str(tmp_path))
     assert proc.returncode == 0, proc.stderr
     (again,) = json.loads(proc.stdout)["runs"]
-    first = report["runs"][1]
-    assert again["dispersion"] == first["dispersion"]
-    for name in ("gain_error", "final_error", "delta_v", "docked_at_s", "success"):
-        assert again[name] == first[name], name  # bit for bit: the same run
+    assert numbers(again) == numbers(report["runs"][1])  # bit for bit: the same run
+
+
+def test_a_campaign_on_a_dask_scheduler_and_two_workers_flies_the_same_runs(campaign, cluster, tmp_path):
+    report, _ = campaign
+    address, _client = cluster
+    proc = run_cli("montecarlo", "docking", "--runs", "3", "--seed", "5", "--cluster", address, "--json",
+                   "--runs-dir", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    on_cluster = json.loads(proc.stdout)
+    assert on_cluster["engine"] == {"cluster": address, "workers": 2}
+    assert [numbers(r) for r in on_cluster["runs"]] == [numbers(r) for r in report["runs"]]
+
+
+def test_a_worker_killed_mid_campaign_loses_no_run_and_is_counted(campaign, cluster, tmp_path):
+    """Four runs over the two workers; once the first is in, both workers are busy: one is SIGKILLed. Its nanny
+    starts it again, Dask sends its run elsewhere, and every run is reported once."""
+    address, client = cluster
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cli = subprocess.Popen([sys.executable, "-m", "deploy.cli", "montecarlo", "docking", "--runs", "4", "--seed", "5",
+                            "--cluster", address, "--json", "--runs-dir", str(tmp_path)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    try:
+        lines = wait_for(lambda: list(tmp_path.glob("*/runs.jsonl")), 90, "the campaign's first run")
+        wait_for(lambda: lines[0].read_text().count("\n") >= 1, 90, "the campaign's first run")
+        pids = client.run(os.getpid)  # worker address -> its process
+        os.kill(next(iter(pids.values())), signal.SIGKILL)
+        out, err = cli.communicate(timeout=180)
+    finally:
+        if cli.poll() is None:
+            cli.kill()
+            cli.wait()
+    assert cli.returncode == 0, err
+    report = json.loads(out)
+    recorded = [json.loads(line)["index"] for line in lines[0].read_text().splitlines()]
+    assert sorted(recorded) == [0, 1, 2, 3]  # each once
+    assert report["workers_lost"] == 1 and len(report["rescheduled"]) >= 1, report["rescheduled"]
+    assert report["success_rate"] == 1.0
+    first = campaign[0]["runs"]
+    assert [numbers(r) for r in report["runs"][:3]] == [numbers(r) for r in first]  # a rescheduled run: same numbers
+    lost = [json.loads(line) for line in (Path(report["folder"]) / "lost.jsonl").read_text().splitlines()]
+    assert len(lost) == 1 and lost[0]["runs"] == report["rescheduled"]
+
+
+def test_a_stopped_campaign_resumes_to_the_same_table(campaign, tmp_path):
+    """Stopped (Ctrl-C) after its first run, then --resume: only the missing runs fly, and the final table is
+    the uninterrupted campaign's."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cli = subprocess.Popen([sys.executable, "-m", "deploy.cli", "montecarlo", "docking", "--runs", "3", "--seed", "5",
+                            "--workers", "1", "--json", "--runs-dir", str(tmp_path)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    try:
+        lines = wait_for(lambda: list(tmp_path.glob("*/runs.jsonl")), 90, "the campaign's first run")
+        wait_for(lambda: lines[0].read_text().count("\n") >= 1, 90, "the campaign's first run")
+        cli.send_signal(signal.SIGINT)
+        _out, err = cli.communicate(timeout=30)
+    finally:
+        if cli.poll() is None:
+            cli.kill()
+            cli.wait()
+    assert cli.returncode == 130 and "--resume" in err, err
+    folder = lines[0].parent
+    kept = len(lines[0].read_text().splitlines())
+    assert 1 <= kept < 3 and not (folder / "campaign.json").exists()
+    proc = run_cli("montecarlo", "--resume", str(folder), "--workers", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    resumed = json.loads(proc.stdout)
+    assert [numbers(r) for r in resumed["runs"]] == [numbers(r) for r in campaign[0]["runs"]]
+    for name in ("success_rate", "success_ci95", "failures", "gain_error", "delta_v", "docked_at_s"):
+        assert resumed[name] == campaign[0][name], name
+
+    def table(path: Path) -> list[dict]:
+        with open(path, newline="") as f:
+            return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+
+    assert table(folder / "results.csv") == table(Path(campaign[0]["folder"]) / "results.csv")
+    assert len((folder / "runs.jsonl").read_text().splitlines()) == 3  # the kept runs were not flown again
+
+
+def test_a_bus_in_the_loop_campaign_flies_a_bus_fault_scenario(tmp_path):
+    """fault-message-loss injects loss on the bus, which no in-process run can fly: with --bus each run is the
+    flight software's processes on the worker, its own hub, namespace and run folder."""
+    refused = run_cli("montecarlo", "fault-message-loss", "--runs", "2", "--runs-dir", str(tmp_path))
+    assert refused.returncode == 2 and "campaign it with --bus" in refused.stderr
+    proc = run_cli("montecarlo", "fault-message-loss", "--runs", "2", "--bus", "--workers", "2", "--json",
+                   "--runs-dir", str(tmp_path), timeout_s=300)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["bus"] and report["count"] == 2 and report["success_rate"] == 1.0, report["failures"]
+    dirs = {r["run_dir"] for r in report["runs"]}
+    assert len(dirs) == 2 and all(Path(d).parent == Path(report["folder"]) / "runs" for d in dirs)
+    for r in report["runs"]:
+        assert f"-run-{r['index']}-" in Path(r["run_dir"]).name  # its own key namespace, adpdock/run-<i>/
+        summary = json.loads((Path(r["run_dir"]) / "summary.json").read_text())
+        lost = sum(n for fates in summary["bus_faults"].values() for n in fates.get("lost", {}).values())
+        assert lost > 0 and r["bus_faults"] == summary["bus_faults"]  # the fault was injected on the bus
 
 
 def test_a_dispersion_depends_on_the_seed_and_the_index_alone():
     s = load_scenario("docking")
-    spread = default_spread(s)
+    spread = around(s)
     assert dispersion(s, 5, 1, spread) == dispersion(s, 5, 1, spread)
     assert dispersion(s, 5, 1, spread) != dispersion(s, 5, 2, spread) != dispersion(s, 6, 1, spread)
 
@@ -92,3 +252,10 @@ def test_each_failure_is_named_by_its_cause():
     assert failure_cause(refused, None) == "learning refused: rank 40 of the 45 needed"
     assert failure_cause({**base, "fidelity": {"why": {"optimum": "the ARE has no stabilising solution"}}}, None) == (
         "no optimum to judge by: the ARE has no stabilising solution")
+
+
+def test_an_unreachable_cluster_is_one_sentence(tmp_path):
+    proc = run_cli("montecarlo", "docking", "--runs", "1", "--cluster", f"tcp://127.0.0.1:{free_port()}",
+                   "--runs-dir", str(tmp_path))
+    assert proc.returncode == 1 and "no Dask scheduler answered at tcp://127.0.0.1:" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -32,9 +32,16 @@ USAGE_ERRORS = [
     (["bench", "--render", "/no/such.json"], "--render /no/such.json: cannot read it as JSON"),
     (["bench", "--render", "/etc/hostname"], "cannot read it as JSON"),
     (["montecarlo", "docking", "--runs", "0"], "--runs must be a positive whole number"),
-    (["montecarlo", "fault-service-kill"], "needs the services on the bus; a Monte Carlo campaign flies in-process"),
+    (["montecarlo", "fault-service-kill"], "needs the services on the bus; campaign it with --bus"),
     (["montecarlo", "docking", "--noise-scale", "2", "1"], "--noise-scale LO HI needs 0 <= LO <= HI"),
     (["montecarlo", "nosuch"], "no built-in scenario named 'nosuch'"),
+    (["montecarlo"], "give a scenario to campaign, or --resume CAMPAIGN_DIR"),
+    (["montecarlo", "docking", "--cluster", "localhost:8786"], "must be a Dask scheduler's address, tcp://HOST:PORT"),
+    (["montecarlo", "docking", "--cluster", "tcp://127.0.0.1:8786", "--workers", "2"],
+     "--workers sizes the embedded cluster; a --cluster has its own workers"),
+    (["montecarlo", "--resume", "/tmp", "docking"], "--resume finishes the campaign its folder plans; drop a scenario"),
+    (["montecarlo", "--resume", "/etc"], "/etc holds no plan.json: give a folder that adpdock montecarlo wrote"),
+    (["montecarlo", "docking", "--disperse", "wide", "--position-sigma", "1"], "--disperse wide draws the start"),
     (["faults", "docking"], "declares no [[expect]]"),
 ]
 

@@ -20,6 +20,8 @@ Sections (the keys of ``--json``):
   docking time and delta-v with and without it, each constraint's margin on the truth.
 * ``soak`` (not in ``--quick``): a 20,000 s lockstep flight over the bus with the recorder on; every process's
   resident memory against its own level one minute in, recorded against published, restarts.
+* ``campaign``: ``adpdock montecarlo`` on its embedded Dask cluster: runs per second with one worker and with
+  two, and the engine's cost per run beside a run's own time.
 * ``fidelity``: what learning bought on the nominal scenarios flown on the bus; baselines: gains designed with
   no model, with the nominal model, and identified from the learner's own window.
 
@@ -37,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.analysis.bench.bus import LATENCY_MS, LOCKSTEP, SCALE_VEHICLES
+from deploy.analysis.bench.campaign import CAMPAIGN
 from deploy.analysis.bench.common import FULL, QUICK, Section, Sizes, machine
 from deploy.analysis.bench.fidelity import FIDELITY
 from deploy.analysis.bench.ground import MAVLINK_FLOOD
@@ -48,7 +51,7 @@ from deploy.analysis.bench.truth import TRUTH_STEP_US
 # every section, in the order they are measured and shown
 SECTION: dict[str, Section] = {s.name: s for s in (LEARNING_VS_NOISE, VI, LEARNER_VS_ARE, LATENCY_MS, LOCKSTEP,
                                                    SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SAFETY,
-                                                   MAVLINK_FLOOD, SOAK, FIDELITY)}
+                                                   MAVLINK_FLOOD, CAMPAIGN, SOAK, FIDELITY)}
 SECTIONS = tuple(SECTION)
 __all__ = ["FULL", "QUICK", "SECTION", "SECTIONS", "Sizes", "markdown", "plots", "render", "run_bench"]
 
