@@ -35,14 +35,14 @@ def _campaign(runs: int, workers: int, folder: Path, say: Say) -> dict[str, Any]
             "flying_s": flying, "runs_per_s": runs / flying, "run_s_median": float(np.median(own)),
             "run_s_sum": float(own.sum()), "success_rate": report["success_rate"],
             # one worker flies the runs one after another: what the flying time holds beyond them is the engine's
-            "overhead_per_run_s": (flying - own.sum()) / runs if workers == 1 else None}
+            "overhead_per_run_s": float(flying - own.sum()) / runs if workers == 1 else None}
 
 
 def campaign_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     one = _campaign(sz.campaign_runs, 1, runs_dir / "campaign-1", say)
     two = _campaign(sz.campaign_runs, 2, runs_dir / "campaign-2", say)
-    ratio = two["runs_per_s"] / one["runs_per_s"]
-    overhead = one["overhead_per_run_s"] / one["run_s_median"]
+    ratio = float(two["runs_per_s"] / one["runs_per_s"])
+    overhead = float(one["overhead_per_run_s"] / one["run_s_median"])
     return {"scenario": SCENARIO, "one": one, "two": two, "speedup": ratio, "overhead_fraction": overhead,
             "targets": [
                 {"what": f"runs per second, two workers over one (in-process {SCENARIO}) ≥ {SPEEDUP:g}",
@@ -61,7 +61,7 @@ def campaign_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
              f"themselves {one['run_s_sum']:.1f} s, so the engine costs {1e3 * one['overhead_per_run_s']:.0f} ms a run "
              f"({r['overhead_fraction']:.1%} of a run's {one['run_s_median']:.2f} s; it includes writing each run to "
              "the folder and the final table and figure). Starting the embedded cluster is a fixed "
-             f"{one['startup_s']:.1f} s.", "", *(target(t) for t in r["targets"])]
+             f"{one['startup_s']:.1f} s.", *(line for t in r["targets"] for line in ("", target(t)))]
     return (f"`adpdock montecarlo {r['scenario']}` in-process on the embedded Dask cluster of this 2-core machine, "
             "the same seeded runs with one worker and with two.",
             table(["workers", "runs", "cluster start [s]", "flying [s]", "runs/s", "run, median [s]", "success"],
