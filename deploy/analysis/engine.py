@@ -34,12 +34,13 @@ class Lost:
 
 def map_runs(fn: Callable[..., dict[str, Any]], tasks: dict[int, tuple], *, cluster: str | None = None,
              workers: int | None = None, name: str = "run", on_start: Callable[[int], None] | None = None,
-             on_lost: Callable[[Lost], None] | None = None) -> Iterator[tuple[int, dict[str, Any]]]:
+             on_lost: Callable[[Lost], None] | None = None,
+             timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[tuple[int, dict[str, Any]]]:
     """``fn(*tasks[i])`` for every i, on an embedded cluster of ``workers`` processes (one thread each: a run is
     single-threaded numerics) or on the scheduler at ``cluster`` (``tcp://HOST:PORT``); yields (i, result) in the
     order they finish. A run that raised, or whose worker died too often, gives ``{"error": text}``. ``name``
     prefixes the task keys (unique per campaign on a shared scheduler); ``on_start`` is told how many workers
-    the engine has once it has one."""
+    the engine has once it has one; ``timeout_s`` bounds the wait for a scheduler and for its first worker."""
     import distributed
 
     keys = {f"{name}-{i}": i for i in tasks}
@@ -64,15 +65,14 @@ def map_runs(fn: Callable[..., dict[str, Any]], tasks: dict[int, tuple], *, clus
                     dashboard_address=None, silence_logs=logging.CRITICAL))  # the campaign reports what matters
                 client = stack.enter_context(distributed.Client(local, set_as_default=False))
             else:
-                client = stack.enter_context(distributed.Client(cluster, timeout=CONNECT_TIMEOUT_S,
-                                                                set_as_default=False))
+                client = stack.enter_context(distributed.Client(cluster, timeout=timeout_s, set_as_default=False))
         except OSError as exc:  # the scheduler did not answer (distributed raises OSError or its TimeoutError)
-            raise EngineError(f"no Dask scheduler answered at {cluster} within {CONNECT_TIMEOUT_S:g} s ({exc}); start "
+            raise EngineError(f"no Dask scheduler answered at {cluster} within {timeout_s:g} s ({exc}); start "
                               "one with `dask scheduler` and give its tcp://HOST:PORT") from None
         try:
-            client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+            client.wait_for_workers(1, timeout=timeout_s)
         except TimeoutError:
-            raise EngineError(f"the Dask scheduler at {cluster} has no worker after {CONNECT_TIMEOUT_S:g} s; start "
+            raise EngineError(f"the Dask scheduler at {cluster} has no worker after {timeout_s:g} s; start "
                               f"one with `dask worker {cluster}` on each machine") from None
         if on_start is not None:
             on_start(len(client.scheduler_info()["workers"]))

@@ -291,14 +291,15 @@ def fly(folder: Folder, *, workers: int | None = None, cluster: str | None = Non
                   cluster=cluster)
 
 
-def finish(folder: Folder, plan: dict[str, Any], s: Scenario, done: dict[int, dict[str, Any]], *, wall_s: float,
-           workers: int, cluster: str | None) -> dict[str, Any]:
+def finish(folder: Folder, planned: dict[str, Any], s: Scenario, done: dict[int, dict[str, Any]], *,
+           wall_s: float, workers: int, cluster: str | None) -> dict[str, Any]:
+    """The report over every planned run (every session's losses counted), written into the folder."""
     lost = folder.lost()
     rescheduled = sorted({i for w in lost for i in w["runs"]})
-    per_run = [done[i] for i in plan["indices"]]
-    report = {"scenario": s.name, "seed": plan["seed"], "count": len(per_run), "bus": plan["bus"],
-              "engine": {"cluster": cluster or "local", "workers": workers}, "workers": workers,
-              "spread": plan["spread"], "runs": per_run, **statistics(per_run),
+    per_run = [done[i] for i in planned["indices"]]
+    report = {"scenario": s.name, "seed": planned["seed"], "count": len(per_run), "bus": planned["bus"],
+              "engine": {"cluster": cluster or "local", "workers": workers},
+              "spread": planned["spread"], "runs": per_run, **statistics(per_run),
               "workers_lost": len(lost), "rescheduled": rescheduled, "wall_s": wall_s, "folder": str(folder.path)}
     (folder.path / REPORT).write_text(json.dumps(report, indent=1))
     write_table(folder.path / TABLE, per_run)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deploy.analysis.engine import EngineError, map_runs
 from deploy.analysis.montecarlo import FIGURES, Wide, around, dispersion, failure_cause
 from deploy.run.processes import free_port
 from deploy.scenario import derive, load_scenario
@@ -166,7 +167,7 @@ def test_a_stopped_campaign_resumes_to_the_same_table(campaign, tmp_path):
     the uninterrupted campaign's."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cli = subprocess.Popen([sys.executable, "-m", "deploy.cli", "montecarlo", "docking", "--runs", "3", "--seed", "5",
-                            "--workers", "1", "--json", "--runs-dir", str(tmp_path)],
+                            "--workers", "2", "--json", "--runs-dir", str(tmp_path)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:
         lines = wait_for(lambda: list(tmp_path.glob("*/runs.jsonl")), 90, "the campaign's first run")
@@ -181,7 +182,7 @@ def test_a_stopped_campaign_resumes_to_the_same_table(campaign, tmp_path):
     folder = lines[0].parent
     kept = len(lines[0].read_text().splitlines())
     assert 1 <= kept < 3 and not (folder / "campaign.json").exists()
-    proc = run_cli("montecarlo", "--resume", str(folder), "--workers", "1", "--json")
+    proc = run_cli("montecarlo", "--resume", str(folder), "--workers", "2", "--json")
     assert proc.returncode == 0, proc.stderr
     resumed = json.loads(proc.stdout)
     assert [numbers(r) for r in resumed["runs"]] == [numbers(r) for r in campaign[0]["runs"]]
@@ -254,8 +255,26 @@ def test_each_failure_is_named_by_its_cause():
         "no optimum to judge by: the ARE has no stabilising solution")
 
 
-def test_an_unreachable_cluster_is_one_sentence(tmp_path):
-    proc = run_cli("montecarlo", "docking", "--runs", "1", "--cluster", f"tcp://127.0.0.1:{free_port()}",
-                   "--runs-dir", str(tmp_path))
-    assert proc.returncode == 1 and "no Dask scheduler answered at tcp://127.0.0.1:" in proc.stderr
-    assert "Traceback" not in proc.stderr
+def test_an_unreachable_scheduler_and_one_with_no_worker_are_one_sentence_each():
+    """The engine's own answers (the command prints them as they are and exits 1), with a short wait."""
+    address = f"tcp://127.0.0.1:{free_port()}"
+    with pytest.raises(EngineError, match=f"no Dask scheduler answered at {address} within 1 s"):
+        list(map_runs(dict, {0: ()}, cluster=address, timeout_s=1.0))
+    scheduler = subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
+                                  "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: _listening(address), 30, "the scheduler")
+        with pytest.raises(EngineError, match=f"the Dask scheduler at {address} has no worker after 1 s; start one "
+                                              f"with `dask worker {address}`"):
+            list(map_runs(dict, {0: ()}, cluster=address, timeout_s=1.0))
+    finally:
+        scheduler.terminate()
+        scheduler.wait(timeout=10)
+
+
+def _listening(address: str) -> bool:
+    import socket
+
+    host, port = address.removeprefix("tcp://").rsplit(":", 1)
+    with socket.socket() as s:
+        return s.connect_ex((host, int(port))) == 0
