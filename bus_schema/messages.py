@@ -8,6 +8,7 @@ failure into :class:`InvalidMessageError` with a sentence naming what was wrong.
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
@@ -460,6 +461,13 @@ def decode(payload: bytes, kind: type[Message], where: str) -> Any:
         raise InvalidMessageError(f"invalid {kind.__name__} on {where}: schema {msg.schema}, "
                                   f"this build speaks {SCHEMA_VERSION}")
     return msg
+
+
+def message_schema(kind: type[Message]) -> bytes:
+    """One message type's JSON Schema document, its definitions inline: what a recording or a live view gives a
+    tool (Foxglove) to read that type's JSON by."""
+    (body,), defs = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
+    return json.dumps({**defs[kind.__name__], "$defs": defs} if "$ref" in body else body).encode()
 
 
 def json_schema() -> dict[str, Any]:

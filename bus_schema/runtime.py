@@ -290,14 +290,15 @@ class Node:
         self._subscribers.append(self.session.declare_subscriber(self.key(stream), on_sample))
 
     def subscribe_drained(self, stream: str, kind: type[Message], handler: Callable[[Message], None],
-                          capacity: int = DRAIN_CAPACITY) -> None:
+                          capacity: int = DRAIN_CAPACITY, *, lossy: bool = False) -> None:
         """Like :meth:`subscribe`, but Zenoh queues the samples in a channel and ``handler`` runs on the thread
         that calls :meth:`drain`. For a per-step stream a service needs in batches, not at once (the ground's
         truth, the learner's exostates): a Python callback per sample wakes a thread of the process every step.
         A full channel holds Zenoh's receiving thread back, so ``capacity`` is sized for the steps between two
-        drains."""
+        drains; with ``lossy`` (an onlooker that must never slow the bus) a full channel drops its oldest."""
         self._declared(stream, "subscribes")
-        sub = self.session.declare_subscriber(self.key(stream), zenoh.handlers.FifoChannel(capacity))
+        handlers = zenoh.handlers.RingChannel if lossy else zenoh.handlers.FifoChannel
+        sub = self.session.declare_subscriber(self.key(stream), handlers(capacity))
         self._subscribers.append(sub)
         self._drained.append((stream, kind, handler, sub))
 

@@ -15,6 +15,7 @@ from deploy.commands import flight, tools
 from deploy.scenario import ScenarioError, builtin_names
 
 DEFAULT_MAVLINK_URL = "udpout:127.0.0.1:14550"  # where ground tools listen
+FOXGLOVE_DEFAULT = "127.0.0.1:8765"  # Foxglove's own default port for a WebSocket connection
 
 EXIT_USAGE = 2
 
@@ -67,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--netns", action="store_true",
                      help="every service on a host of its own: a network namespace reaching the router over a veth "
                           "pair (needs root or CAP_NET_ADMIN; implies --secure)")
+    run.add_argument("--foxglove", nargs="?", const=FOXGLOVE_DEFAULT, metavar="HOST:PORT",
+                     help="serve a live view to Foxglove (the Foxglove bridge: every stream, the 3-D scene, events) on "
+                          f"HOST:PORT (default {FOXGLOVE_DEFAULT}); open it in Foxglove as a WebSocket connection")
     run.add_argument("--no-report", action="store_true",
                      help="skip the report (figures and report.html in the run folder) written after the run")
     run.set_defaults(func=flight.run)

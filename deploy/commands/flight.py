@@ -36,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
         return _run_fleet(args, scenario)
     if args.mavlink is not None:
         check_mavlink_url(args.mavlink)
+    if args.foxglove is not None:
+        foxglove_address(args.foxglove)
     if args.mavlink_passphrase_file:
         check_passphrase_file(args.mavlink_passphrase_file, args.mavlink)
     args.secure = args.secure or args.netns
@@ -44,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         scenario, duration_s=args.duration, realtime=args.realtime or None, vehicle=args.vehicle,
         runs_dir=Path(args.runs_dir), on_progress=progress, mavlink=args.mavlink, record=args.record, secure=keys,
         router=args.router, netns=args.netns, compose=args.compose,
+        foxglove=foxglove_address(args.foxglove) if args.foxglove is not None else None,
         signing_passphrase_file=str(Path(args.mavlink_passphrase_file).resolve())
         if args.mavlink_passphrase_file else ""))
     if summary is None:
@@ -140,6 +143,14 @@ def report(args: argparse.Namespace) -> int:
 MAVLINK_URL = re.compile(r"^(udpout|udpin|udp|tcp|tcpin):[A-Za-z0-9.\-]+:(\d{1,5})$")
 
 
+def foxglove_address(text: str) -> tuple[str, int]:
+    """--foxglove HOST:PORT as (host, port); a usage error names what is wrong."""
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ScenarioError(f"--foxglove {text!r} is not HOST:PORT; give e.g. 127.0.0.1:8765 (Foxglove's default)")
+    return host, int(port)
+
+
 def check_mavlink_url(url: str) -> None:
     """A MAVLink link adpdock can open: udpout/udpin/tcp/tcpin:HOST:PORT or a serial device (/dev/…[,baud])."""
     m = MAVLINK_URL.match(url)
@@ -190,7 +201,7 @@ def print_run_summary(r: dict) -> None:
     for name in r["messages"]:
         bad = sum(r["invalid"][name].values())
         pid = r["pids"].get(name, "hosted")  # --compose: the flight services are nodes of one host process
-        print(f"  {name:<14} pid {pid:<7} published {sum(r['messages'][name].values()):>7}, "
+        print(f"  {name:<15} pid {pid:<7} published {sum(r['messages'][name].values()):>7}, "
               f"invalid received {bad}")
     if r.get("mavlink"):
         link = r["mavlink"]
@@ -199,6 +210,11 @@ def print_run_summary(r: dict) -> None:
         dropped = link.get("dropped_bad", 0) + link.get("dropped_unauthenticated", 0)
         print(f"  MAVLink: sent {sent}, received {heard}, dropped {dropped} (bad or unsigned); "
               f"log {Path(r['run_dir']) / 'mavlink.tlog'}")
+    if r.get("foxglove") is not None:
+        fx = r["foxglove"]
+        print(f"  Foxglove: {fx['scene'].get('updates', 0)} scene updates served; thinned to its rate "
+              f"{sum(fx['thinned'].values())} messages, dropped behind {sum(fx['dropped'].values())} (the bus was not "
+              "slowed)")
     for name, restarts in r["restarts"].items():
         for x in restarts:
             print(f"  restarted {name} at t = {x['at_s']:.2f} s: {x['reason']} (new pid {x['pid']})")

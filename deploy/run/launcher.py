@@ -57,7 +57,7 @@ from deploy.security.roles import Keys, client_settings, router_settings, zenoh_
 MODULES = {"plant": "sim_bridge.plant", "params": "services.params", "estimator": "services.estimator",
            "controller": "services.controller", "learner": "services.learner",
            "abort_monitor": "services.abort_monitor", "mavlink_bridge": "services.mavlink_bridge",
-           "recorder": "services.recorder"}
+           "recorder": "services.recorder", "foxglove_bridge": "services.foxglove_bridge"}
 
 
 ROUTER_START_S = 15.0  # the router process has this long to accept the launcher's own session
@@ -134,7 +134,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                 record: bool = False, secure: Keys | None = None, router: str | None = None,
                 netns: bool = False, command_timeout_s: float | None = None, join: str | None = None,
                 gate: threading.Barrier | None = None, compose: bool = False,
-                memory_every_s: float | None = None) -> dict[str, Any]:
+                memory_every_s: float | None = None, foxglove: tuple[str, int] | None = None) -> dict[str, Any]:
     """Fly the scenario with one process per service; returns the summary (also written to summary.json).
 
     ``mavlink`` is the MAVLink link for the bridge (none without it); the plant starts last and waits for the
@@ -149,7 +149,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     opening it here; ``gate``: once every service but the plant is live, wait there before starting the plant.
     ``compose``: the flight services hosted in one process (deploy/run/compose.py), the plant and the rest apart.
     ``memory_every_s``: sample every process's resident memory that often during the flight, into memory.json
-    (:class:`MemoryTrack`'s samples)."""
+    (:class:`MemoryTrack`'s samples). ``foxglove`` (host, port): the Foxglove bridge serves a live view there."""
     if netns and secure is None:
         raise ValueError("netns runs go through the secure router: give secure= credentials")
     refusal = compose_refusal(s, netns) if compose else None
@@ -163,7 +163,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     run_dir.mkdir(parents=True, exist_ok=True)
     cfgs = service_configs(s, steps=steps, realtime=realtime, mavlink_url=mavlink,
                            signing_passphrase_file=signing_passphrase_file,
-                           recording_path=str(run_dir / "recording.mcap") if record else None)
+                           recording_path=str(run_dir / "recording.mcap") if record else None, foxglove=foxglove)
     cfgs.plant.record_path = str(run_dir / "record.npz")
     if command_timeout_s is not None:  # lockstep: how long the plant waits for a command before it gives up
         cfgs.plant.command_timeout_s = command_timeout_s

@@ -19,6 +19,7 @@ from services.common.params import ParamSpec
 from services.controller import spec as controller
 from services.controller.spec import RELEARN_WINDOW_MAX, ControllerConfig
 from services.estimator.spec import EstimatorConfig
+from services.foxglove_bridge.spec import FoxgloveBridgeConfig
 from services.learner import spec as learner
 from services.learner.spec import LearnerConfig
 from services.mavlink_bridge import spec as mavlink_bridge
@@ -26,6 +27,7 @@ from services.mavlink_bridge.spec import BridgeConfig
 from services.params.spec import ParamsConfig
 from services.recorder.spec import RecorderConfig
 from services.safety.core import ABORT_LAG_PERIODS
+from services.scene.spec import SceneSettings
 from sim_bridge.faults import DYNAMICS_FAULTS, WorldFault
 from sim_bridge.plant.spec import PlantConfig
 
@@ -44,11 +46,13 @@ class ServiceConfigs:
     mavlink_bridge: BridgeConfig | None = None
     recorder: RecorderConfig | None = None
     abort_monitor: AbortMonitorConfig | None = None
+    foxglove_bridge: FoxgloveBridgeConfig | None = None
 
     def as_dict(self) -> dict[str, msgspec.Struct]:
         configs = {"recorder": self.recorder, "params": self.params, "estimator": self.estimator,
                    "controller": self.controller, "learner": self.learner, "abort_monitor": self.abort_monitor,
-                   "mavlink_bridge": self.mavlink_bridge, "plant": self.plant}
+                   "mavlink_bridge": self.mavlink_bridge, "foxglove_bridge": self.foxglove_bridge,
+                   "plant": self.plant}
         return {name: cfg for name, cfg in configs.items() if cfg is not None}
 
 
@@ -76,10 +80,19 @@ def exploration_signal(s: Scenario) -> ExplorationSignal:
                                           peak=s.exploration.amplitude, seed=s.learning.seed)
 
 
+def scene_settings(s: Scenario) -> SceneSettings:
+    """What the 3-D scene (the Foxglove bridge's and the recording's) draws with."""
+    c = s.safety
+    return SceneSettings(length_m=s.units.length_m, F=s.F.tolist(), thrust_limit=s.controller.thrust_limit,
+                         keep_out_radius=c.keep_out_radius, docking_axis=list(c.docking_axis),
+                         corridor_half_angle_deg=c.corridor_half_angle_deg, corridor_range=c.corridor_range)
+
+
 def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_url: str | None = None,
-                    signing_passphrase_file: str = "", recording_path: str | None = None) -> ServiceConfigs:
+                    signing_passphrase_file: str = "", recording_path: str | None = None,
+                    foxglove: tuple[str, int] | None = None) -> ServiceConfigs:
     """Every service's configuration; the MAVLink bridge only when ``mavlink_url`` is given, the recorder only
-    with a ``recording_path``."""
+    with a ``recording_path``, the Foxglove bridge only with ``foxglove`` (host, port)."""
     model = s.model()
     k0, k1 = s.window_steps()
     eta = exploration_signal(s)
@@ -97,7 +110,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
         wait_for=[*flight, *(["mavlink_bridge"] if mavlink_url else []),
-                  *(["recorder"] if recording_path else [])])
+                  *(["recorder"] if recording_path else []), *(["foxglove_bridge"] if foxglove else [])])
     estimator = EstimatorConfig(dt=s.dt, mean_motion=s.orbit.mean_motion, sigma=s.sensor.sigma,
                                 exosystem=s.E.tolist(), history=history, settings=s.estimator)
     controller = ControllerConfig(
@@ -118,5 +131,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
                               C=model.C.tolist(), F=model.F.tolist(), services=["plant", *flight],
                               tlog_path="",
                               signing_passphrase_file=signing_passphrase_file)
-    recorder = RecorderConfig(path=recording_path, scenario=scenario_json(s)) if recording_path else None
-    return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder, monitor)
+    recorder = RecorderConfig(path=recording_path, scenario=scenario_json(s),
+                              scene=scene_settings(s)) if recording_path else None
+    viewer = FoxgloveBridgeConfig(host=foxglove[0], port=foxglove[1], scene=scene_settings(s)) if foxglove else None
+    return ServiceConfigs(plant, params, estimator, controller, learner, bridge, recorder, monitor, viewer)

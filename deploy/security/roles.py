@@ -23,6 +23,7 @@ from deploy import DEPLOY
 from services.abort_monitor import spec as abort_monitor_spec
 from services.controller import spec as controller_spec
 from services.estimator import spec as estimator_spec
+from services.foxglove_bridge import spec as foxglove_spec
 from services.learner import spec as learner_spec
 from services.mavlink_bridge import spec as bridge_spec
 from services.params import spec as params_spec
@@ -34,7 +35,7 @@ GROUND = Role(subscribes=("truth", "estimate", "controller/mode", "gains", "lear
                           "heartbeat/*"))
 ROLES: dict[str, Role] = {
     **{spec.SERVICE: spec.ROLE for spec in (plant_spec, params_spec, estimator_spec, controller_spec, learner_spec,
-                                            abort_monitor_spec, bridge_spec, recorder_spec)},
+                                            abort_monitor_spec, bridge_spec, recorder_spec, foxglove_spec)},
     "ground": GROUND,
 }
 

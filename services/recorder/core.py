@@ -8,7 +8,7 @@ readable prefix (the summary section is missing then; a streaming reader does no
 from __future__ import annotations
 
 import json
-from typing import IO
+from typing import IO, Any
 
 import msgspec
 from mcap.exceptions import EndOfFile
@@ -17,7 +17,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from bus_schema.messages import STREAMS, Message, decode
+from bus_schema.messages import STREAMS, Message, decode, message_schema
 
 METADATA = "adpdock"  # the metadata record: the vehicle and the scenario (name and table, JSON) of the run
 
@@ -46,23 +46,22 @@ class Recording:
         self.channels: dict[str, int] = {}
         self.sequence: dict[str, int] = {}
         self.recorded: dict[str, int] = {}  # per stream
+        self.drawn: dict[str, int] = {}  # per scene topic
 
     def _channel(self, key: str, stream: str, kind: type[Message]) -> int:
         channel = self.channels.get(key)
         if channel is None:
             schema = self.schemas.get(kind.__name__)
             if schema is None:
-                (body,), defs = msgspec.json.schema_components([kind], ref_template="#/$defs/{name}")
-                document = {**defs[kind.__name__], "$defs": defs} if "$ref" in body else body
-                schema = self.writer.register_schema(kind.__name__, "jsonschema", json.dumps(document).encode())
+                schema = self.writer.register_schema(kind.__name__, "jsonschema", message_schema(kind))
                 self.schemas[kind.__name__] = schema
             channel = self.writer.register_channel(key, "json", schema, {"stream": stream})
             self.channels[key] = channel
         return channel
 
-    def add(self, key: str, stream: str, payload: bytes, when_ns: int) -> None:
-        """Record one message heard at wall time ``when_ns`` (ns since the epoch); raises InvalidMessageError for
-        a payload that is not its stream's message."""
+    def add(self, key: str, stream: str, payload: bytes, when_ns: int) -> Message:
+        """Record one message heard at wall time ``when_ns`` (ns since the epoch) and return it; raises
+        InvalidMessageError for a payload that is not its stream's message."""
         kind = STREAMS[stream]
         msg = decode(payload, kind, key)
         channel = self._channel(key, stream, kind)
@@ -71,6 +70,22 @@ class Recording:
         self.sequence[key] = seq + 1
         self.writer.add_message(channel, log_time=now, data=msgspec.json.encode(msg), publish_time=now, sequence=seq)
         self.recorded[stream] = self.recorded.get(stream, 0) + 1
+        return msg
+
+    def add_foxglove(self, topic: str, message: Any, when_ns: int) -> None:
+        """Record one of Foxglove's well-known messages (the scene's SceneUpdate, FrameTransforms) under its own
+        protobuf schema, so that a recording opens in Foxglove with a 3-D panel."""
+        channel = self.channels.get(topic)
+        if channel is None:
+            schema = message.get_schema()
+            sid = self.schemas.get(schema.name)
+            if sid is None:
+                sid = self.schemas[schema.name] = self.writer.register_schema(schema.name, schema.encoding, schema.data)
+            channel = self.channels[topic] = self.writer.register_channel(topic, schema.encoding, sid)
+        seq = self.sequence.get(topic, 0)
+        self.sequence[topic] = seq + 1
+        self.writer.add_message(channel, log_time=when_ns, data=message.encode(), publish_time=when_ns, sequence=seq)
+        self.drawn[topic] = self.drawn.get(topic, 0) + 1
 
     def flush(self) -> None:
         self.fh.flush()
@@ -87,9 +102,10 @@ def read_messages(path: str) -> list[tuple[str, str, dict]]:
 
 
 def read_recording(path: str) -> tuple[list[tuple[str, str, dict]], dict[str, str]]:
-    """The messages (as :func:`read_messages`) and the adpdock metadata ({} in a recording without it)."""
+    """The messages (as :func:`read_messages`) and the adpdock metadata ({} in a recording without it); the
+    scene's protobuf topics are Foxglove's to read and left out."""
     schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, int]] = {}
+    channels: dict[int, tuple[str, int, str]] = {}
     out = []
     metadata: dict[str, str] = {}
     with open(path, "rb") as fh:
@@ -100,10 +116,37 @@ def read_recording(path: str) -> tuple[list[tuple[str, str, dict]], dict[str, st
                 elif isinstance(record, Schema):
                     schemas[record.id] = record.name
                 elif isinstance(record, Channel):
-                    channels[record.id] = (record.topic, record.schema_id)
+                    channels[record.id] = (record.topic, record.schema_id, record.message_encoding)
                 elif isinstance(record, McapMessage):
-                    topic, schema_id = channels[record.channel_id]
-                    out.append((topic, schemas[schema_id], json.loads(record.data)))
+                    topic, schema_id, encoding = channels[record.channel_id]
+                    if encoding == "json":
+                        out.append((topic, schemas[schema_id], json.loads(record.data)))
         except EndOfFile:
             pass  # the tail the writer did not finish
     return out, metadata
+
+
+SCENE_EVERY_S = 0.1  # simulated seconds between two recorded scene updates (the live bridge paces by the wall)
+
+
+class SceneTopics:
+    """The 3-D scene drawn from what the recorder records, written into the same recording."""
+
+    def __init__(self, settings: Any, recording: Recording) -> None:
+        from services.scene.core import SCENE_TOPIC, TRANSFORMS_TOPIC, Scene  # foxglove-sdk, only when drawn
+
+        self.scene, self.recording = Scene(settings), recording
+        self.topics = (SCENE_TOPIC, TRANSFORMS_TOPIC)
+        self.feeds = {"estimate": self.scene.on_estimate, "truth": self.scene.on_truth,
+                      "cmd/thrust": self.scene.on_command, "exostate": self.scene.on_exostate}
+        self.next_t = 0.0
+
+    def on(self, stream: str, msg: Message, when_ns: int) -> None:
+        feed = self.feeds.get(stream)
+        if feed is None:
+            return
+        feed(msg)
+        if stream == "estimate" and msg.t >= self.next_t - 1e-9:
+            self.next_t = msg.t + SCENE_EVERY_S
+            self.recording.add_foxglove(self.topics[0], self.scene.update(), when_ns)
+            self.recording.add_foxglove(self.topics[1], self.scene.transforms(), when_ns)

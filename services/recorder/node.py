@@ -1,8 +1,10 @@
 """The recorder process: ``python -m services.recorder``.
 
 Subscribes to adpdock/<vehicle>/** and writes every valid message into ``path`` (MCAP, JSON messages with their
-JSON Schemas, so Foxglove opens it), flushing every ``flush_interval_s``: a recorder killed mid-run leaves a
-readable file that lacks at most the last interval. Invalid payloads are dropped, counted and reported like in
+JSON Schemas, so Foxglove opens it; with a scene configured, also the 3-D scene ``/scene`` and ``/tf`` in
+Foxglove's well-known schemas every SCENE_EVERY_S of simulated time, so it opens with a 3-D panel), flushing
+every ``flush_interval_s``: a recorder killed mid-run leaves a readable file that lacks at most the last
+interval. Invalid payloads are dropped, counted and reported like in
 every service. It logs per stream what it recorded when it stops. A restarted recorder never overwrites: it
 writes ``<name>.1.mcap``, ``<name>.2.mcap``, … beside the first file.
 """
@@ -17,7 +19,7 @@ import zenoh
 
 from bus_schema.messages import InvalidMessageError
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
-from services.recorder.core import Recording, stream_of
+from services.recorder.core import Recording, SceneTopics, stream_of
 from services.recorder.spec import ROLE, SERVICE, RecorderConfig, next_free
 
 QUEUE = 100_000  # samples waiting for the file; a full queue holds Zenoh's delivery back (nothing is dropped here)
@@ -29,16 +31,21 @@ def run(args) -> int:
         if path != cfg.path:
             log(SERVICE, "info", "restarted: recording to a new file", path=path)
         recording = Recording(fh, {"vehicle": node.vehicle, **({"scenario": cfg.scenario} if cfg.scenario else {})})
+        draw = SceneTopics(cfg.scene, recording) if cfg.scene is not None else None
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             stream = stream_of(key, node.vehicle)
             if stream is None:
                 return  # not a stream of ours (query replies travel apart from subscriptions)
+            when = time.time_ns()
             try:
-                recording.add(key, stream, sample.payload.to_bytes(), time.time_ns())
+                msg = recording.add(key, stream, sample.payload.to_bytes(), when)
             except InvalidMessageError as exc:
                 node.reject(stream, str(exc))
+                return
+            if draw is not None:
+                draw.on(stream, msg, when)
 
         # A channel, drained by this thread: Zenoh's threads then queue samples without taking the GIL for a
         # Python callback each, which is what a subscriber to every key mostly pays for.
@@ -59,6 +66,8 @@ def run(args) -> int:
         subscriber.undeclare()
         recording.finish()
         node.counters.extra["recorded"] = dict(recording.recorded)
+        if recording.drawn:
+            node.counters.extra["drawn"] = dict(recording.drawn)
     return 0
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import msgspec
 
 from bus_schema.messages import Role
+from services.scene.spec import SceneSettings
 
 ROLE = Role(subscribes=("**",))
 SERVICE = "recorder"
@@ -16,6 +17,7 @@ class RecorderConfig(msgspec.Struct, forbid_unknown_fields=True):
     path: str
     flush_interval_s: float = 0.2
     scenario: str = ""  # the scenario flown, {"name", "table"} as JSON: written into the recording's metadata
+    scene: SceneSettings | None = None  # with it, the 3-D scene too (/scene, /tf), every SCENE_EVERY_S simulated
 
 
 def numbered(path: str, n: int) -> Path:

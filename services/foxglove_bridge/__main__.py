@@ -1,0 +1,5 @@
+import sys
+
+from services.foxglove_bridge.node import main
+
+sys.exit(main())
