@@ -6,10 +6,8 @@ own protobuf schemas; and the flight with the bridge and a client is the flight 
 from __future__ import annotations
 
 import asyncio
-import base64
 import json
 import os
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +16,7 @@ import numpy as np
 import pytest
 
 from bus_schema.messages import STREAMS
+from deploy.foxglove import client
 from deploy.run.processes import free_port
 from deploy.scenario import load_scenario
 from services.foxglove_bridge.spec import HEARTBEATS
@@ -29,54 +28,23 @@ DURATION_S = "40"  # simulated: exploring, with thrust and a trajectory; no gain
 SCENES = 30  # scene updates the client takes before it leaves
 
 
-def protobuf_class(channel: dict):
-    """The message class of an advertised protobuf channel, from the FileDescriptorSet the server sent."""
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    pool = descriptor_pool.DescriptorPool()
-    for f in descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"])).file:
-        pool.Add(f)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
-
-
 async def watch(url: str, deadline_s: float = 120.0) -> dict:
     """Connect (retrying until the bridge serves), take the advertised channels, subscribe to the scene and the
     estimates, and keep SCENES scene updates."""
-    import websockets
-
-    loop = asyncio.get_running_loop()
-    end = loop.time() + deadline_s
-    while True:
-        try:
-            ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None)
-            break
-        except OSError:
-            if loop.time() > end:
-                raise
-            await asyncio.sleep(0.1)
+    ws = await client.connect(url, deadline_s)
     async with ws:
-        channels: dict[str, dict] = {}
-        server = None
-        while "/scene" not in channels or len(channels) < len(STREAMS) + 3:
-            msg = json.loads(await asyncio.wait_for(ws.recv(), end - loop.time()))
-            if msg["op"] == "serverInfo":
-                server = msg
-            elif msg["op"] == "advertise":
-                channels.update({c["topic"]: c for c in msg["channels"]})
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": 1, "channelId": channels["/scene"]["id"]}, {"id": 2, "channelId": channels["/estimate"]["id"]}]}))
-        scene_of = protobuf_class(channels["/scene"])
+        wanted = {"/heartbeat" if s == HEARTBEATS else f"/{s}" for s in STREAMS} | {"/scene", "/tf", "/log"}
+        server, channels = await client.channels(ws, wanted, deadline_s)
+        scene_of = client.protobuf_class(channels["/scene"])
         scenes, estimates = [], 0
-        while len(scenes) < SCENES:
-            frame = await asyncio.wait_for(ws.recv(), end - loop.time())
-            if isinstance(frame, bytes):
-                opcode, sub, _log_time = struct.unpack_from("<BIQ", frame)
-                assert opcode == 1  # a message data frame
-                if sub == 1:
-                    scenes.append(scene_of.FromString(frame[13:]))
-                else:
-                    estimates += 1
-                    assert "k" in json.loads(frame[13:])
+        async for topic, _log_time, payload in client.subscribe(ws, channels, ["/scene", "/estimate"], deadline_s):
+            if topic == "/scene":
+                scenes.append(scene_of.FromString(payload))
+                if len(scenes) == SCENES:
+                    break
+            else:
+                estimates += 1
+                assert "k" in json.loads(payload)
         return {"server": server, "channels": channels, "scenes": scenes, "estimates": estimates}
 
 

@@ -22,6 +22,8 @@ Sections (the keys of ``--json``):
   resident memory against its own level one minute in, recorded against published, restarts.
 * ``campaign``: ``adpdock montecarlo`` on its embedded Dask cluster: runs per second with one worker and with
   two, and the engine's cost per run beside a run's own time.
+* ``foxglove``: the live view's cost: lockstep speed without the Foxglove bridge, with it, and with a client on
+  every channel it serves.
 * ``fidelity``: what learning bought on the nominal scenarios flown on the bus; baselines: gains designed with
   no model, with the nominal model, and identified from the learner's own window.
 
@@ -42,6 +44,7 @@ from deploy.analysis.bench.bus import LATENCY_MS, LOCKSTEP, SCALE_VEHICLES
 from deploy.analysis.bench.campaign import CAMPAIGN
 from deploy.analysis.bench.common import FULL, QUICK, Section, Sizes, machine
 from deploy.analysis.bench.fidelity import FIDELITY
+from deploy.analysis.bench.foxglove import FOXGLOVE
 from deploy.analysis.bench.ground import MAVLINK_FLOOD
 from deploy.analysis.bench.learning import LEARNER_VS_ARE, LEARNING_VS_NOISE, SCALE_LEARNER, VI
 from deploy.analysis.bench.safety import SAFETY
@@ -51,7 +54,8 @@ from deploy.analysis.bench.truth import TRUTH_STEP_US
 # every section, in the order they are measured and shown
 SECTION: dict[str, Section] = {s.name: s for s in (LEARNING_VS_NOISE, VI, LEARNER_VS_ARE, LATENCY_MS, LOCKSTEP,
                                                    SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SAFETY,
-                                                   MAVLINK_FLOOD, CAMPAIGN, SOAK, FIDELITY)}
+                                                   MAVLINK_FLOOD, CAMPAIGN, FOXGLOVE, SOAK,
+                                                   FIDELITY)}
 SECTIONS = tuple(SECTION)
 __all__ = ["FULL", "QUICK", "SECTION", "SECTIONS", "Sizes", "markdown", "plots", "render", "run_bench"]
 
