@@ -37,6 +37,9 @@ def test_a_recorded_run_holds_every_message_with_its_schema(tmp_path):
     with open(Path(r["run_dir"]) / "recording.mcap", "rb") as fh:
         reader = make_reader(fh)
         for schema, channel, message in reader.iter_messages():
+            if channel.topic in ("/scene", "/tf"):  # the 3-D scene, in Foxglove's schemas (tests/bus/test_foxglove.py)
+                assert schema.encoding == channel.message_encoding == "protobuf"
+                continue
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             body = json.loads(message.data)
             document = json.loads(schema.data)
