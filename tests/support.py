@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -70,6 +71,20 @@ def fly(s, **kwargs) -> tuple[threading.Thread, dict]:
     thread = threading.Thread(target=target)
     thread.start()
     return thread, result
+
+
+@contextlib.contextmanager
+def cli_background(*args: str):
+    """The real ``adpdock`` entry point started in a child process that the test talks to while it runs (a
+    campaign it interrupts, a run it watches); yields the Popen (text pipes), killed if still running on exit."""
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
 
 
 class ServiceProcess:

@@ -103,17 +103,15 @@ def run(args) -> int:
             node.subscribe_drained("heartbeat/*" if stream == HEARTBEATS else stream, kind, on(stream), CAPACITY,
                                    lossy=True)
         node.ready()
-        next_scene = time.monotonic()
+        next_scene, drawn_k = time.monotonic(), -1
         while not node.stop.is_set():
             if not node.drain():
                 node.stop.wait(DRAIN_S)
-            if time.monotonic() >= next_scene:
-                next_scene = time.monotonic() + 1.0 / cfg.scene_hz
-                update, frames = scene.update(), scene.transforms()
-                if update is not None:
-                    scene_ch.log(update)
-                    tf_ch.log(frames)
-                    node.note("scene", "updates")
+            if time.monotonic() >= next_scene and scene.estimate is not None and scene.estimate.k != drawn_k:
+                next_scene, drawn_k = time.monotonic() + 1.0 / cfg.scene_hz, scene.estimate.k
+                scene_ch.log(scene.update())
+                tf_ch.log(scene.transforms())
+                node.note("scene", "updates")
         server.stop()
     return 0
 

@@ -7,9 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +18,7 @@ from deploy.run.processes import free_port
 from deploy.scenario import load_scenario
 from services.foxglove_bridge.spec import HEARTBEATS
 from tests.conftest import run_cli
-from tests.support import ROOT
+from tests.support import cli_background
 
 pytestmark = pytest.mark.xdist_group("foxglove")  # make test: one worker flies the module's runs once
 DURATION_S = "40"  # simulated: exploring, with thrust and a trajectory; no gains are learned that early
@@ -54,18 +51,10 @@ def flown(tmp_path_factory):
     neither."""
     runs = tmp_path_factory.mktemp("fx")
     port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    run = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "docking", "--duration", DURATION_S,
-                            "--foxglove", f"127.0.0.1:{port}", "--record", "--no-report", "--json",
-                            "--runs-dir", str(runs / "with")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True, cwd=ROOT, env=env)
-    try:
+    with cli_background("run", "docking", "--duration", DURATION_S, "--foxglove", f"127.0.0.1:{port}", "--record",
+                        "--no-report", "--json", "--runs-dir", str(runs / "with")) as run:
         seen = asyncio.run(watch(f"ws://127.0.0.1:{port}"))
         out, err = run.communicate(timeout=180)
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
     assert run.returncode == 0, err
     plain = run_cli("run", "docking", "--duration", DURATION_S, "--no-report", "--json", "--runs-dir",
                     str(runs / "without"), timeout_s=180)

@@ -11,7 +11,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,7 @@ from deploy.analysis.montecarlo import FIGURES, Wide, around, dispersion, failur
 from deploy.run.processes import free_port
 from deploy.scenario import derive, load_scenario
 from tests.conftest import run_cli
-from tests.support import ROOT
+from tests.support import ROOT, cli_background, wait_until
 
 pytestmark = pytest.mark.xdist_group("montecarlo")  # make test: one worker builds the module's fixtures once
 DASK = str(Path(sys.executable).with_name("dask"))
@@ -39,13 +38,11 @@ def campaign(tmp_path_factory):
     return json.loads(proc.stdout), runs
 
 
-def wait_for(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if (value := predicate()):
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+def first_run_in(folder: Path) -> Path:
+    """The runs.jsonl of the one campaign under ``folder``, once it holds its first run."""
+    wait_until(lambda: any(p.read_text().count("\n") >= 1 for p in folder.glob("*/runs.jsonl")), 90,
+               "the campaign's first run")
+    return next(folder.glob("*/runs.jsonl"))
 
 
 @pytest.fixture(scope="module")
@@ -136,23 +133,15 @@ def test_a_worker_killed_mid_campaign_loses_no_run_and_is_counted(campaign, clus
     """Four runs over the two workers; once the first is in, both workers are busy: one is SIGKILLed. Its nanny
     starts it again, Dask sends its run elsewhere, and every run is reported once."""
     address, client = cluster
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    cli = subprocess.Popen([sys.executable, "-m", "deploy.cli", "montecarlo", "docking", "--runs", "4", "--seed", "5",
-                            "--cluster", address, "--json", "--runs-dir", str(tmp_path)],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
-    try:
-        lines = wait_for(lambda: list(tmp_path.glob("*/runs.jsonl")), 90, "the campaign's first run")
-        wait_for(lambda: lines[0].read_text().count("\n") >= 1, 90, "the campaign's first run")
+    with cli_background("montecarlo", "docking", "--runs", "4", "--seed", "5", "--cluster", address, "--json",
+                        "--runs-dir", str(tmp_path)) as cli:
+        runs_file = first_run_in(tmp_path)
         pids = client.run(os.getpid)  # worker address -> its process
         os.kill(next(iter(pids.values())), signal.SIGKILL)
         out, err = cli.communicate(timeout=180)
-    finally:
-        if cli.poll() is None:
-            cli.kill()
-            cli.wait()
     assert cli.returncode == 0, err
     report = json.loads(out)
-    recorded = [json.loads(line)["index"] for line in lines[0].read_text().splitlines()]
+    recorded = [json.loads(line)["index"] for line in runs_file.read_text().splitlines()]
     assert sorted(recorded) == [0, 1, 2, 3]  # each once
     assert report["workers_lost"] == 1 and len(report["rescheduled"]) >= 1, report["rescheduled"]
     assert report["success_rate"] == 1.0
@@ -165,22 +154,14 @@ def test_a_worker_killed_mid_campaign_loses_no_run_and_is_counted(campaign, clus
 def test_a_stopped_campaign_resumes_to_the_same_table(campaign, tmp_path):
     """Stopped (Ctrl-C) after its first run, then --resume: only the missing runs fly, and the final table is
     the uninterrupted campaign's."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    cli = subprocess.Popen([sys.executable, "-m", "deploy.cli", "montecarlo", "docking", "--runs", "3", "--seed", "5",
-                            "--workers", "2", "--json", "--runs-dir", str(tmp_path)],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
-    try:
-        lines = wait_for(lambda: list(tmp_path.glob("*/runs.jsonl")), 90, "the campaign's first run")
-        wait_for(lambda: lines[0].read_text().count("\n") >= 1, 90, "the campaign's first run")
+    with cli_background("montecarlo", "docking", "--runs", "3", "--seed", "5", "--workers", "2", "--json",
+                        "--runs-dir", str(tmp_path)) as cli:
+        runs_file = first_run_in(tmp_path)
         cli.send_signal(signal.SIGINT)
         _out, err = cli.communicate(timeout=30)
-    finally:
-        if cli.poll() is None:
-            cli.kill()
-            cli.wait()
     assert cli.returncode == 130 and "--resume" in err, err
-    folder = lines[0].parent
-    kept = len(lines[0].read_text().splitlines())
+    folder = runs_file.parent
+    kept = len(runs_file.read_text().splitlines())
     assert 1 <= kept < 3 and not (folder / "campaign.json").exists()
     proc = run_cli("montecarlo", "--resume", str(folder), "--workers", "2", "--json")
     assert proc.returncode == 0, proc.stderr
@@ -263,7 +244,7 @@ def test_an_unreachable_scheduler_and_one_with_no_worker_are_one_sentence_each()
     scheduler = subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
                                   "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        wait_for(lambda: _listening(address), 30, "the scheduler")
+        wait_until(lambda: _listening(address), 30, "the scheduler")
         with pytest.raises(EngineError, match=f"the Dask scheduler at {address} has no worker after 1 s; start one "
                                               f"with `dask worker {address}`"):
             list(map_runs(dict, {0: ()}, cluster=address, timeout_s=1.0))
