@@ -178,23 +178,46 @@ def test_a_stopped_campaign_resumes_to_the_same_table(campaign, tmp_path):
     assert len((folder / "runs.jsonl").read_text().splitlines()) == 3  # the kept runs were not flown again
 
 
+BUS_SLICE = """
+extends = "docking"
+description = "the first 40 s of docking with a tenth of the lidar's messages lost on the bus from 10 s to 20 s"
+[run]
+duration_s = 40.0
+[[faults]]
+kind = "message_loss"
+key = "sensor"
+fraction = 0.1
+at = 10.0
+duration = 10.0
+[[expect]]
+name = "no command beyond the thrust limit"
+kind = "thrust_within"
+"""
+
+
 def test_a_bus_in_the_loop_campaign_flies_a_bus_fault_scenario(tmp_path):
-    """fault-message-loss injects loss on the bus, which no in-process run can fly: with --bus each run is the
-    flight software's processes on the worker, its own hub, namespace and run folder."""
-    refused = run_cli("montecarlo", "fault-message-loss", "--runs", "2", "--runs-dir", str(tmp_path))
+    """Loss on the bus, which no in-process run can fly: with --bus each run is the flight software's processes on
+    the worker, its own hub, namespace and run folder. A 40 s slice of docking (a scenario file of the user's), so
+    it explores and does not dock: the campaign says so as each run's cause."""
+    scenario = tmp_path / "bus-slice.toml"
+    scenario.write_text(BUS_SLICE)
+    refused = run_cli("montecarlo", str(scenario), "--runs", "2", "--runs-dir", str(tmp_path))
     assert refused.returncode == 2 and "campaign it with --bus" in refused.stderr
-    proc = run_cli("montecarlo", "fault-message-loss", "--runs", "2", "--bus", "--workers", "2", "--json",
+    proc = run_cli("montecarlo", str(scenario), "--runs", "2", "--bus", "--workers", "2", "--json",
                    "--runs-dir", str(tmp_path), timeout_s=300)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
-    assert report["bus"] and report["count"] == 2 and report["success_rate"] == 1.0, report["failures"]
+    assert report["bus"] and report["count"] == 2
+    assert report["failures"] == {"not docked (mode EXPLORE)": 2}  # 40 s of exploring, as declared
     dirs = {r["run_dir"] for r in report["runs"]}
     assert len(dirs) == 2 and all(Path(d).parent == Path(report["folder"]) / "runs" for d in dirs)
     for r in report["runs"]:
         assert f"-run-{r['index']}-" in Path(r["run_dir"]).name  # its own key namespace, adpdock/run-<i>/
         summary = json.loads((Path(r["run_dir"]) / "summary.json").read_text())
+        assert summary["sim_s"] == pytest.approx(40.0) and summary["passed"]  # flown whole, the thrust held
         lost = sum(n for fates in summary["bus_faults"].values() for n in fates.get("lost", {}).values())
         assert lost > 0 and r["bus_faults"] == summary["bus_faults"]  # the fault was injected on the bus
+        assert summary["process_faults"] == [] and not any(r["restarts"].values())
 
 
 def test_a_dispersion_depends_on_the_seed_and_the_index_alone():
