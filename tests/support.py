@@ -121,3 +121,27 @@ class ServiceProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def stderr_on_a_terminal(*args: str) -> tuple[int, str]:
+    """Run adpdock with stderr on a pseudo-terminal (stdout piped); returns its exit code and what the terminal
+    showed."""
+    import pty
+
+    leader, follower = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=subprocess.PIPE, stderr=follower,
+                            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    os.close(follower)
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        shown += chunk
+    proc.stdout.read()
+    code = proc.wait(timeout=120)
+    os.close(leader)
+    return code, shown.decode(errors="replace")

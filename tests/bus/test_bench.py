@@ -14,7 +14,7 @@ from deploy.analysis import bench
 from deploy.analysis.bench import soak
 from deploy.scenario import load_scenario
 from tests.conftest import ROOT, run_cli
-from tests.support import alive
+from tests.support import alive, stderr_on_a_terminal
 
 pytestmark = pytest.mark.xdist_group("bench")  # make test: one worker builds its module-scoped fixture once
 
@@ -110,35 +110,8 @@ def test_render_refuses_json_that_is_no_bench_report(tmp_path):
     assert proc.returncode == 2 and "is not the output of adpdock bench --json" in proc.stderr
 
 
-def _stderr_on_a_terminal(*args: str) -> tuple[int, str]:
-    """Run adpdock with stderr on a pseudo-terminal (stdout piped); returns its exit code and what the terminal
-    showed."""
-    import os
-    import pty
-    import subprocess
-    import sys
-
-    leader, follower = pty.openpty()
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=subprocess.PIPE, stderr=follower,
-                            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
-    os.close(follower)
-    shown = b""
-    while True:
-        try:
-            chunk = os.read(leader, 4096)
-        except OSError:  # the child closed the terminal
-            break
-        if not chunk:
-            break
-        shown += chunk
-    proc.stdout.read()
-    code = proc.wait(timeout=120)
-    os.close(leader)
-    return code, shown.decode(errors="replace")
-
-
 def test_long_commands_show_a_live_line_on_a_terminal_and_nothing_when_piped():
-    code, shown = _stderr_on_a_terminal("bench", "--quick", "--only", "vi")
+    code, shown = stderr_on_a_terminal("bench", "--quick", "--only", "vi")
     assert code == 0
     assert "[1/1] vi: " in shown and "\r\x1b[K" in shown  # the live line, redrawn in place and cleared
     piped = run_cli("bench", "--quick", "--only", "vi", "--json")

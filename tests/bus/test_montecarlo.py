@@ -21,7 +21,7 @@ from deploy.analysis.montecarlo import FIGURES, Wide, around, dispersion, failur
 from deploy.run.processes import free_port
 from deploy.scenario import derive, load_scenario
 from tests.conftest import run_cli
-from tests.support import ROOT, cli_background, wait_until
+from tests.support import ROOT, cli_background, stderr_on_a_terminal, wait_until
 
 pytestmark = pytest.mark.xdist_group("montecarlo")  # make test: one worker builds the module's fixtures once
 DASK = str(Path(sys.executable).with_name("dask"))
@@ -218,6 +218,13 @@ def test_a_bus_in_the_loop_campaign_flies_a_bus_fault_scenario(tmp_path):
         lost = sum(n for fates in summary["bus_faults"].values() for n in fates.get("lost", {}).values())
         assert lost > 0 and r["bus_faults"] == summary["bus_faults"]  # the fault was injected on the bus
         assert summary["process_faults"] == [] and not any(r["restarts"].values())
+
+
+def test_a_campaign_on_a_terminal_shows_a_progress_bar_with_rate_and_eta(tmp_path):
+    code, shown = stderr_on_a_terminal("montecarlo", "docking", "--seed", "5", "--run", "0", "--workers", "1",
+                                       "--runs-dir", str(tmp_path))
+    assert code == 0, shown
+    assert "[####################] 1/1 runs, 1 docked, " in shown and " runs/s, ETA 0 s (1 workers)" in shown
 
 
 def test_a_dispersion_depends_on_the_seed_and_the_index_alone():
