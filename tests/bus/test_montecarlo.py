@@ -98,7 +98,7 @@ def test_a_campaign_reports_its_statistics_and_every_run(campaign):
     assert report["workers_lost"] == 0 and report["rescheduled"] == []
 
 
-def test_the_campaign_folder_keeps_every_run_as_a_table_and_one_run_flies_again_alone(campaign, tmp_path):
+def test_the_campaign_folder_keeps_every_run_as_a_table(campaign):
     report, _ = campaign
     folder = Path(report["folder"])
     saved = json.loads((folder / "campaign.json").read_text())
@@ -111,11 +111,6 @@ def test_the_campaign_folder_keeps_every_run_as_a_table_and_one_run_flies_again_
     assert {"sensor.sigma", "plant.initial_state[5]", *FIGURES} <= set(rows[0])
     assert float(rows[1]["gain_error"]) == report["runs"][1]["gain_error"]
     assert (folder / "dispersion.png").stat().st_size > 10_000
-    proc = run_cli("montecarlo", "docking", "--seed", "5", "--run", "1", "--workers", "1", "--json",
-                   "--runs-dir", str(tmp_path))
-    assert proc.returncode == 0, proc.stderr
-    (again,) = json.loads(proc.stdout)["runs"]
-    assert numbers(again) == numbers(report["runs"][1])  # bit for bit: the same run
 
 
 def test_a_campaign_on_a_dask_scheduler_and_two_workers_flies_the_same_runs(campaign, cluster, tmp_path):
@@ -220,11 +215,13 @@ def test_a_bus_in_the_loop_campaign_flies_a_bus_fault_scenario(tmp_path):
         assert summary["process_faults"] == [] and not any(r["restarts"].values())
 
 
-def test_a_campaign_on_a_terminal_shows_a_progress_bar_with_rate_and_eta(tmp_path):
-    code, shown = stderr_on_a_terminal("montecarlo", "docking", "--seed", "5", "--run", "0", "--workers", "1",
+def test_one_run_flies_again_alone_to_the_same_numbers_with_a_progress_bar_on_a_terminal(campaign, tmp_path):
+    code, shown = stderr_on_a_terminal("montecarlo", "docking", "--seed", "5", "--run", "1", "--workers", "1",
                                        "--runs-dir", str(tmp_path))
     assert code == 0, shown
     assert "[####################] 1/1 runs, 1 docked, " in shown and " runs/s, ETA 0 s (1 workers)" in shown
+    (again,) = json.loads(next(tmp_path.glob("*/campaign.json")).read_text())["runs"]
+    assert numbers(again) == numbers(campaign[0]["runs"][1])  # bit for bit: the same run
 
 
 def test_a_dispersion_depends_on_the_seed_and_the_index_alone():
