@@ -70,6 +70,9 @@ class BusConfig:
     faults: BusFaultPlan | None = None  # the run's bus faults, applied to what this process publishes
     config_file: str = ""  # a Zenoh configuration file (a client of a secure router): it decides mode and endpoints
     counts_file: str = ""  # where the node writes its message counts as it stops (JSON, atomically); "": nowhere
+    # key expression -> the most messages a second this session takes in on it (Zenoh's ingress downsampling: the
+    # rest are dropped in Zenoh, before any reaches Python); for an onlooker that needs a view, not every sample
+    downsample: tuple[tuple[str, float], ...] = ()
 
     def zenoh_config(self) -> zenoh.Config:
         if self.config_file:
@@ -87,6 +90,10 @@ class BusConfig:
         # that falls behind for a moment (the recorder, under a lockstep run's load) then loses nothing, and one
         # that hangs still cannot hold its publisher back longer than the drop wait (1 ms).
         conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
+        if self.downsample:
+            conf.insert_json5("downsampling", json.dumps([{
+                "flows": ["ingress"], "messages": ["put"],
+                "rules": [{"key_expr": k, "freq": hz} for k, hz in self.downsample]}]))
         return conf
 
     def open(self) -> zenoh.Session:
@@ -301,6 +308,13 @@ class Node:
         sub = self.session.declare_subscriber(self.key(stream), handlers(capacity))
         self._subscribers.append(sub)
         self._drained.append((stream, kind, handler, sub))
+
+    def unsubscribe_drained(self, stream: str) -> None:
+        """Undo :meth:`subscribe_drained` (what it still holds is dropped); on the thread that drains."""
+        for entry in [d for d in self._drained if d[0] == stream]:
+            self._drained.remove(entry)
+            self._subscribers.remove(entry[3])
+            entry[3].undeclare()
 
     def drain(self) -> int:
         """Handle what the drained subscriptions hold, stream by stream in arrival order; returns how many."""

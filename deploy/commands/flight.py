@@ -212,9 +212,9 @@ def print_run_summary(r: dict) -> None:
               f"log {Path(r['run_dir']) / 'mavlink.tlog'}")
     if r.get("foxglove") is not None:
         fx = r["foxglove"]
-        print(f"  Foxglove: {fx['scene'].get('updates', 0)} scene updates served; thinned to its rate "
-              f"{sum(fx['thinned'].values())} messages, dropped behind {sum(fx['dropped'].values())} (the bus was not "
-              "slowed)")
+        print(f"  Foxglove: {fx['scene'].get('updates', 0)} scene updates served; {fx['skipped'].get('estimate', 0)} "
+              f"estimate steps not taken in and {sum(fx['thinned'].values())} messages not sent on (thinned to its "
+              "rate; the bus is not slowed)")
     for name, restarts in r["restarts"].items():
         for x in restarts:
             print(f"  restarted {name} at t = {x['at_s']:.2f} s: {x['reason']} (new pid {x['pid']})")

@@ -13,6 +13,9 @@ LAYOUT = Path(__file__).with_name("adpdock-layout.json")
 AXES = ("x", "y", "z")
 
 
+TOPICS = ("/scene", "/tf", "/telemetry", "/truth", "/controller/mode", "/log")  # what the layout's panels watch
+
+
 def layout() -> dict:
     import foxglove.layouts as fl
 
@@ -25,8 +28,10 @@ def layout() -> dict:
     scene = fl.ThreeDeePanel(title="approach (Hill frame, m)", config=fl.ThreeDeeConfig(
         follow_tf=ROOT, topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
     plots = fl.SplitContainer(direction="column", items=[
-        fl.SplitItem(content=plot("position (estimate)", "/estimate.x", "r")),
-        fl.SplitItem(content=plot("thrust command", "/cmd/thrust.u", "u")),
+        # the controller's 10 Hz telemetry, not the per-step streams: watching those costs the flight (see the
+        # bridge); the truth is taken in while the scene is watched anyway
+        fl.SplitItem(content=plot("position (estimate)", "/telemetry.x", "r")),
+        fl.SplitItem(content=plot("thrust command", "/telemetry.u", "u")),
         fl.SplitItem(content=plot("tracking error (truth)", "/truth.e", "e")),
     ])
     mode = fl.StateTransitionsPanel(title="controller mode", config=fl.StateTransitionsConfig(paths=[

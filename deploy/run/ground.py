@@ -208,8 +208,8 @@ def summary(s: Scenario, run_dir: Path, group: ProcessGroup, tm: Telemetry, code
         "mavlink": counts.get("mavlink_bridge", {}).get("mavlink"),
         "abort_verdicts": counts.get("abort_monitor", {}).get("verdicts"),  # clear / abort; None without the monitor
         "recorded": counts.get("recorder", {}).get("recorded"),  # per stream, None without the recorder
-        # the Foxglove bridge: scene updates served, messages thinned to its rate and dropped behind (per stream)
-        "foxglove": {t: counts["foxglove_bridge"].get(t, {}) for t in ("scene", "thinned", "dropped")}
+        # the Foxglove bridge: scene updates served, estimate steps it never took in, messages it did not send on
+        "foxglove": {t: counts["foxglove_bridge"].get(t, {}) for t in ("scene", "skipped", "thinned")}
         if "foxglove_bridge" in counts else None,
         # a recorder killed mid-run loses at most what arrived within one flush interval
         "recording": _recording(run_dir),

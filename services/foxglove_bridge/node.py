@@ -1,21 +1,28 @@
 """The Foxglove bridge: ``python -m services.foxglove_bridge``, a live view of the bus in Foxglove.
 
-It listens to every stream of its vehicle (a read-only role: it publishes nothing but its heartbeat) and serves
-the Foxglove WebSocket protocol (foxglove-sdk) on ``host:port``:
+It listens to its vehicle's streams (a read-only role: it publishes nothing but its heartbeat) and serves the
+Foxglove WebSocket protocol (foxglove-sdk) on ``host:port``:
 
 * every stream as a channel ``/<stream>`` with its JSON Schema from the bus contract, the message as JSON;
 * ``/scene`` and ``/tf``: the approach in the chief's Hill frame (:class:`services.scene.core.Scene`) in
-  Foxglove's well-known SceneUpdate and FrameTransforms;
+  Foxglove's well-known SceneUpdate and FrameTransforms, drawn from the controller's telemetry (the estimate,
+  its σ, the exostate and the command, at 10 Hz simulated) and, while the scene is watched, the truth;
 * ``/log``: the flight software's events as Foxglove Log messages, and what the bridge itself has to say.
 
-It is an onlooker: its subscriptions drop their oldest sample when it falls behind (they never hold Zenoh's
-delivery back, so the control loop never waits for it), and each stream goes out at most ``stream_hz`` times a
-wall-clock second (the scene ``scene_hz``); what that thins is counted per stream and said once on ``/log``.
-Streams that carry changes, not samples (events, mode, gains, the learner's status, parameters), go out whole.
+It is an onlooker and must not slow the flight. On a bus every subscriber costs each publisher a delivery, so
+the per-step streams (sensor, exostate, truth, estimate, cmd/thrust) are subscribed only while a client watches
+their channel (the truth also while the scene is watched), and then thinned by Zenoh to ``stream_hz`` a
+wall-clock second before they reach this process. Every subscription drops its oldest sample if the bridge falls
+behind (it never holds Zenoh's delivery back), each stream goes out at most ``stream_hz`` times a second and the
+scene ``scene_hz``. What that thins is counted (the estimates' steps never taken in, the messages not sent on)
+and said once per stream on ``/log``. Streams that carry changes (events, mode, gains, the learner's status,
+parameters) go out whole.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import queue
 import sys
 import time
 from typing import NoReturn
@@ -26,11 +33,12 @@ from foxglove import Channel, Schema
 from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateChannel
 from foxglove.messages import Log, LogLevel, Timestamp
 
-from bus_schema.messages import STREAMS, Event, Message, Severity, message_schema
+from bus_schema.messages import STREAMS, Event, Message, Severity, key, message_schema
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from services.foxglove_bridge.spec import HEARTBEATS, ROLE, SERVICE, FoxgloveBridgeConfig
 from services.scene.core import SCENE_TOPIC, TRANSFORMS_TOPIC, Scene
 
+PER_STEP = ("sensor", "exostate", "truth", "estimate", "cmd/thrust")  # taken in only while watched
 WHOLE = ("events", "controller/mode", "gains", "learner/status", "learner/request", "params")  # never thinned
 CAPACITY = 4096  # samples a subscription holds between two drains before it drops the oldest
 DRAIN_S = 0.002
@@ -42,11 +50,37 @@ def _now() -> Timestamp:
     return Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
 
+class Watchers:
+    """Which topics the connected clients subscribe to, told by the server's threads, read by the bridge's."""
+
+    def __init__(self) -> None:
+        self.changes: queue.SimpleQueue[tuple[str, int, bool]] = queue.SimpleQueue()
+        self.by_topic: dict[str, set[int]] = {}
+
+    def on_subscribe(self, client, channel) -> None:
+        self.changes.put((channel.topic, client.id, True))
+
+    def on_unsubscribe(self, client, channel) -> None:
+        self.changes.put((channel.topic, client.id, False))
+
+    def watched(self) -> set[str]:
+        """The topics watched now, after the changes told so far."""
+        while True:
+            try:
+                topic, client, on = self.changes.get_nowait()
+            except queue.Empty:
+                return {topic for topic, clients in self.by_topic.items() if clients}
+            (self.by_topic.setdefault(topic, set()).add if on else self.by_topic.setdefault(topic, set()).discard)(
+                client)
+
+
 def run(args) -> int:
     cfg: FoxgloveBridgeConfig = load_config(args.config, FoxgloveBridgeConfig)
     ctx = foxglove.Context()  # this bridge's own channels and sinks, not the SDK's global ones
+    watchers = Watchers()
     try:
-        server = foxglove.start_server(name=f"adpdock {args.vehicle}", host=cfg.host, port=cfg.port, context=ctx)
+        server = foxglove.start_server(name=f"adpdock {args.vehicle}", host=cfg.host, port=cfg.port, context=ctx,
+                                       server_listener=watchers)
     except Exception as exc:  # the SDK raises its own error types: a port in use is one
         raise ValueError(f"cannot serve Foxglove on {cfg.host}:{cfg.port} ({exc}); choose another --foxglove "
                          "HOST:PORT") from None
@@ -59,13 +93,15 @@ def run(args) -> int:
     tf_ch = FrameTransformsChannel(TRANSFORMS_TOPIC, context=ctx)
     log_ch = LogChannel("/log", context=ctx)
     scene = Scene(cfg.scene)
-    feeds = {"estimate": scene.on_estimate, "truth": scene.on_truth, "cmd/thrust": scene.on_command,
-             "exostate": scene.on_exostate}
+    feeds = {"telemetry": scene.on_telemetry, "truth": scene.on_truth}
     last_sent: dict[str, float] = {}
     last_k: list[int] = []  # the last estimate's step
     said: set[tuple[str, str]] = set()
+    # what Zenoh lets through of a per-step stream, once this bridge takes it in at all
+    bus = dataclasses.replace(bus_config(args), downsample=tuple((key(args.vehicle, s), cfg.stream_hz)
+                                                                 for s in PER_STEP))
 
-    with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
+    with Node(SERVICE, args.vehicle, bus, role=ROLE) as node:
         def say(level: str, text: str) -> None:
             log_ch.log(Log(timestamp=_now(), level=LEVELS[level], message=text, name=SERVICE))
 
@@ -76,7 +112,8 @@ def run(args) -> int:
                 said.add((stream, why))
                 say("info", f"{topics[stream]}: " + (
                     f"thinned to at most {cfg.stream_hz:g} a second (the bus carries more)" if why == "thinned" else
-                    "this bridge fell behind and its subscription dropped the oldest") + "; the bus is not slowed")
+                    "steps not taken in (thinned in Zenoh, or dropped as the oldest when this bridge fell behind)")
+                    + "; the bus is not slowed")
 
         def on(stream: str):
             feed = feeds.get(stream)
@@ -84,9 +121,9 @@ def run(args) -> int:
             def handler(msg: Message) -> None:
                 if feed is not None:
                     feed(msg)
-                if stream == "estimate":  # one a step: a gap is what the lossy subscription dropped
+                if stream == "estimate":  # one a step on the bus: each gap is steps this bridge never took in
                     if last_k and msg.k > last_k[0] + 1:
-                        thinned(stream, "dropped", msg.k - last_k[0] - 1)
+                        thinned(stream, "skipped", msg.k - last_k[0] - 1)
                     last_k[:] = [msg.k]
                 if stream not in WHOLE:
                     now = time.monotonic()
@@ -99,16 +136,29 @@ def run(args) -> int:
                     say(Severity(msg.severity).name.lower(), f"[{msg.source}] {msg.text}")
             return handler
 
-        for stream, kind in STREAMS.items():
-            node.subscribe_drained("heartbeat/*" if stream == HEARTBEATS else stream, kind, on(stream), CAPACITY,
-                                   lossy=True)
+        def take(stream: str) -> None:
+            node.subscribe_drained("heartbeat/*" if stream == HEARTBEATS else stream, STREAMS[stream], on(stream),
+                                   CAPACITY, lossy=True)
+
+        for stream in STREAMS:
+            if stream not in PER_STEP:
+                take(stream)
+        taken: set[str] = set()
         node.ready()
         next_scene, drawn_k = time.monotonic(), -1
         while not node.stop.is_set():
+            watched = watchers.watched()
+            wanted = {s for s in PER_STEP if topics[s] in watched or (s == "truth" and SCENE_TOPIC in watched)}
+            for stream in wanted - taken:
+                take(stream)
+                node.note("watched", stream)
+            for stream in taken - wanted:
+                node.unsubscribe_drained(stream)
+            taken = wanted
             if not node.drain():
                 node.stop.wait(DRAIN_S)
-            if time.monotonic() >= next_scene and scene.estimate is not None and scene.estimate.k != drawn_k:
-                next_scene, drawn_k = time.monotonic() + 1.0 / cfg.scene_hz, scene.estimate.k
+            if time.monotonic() >= next_scene and scene.k is not None and scene.k != drawn_k:
+                next_scene, drawn_k = time.monotonic() + 1.0 / cfg.scene_hz, scene.k
                 scene_ch.log(scene.update())
                 tf_ch.log(scene.transforms())
                 node.note("scene", "updates")

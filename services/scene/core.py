@@ -1,11 +1,12 @@
 """The 3-D scene of an approach, in the chief's Hill frame, as Foxglove's well-known messages (a pure core).
 
-Fed the messages the bus carries (estimate, truth, thrust command, exostate), :class:`Scene` draws what an
-operator watches: the chief at the origin, its docking port where the reference puts it (−F v, swaying with the
-exostate), the deputy at its estimate with the estimate's 3σ ellipsoid, the true position where a simulation has
-one, the thrust vector, the trajectory so far, and the keep-out sphere and approach corridor a scenario declares.
-Frames: ``hill`` (the root, x radial, y along-track, z cross-track) and ``deputy`` (the estimate's position).
-Lengths are metres whatever the scenario's unit. The live bridge and the recorder both draw with it.
+Fed the messages the bus carries (the estimate or the controller's telemetry, truth, the thrust command, the
+exostate), :class:`Scene` draws what an operator watches: the chief at the origin, its docking port where the
+reference puts it (−F v, swaying with the exostate), the deputy at its estimate with the estimate's 3σ
+ellipsoid, the true position where a simulation has one, the thrust vector, the trajectory so far, and the
+keep-out sphere and approach corridor a scenario declares. Frames: ``hill`` (the root, x radial, y along-track,
+z cross-track) and ``deputy`` (the estimate's position). Lengths are metres whatever the scenario's unit. The
+live bridge and the recorder both draw with it.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from bus_schema.messages import Exostate, StateEstimate, ThrustCommand, Truth
+from bus_schema.messages import ControllerTelemetry, Exostate, StateEstimate, ThrustCommand, Truth
 from services.scene.spec import SceneSettings
 
 ROOT, DEPUTY = "hill", "deputy"  # frame ids
@@ -78,55 +79,69 @@ def _stamp(t: float) -> Timestamp:
 
 
 class Scene:
-    """The latest of each input, and the trajectory so far; :meth:`update` draws them."""
+    """The latest deputy state (estimate or the controller's telemetry), truth, command and exostate, and the
+    trajectory so far; :meth:`update` draws them."""
 
     def __init__(self, cfg: SceneSettings) -> None:
         self.cfg = cfg
         self.m = cfg.length_m
         self.F = np.array(cfg.F, dtype=float)
-        self.estimate: StateEstimate | None = None
-        self.truth: Truth | None = None
-        self.command: ThrustCommand | None = None
+        self.k: int | None = None  # the step of the deputy state drawn (None: nothing to draw yet)
+        self.t = 0.0
+        self.r = np.zeros(3)  # the deputy's estimated position, m
+        self.sigma = np.zeros(3)  # its standard deviations, m
+        self.true_r: np.ndarray | None = None
+        self.u: np.ndarray | None = None
         self.v: np.ndarray | None = None
         self.trail: deque[tuple[float, float, float]] = deque(maxlen=cfg.trail)
 
+    def _deputy(self, k: int, t: float, x: list[float], sigma: np.ndarray) -> None:
+        self.k, self.t = k, t
+        self.r = self.m * np.asarray(x[:3], dtype=float)
+        self.sigma = self.m * sigma
+        self.trail.append(tuple(self.r))
+
     def on_estimate(self, msg: StateEstimate) -> None:
-        self.estimate = msg
-        self.trail.append(tuple(self.m * np.asarray(msg.x[:3])))
+        P = np.asarray(msg.P, dtype=float).reshape(6, 6)
+        self._deputy(msg.k, msg.t, msg.x, np.sqrt(np.maximum(P.diagonal()[:3], 0.0)))
+
+    def on_telemetry(self, msg: ControllerTelemetry) -> None:
+        """The controller's 10 Hz view carries the estimate, its σ, the exostate and the command at once."""
+        self._deputy(msg.k, msg.t, msg.x, np.asarray(msg.sigma[:3], dtype=float))
+        self.u = np.asarray(msg.u, dtype=float)
+        self._exostate(msg.v)
 
     def on_truth(self, msg: Truth) -> None:
-        self.truth = msg
+        self.true_r = self.m * np.asarray(msg.x[:3], dtype=float)
 
     def on_command(self, msg: ThrustCommand) -> None:
-        self.command = msg
+        self.u = np.asarray(msg.u, dtype=float)
 
     def on_exostate(self, msg: Exostate) -> None:
-        if len(msg.v) == self.F.shape[1]:
-            self.v = np.asarray(msg.v, dtype=float)
+        self._exostate(msg.v)
 
-    def deputy_position_m(self) -> np.ndarray | None:
-        return None if self.estimate is None else self.m * np.asarray(self.estimate.x[:3])
+    def _exostate(self, v: list[float]) -> None:
+        if len(v) == self.F.shape[1]:
+            self.v = np.asarray(v, dtype=float)
 
     def update(self) -> SceneUpdate | None:
-        """Every entity as it stands now (None before the first estimate)."""
-        e = self.estimate
-        if e is None:
+        """Every entity as it stands now (None before the first deputy state)."""
+        if self.k is None:
             return None
-        stamp = _stamp(e.t)
-        step = [KeyValuePair(key="k", value=str(e.k)), KeyValuePair(key="t", value=f"{e.t:.3f}")]
+        stamp = _stamp(self.t)
+        step = [KeyValuePair(key="k", value=str(self.k)), KeyValuePair(key="t", value=f"{self.t:.3f}")]
 
         def entity(eid: str, frame: str = ROOT, **shapes) -> SceneEntity:
             return SceneEntity(timestamp=stamp, frame_id=frame, id=eid, metadata=step, frame_locked=True, **shapes)
 
-        r = self.deputy_position_m()
-        sigma = self.m * np.sqrt(np.maximum(np.asarray(e.P, dtype=float).reshape(6, 6).diagonal()[:3], 0.0))
+        r = self.r
         out = [
             entity("chief", cubes=[CubePrimitive(pose=_pose(np.zeros(3)), size=_vec(np.full(3, CHIEF_SIZE_M)),
                                                  color=_color(0.6, 0.6, 0.6))]),
             entity("deputy", cubes=[CubePrimitive(pose=_pose(r), size=_vec(np.full(3, DEPUTY_SIZE_M)),
-                                                              color=_color(0.2, 0.4, 1.0))]),
+                                                  color=_color(0.2, 0.4, 1.0))]),
             # the estimate's 3σ ellipsoid: a sphere primitive sized by diameter, 2 × 3σ per axis
-            entity("deputy_3sigma", spheres=[SpherePrimitive(pose=_pose(r), size=_vec(np.maximum(6 * sigma, 1e-3)),
+            entity("deputy_3sigma", spheres=[SpherePrimitive(pose=_pose(r), size=_vec(np.maximum(6 * self.sigma, 1e-3)),
                                                              color=_color(0.2, 0.4, 1.0, 0.25))]),
             entity("trajectory", lines=[LinePrimitive(
                 type=LinePrimitiveLineType.LineStrip, pose=_pose(np.zeros(3)), thickness=2.0, scale_invariant=True,
@@ -136,18 +151,15 @@ class Scene:
             port = -self.m * (self.F @ self.v)
             out.append(entity("port", spheres=[SpherePrimitive(pose=_pose(port), size=_vec(np.full(3, PORT_SIZE_M)),
                                                                color=_color(1.0, 0.8, 0.1))]))
-        if self.truth is not None:
-            true_r = self.m * np.asarray(self.truth.x[:3])
+        if self.true_r is not None:
             out.append(entity("truth", spheres=[SpherePrimitive(
-                pose=_pose(true_r), size=_vec(np.full(3, TRUTH_SIZE_M)), color=_color(0.1, 0.8, 0.2))]))
-        if self.command is not None:
-            u = np.asarray(self.command.u, dtype=float)
-            norm = float(np.linalg.norm(u))
-            if norm > 0:
-                length = ARROW_AT_LIMIT_M * norm / (self.cfg.thrust_limit * np.sqrt(3))
-                out.append(entity("thrust", arrows=[ArrowPrimitive(
-                    pose=_pose(r, _quaternion(rotation(X, u / norm))), shaft_length=0.8 * length, shaft_diameter=0.05,
-                    head_length=0.2 * length, head_diameter=0.15, color=_color(1.0, 0.3, 0.1))]))
+                pose=_pose(self.true_r), size=_vec(np.full(3, TRUTH_SIZE_M)), color=_color(0.1, 0.8, 0.2))]))
+        norm = 0.0 if self.u is None else float(np.linalg.norm(self.u))
+        if norm > 0:
+            length = ARROW_AT_LIMIT_M * norm / (self.cfg.thrust_limit * np.sqrt(3))
+            out.append(entity("thrust", arrows=[ArrowPrimitive(
+                pose=_pose(r, _quaternion(rotation(X, self.u / norm))), shaft_length=0.8 * length,
+                shaft_diameter=0.05, head_length=0.2 * length, head_diameter=0.15, color=_color(1.0, 0.3, 0.1))]))
         out.extend(self._constraints(entity))
         return SceneUpdate(entities=out)
 
@@ -171,9 +183,8 @@ class Scene:
 
     def transforms(self) -> FrameTransforms | None:
         """``hill`` → ``deputy``: the frame a camera can follow."""
-        e = self.estimate
-        if e is None:
+        if self.k is None:
             return None
         return FrameTransforms(transforms=[FrameTransform(
-            timestamp=_stamp(e.t), parent_frame_id=ROOT, child_frame_id=DEPUTY,
-            translation=_vec(self.deputy_position_m()), rotation=IDENTITY)])
+            timestamp=_stamp(self.t), parent_frame_id=ROOT, child_frame_id=DEPUTY, translation=_vec(self.r),
+            rotation=IDENTITY)])

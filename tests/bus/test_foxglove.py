@@ -93,7 +93,8 @@ def test_the_scene_shows_the_deputy_where_the_ground_heard_the_estimate(flown):
         matched += 1
     assert matched == SCENES and seen["estimates"] > 0
     fx = summary["foxglove"]
-    assert fx["scene"]["updates"] >= SCENES and sum(fx["thinned"].values()) > 0  # lockstep outruns 50 a second
+    assert fx["scene"]["updates"] >= SCENES
+    assert fx["skipped"]["estimate"] > 0  # lockstep outruns 50 a second: Zenoh thinned the estimates
 
 
 def test_the_recording_opens_with_the_scene_in_foxglove_s_schemas(flown):

@@ -4,12 +4,13 @@ and the committed Foxglove layout is the one deploy/foxglove/layout.py builds.""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 
 from bus_schema.messages import Exostate, StateEstimate, ThrustCommand, Truth
-from deploy.foxglove.layout import LAYOUT, layout
+from deploy.foxglove.layout import LAYOUT, TOPICS, layout
 from services.scene.core import Scene, rotation
 from services.scene.spec import SceneSettings
 
@@ -108,6 +109,41 @@ def test_the_trajectory_keeps_every_estimate_up_to_its_trail():
 def test_the_committed_layout_is_the_one_built():
     assert json.loads(LAYOUT.read_text()) == layout()
     panels = json.dumps(layout())
-    for needed in ('"ThreeDee"', '"StateTransitions"', '"Plot"', '"Log"', "/estimate.x[0]", "/cmd/thrust.u[2]",
+    for needed in ('"ThreeDee"', '"StateTransitions"', '"Plot"', '"Log"', "/telemetry.x[0]", "/telemetry.u[2]",
                    "/truth.e[1]", "/controller/mode.mode", '"/log"'):
         assert needed in panels, needed
+    watched = {p.split(".")[0].strip('"') for p in re.findall(r'"/[a-z/]+[".]', panels)}
+    assert watched <= set(TOPICS) | {"/scene"}, watched  # the bench's layout case watches what the panels do
+
+
+def test_the_controller_s_telemetry_alone_draws_the_deputy_its_sigma_the_port_and_the_thrust():
+    from bus_schema.messages import ControllerTelemetry
+
+    s = Scene(SceneSettings(length_m=1000.0, F=F, thrust_limit=0.05))
+    s.on_telemetry(ControllerTelemetry(k=20, t=0.2, x=[0.001, -0.03, 0.0, 0.0, 0.0, 0.0],
+                                       sigma=[1e-5, 2e-5, 3e-5, 0.0, 0.0, 0.0], v=[1.0, 0.0, 0.0],
+                                       u=[0.0, 0.0, 0.01], mode=1, gains_version=0))
+    e = entities(s)
+    np.testing.assert_allclose(position(e["deputy"].cubes[0].pose), [1.0, -30.0, 0.0])
+    size = e["deputy_3sigma"].spheres[0].size
+    np.testing.assert_allclose([size.x, size.y, size.z], [0.06, 0.12, 0.18])
+    np.testing.assert_allclose(position(e["port"].spheres[0].pose), [0.0, -2000.0, 0.0])
+    assert "thrust" in e and "truth" not in e and {kv.key: kv.value for kv in e["deputy"].metadata}["k"] == "20"
+
+
+def test_the_bridge_knows_which_topics_are_watched_by_whom():
+    from types import SimpleNamespace
+
+    from services.foxglove_bridge.node import Watchers
+
+    w, a, b = Watchers(), SimpleNamespace(id=1), SimpleNamespace(id=2)
+    est, scene = SimpleNamespace(topic="/estimate"), SimpleNamespace(topic="/scene")
+    w.on_subscribe(a, est)
+    w.on_subscribe(b, est)
+    w.on_subscribe(a, scene)
+    assert w.watched() == {"/estimate", "/scene"}
+    w.on_unsubscribe(a, est)
+    w.on_unsubscribe(a, scene)  # a disconnected: the server unsubscribes it from all
+    assert w.watched() == {"/estimate"}
+    w.on_unsubscribe(b, est)
+    assert w.watched() == set()
