@@ -119,8 +119,11 @@ def montecarlo(args: argparse.Namespace) -> int:
     logging.getLogger("distributed").setLevel(logging.ERROR)  # a lost worker is reported here, not as a log line
     line = LiveLine(enabled=sys.stderr.isatty() and not args.json, delay_s=0.0)
     if args.resume is not None:
-        given = [flag for flag, value in (("a scenario", args.scenario), ("--runs", args.runs), ("--seed", args.seed),
-                                          ("--run", args.run), ("--bus", args.bus or None)) if value is not None]
+        given = [flag for flag, value in (
+            ("a scenario", args.scenario), ("--runs", args.runs), ("--seed", args.seed), ("--run", args.run),
+            ("--bus", args.bus or None), ("--position-sigma", args.position_sigma),
+            ("--velocity-sigma", args.velocity_sigma), ("--noise-scale", args.noise_scale),
+            ("--disperse", None if args.disperse == "around" else args.disperse)) if value is not None]
         if given:
             raise ScenarioError(f"--resume finishes the campaign its folder plans; drop {given[0]}")
         folder = Folder(Path(args.resume))

@@ -41,6 +41,8 @@ USAGE_ERRORS = [
      "--workers sizes the embedded cluster; a --cluster has its own workers"),
     (["montecarlo", "--resume", "/tmp", "docking"], "--resume finishes the campaign its folder plans; drop a scenario"),
     (["montecarlo", "--resume", "/etc"], "/etc holds no plan.json: give a folder that adpdock montecarlo wrote"),
+    (["montecarlo", "--resume", "/tmp", "--disperse", "wide"], "--resume finishes the campaign its folder plans; "
+                                                               "drop --disperse"),
     (["montecarlo", "docking", "--disperse", "wide", "--position-sigma", "1"], "--disperse wide draws the start"),
     (["faults", "docking"], "declares no [[expect]]"),
 ]
