@@ -38,4 +38,4 @@ def test_composed_and_separate_services_fly_the_same_record(tmp_path, capsys):
     assert composed["cpu_s"]["flight"] > 0 and composed["cpu_s"]["estimator"] is None
     print_run_summary(composed)  # `adpdock run --compose` says it: the hosted services have no pid of their own
     said = capsys.readouterr().out
-    assert "  estimator      pid hosted " in said and f"  flight         pid {composed['pids']['flight']}" in said
+    assert "  estimator       pid hosted " in said and f"  flight          pid {composed['pids']['flight']}" in said

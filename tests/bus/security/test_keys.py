@@ -49,7 +49,8 @@ def test_the_list_names_only_the_controller_for_thrust_and_only_the_plant_for_th
     for stream in ("sensor", "exostate", "truth"):
         assert who("put", "ingress", f"adpdock/deputy/{stream}") == {"plant"}
     assert who("put", "ingress", "adpdock/deputy/gains") == {"learner"}
-    assert who("declare_subscriber", "ingress", "adpdock/deputy/truth") == {"ground"}  # and the recorder's **
+    # the ground sides that show a simulation: the launcher's session and the Foxglove bridge (and the recorder's **)
+    assert who("declare_subscriber", "ingress", "adpdock/deputy/truth") == {"ground", "foxglove_bridge"}
     assert who("query", "ingress", "adpdock/deputy/params/set") == {"mavlink_bridge"}
 
 
