@@ -274,7 +274,7 @@ def fly(folder: Folder, *, workers: int | None = None, cluster: str | None = Non
         if on_start is not None:
             on_start(n)
 
-    new = 0
+    new, ok = 0, sum(bool(r["success"]) for r in done.values())  # docked so far, kept runs included
     if tasks:
         for i, result in map_runs(fly_one, tasks, cluster=cluster, workers=workers, name=f"adpdock-{folder.path.name}",
                                   on_start=started, on_lost=lost):
@@ -284,7 +284,7 @@ def fly(folder: Folder, *, workers: int | None = None, cluster: str | None = Non
             folder.add_run(record)
             done[i] = record
             new += 1
-            ok = sum(bool(r["success"]) for r in done.values())
+            ok += bool(record["success"])
             say(Progress(done=len(done), total=len(planned["indices"]), ok=ok, rate=new / (time.perf_counter() - start),
                          workers=engine["workers"], lost=engine["lost"]))
     return finish(folder, planned, s, done, wall_s=time.perf_counter() - start, workers=engine["workers"],

@@ -70,8 +70,11 @@ class Watchers:
                 topic, client, on = self.changes.get_nowait()
             except queue.Empty:
                 return {topic for topic, clients in self.by_topic.items() if clients}
-            (self.by_topic.setdefault(topic, set()).add if on else self.by_topic.setdefault(topic, set()).discard)(
-                client)
+            clients = self.by_topic.setdefault(topic, set())
+            if on:
+                clients.add(client)
+            else:
+                clients.discard(client)
 
 
 def run(args) -> int:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus_schema.messages import STREAMS
+from bus_schema.messages import STREAMS, message_schema
 from deploy.foxglove import client
 from deploy.run.processes import free_port
 from deploy.scenario import load_scenario
@@ -69,8 +69,7 @@ def test_every_stream_is_advertised_with_its_json_schema_and_the_scene_with_foxg
     for stream, kind in STREAMS.items():
         c = channels["/heartbeat" if stream == HEARTBEATS else f"/{stream}"]
         assert (c["encoding"], c["schemaName"], c["schemaEncoding"]) == ("json", kind.__name__, "jsonschema")
-        schema = json.loads(c["schema"])
-        assert "k" in schema.get("properties", {}) or "$defs" in schema, stream
+        assert json.loads(c["schema"]) == json.loads(message_schema(kind)), stream  # the bus contract's own
     assert (channels["/scene"]["schemaName"], channels["/scene"]["encoding"]) == ("foxglove.SceneUpdate", "protobuf")
     assert channels["/tf"]["schemaName"] == "foxglove.FrameTransforms"
     assert channels["/log"]["schemaName"] == "foxglove.Log"
