@@ -57,6 +57,7 @@ class AbortMonitor:
         self.estimates: dict[int, StateEstimate] = {}
         self.commands: dict[int, ThrustCommand] = {}
         self.aborting = False  # the last verdict ordered the retreat: said once per episode
+        self.judged = -1  # the last step judged: a step the plant sends again is judged once
 
     def closest(self, x: Array, u: Array) -> float:
         """The worst case's closest approach to the keep-out sphere's surface (< 0: inside it)."""
@@ -81,7 +82,7 @@ class AbortMonitor:
     def on_message(self, stream: str, msg: Message) -> Outputs:
         """An estimate or a command; when both of a judged step are in, its verdict."""
         out = Outputs()
-        if msg.k % self.every:
+        if msg.k % self.every or msg.k <= self.judged:
             return out
         if stream == "estimate":
             self.estimates[msg.k] = msg
@@ -90,7 +91,8 @@ class AbortMonitor:
         k = msg.k
         if k in self.estimates and k in self.commands:
             est, cmd = self.estimates.pop(k), self.commands.pop(k)
-            # what came for earlier steps and never paired (a step the plant sent again) is dropped
+            self.judged = k
+            # what came for earlier steps and never paired (one of the pair lost) is dropped
             self.estimates = {j: m for j, m in self.estimates.items() if j > k}
             self.commands = {j: m for j, m in self.commands.items() if j > k}
             out.messages.append(("abort/verdict", self.judge(est, cmd, out)))

@@ -87,6 +87,16 @@ def test_it_orders_the_retreat_at_the_last_moment_once_and_never_before_flight_o
     assert len(events) == 1 and events[0].startswith("abort ordered at t = 0.30 s: a retreat after 1 s would come")
 
 
+def test_a_step_the_plant_sends_again_is_judged_once():
+    """Lockstep sends a step again when its command is late; the estimator and the controller answer it again, and
+    the monitor must not judge it twice (CI once counted 1851 verdicts in a 1850-step flight)."""
+    monitor = AbortMonitor(LIMITS, N, THRUST, every=10)
+    far = [0.0, -20.0, 0.0, 0.0, 0.05, 0.0]
+    got, _ = verdicts(monitor, [(10, far, Mode.TRACK), (10, far, Mode.TRACK), (20, far, Mode.TRACK),
+                                (10, far, Mode.TRACK), (30, far, Mode.TRACK)])
+    assert [v.k for v in got] == [10, 20, 30]
+
+
 def test_the_period_is_a_whole_number_of_command_holds():
     assert period_steps(0.01, 2) == 10 and period_steps(0.01, 3) == 9 and period_steps(1.0, 1) == 1
 
