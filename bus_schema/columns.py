@@ -1,11 +1,11 @@
 """A per-step record that streams to disk: memory stays flat however long the run, the file is an ordinary .npz.
 
-The plant's record and the ground's estimates gain one row a step. Kept as Python objects they grew for the whole
-run: ~0.7 kB a step in the plant (six small arrays and two floats) and ~1.6 kB in the ground (a whole estimate
-with its covariance), by the objects' sizes, so 130 and 320 MB over a soak's 200,000 steps (estimated, not
-measured). Here rows gather in one block per column and each full block is appended to a raw file beside the
-target. ``close`` writes the .npz from those files through memory maps (numpy writes an array into a zip in
-buffered chunks) and removes them, so the numbers are the same bits the lists would have given.
+The plant's record and the estimator's estimates gain one row a step. Kept as Python objects they grew for the whole
+run: ~0.7 kB a step in the plant (six small arrays and two floats) and ~1.6 kB in the ground, which then kept the
+estimates (a whole estimate with its covariance), by the objects' sizes, so 130 and 320 MB over a soak's 200,000
+steps (estimated, not measured). Here rows gather in one block per column and each full block is appended to a
+raw file beside the target. ``close`` writes the .npz from those files through memory maps (numpy writes an array
+into a zip in buffered chunks) and removes them, so the numbers are the same bits the lists would have given.
 """
 
 from __future__ import annotations

@@ -1,10 +1,11 @@
 """``adpdock report``: the paper's figures and the flight's, from a run folder or an MCAP recording.
 
 One :class:`RunData` whatever the source. A run folder holds the plant's exact record (record.npz: truth,
-commanded and applied thrust, mode per step), what the launcher's ground session heard (estimates.npz,
-vi_trace.json), the persisted gains (gains.json) and the scenario (scenario.json). A recording holds the same
-streams as they crossed the bus, and the scenario in its metadata, so an old run can be re-plotted without its
-folder (only the applied thrust, which never crosses the bus, is missing then).
+commanded and applied thrust, mode per step), the estimator's every estimate (estimates.npz), the value iterates
+the launcher's ground session heard (vi_trace.json), the persisted gains (gains.json) and the scenario
+(scenario.json). A recording holds the same streams as they crossed the bus, and the scenario in its metadata, so
+an old run can be re-plotted without its folder (only the applied thrust, which never crosses the bus, is missing
+then).
 
 The figures: |P_k − P*| against the VI iteration k, the relative positions x, y, z against time, y against x,
 the deputy against the chief's port (the paper's four), then thrust, the mode timeline and the estimation error

@@ -14,7 +14,6 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from bus_schema.columns import ColumnLog
 from bus_schema.messages import MODES, Event, GainSet, Heartbeat, LearnerStatus, Truth, ViTrace
 from deploy.analysis.closed_loop import (
     docking_summary,
@@ -49,10 +48,6 @@ class Telemetry:
     learner: LearnerStatus | None = None
     events: list[Event] = field(default_factory=list)
     beats: dict[str, tuple[int, float]] = field(default_factory=dict)  # service -> (seq, when it last advanced)
-    # every step's estimate (k, x̂, √diag P) as it is heard, streamed to estimates.npz (None: not kept); a step
-    # sent again is kept once, the first time (an estimate sent again is the same message)
-    estimates: ColumnLog | None = None
-    last_estimate_k: int = -1
     releases: dict[int, GainSet] = field(default_factory=dict)  # every gains release, by version
     traces: list[ViTrace] = field(default_factory=list)
 
@@ -84,10 +79,6 @@ class Telemetry:
                     self.events.append(msg)
                 elif attr == "traces":
                     self.traces.append(msg)
-                elif attr == "estimates":
-                    if self.estimates is not None and msg.k > self.last_estimate_k:
-                        self.last_estimate_k = msg.k
-                        self.estimates.append(k=msg.k, x=msg.x, sigma=np.sqrt(np.diag(np.reshape(msg.P, (6, 6)))))
                 elif attr == "gains":
                     self.gains = msg
                     self.releases[msg.version] = msg
@@ -98,18 +89,31 @@ class Telemetry:
         return store
 
 
-def estimates_log(run_dir: Path) -> ColumnLog:
-    """Where the ground streams the estimates it hears: run_dir/estimates.npz once save_telemetry closes it."""
-    return ColumnLog(run_dir / "estimates.npz", {"k": (), "x": (6,), "sigma": (6,)})
+def merge_estimates(run_dir: Path) -> None:
+    """run_dir/estimates.npz from the files the estimator processes wrote (estimates.<pid>.npz, one per process: a
+    restart starts a new one), in the order of their first step; a step two of them hold is kept once, the first
+    time (a restarted estimator starts at a later step). An estimator that was killed never wrote its file: its
+    steps are not in the merge."""
+    parts = sorted(run_dir.glob("estimates.*.npz"))
+    logs = sorted((dict(np.load(f)) for f in parts), key=lambda e: e["k"][0] if len(e["k"]) else np.inf)
+    kept: dict[str, list[np.ndarray]] = {"k": [np.zeros(0, int)], "x": [np.zeros((0, 6))], "sigma": [np.zeros((0, 6))]}
+    last = -1
+    for est in logs:
+        later = est["k"] > last  # each file's steps rise (its estimator writes a step once)
+        for c, column in kept.items():
+            column.append(est[c][later])
+        last = max(last, int(est["k"][-1])) if len(est["k"]) else last
+    np.savez(run_dir / "estimates.npz", **{c: np.concatenate(column) for c, column in kept.items()})
+    for f in parts:
+        f.unlink()
 
 
 def save_telemetry(run_dir: Path, tm: Telemetry) -> None:
-    """What the report needs beside the plant's record, as the ground heard it: every step's estimate (x̂ and
-    √diag P) in estimates.npz, every learning's value iterates in vi_trace.json, every gains release in
-    releases.json and every event (with its time) in events.json."""
+    """What the report needs beside the plant's record: every step's estimate (x̂ and √diag P) in estimates.npz,
+    as the estimators wrote them, and as the ground heard them every learning's value iterates in vi_trace.json,
+    every gains release in releases.json and every event (with its time) in events.json."""
+    merge_estimates(run_dir)
     with tm.lock:
-        if tm.estimates is not None:
-            tm.estimates.close()
         traces, events = list(tm.traces), list(tm.events)
         releases = [tm.releases[v] for v in sorted(tm.releases)]
     for name, items in (("vi_trace", traces), ("releases", releases), ("events", events)):
@@ -163,7 +167,7 @@ def _relearn(s: Scenario, tm: Telemetry) -> dict[str, Any]:
 
 
 def _within_3sigma(run_dir: Path, record: dict[str, Any]) -> float | None:
-    """The estimator's consistency over the steps the ground heard an estimate of (save_telemetry's estimates.npz)."""
+    """The estimator's consistency over the steps it wrote an estimate of (merge_estimates's estimates.npz)."""
     est = np.load(run_dir / "estimates.npz")
     keep = est["k"] < len(record["x"])
     k = est["k"][keep]

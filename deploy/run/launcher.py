@@ -30,12 +30,12 @@ import msgspec
 import numpy as np
 import zenoh
 
-from bus_schema.messages import ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, StateEstimate, Truth, ViTrace
+from bus_schema.messages import ControllerMode, Event, GainSet, Heartbeat, LearnerStatus, Truth, ViTrace
 from bus_schema.runtime import BusConfig, BusUnavailableError, Node
 from deploy import ROOT
 from deploy.run import ground
 from deploy.run.compose import HOST, RUNS
-from deploy.run.ground import Telemetry, estimates_log, latency_stats, progress_line, save_telemetry
+from deploy.run.ground import Telemetry, latency_stats, progress_line, save_telemetry
 from deploy.run.netns import Hosts, NamespaceError
 from deploy.run.process_faults import ProcessFault
 from deploy.run.processes import (
@@ -165,6 +165,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                            signing_passphrase_file=signing_passphrase_file,
                            recording_path=str(run_dir / "recording.mcap") if record else None, foxglove=foxglove)
     cfgs.plant.record_path = str(run_dir / "record.npz")
+    cfgs.estimator.estimates_path = str(run_dir / "estimates.npz")  # each estimator process writes its own
     if command_timeout_s is not None:  # lockstep: how long the plant waits for a command before it gives up
         cfgs.plant.command_timeout_s = command_timeout_s
     cfgs.params.persist_path = str(run_dir / "params-table.json")  # params.json is its configuration
@@ -209,7 +210,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
 
             def bus_args(name: str) -> list[str]:
                 return ["--zenoh-config", str(zenoh_dir / f"{name}.json5")]
-        telemetry = Telemetry(estimates=estimates_log(run_dir))
+        telemetry = Telemetry()
         plan: list[dict[str, Any]] = []  # with compose: the flight services' command lines, for their host
         supervisor = Supervisor(group, telemetry, services if not compose else
                                 (*(n for n in services if n not in RUNS), HOST))
@@ -223,7 +224,6 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
             session.subscribe("gains", GainSet, telemetry.on("gains"))
             session.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))
             session.subscribe("events", Event, telemetry.on("events"))
-            session.subscribe_drained("estimate", StateEstimate, telemetry.on("estimates"))  # for the report
             session.subscribe("learner/trace", ViTrace, telemetry.on("traces"))
             session.subscribe("heartbeat/*", Heartbeat, telemetry.on_beat)
             session.ready()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Literal
 
 import msgspec
@@ -53,6 +54,16 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     exosystem: list[list[float]]  # E as the operator states it: the modes an unknown disturbance D v can have
     history: int  # filtered steps kept for windows the learner may still ask for
     settings: EstimatorSettings
+    # where each estimator process writes every step's estimate (k, x̂, √diag P), as estimates_file names it
+    # ("": nowhere); the ground merges them once the run ends (deploy.run.ground.merge_estimates)
+    estimates_path: str = ""
+
+
+def estimates_file(path: str, pid: int) -> Path:
+    """This process's own estimates file beside ``path`` (estimates.npz -> estimates.<pid>.npz): a restarted
+    estimator must not write over the rows of the one it replaced."""
+    p = Path(path)
+    return p.with_name(f"{p.stem}.{pid}{p.suffix}")
 
 
 def build(cfg: EstimatorConfig, *, history: int | None = None, disturbance_noise: float | None = None,

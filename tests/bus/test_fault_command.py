@@ -16,21 +16,24 @@ def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
     """The real command on real processes: the bias scenario (a fault to the end of the run) passes, a dropout
     scenario whose SAFE is disabled fails, the table says which expectation and what was seen, and the exit
     code is 1."""
-    # Both faults 25 s earlier than the built-in scenarios' (5 s into TRACK), and each flight only as long as
-    # its expectations need: 10 s past the dropout, 10 s past where the bias's last expectation starts (CI time).
+    # Short flights (CI time): learning shortened below the rank condition (refused: the controller keeps exploring),
+    # each fault 8 s in, during exploration, and only the expectations that hold there; the command's behaviour
+    # (the table, which expectation failed and what was seen, the exit code) is what is under test.
+    short = '[learning]\nduration_s = 5.0\nstart_s = 1.0\n'
     bad = tmp_path / "no-safe.toml"
-    bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n[run]\nduration_s = 145.0\n'
-                   '[[faults]]\nkind = "sensor_dropout"\nat = 135.0\nduration = 5.0\n')
+    bad.write_text('extends = "fault-sensor-dropout"\n[controller]\nstale_s = 10.0\n' + short +
+                   '[run]\nduration_s = 15.0\n[[faults]]\nkind = "sensor_dropout"\nat = 8.0\nduration = 5.0\n')
     bias = tmp_path / "bias-early.toml"
-    bias.write_text('extends = "fault-sensor-bias"\n[run]\nduration_s = 205.0\n'
-                    '[[faults]]\nkind = "sensor_bias"\nat = 135.0\nbias = [0.5, 0.0, 0.0]\n')
-    # two missions on the bus: 47 s alone, 120 s once while other tests shared the two cores
-    proc = run_cli("faults", str(bias), str(bad), "--json", "--runs-dir", str(tmp_path / "runs"), timeout_s=300.0)
+    bias.write_text('extends = "fault-sensor-bias"\n' + short + '[run]\nduration_s = 20.0\n'
+                    '[[faults]]\nkind = "sensor_bias"\nat = 8.0\nbias = [0.5, 0.0, 0.0]\n'
+                    '[[expect]]\nname = "SAFE within 1 s of the bias step"\nkind = "mode_within"\nmode = "SAFE"\n'
+                    'within_s = 1.0\n[[expect]]\nname = "no command beyond the thrust limit"\nkind = "thrust_within"\n')
+    proc = run_cli("faults", str(bias), str(bad), "--json", "--runs-dir", str(tmp_path / "runs"), timeout_s=120.0)
     assert proc.returncode == 1, proc.stderr
     results = json.loads(proc.stdout)
     assert [r["scenario"] for r in results] == ["bias-early", "no-safe"]
     assert results[0]["passed"] and results[0]["kind"] == "sensor_bias", results[0]
-    assert results[0]["published"]["plant"]["sensor"] >= 20500 and results[0]["recorded"] is None
+    assert results[0]["published"]["plant"]["sensor"] >= 2000 and results[0]["recorded"] is None
     assert not results[1]["passed"]
     failed = [e for e in results[1]["expectations"] if not e["passed"]]
     assert failed[0]["name"] == "SAFE within 0.6 s of the dropout" and "never SAFE" in failed[0]["observed"]

@@ -1,6 +1,6 @@
 """The Foxglove bridge on a real run: a WebSocket client speaking Foxglove's protocol (foxglove.sdk.v1) connects
 during a lockstep flight, sees every stream advertised with its JSON Schema, subscribes, and receives scene
-updates whose deputy is where the ground heard the estimate; the recording's scene decodes against Foxglove's
+updates whose deputy is where the estimator put it; the recording's scene decodes against Foxglove's
 own protobuf schemas; and the flight with the bridge and a client is the flight without them, step for step."""
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def test_every_stream_is_advertised_with_its_json_schema_and_the_scene_with_foxg
     assert channels["/log"]["schemaName"] == "foxglove.Log"
 
 
-def test_the_scene_shows_the_deputy_where_the_ground_heard_the_estimate(flown):
+def test_the_scene_shows_the_deputy_where_the_estimator_put_it(flown):
     summary, seen, _plain = flown
     est = np.load(Path(summary["run_dir"]) / "estimates.npz")
     at = {int(k): x for k, x in zip(est["k"], est["x"], strict=True)}

@@ -66,7 +66,7 @@ def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run):
     assert r["K"] == baseline["K"] and r["L"] == baseline["L"]
     # what learning bought, judged on the window the bus learner kept (window.npz): the in-process run's exactly
     assert r["fidelity"] == baseline["fidelity"] and r["fidelity"]["identified"] is not None
-    # the estimator's consistency from the estimates the ground heard: the in-process run's (measured 99.68 %)
+    # the estimator's consistency from the estimates it wrote: the in-process run's (measured 99.68 %)
     assert r["estimator"] == baseline["estimator"] and r["estimator"]["within_3sigma"] > 0.99
 
 

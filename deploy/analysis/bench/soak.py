@@ -88,7 +88,7 @@ def soak_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
         f"steps) in lockstep over the bus with the recorder on, {r['wall_s']:.0f} s of wall time "
         f"({fmt(r['x_realtime'], '.1f')}× real time). Each process's resident memory (VmRSS, {r['samples']} samples "
         f"every {SAMPLE_S:g} s) against its own level {SETTLED_S:g} s into the flight; "
-        "ground is the launcher's session (it streams the estimates to disk).",
+        "ground is the launcher's session.",
         table(["process", f"MB at {SETTLED_S:g} s", "MB at the end", "largest MB", "largest departure"], rows), after)
 
 
