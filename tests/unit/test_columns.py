@@ -50,3 +50,26 @@ def test_a_log_without_a_path_keeps_nothing_and_a_row_of_the_wrong_shape_is_refu
     log.append(t=0.0, x=np.zeros(5), mode=0, latency=0.0)
     with pytest.raises(ValueError, match="column x holds rows of shape"):
         log.append(t=0.0, x=np.zeros(5), mode=0, latency=0.0)
+
+
+def test_the_estimates_of_a_restarted_estimator_are_merged_in_step_order_each_step_once(tmp_path):
+    """Each estimator process writes its own file; the run's estimates.npz takes them in the order of their first
+    step, a step two of them hold once (the first), and removes them. No file at all: an empty table."""
+    from deploy.run.ground import merge_estimates
+    from services.estimator.spec import estimates_file
+
+    def write(pid: int, ks: range) -> None:
+        log = ColumnLog(estimates_file(str(tmp_path / "estimates.npz"), pid), {"k": (), "x": (6,), "sigma": (6,)})
+        for k in ks:
+            log.append(k=k, x=np.full(6, float(pid)), sigma=np.full(6, 0.1))
+        log.close()
+
+    merge_estimates(tmp_path)
+    assert len(np.load(tmp_path / "estimates.npz")["k"]) == 0
+    write(900, range(5, 9))  # the replacement, started at step 5: a lower pid, so listed first
+    write(7000, range(0, 7))  # the first estimator, up to step 6 (5 and 6 again in the replacement)
+    merge_estimates(tmp_path)
+    est = np.load(tmp_path / "estimates.npz")
+    assert est["k"].tolist() == list(range(9))
+    assert est["x"][:, 0].tolist() == [7000.0] * 7 + [900.0] * 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["estimates.npz"]
