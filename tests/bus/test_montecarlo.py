@@ -175,14 +175,17 @@ def test_a_stopped_campaign_resumes_to_the_same_table(campaign, tmp_path):
 
 BUS_SLICE = """
 extends = "docking"
-description = "docking's learning window and 10 s more, a tenth of the lidar's messages lost from 10 s to 20 s"
+description = "docking for 25 s, its learning window too short to learn, a tenth of the lidar's messages lost from 5 s"
+[learning]
+duration_s = 5.0
+start_s = 1.0
 [run]
-duration_s = 140.0
+duration_s = 25.0
 [[faults]]
 kind = "message_loss"
 key = "sensor"
 fraction = 0.1
-at = 10.0
+at = 5.0
 duration = 10.0
 [[expect]]
 name = "no command beyond the thrust limit"
@@ -192,8 +195,9 @@ kind = "thrust_within"
 
 def test_a_bus_in_the_loop_campaign_flies_a_bus_fault_scenario(tmp_path):
     """Loss on the bus, which no in-process run can fly: with --bus each run is the flight software's processes on
-    the worker, its own hub, namespace and run folder. Docking cut short after its learning window (a scenario file
-    of the user's), so it does not dock: the campaign says so as each run's cause."""
+    the worker, its own hub, namespace and run folder. Docking cut to 25 s with a learning window too short for the
+    rank condition (a scenario file of the user's; CI time), so the learner refuses: the campaign says so as each
+    run's cause."""
     scenario = tmp_path / "bus-slice.toml"
     scenario.write_text(BUS_SLICE)
     refused = run_cli("montecarlo", str(scenario), "--runs", "2", "--runs-dir", str(tmp_path))
@@ -203,13 +207,13 @@ def test_a_bus_in_the_loop_campaign_flies_a_bus_fault_scenario(tmp_path):
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert report["bus"] and report["count"] == 2
-    assert sum(report["failures"].values()) == 2 and all(c.startswith("not docked") for c in report["failures"])
+    assert sum(report["failures"].values()) == 2 and all(c.startswith("learning refused") for c in report["failures"])
     dirs = {r["run_dir"] for r in report["runs"]}
     assert len(dirs) == 2 and all(Path(d).parent == Path(report["folder"]) / "runs" for d in dirs)
     for r in report["runs"]:
         assert f"-run-{r['index']}-" in Path(r["run_dir"]).name  # its own key namespace, adpdock/run-<i>/
         summary = json.loads((Path(r["run_dir"]) / "summary.json").read_text())
-        assert summary["sim_s"] == pytest.approx(140.0) and summary["passed"]  # flown whole, the thrust held
+        assert summary["sim_s"] == pytest.approx(25.0) and summary["passed"]  # flown whole, the thrust held
         lost = sum(n for fates in summary["bus_faults"].values() for n in fates.get("lost", {}).values())
         assert lost > 0 and r["bus_faults"] == summary["bus_faults"]  # the fault was injected on the bus
         assert summary["process_faults"] == [] and not any(r["restarts"].values())
