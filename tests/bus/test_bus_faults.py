@@ -127,12 +127,14 @@ def test_negative_a_hang_shorter_than_the_heartbeat_limit_is_not_a_restart(tmp_p
 
 
 def test_negative_a_learner_killed_before_its_window_closes_has_nothing_to_reload(tmp_path):
-    """Killed at 100 s, mid-window: the restarted learner lacks the window's first 90 s of exostates and refuses;
-    nothing was persisted, so neither service reloads gains and the vehicle never tracks."""
+    """Killed at 10 s, mid-window: the restarted learner lacks the window's first 9 s of exostates and refuses;
+    nothing was persisted, so neither service reloads gains and the vehicle never tracks. (A 20 s window from 1 s,
+    not docking's 120 s from 10 s: what a restart finds does not depend on the window's length; CI time.)"""
     s = _variant(tmp_path, "fault-service-kill",
-                 '[[faults]]\nkind = "service_kill"\nservice = "learner"\nat = 100.0\n'
-                 '[[faults]]\nkind = "service_kill"\nservice = "controller"\nat = 140.0\n')
-    r = run_mission(s, duration_s=150.0, runs_dir=tmp_path)
+                 '[learning]\nduration_s = 20.0\nstart_s = 1.0\n'
+                 '[[faults]]\nkind = "service_kill"\nservice = "learner"\nat = 10.0\n'
+                 '[[faults]]\nkind = "service_kill"\nservice = "controller"\nat = 25.0\n')
+    r = run_mission(s, duration_s=30.0, runs_dir=tmp_path)
     failed = _failed(r)
     assert "no event with 'reloaded'" in failed["the restarted learner reloaded its gains"]
     assert failed["docked by the end"] == "not docked"
