@@ -9,6 +9,7 @@ import os
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from deploy.analysis.closed_loop import fly_mission
@@ -31,11 +32,12 @@ REASON = _namespaces_permitted()
 
 
 @pytest.mark.skipif(REASON is not None, reason=f"network namespaces are not permitted here: {REASON}")
-def test_the_namespaced_run_docks_with_the_local_runs_gains(tmp_path):
+def test_the_namespaced_run_learns_the_local_runs_gains_and_flies_its_record_bit_for_bit(tmp_path):
     s = load_scenario("docking")
     keys = init(tmp_path / "keys", tls=True)
-    # 240 s: docked at ~214.5 s plus the 10 s dwell; the scenario's last 60 s would check nothing more (CI time)
-    thread, r = fly(s, duration_s=240.0, runs_dir=tmp_path, secure=keys, netns=True)
+    # 140 s: the learning window closes at 130 s and its gains fly 10 s; the same record as the local run's is the
+    # same docking (every message between two services crosses the router here: 66 s for 240 s; CI time)
+    thread, r = fly(s, duration_s=140.0, runs_dir=tmp_path, secure=keys, netns=True)
     ours = os.stat("/proc/self/ns/net").st_ino
     services = {"plant", "params", "estimator", "controller", "learner"}
 
@@ -57,8 +59,11 @@ def test_the_namespaced_run_docks_with_the_local_runs_gains(tmp_path):
     endpoints = {json.loads((Path(r["run_dir"]) / "zenoh" / f"{n}.json5").read_text())["connect"]["endpoints"][0]
                  for n in services}
     assert len(endpoints) == len(services) and all(e.startswith("tls/10.77.") for e in endpoints)
-    local = fly_mission(s, duration_s=240.0)
-    assert r["K"] == local["K"] and r["L"] == local["L"] and r["docked_at_s"] == local["docked_at_s"]
+    local = fly_mission(s, duration_s=140.0)
+    assert r["K"] == local["K"] and r["L"] == local["L"] and r["K"] is not None
+    record = np.load(Path(r["run_dir"]) / "record.npz")
+    for column in ("x", "u", "mode"):
+        np.testing.assert_array_equal(record[column], local["log"][column])
     assert not [pid for pid in r["pids"].values() if alive(pid)]
     left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=False).stdout
     assert f"adpd{os.getpid() % 100000}-" not in left  # the namespaces are gone again
