@@ -17,6 +17,15 @@ from typing import Annotated, Any
 import msgspec
 
 SCHEMA_VERSION = 1
+# simulated seconds between two messages of a downlink stream (the controller's telemetry, truth/downlink): what a
+# watcher on the ground needs, at a tenth of a per-step stream's deliveries at 100 Hz
+DOWNLINK_PERIOD_S = 0.1
+
+
+def downlink_every(dt: float) -> int:
+    """Steps of ``dt`` between two downlink messages."""
+    return max(1, round(DOWNLINK_PERIOD_S / dt))
+
 
 # Every float on the bus is finite: the bounds reject NaN and ±inf during decoding.
 FINITE_LIMIT = 1e15  # the largest magnitude any number on the bus may have: beyond it a message is invalid
@@ -111,7 +120,9 @@ class Exostate(Message, frozen=True):
 
 
 class Truth(Message, frozen=True):
-    """truth: the plant's true relative state, for evaluation and recording only (no flight service reads it)."""
+    """truth: the plant's true relative state, for evaluation and recording only (no flight service reads it).
+    truth/downlink: the same every downlink period (``DOWNLINK_PERIOD_S``), for the ground's and the live view's
+    watching: a subscriber to the per-step stream costs the plant a delivery every step."""
 
     k: Step
     t: Seconds
@@ -376,6 +387,7 @@ STREAMS: dict[str, type[Message]] = {
     "sensor": Measurement,
     "exostate": Exostate,
     "truth": Truth,
+    "truth/downlink": Truth,
     "estimate": StateEstimate,
     "cmd/thrust": ThrustCommand,
     "gains": GainSet,

@@ -13,7 +13,8 @@ LAYOUT = Path(__file__).with_name("adpdock-layout.json")
 AXES = ("x", "y", "z")
 
 
-TOPICS = ("/scene", "/tf", "/telemetry", "/truth", "/controller/mode", "/log")  # what the layout's panels watch
+# what the layout's panels watch
+TOPICS = ("/scene", "/tf", "/telemetry", "/truth/downlink", "/controller/mode", "/log")
 
 
 def layout() -> dict:
@@ -32,7 +33,7 @@ def layout() -> dict:
         # bridge); the truth is taken in while the scene is watched anyway
         fl.SplitItem(content=plot("position (estimate)", "/telemetry.x", "r")),
         fl.SplitItem(content=plot("thrust command", "/telemetry.u", "u")),
-        fl.SplitItem(content=plot("tracking error (truth)", "/truth.e", "e")),
+        fl.SplitItem(content=plot("tracking error (truth)", "/truth/downlink.e", "e")),
     ])
     mode = fl.StateTransitionsPanel(title="controller mode", config=fl.StateTransitionsConfig(paths=[
         fl.StateTransitionsSeries(value="/controller/mode.mode", label="mode (0 STANDBY … 4 ABORT)")]))

@@ -31,8 +31,8 @@ from services.recorder import spec as recorder_spec
 from sim_bridge.plant import spec as plant_spec
 
 # Each process's role is declared in its spec.py; the launcher's ground session only watches the run.
-GROUND = Role(subscribes=("truth", "estimate", "controller/mode", "gains", "learner/status", "learner/trace", "events",
-                          "heartbeat/*"))
+GROUND = Role(subscribes=("truth", "truth/downlink", "estimate", "controller/mode", "gains", "learner/status",
+                          "learner/trace", "events", "heartbeat/*"))
 ROLES: dict[str, Role] = {
     **{spec.SERVICE: spec.ROLE for spec in (plant_spec, params_spec, estimator_spec, controller_spec, learner_spec,
                                             abort_monitor_spec, bridge_spec, recorder_spec, foxglove_spec)},

@@ -6,7 +6,7 @@ from __future__ import annotations
 import msgspec
 import numpy as np
 
-from bus_schema.messages import Role
+from bus_schema.messages import Role, downlink_every
 from services.common.exploration import ExplorationSignal
 from services.common.params import Param
 from services.controller.core import Controller, ControllerLimits, ModeMachine, Timing
@@ -16,7 +16,6 @@ SERVICE = "controller"
 ROLE = Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
             subscribes=("estimate", "exostate", "gains", "learner/status", "abort/verdict", "params"),
             serves=("controller/command",), asks=("params/get",))
-TELEMETRY_PERIOD_S = 0.1  # simulated seconds between telemetry messages; the bridge paces the radio itself
 RELEARN_WINDOW_MAX = 2.0  # LRN_WIN_S may reach this multiple of learning.duration_s
 
 # What an operator may tune in flight. A "controller." key tunes that ControllerLimits field; EXP_AMP and
@@ -69,7 +68,7 @@ def build(cfg: ControllerConfig) -> Controller:
                             np.array(cfg.exploration_phases))
     timing = Timing(dt=cfg.dt, hold=cfg.hold, barrier_k=cfg.barrier_k, lockstep=cfg.lockstep,
                     relearn_window_s=cfg.relearn_window_s, barrier_timeout_s=cfg.barrier_timeout_s,
-                    telemetry_every=max(1, round(TELEMETRY_PERIOD_S / cfg.dt)), abort_every=cfg.abort_every,
+                    telemetry_every=downlink_every(cfg.dt), abort_every=cfg.abort_every,
                     abort_lag=cfg.abort_lag)
     safety = SafetyFilter(cfg.safety, cfg.mean_motion, cfg.dt * cfg.hold) if cfg.safety.enabled else None
     machine = ModeMachine(cfg.limits, np.array(cfg.K0), eta, cfg.q, safety, Retreat.of(cfg.safety))

@@ -6,17 +6,17 @@ Foxglove WebSocket protocol (foxglove-sdk) on ``host:port``:
 * every stream as a channel ``/<stream>`` with its JSON Schema from the bus contract, the message as JSON;
 * ``/scene`` and ``/tf``: the approach in the chief's Hill frame (:class:`services.scene.core.Scene`) in
   Foxglove's well-known SceneUpdate and FrameTransforms, drawn from the controller's telemetry (the estimate,
-  its σ, the exostate and the command, at 10 Hz simulated) and, while the scene is watched, the truth;
+  its σ, the exostate and the command) and the plant's truth/downlink, both at 10 Hz simulated;
 * ``/log``: the flight software's events as Foxglove Log messages, and what the bridge itself has to say.
 
-It is an onlooker and must not slow the flight. On a bus every subscriber costs each publisher a delivery, so
-the per-step streams (sensor, exostate, truth, estimate, cmd/thrust) are subscribed only while a client watches
-their channel (the truth also while the scene is watched), and then thinned by Zenoh to ``stream_hz`` a
-wall-clock second before they reach this process. Every subscription drops its oldest sample if the bridge falls
-behind (it never holds Zenoh's delivery back), each stream goes out at most ``stream_hz`` times a second and the
-scene ``scene_hz``. What that thins is counted (the estimates' steps never taken in, the messages not sent on)
-and said once per stream on ``/log``. Streams that carry changes (events, mode, gains, the learner's status,
-parameters) go out whole.
+It is an onlooker and must not slow the flight. On a bus every subscriber costs each publisher a delivery, so the
+per-step streams (sensor, exostate, truth, estimate, cmd/thrust) are subscribed only while a client watches their
+channel, and then thinned by Zenoh to ``stream_hz`` a wall-clock second before they reach this process; the scene
+and the layout take the downlink streams (telemetry, truth/downlink) instead. Every subscription drops its oldest
+sample if the bridge falls behind (it never holds Zenoh's delivery back), each stream goes out at most ``stream_hz``
+times a second and the scene ``scene_hz``. What that thins is counted (the estimates' steps never taken in, the
+messages not sent on) and said once per stream on ``/log``. Streams that carry changes (events, mode, gains, the
+learner's status, parameters) go out whole.
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ def run(args) -> int:
     tf_ch = FrameTransformsChannel(TRANSFORMS_TOPIC, context=ctx)
     log_ch = LogChannel("/log", context=ctx)
     scene = Scene(cfg.scene)
-    feeds = {"telemetry": scene.on_telemetry, "truth": scene.on_truth}
+    feeds = {"telemetry": scene.on_telemetry, "truth/downlink": scene.on_truth}
     last_sent: dict[str, float] = {}
     last_k: list[int] = []  # the last estimate's step
     said: set[tuple[str, str]] = set()
@@ -151,7 +151,7 @@ def run(args) -> int:
         next_scene, drawn_k = time.monotonic(), -1
         while not node.stop.is_set():
             watched = watchers.watched()
-            wanted = {s for s in PER_STEP if topics[s] in watched or (s == "truth" and SCENE_TOPIC in watched)}
+            wanted = {s for s in PER_STEP if topics[s] in watched}
             for stream in wanted - taken:
                 take(stream)
                 node.note("watched", stream)

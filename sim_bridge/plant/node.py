@@ -1,7 +1,8 @@
 """The plant/sensor emulator process: ``python -m sim_bridge.plant``. It owns simulated time.
 
 Each step k it publishes the measurement (with the thrust the actuators held before it), the exostate and
-the truth, then obtains command k and holds it over [t_k, t_{k+1}):
+the truth (and every downlink period the truth on truth/downlink too, for the ground's watchers), then obtains
+command k and holds it over [t_k, t_{k+1}):
 
 * lockstep: it waits for command k — the same seed gives the same run, bit for bit. A command that has not
   come within ``resend_s`` has its step's messages sent again, identical: a message lost on the way (or a
@@ -23,7 +24,7 @@ from typing import NoReturn
 import numpy as np
 
 from bus_schema.columns import ColumnLog
-from bus_schema.messages import Exostate, Measurement, Severity, ThrustCommand, Truth
+from bus_schema.messages import Exostate, Measurement, Severity, ThrustCommand, Truth, downlink_every
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from sim_bridge.faults import WorldFaults
 from sim_bridge.plant.core import Plant, PositionSensor
@@ -67,6 +68,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
     mode, intervened = 0, False
     misses = 0
     resent = 0
+    downlink = downlink_every(cfg.dt)
     start = time.monotonic()
     for k in range(cfg.steps):
         if node.stop.is_set():
@@ -88,6 +90,8 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
                          ("truth", Truth(k=k, t=plant.t, x=x.tolist(), e=(C @ x + F @ v).tolist())))
         for stream, msg in step_messages:
             node.publish(stream, msg)
+        if k % downlink == 0:
+            node.publish("truth/downlink", step_messages[2][1])
         if cfg.realtime:
             on_time, late = await_command(node, inbox, k, start + (k + 1) * cfg.dt)
             misses += on_time is None

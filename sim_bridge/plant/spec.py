@@ -14,7 +14,7 @@ from sim_bridge.model import OutputRegulationModel
 from sim_bridge.nonlinear import Orbit, TwoBodyPlant
 from sim_bridge.plant.core import Plant, PositionSensor
 
-ROLE = Role(publishes=("sensor", "exostate", "truth"), subscribes=("cmd/thrust",))
+ROLE = Role(publishes=("sensor", "exostate", "truth", "truth/downlink"), subscribes=("cmd/thrust",))
 SERVICE = "plant"
 
 

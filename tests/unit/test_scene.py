@@ -110,7 +110,7 @@ def test_the_committed_layout_is_the_one_built():
     assert json.loads(LAYOUT.read_text()) == layout()
     panels = json.dumps(layout())
     for needed in ('"ThreeDee"', '"StateTransitions"', '"Plot"', '"Log"', "/telemetry.x[0]", "/telemetry.u[2]",
-                   "/truth.e[1]", "/controller/mode.mode", '"/log"'):
+                   "/truth/downlink.e[1]", "/controller/mode.mode", '"/log"'):
         assert needed in panels, needed
     watched = {p.split(".")[0].strip('"') for p in re.findall(r'"/[a-z/]+[".]', panels)}
     assert watched <= set(TOPICS) | {"/scene"}, watched  # the bench's layout case watches what the panels do

@@ -1,12 +1,14 @@
-"""The foxglove section: what the live view costs the flight. The same lockstep docking flight on the bus three
-times: without the Foxglove bridge, with it, and with it and a client subscribed to every channel it serves
-(``deploy/foxglove/client.py``, the protocol Foxglove speaks); the flight's speed (simulated seconds per wall
-second, start-up left out) in each, and what the bridge served, thinned and dropped."""
+"""The foxglove section: what the live view costs the flight. The same lockstep docking flight on the bus without
+the Foxglove bridge, with it, with it and a client on the layout's channels, and with it and a client subscribed to
+every channel it serves (``deploy/foxglove/client.py``, the protocol Foxglove speaks), interleaved over
+``ROUNDS`` rounds; each case's median speed (simulated seconds per wall second, start-up left out), and what the
+bridge served, thinned and dropped in its last round."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import statistics
 import threading
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ from deploy.scenario import load_scenario
 
 SCENARIO = "docking"
 NOISE = 0.10  # the machine's run-to-run spread of a lockstep flight's speed, measured in the lockstep section
+ROUNDS = 4  # each case flown this many times, interleaved, once in each place of the order; its median compared
 
 
 def _speed(r: dict[str, Any]) -> float:
@@ -43,31 +46,49 @@ def _watch(url: str, stop: threading.Event, seen: dict[str, int], topics: tuple[
     asyncio.run(run())
 
 
+def _flight(s, sz: Sizes, runs_dir: Path, case: str, topics: tuple[str, ...] | None,
+            seen: dict[str, int] | None) -> dict[str, Any]:
+    """One flight: without the bridge (case "off"), with it and nobody connected ("alone"), or with a client on
+    ``topics`` (None: every channel) counting what it receives into ``seen``."""
+    if case == "off":
+        return run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir / "foxglove-off")
+    port, stop = free_port(), threading.Event()
+    watcher = None
+    if seen is not None:
+        watcher = threading.Thread(target=_watch, args=(f"ws://127.0.0.1:{port}", stop, seen, topics), daemon=True)
+        watcher.start()
+    try:
+        return run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir / f"foxglove-{case}",
+                           foxglove=("127.0.0.1", port))
+    finally:
+        stop.set()
+        if watcher is not None:
+            watcher.join(timeout=10)
+
+
 def foxglove_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     s = load_scenario(SCENARIO)
-    out: dict[str, Any] = {"scenario": SCENARIO, "sim_s": sz.lockstep_s}
-    say("without the bridge")
-    plain = run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir / "foxglove-off")
-    say("with the bridge, nobody connected")
-    alone = run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir / "foxglove-alone",
-                        foxglove=("127.0.0.1", free_port()))
-    watched, seen = {}, {}
-    for case, topics in (("layout", TOPICS), ("watched", None)):
-        say(f"with the bridge and a client on {'the layout' if topics else 'every channel'}")
-        port, stop = free_port(), threading.Event()
-        seen[case] = {}
-        watcher = threading.Thread(target=_watch, args=(f"ws://127.0.0.1:{port}", stop, seen[case], topics),
-                                   daemon=True)
-        watcher.start()
-        try:
-            watched[case] = run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir / f"foxglove-{case}",
-                                        foxglove=("127.0.0.1", port))
-        finally:
-            stop.set()
-            watcher.join(timeout=10)
-    for name, r in (("off", plain), ("alone", alone), ("layout", watched["layout"]), ("watched", watched["watched"])):
-        out[name] = {"speed_x": _speed(r), "wall_s": r["wall_s"], "foxglove": r.get("foxglove")}
-    out["received"] = seen
+    out: dict[str, Any] = {"scenario": SCENARIO, "sim_s": sz.lockstep_s, "rounds": ROUNDS}
+    cases = {"off": None, "alone": None, "layout": TOPICS, "watched": None}
+    speeds: dict[str, list[float]] = {case: [] for case in cases}
+    last: dict[str, dict[str, Any]] = {}
+    seen: dict[str, dict[str, int]] = {}
+    # The cases interleaved, round after round, the order rotated each round (each case once in each place): this
+    # machine's speed drifts by more than the effect between two flights minutes apart (measured: the flight
+    # without the bridge from 5.2 to 8.5× within ten minutes); each case's median is compared
+    order = list(cases.items())
+    for i in range(ROUNDS):
+        for case, topics in order[i % len(order):] + order[: i % len(order)]:
+            say(f"round {i + 1}/{ROUNDS}: {case}")
+            seen[case] = {}
+            watching = case in ("layout", "watched")
+            last[case] = _flight(s, sz, runs_dir / f"round-{i}", case, topics, seen[case] if watching else None)
+            speeds[case].append(_speed(last[case]))
+    for case in cases:
+        r = last[case]
+        out[case] = {"speed_x": statistics.median(speeds[case]), "speeds_x": speeds[case], "wall_s": r["wall_s"],
+                     "foxglove": r.get("foxglove")}
+    out["received"] = {case: seen[case] for case in ("layout", "watched")}
     out["loss_alone"] = 1 - out["alone"]["speed_x"] / out["off"]["speed_x"]
     out["loss_layout"] = 1 - out["layout"]["speed_x"] / out["off"]["speed_x"]
     out["loss_watched"] = 1 - out["watched"]["speed_x"] / out["off"]["speed_x"]
@@ -79,12 +100,14 @@ def foxglove_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
 
 def foxglove_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
     rows = []
+    rounds = r.get("rounds", 1)
     for name, what in (("off", "no bridge"), ("alone", "the bridge, no client"),
                        ("layout", "the bridge, a client on the layout's channels"),
                        ("watched", "the bridge, a client on every channel")):
         c = r[name]
         fx = c["foxglove"] or {}
-        rows.append([what, fmt(c["speed_x"], ".1f"), fmt(c["wall_s"], ".1f"),
+        each = ", ".join(fmt(x, ".1f") for x in c.get("speeds_x", [c["speed_x"]]))
+        rows.append([what, fmt(c["speed_x"], ".1f"), each, fmt(c["wall_s"], ".1f"),
                      str(fx.get("scene", {}).get("updates", "—")),
                      str(fx.get("skipped", {}).get("estimate", 0)) if fx else "—",
                      str(sum(fx.get("thinned", {}).values())) if fx else "—"])
@@ -92,16 +115,17 @@ def foxglove_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
     after = ["", f"On every channel the client received {sum(got.values())} messages on {len(got)} channels "
              f"({got.get('/scene', 0)} scene updates, {got.get('/estimate', 0)} estimates). Speed lost to the bridge: "
              f"{r['loss_alone']:+.1%} alone, {r['loss_layout']:+.1%} with the layout's channels watched (the scene, "
-             f"the telemetry, the truth), {r['loss_watched']:+.1%} with every channel watched: each per-step stream "
-             "watched is one more delivery for its publisher on every step.", "",
+             f"the telemetry, the truth's downlink), {r['loss_watched']:+.1%} with every channel watched: each "
+             "per-step stream watched is one more delivery for its publisher on every step.", "",
              f"**target**: {r['target']['what']}: {r['target']['value']:+.1%} — "
              f"{'met' if r['target']['met'] else '**not met**'}"]
     return (f"`adpdock run {r['scenario']} --foxglove` in lockstep, {r['sim_s']:g} s simulated, on this 2-core "
-            "machine. The bridge draws the scene from the controller's 10 Hz telemetry; it takes a per-step stream "
-            "in only while a client watches it (the truth while the scene is watched), and Zenoh then thins it to "
-            "50 a wall-clock second before it reaches the process.",
-            table(["flight", "speed [× real time]", "wall [s]", "scene updates", "estimate steps not taken in",
-                   "messages not sent on"], rows), after)
+            f"machine, each case flown {rounds} times, interleaved (the median compared; the last round's wall time "
+            "and counts shown). The bridge draws the scene from the downlink streams at 10 Hz simulated (the "
+            "controller's telemetry, the plant's truth/downlink); it takes a per-step stream in only while a client "
+            "watches it, and Zenoh then thins it to 50 a wall-clock second before it reaches the process.",
+            table(["flight", "speed [× real time], median", "each round", "wall [s]", "scene updates",
+                   "estimate steps not taken in", "messages not sent on"], rows), after)
 
 
 FOXGLOVE = Section("foxglove", foxglove_bench, foxglove_table)

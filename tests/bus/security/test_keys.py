@@ -46,11 +46,12 @@ def test_the_list_names_only_the_controller_for_thrust_and_only_the_plant_for_th
                 if message in r["messages"] and flow in r["flows"] and key in r["key_exprs"]}
 
     assert who("put", "ingress", "adpdock/deputy/cmd/thrust") == {"controller"}
-    for stream in ("sensor", "exostate", "truth"):
+    for stream in ("sensor", "exostate", "truth", "truth/downlink"):
         assert who("put", "ingress", f"adpdock/deputy/{stream}") == {"plant"}
     assert who("put", "ingress", "adpdock/deputy/gains") == {"learner"}
     # the ground sides that show a simulation: the launcher's session and the Foxglove bridge (and the recorder's **)
-    assert who("declare_subscriber", "ingress", "adpdock/deputy/truth") == {"ground", "foxglove_bridge"}
+    for stream in ("truth", "truth/downlink"):
+        assert who("declare_subscriber", "ingress", f"adpdock/deputy/{stream}") == {"ground", "foxglove_bridge"}
     assert who("query", "ingress", "adpdock/deputy/params/set") == {"mavlink_bridge"}
 
 
