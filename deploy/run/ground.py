@@ -92,8 +92,8 @@ class Telemetry:
 def merge_estimates(run_dir: Path) -> None:
     """run_dir/estimates.npz from the files the estimator processes wrote (estimates.<pid>.npz, one per process: a
     restart starts a new one), in the order of their first step; a step two of them hold is kept once, the first
-    time (a restarted estimator starts at a later step). An estimator that was killed never wrote its file: its
-    steps are not in the merge."""
+    time (a restarted estimator starts at a later step). An estimator that was killed never wrote its file (its
+    blocks stay in estimates.<pid>.npz.parts): its steps are not in the merge."""
     parts = sorted(run_dir.glob("estimates.*.npz"))
     logs = sorted((dict(np.load(f)) for f in parts), key=lambda e: e["k"][0] if len(e["k"]) else np.inf)
     kept: dict[str, list[np.ndarray]] = {"k": [np.zeros(0, int)], "x": [np.zeros((0, 6))], "sigma": [np.zeros((0, 6))]}
@@ -110,8 +110,8 @@ def merge_estimates(run_dir: Path) -> None:
 
 def save_telemetry(run_dir: Path, tm: Telemetry) -> None:
     """What the report needs beside the plant's record: every step's estimate (x̂ and √diag P) in estimates.npz,
-    as the estimators wrote them, and as the ground heard them every learning's value iterates in vi_trace.json,
-    every gains release in releases.json and every event (with its time) in events.json."""
+    merged from what the estimator processes wrote; and what the ground heard: every learning's value iterates in
+    vi_trace.json, every gains release in releases.json and every event (with its time) in events.json."""
     merge_estimates(run_dir)
     with tm.lock:
         traces, events = list(tm.traces), list(tm.events)

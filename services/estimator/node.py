@@ -28,7 +28,7 @@ def run(args) -> int:
     stream = build_stream(cfg)
     lock = threading.Lock()  # measurements and queries arrive on Zenoh threads
     # Every step's estimate, written here rather than sent to the ground: a second subscriber to the per-step
-    # estimate cost the lockstep ~15 % of its speed (measured A/B on docking, 40 s, 3 pairs)
+    # estimate cost the lockstep 14–31 % of its speed (A/B pairs of 40 s docking flights)
     written = ColumnLog(estimates_file(cfg.estimates_path, os.getpid()) if cfg.estimates_path else None,
                         {"k": (), "x": (6,), "sigma": (6,)})
     last_k = -1  # an estimate sent again (a step the plant sent again) is written once
