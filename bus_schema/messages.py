@@ -142,9 +142,13 @@ class StateEstimate(Message, frozen=True):
     schema: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
-        for i in range(6):
-            if self.P[7 * i] < 0:
-                raise ValueError(f"covariance diagonal P[{i},{i}] = {self.P[7 * i]} is negative")
+        for i, p in enumerate(self.variances()):
+            if p < 0:
+                raise ValueError(f"covariance diagonal P[{i},{i}] = {p} is negative")
+
+    def variances(self) -> list[float]:
+        """diag P: every seventh entry of the row-major 6×6."""
+        return self.P[::7]
 
 
 class ThrustCommand(Message, frozen=True):

@@ -270,7 +270,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         log.t.append(t)
         log.x.append(x)
         log.x_hat.append(np.array(est.x))
-        log.x_sigma.append(np.sqrt(np.diag(np.reshape(est.P, (6, 6)))))
+        log.x_sigma.append(np.sqrt(est.variances()))
         log.v.append(v)
         log.u.append(command)
         applied = faults.actuate(t, command)

@@ -30,6 +30,7 @@ from deploy.analysis.fidelity import fidelity
 from deploy.run.processes import ProcessGroup, counts_file, service_counts
 from deploy.scenario import Scenario
 from deploy.scenario.expectations import RunFacts
+from services.estimator.spec import ESTIMATES_COLUMNS
 from services.learner.spec import load_window
 from services.recorder.spec import recording_files
 from sim_bridge.oracle import optimum
@@ -94,15 +95,16 @@ def merge_estimates(run_dir: Path) -> None:
     restart starts a new one), in the order of their first step; a step two of them hold is kept once, the first
     time (a restarted estimator starts at a later step). An estimator that was killed never wrote its file (its
     blocks stay in estimates.<pid>.npz.parts): its steps are not in the merge."""
-    parts = sorted(run_dir.glob("estimates.*.npz"))
+    parts = list(run_dir.glob("estimates.*.npz"))
     logs = sorted((dict(np.load(f)) for f in parts), key=lambda e: e["k"][0] if len(e["k"]) else np.inf)
-    kept: dict[str, list[np.ndarray]] = {"k": [np.zeros(0, int)], "x": [np.zeros((0, 6))], "sigma": [np.zeros((0, 6))]}
+    kept = {c: [np.zeros((0, *shape), dtype=int if c == "k" else float)] for c, shape in ESTIMATES_COLUMNS.items()}
     last = -1
     for est in logs:
         later = est["k"] > last  # each file's steps rise (its estimator writes a step once)
         for c, column in kept.items():
             column.append(est[c][later])
-        last = max(last, int(est["k"][-1])) if len(est["k"]) else last
+        if len(est["k"]):
+            last = max(last, int(est["k"][-1]))
     np.savez(run_dir / "estimates.npz", **{c: np.concatenate(column) for c, column in kept.items()})
     for f in parts:
         f.unlink()

@@ -20,7 +20,7 @@ from bus_schema.columns import ColumnLog
 from bus_schema.messages import Measurement, SmoothedTrajectory, SmoothRequest
 from bus_schema.runtime import Node, QueryRefusedError, bus_config, load_config, service_main
 from services.estimator.core import NotFilteredYetError
-from services.estimator.spec import ROLE, SERVICE, EstimatorConfig, build_stream, estimates_file
+from services.estimator.spec import ESTIMATES_COLUMNS, ROLE, SERVICE, EstimatorConfig, build_stream, estimates_file
 
 
 def run(args) -> int:
@@ -30,7 +30,7 @@ def run(args) -> int:
     # Every step's estimate, written here rather than sent to the ground: a second subscriber to the per-step
     # estimate cost the lockstep 14–31 % of its speed (A/B pairs of 40 s docking flights)
     written = ColumnLog(estimates_file(cfg.estimates_path, os.getpid()) if cfg.estimates_path else None,
-                        {"k": (), "x": (6,), "sigma": (6,)})
+                        ESTIMATES_COLUMNS)
     last_k = -1  # an estimate sent again (a step the plant sent again) is written once
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         def on_query(req: SmoothRequest) -> SmoothedTrajectory:
@@ -48,7 +48,7 @@ def run(args) -> int:
                 for _stream, est in out.messages:
                     if est.k > last_k:
                         last_k = est.k
-                        written.append(k=est.k, x=est.x, sigma=np.sqrt(np.diag(np.reshape(est.P, (6, 6)))))
+                        written.append(k=est.k, x=est.x, sigma=np.sqrt(est.variances()))
 
         node.serve("estimator/smoothed", on_query)
         node.subscribe("sensor", Measurement, on_measurement)

@@ -59,6 +59,9 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     estimates_path: str = ""
 
 
+ESTIMATES_COLUMNS = {"k": (), "x": (6,), "sigma": (6,)}  # an estimates file's columns: the step, x̂ and √diag P
+
+
 def estimates_file(path: str, pid: int) -> Path:
     """This process's own estimates file beside ``path`` (estimates.npz -> estimates.<pid>.npz): a restarted
     estimator must not write over the rows of the one it replaced."""

@@ -84,14 +84,15 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
         # The measurement first: it starts the critical path (estimator, then controller); the controller
         # waits for whichever of estimate k and exostate k comes last, so the order changes no number.
         sent = time.perf_counter()
+        truth = Truth(k=k, t=plant.t, x=x.tolist(), e=(C @ x + F @ v).tolist())
         step_messages = (("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
                                                 thrust_prev=u.tolist())),
                          ("exostate", Exostate(k=k, t=plant.t, v=v.tolist())),
-                         ("truth", Truth(k=k, t=plant.t, x=x.tolist(), e=(C @ x + F @ v).tolist())))
+                         ("truth", truth))
         for stream, msg in step_messages:
             node.publish(stream, msg)
         if k % downlink == 0:
-            node.publish("truth/downlink", step_messages[2][1])
+            node.publish("truth/downlink", truth)
         if cfg.realtime:
             on_time, late = await_command(node, inbox, k, start + (k + 1) * cfg.dt)
             misses += on_time is None

@@ -56,10 +56,10 @@ def test_the_estimates_of_a_restarted_estimator_are_merged_in_step_order_each_st
     """Each estimator process writes its own file; the run's estimates.npz takes them in the order of their first
     step, a step two of them hold once (the first), and removes them. No file at all: an empty table."""
     from deploy.run.ground import merge_estimates
-    from services.estimator.spec import estimates_file
+    from services.estimator.spec import ESTIMATES_COLUMNS, estimates_file
 
     def write(pid: int, ks: range) -> None:
-        log = ColumnLog(estimates_file(str(tmp_path / "estimates.npz"), pid), {"k": (), "x": (6,), "sigma": (6,)})
+        log = ColumnLog(estimates_file(str(tmp_path / "estimates.npz"), pid), ESTIMATES_COLUMNS)
         for k in ks:
             log.append(k=k, x=np.full(6, float(pid)), sigma=np.full(6, 0.1))
         log.close()
