@@ -58,6 +58,9 @@ TEARDOWN_TIMEOUT_S = 1.0
 RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params")  # lossless: BLOCK, not DROP
 TX_QUEUE_BATCHES = 16  # Zenoh's largest transmit queue per link and priority
 DRAIN_CAPACITY = 8192  # samples a drained subscription holds: 2.7 s of a 100 Hz stream at 30× real time
+# The niceness of an onlooker (the MAVLink and Foxglove bridges: never in the control loop, never hosted with a
+# flight service): under load the flight services go first, and a flood on a ground link cannot delay the loop
+ONLOOKER_NICE = 10
 
 
 @dataclass(frozen=True)

@@ -16,12 +16,15 @@ and the layout take the downlink streams (telemetry, truth/downlink) instead. Ev
 sample if the bridge falls behind (it never holds Zenoh's delivery back), each stream goes out at most ``stream_hz``
 times a second and the scene ``scene_hz``. What that thins is counted (the estimates' steps never taken in, the
 messages not sent on) and said once per stream on ``/log``. Streams that carry changes (events, mode, gains, the
-learner's status, parameters) go out whole.
+learner's status, parameters) go out whole. Nothing is encoded for a channel no client subscribes to, and the
+scene is not drawn while nobody watches it or its transforms: with no client the bridge only keeps the scene's
+state.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import queue
 import sys
 import time
@@ -34,14 +37,17 @@ from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateCha
 from foxglove.messages import Log, LogLevel, Timestamp
 
 from bus_schema.messages import STREAMS, Event, Message, Severity, key, message_schema
-from bus_schema.runtime import Node, bus_config, load_config, log, service_main
+from bus_schema.runtime import ONLOOKER_NICE, Node, bus_config, load_config, log, service_main
 from services.foxglove_bridge.spec import HEARTBEATS, ROLE, SERVICE, FoxgloveBridgeConfig
 from services.scene.core import SCENE_TOPIC, TRANSFORMS_TOPIC, Scene
 
 PER_STEP = ("sensor", "exostate", "truth", "estimate", "cmd/thrust")  # taken in only while watched
 WHOLE = ("events", "controller/mode", "gains", "learner/status", "learner/request", "params")  # never thinned
 CAPACITY = 4096  # samples a subscription holds between two drains before it drops the oldest
-DRAIN_S = 0.002
+# How often the bridge looks at what came when nothing did: a view at scene_hz needs no finer, and each wake-up is
+# CPU the flight's cores lose (from 2 ms to this, with has_sinks below, the idle bridge's CPU in a 60 s lockstep
+# flight fell from 1.1–1.2 s to 0.65–0.71 s, its start-up included)
+DRAIN_S = 0.02
 LEVELS = {"info": LogLevel.Info, "warning": LogLevel.Warning, "error": LogLevel.Error}  # Severity's names, lower
 
 
@@ -79,6 +85,7 @@ class Watchers:
 
 def run(args) -> int:
     cfg: FoxgloveBridgeConfig = load_config(args.config, FoxgloveBridgeConfig)
+    os.nice(ONLOOKER_NICE)
     ctx = foxglove.Context()  # this bridge's own channels and sinks, not the SDK's global ones
     watchers = Watchers()
     try:
@@ -128,15 +135,18 @@ def run(args) -> int:
                     if last_k and msg.k > last_k[0] + 1:
                         thinned(stream, "skipped", msg.k - last_k[0] - 1)
                     last_k[:] = [msg.k]
+                if isinstance(msg, Event):
+                    say(Severity(msg.severity).name.lower(), f"[{msg.source}] {msg.text}")
+                channel = channels[stream]
+                if not channel.has_sinks():  # nobody watches it: not encoded, not thinned
+                    return
                 if stream not in WHOLE:
                     now = time.monotonic()
                     if now - last_sent.get(stream, -1e9) < 1.0 / cfg.stream_hz:
                         thinned(stream, "thinned")
                         return
                     last_sent[stream] = now
-                channels[stream].log(msgspec.json.encode(msg))
-                if isinstance(msg, Event):
-                    say(Severity(msg.severity).name.lower(), f"[{msg.source}] {msg.text}")
+                channel.log(msgspec.json.encode(msg))
             return handler
 
         def take(stream: str) -> None:
@@ -160,7 +170,8 @@ def run(args) -> int:
             taken = wanted
             if not node.drain():
                 node.stop.wait(DRAIN_S)
-            if time.monotonic() >= next_scene and scene.k is not None and scene.k != drawn_k:
+            watching = scene_ch.has_sinks() or tf_ch.has_sinks()  # else the scene is not drawn at all
+            if watching and time.monotonic() >= next_scene and scene.k is not None and scene.k != drawn_k:
                 next_scene, drawn_k = time.monotonic() + 1.0 / cfg.scene_hz, scene.k
                 scene_ch.log(scene.update())
                 tf_ch.log(scene.transforms())

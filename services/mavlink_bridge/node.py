@@ -43,7 +43,15 @@ from bus_schema.messages import (
     OperatorCommand,
     ParamSet,
 )
-from bus_schema.runtime import ConfigError, Node, QueryRefusedError, bus_config, load_config, service_main
+from bus_schema.runtime import (
+    ONLOOKER_NICE,
+    ConfigError,
+    Node,
+    QueryRefusedError,
+    bus_config,
+    load_config,
+    service_main,
+)
 from services.common.params import ParamsFollower
 from services.mavlink_bridge import core
 from services.mavlink_bridge.spec import ROLE, SERVICE, BridgeConfig
@@ -53,7 +61,6 @@ QUERY_TIMEOUT_S = 1.0
 MAX_EVENTS = 512  # events waiting for the link; beyond this the oldest are dropped and counted
 PARAM_SETS_PER_S = 20  # PARAM_SETs passed to the store per second at most (a ground tool sets a few at a time)
 COMMANDS_PER_S = 20  # COMMAND_LONGs taken per second at most (each may be a query to the controller and an answer)
-NICE = 10  # the bridge yields the CPU to the flight services: a flood on the link must not delay the control loop
 
 
 def signing_key(passphrase: str) -> bytes:
@@ -345,7 +352,7 @@ class Bridge:
 
 def run(args) -> int:
     cfg: BridgeConfig = load_config(args.config, BridgeConfig)
-    os.nice(NICE)  # the ground link is never in the control loop: under load the flight services go first
+    os.nice(ONLOOKER_NICE)
     view = BusView()
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         for stream, kind, attr in (("telemetry", ControllerTelemetry, "telemetry"),

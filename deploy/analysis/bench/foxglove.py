@@ -1,8 +1,11 @@
 """The foxglove section: what the live view costs the flight. The same lockstep docking flight on the bus without
 the Foxglove bridge, with it, with it and a client on the layout's channels, and with it and a client subscribed to
 every channel it serves (``deploy/foxglove/client.py``, the protocol Foxglove speaks), interleaved over
-``ROUNDS`` rounds; each case's median speed (simulated seconds per wall second, start-up left out), and what the
-bridge served, thinned and dropped in its last round."""
+``ROUNDS`` rounds. Each case's speed (simulated seconds per wall second, start-up left out) is taken as a ratio to
+the flight without the bridge in the same round, and the median ratio compared: this VM's speed drifts by half
+between minutes (every process's CPU time grows with it), which a median over the whole section does not cancel.
+Beside it the bridge's share of the CPU in the same flight (start-up left out), which the drift cancels out of;
+and what the bridge served, thinned and dropped in its last round."""
 
 from __future__ import annotations
 
@@ -22,7 +25,8 @@ from deploy.scenario import load_scenario
 
 SCENARIO = "docking"
 NOISE = 0.10  # the machine's run-to-run spread of a lockstep flight's speed, measured in the lockstep section
-ROUNDS = 4  # each case flown this many times, interleaved, once in each place of the order; its median compared
+ROUNDS = 8  # each case flown this many times, interleaved, twice in each place of the order; its median compared
+SHARE = 0.5  # of the lockstep section's flight: shorter flights, more rounds, each round nearer in time to itself
 
 
 def _speed(r: dict[str, Any]) -> float:
@@ -51,14 +55,14 @@ def _flight(s, sz: Sizes, runs_dir: Path, case: str, topics: tuple[str, ...] | N
     """One flight: without the bridge (case "off"), with it and nobody connected ("alone"), or with a client on
     ``topics`` (None: every channel) counting what it receives into ``seen``."""
     if case == "off":
-        return run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir / "foxglove-off")
+        return run_mission(s, duration_s=SHARE * sz.lockstep_s, runs_dir=runs_dir / "foxglove-off")
     port, stop = free_port(), threading.Event()
     watcher = None
     if seen is not None:
         watcher = threading.Thread(target=_watch, args=(f"ws://127.0.0.1:{port}", stop, seen, topics), daemon=True)
         watcher.start()
     try:
-        return run_mission(s, duration_s=sz.lockstep_s, runs_dir=runs_dir / f"foxglove-{case}",
+        return run_mission(s, duration_s=SHARE * sz.lockstep_s, runs_dir=runs_dir / f"foxglove-{case}",
                            foxglove=("127.0.0.1", port))
     finally:
         stop.set()
@@ -68,33 +72,38 @@ def _flight(s, sz: Sizes, runs_dir: Path, case: str, topics: tuple[str, ...] | N
 
 def foxglove_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     s = load_scenario(SCENARIO)
-    out: dict[str, Any] = {"scenario": SCENARIO, "sim_s": sz.lockstep_s, "rounds": ROUNDS}
+    out: dict[str, Any] = {"scenario": SCENARIO, "sim_s": SHARE * sz.lockstep_s, "rounds": ROUNDS}
     cases = {"off": None, "alone": None, "layout": TOPICS, "watched": None}
     speeds: dict[str, list[float]] = {case: [] for case in cases}
+    shares: dict[str, list[float]] = {case: [] for case in cases}
     last: dict[str, dict[str, Any]] = {}
     seen: dict[str, dict[str, int]] = {}
     # The cases interleaved, round after round, the order rotated each round (each case once in each place): this
     # machine's speed drifts by more than the effect between two flights minutes apart (measured: the flight
-    # without the bridge from 5.2 to 8.5× within ten minutes); each case's median is compared
+    # without the bridge from 4.4 to 10.9× within ten minutes, every service's CPU time 1.5× in the slow ones)
     order = list(cases.items())
     for i in range(ROUNDS):
         for case, topics in order[i % len(order):] + order[: i % len(order)]:
             say(f"round {i + 1}/{ROUNDS}: {case}")
             seen[case] = {}
             watching = case in ("layout", "watched")
-            last[case] = _flight(s, sz, runs_dir / f"round-{i}", case, topics, seen[case] if watching else None)
-            speeds[case].append(_speed(last[case]))
+            last[case] = r = _flight(s, sz, runs_dir / f"round-{i}", case, topics, seen[case] if watching else None)
+            speeds[case].append(_speed(r))
+            cpu = r["cpu_flight_s"]  # each process's CPU time from its ready to its stop
+            shares[case].append(cpu.get("foxglove_bridge", 0.0) / sum(cpu.values()))
     for case in cases:
         r = last[case]
-        out[case] = {"speed_x": statistics.median(speeds[case]), "speeds_x": speeds[case], "wall_s": r["wall_s"],
+        ratios = [x / off for x, off in zip(speeds[case], speeds["off"], strict=True)]
+        out[case] = {"speed_x": statistics.median(speeds[case]), "speeds_x": speeds[case],
+                     "ratio_to_off": statistics.median(ratios), "ratios_to_off": ratios,
+                     "bridge_cpu_share": statistics.median(shares[case]), "wall_s": r["wall_s"],
                      "foxglove": r.get("foxglove")}
     out["received"] = {case: seen[case] for case in ("layout", "watched")}
-    out["loss_alone"] = 1 - out["alone"]["speed_x"] / out["off"]["speed_x"]
-    out["loss_layout"] = 1 - out["layout"]["speed_x"] / out["off"]["speed_x"]
-    out["loss_watched"] = 1 - out["watched"]["speed_x"] / out["off"]["speed_x"]
+    for case in ("alone", "layout", "watched"):
+        out[f"loss_{case}"] = 1 - out[case]["ratio_to_off"]
     out["target"] = {"what": "lockstep speed with the bridge and a client on the layout's channels, lost against "
-                             f"without it, within the machine's noise ({NOISE:.0%})", "value": out["loss_layout"],
-                     "limit": NOISE, "met": out["loss_layout"] <= NOISE}
+                             f"without it in the same round (median), within the machine's noise ({NOISE:.0%})",
+                     "value": out["loss_layout"], "limit": NOISE, "met": out["loss_layout"] <= NOISE}
     return out
 
 
@@ -107,24 +116,35 @@ def foxglove_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
         c = r[name]
         fx = c["foxglove"] or {}
         each = ", ".join(fmt(x, ".1f") for x in c.get("speeds_x", [c["speed_x"]]))
-        rows.append([what, fmt(c["speed_x"], ".1f"), each, fmt(c["wall_s"], ".1f"),
+        ratio = "—" if name == "off" or "ratio_to_off" not in c else fmt(c["ratio_to_off"], ".2f")
+        share = "—" if name == "off" or "bridge_cpu_share" not in c else f"{c['bridge_cpu_share']:.1%}"
+        rows.append([what, fmt(c["speed_x"], ".1f"), each, ratio, share, fmt(c["wall_s"], ".1f"),
                      str(fx.get("scene", {}).get("updates", "—")),
                      str(fx.get("skipped", {}).get("estimate", 0)) if fx else "—",
                      str(sum(fx.get("thinned", {}).values())) if fx else "—"])
     got = r["received"]["watched"]
     after = ["", f"On every channel the client received {sum(got.values())} messages on {len(got)} channels "
-             f"({got.get('/scene', 0)} scene updates, {got.get('/estimate', 0)} estimates). Speed lost to the bridge: "
+             f"({got.get('/scene', 0)} scene updates, {got.get('/estimate', 0)} estimates). Speed lost to the bridge, "
+             "against the flight without it in the same round (median): "
              f"{r['loss_alone']:+.1%} alone, {r['loss_layout']:+.1%} with the layout's channels watched (the scene, "
              f"the telemetry, the truth's downlink), {r['loss_watched']:+.1%} with every channel watched: each "
              "per-step stream watched is one more delivery for its publisher on every step.", "",
+             f"The medians of the speeds alone say {1 - r['layout']['speed_x'] / r['off']['speed_x']:+.1%} for the "
+             f"layout's channels: the flight without the bridge itself ran at {min(r['off']['speeds_x']):.1f}–"
+             f"{max(r['off']['speeds_x']):.1f}× here, a spread larger than the effect, so neither figure is finer "
+             "than this machine's noise. The bridge's CPU share, which the drift does not move, puts the cost of "
+             "watching the layout at a few per cent on two saturated cores.", "",
              f"**target**: {r['target']['what']}: {r['target']['value']:+.1%} — "
              f"{'met' if r['target']['met'] else '**not met**'}"]
     return (f"`adpdock run {r['scenario']} --foxglove` in lockstep, {r['sim_s']:g} s simulated, on this 2-core "
-            f"machine, each case flown {rounds} times, interleaved (the median compared; the last round's wall time "
-            "and counts shown). The bridge draws the scene from the downlink streams at 10 Hz simulated (the "
+            f"machine, each case flown {rounds} times, interleaved (each flight's speed against the same round's "
+            "flight without the bridge, the median of those ratios compared; the bridge's CPU share is of all the "
+            "vehicle's processes' CPU time in the same flight, start-up left out; the last round's wall "
+            "time and counts shown). The bridge draws the scene from the downlink streams at 10 Hz simulated (the "
             "controller's telemetry, the plant's truth/downlink); it takes a per-step stream in only while a client "
             "watches it, and Zenoh then thins it to 50 a wall-clock second before it reaches the process.",
-            table(["flight", "speed [× real time], median", "each round", "wall [s]", "scene updates",
+            table(["flight", "speed [× real time], median", "each round", "to no bridge, same round (median)",
+                   "the bridge's CPU share (median)", "wall [s]", "scene updates",
                    "estimate steps not taken in", "messages not sent on"], rows), after)
 
 
