@@ -40,8 +40,6 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
-from filterpy.kalman import KalmanFilter
 
 from bus_schema.messages import EventRecord, Measurement, Outputs, SmoothedTrajectory, StateEstimate
 from numerics.discretise import zoh
@@ -106,7 +104,7 @@ class SmoothedWindow:
 
     k0: int
     x: Array  # (N+1, 6)
-    P: Array  # (N+1, 6, 6)
+    P: Array | None  # (N+1, 6, 6), when asked for
     u: Array  # (N, 3): u_k held over [t_k, t_{k+1})
     # The mean normalized innovation squared per degree of freedom, yᵀS⁻¹y / 3, over the measurements fused in the
     # window (0 when none was): 1 when the filter's model and noise describe the vehicle, above when they do not
@@ -145,10 +143,15 @@ class RelativeStateEstimator:
             self.Gamma_xi, self.Phi_xi = Phi[:6, 6:], Phi[6:, 6:]
         dim = self.d_at + nd
         self.dim = dim
+        # filterpy (and with it scipy.stats, ~1 s) is imported where a filter is built, not where this module is:
+        # the scenario loader, and with it every adpdock command, reads this module and builds no filter
+        from filterpy.kalman import KalmanFilter
+
         self.kf = KalmanFilter(dim_x=dim, dim_z=3, dim_u=3)
         # with the efficiencies the thrust enters through the transition matrix, set each step
         G_in = np.vstack([self.G, np.zeros((dim - 6, 3))])
-        self.kf.F, self.kf.B = self._transition(np.zeros(3)), np.zeros((dim, 3)) if self.efficiency else G_in
+        self.T0 = self._coast()  # constant but for the thrust's columns: built once, copied where u enters
+        self.kf.F, self.kf.B = self.T0, np.zeros((dim, 3)) if self.efficiency else G_in
         self.kf.H = np.hstack([np.eye(3), np.zeros((3, dim - 3))])
         self.kf.R = sigma**2 * np.eye(3)
         Q = white_acceleration_noise(A, B, dt, accel_noise**2)
@@ -174,17 +177,28 @@ class RelativeStateEstimator:
     def started(self) -> bool:
         return self.k >= 0
 
-    def _transition(self, u: Array) -> Array:
-        """The step's transition matrix: F, with the efficiencies [[F, G diag(u)], [0, I]] (η held), with the
+    def _coast(self) -> Array:
+        """The transition matrix with no thrust: F, with the efficiencies [[F, 0], [0, I]] (η held), with the
         disturbance model [[F, Γ_ξ], [0, Φ_ξ]]."""
-        if not (self.efficiency or self.disturbance):
-            return self.F
         T = np.eye(self.dim)
         T[:6, :6] = self.F
-        if self.efficiency:
-            T[:6, 6:9] = self.G * np.asarray(u, dtype=float)
         if self.disturbance:
             T[:6, self.d_at:], T[self.d_at:, self.d_at:] = self.Gamma_xi, self.Phi_xi
+        return T
+
+    def _transition(self, u: Array) -> Array:
+        """The step's transition matrix: the coast's, and with the efficiencies G diag(u) in the thrust's place."""
+        if not self.efficiency:
+            return self.T0
+        T = self.T0.copy()
+        T[:6, 6:9] = self.G * np.asarray(u, dtype=float)
+        return T
+
+    def _transitions(self, u: Array) -> Array:
+        """The transition matrices of the steps with inputs ``u`` (N, 3), stacked (N, dim, dim)."""
+        T = np.repeat(self.T0[None], len(u), axis=0)
+        if self.efficiency:
+            T[:, :6, 6:9] = self.G[None] * u[:, None, :]
         return T
 
     def step(self, k: int, u_prev: Array, z: Array | None) -> Estimate:
@@ -247,8 +261,9 @@ class RelativeStateEstimator:
         return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
                         efficiency=x[6:9] if self.efficiency else None)
 
-    def smooth(self, k0: int, k1: int) -> SmoothedWindow:
-        """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring)."""
+    def smooth(self, k0: int, k1: int, *, covariance: bool = False) -> SmoothedWindow:
+        """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring). The learner
+        takes the states alone; the smoothed covariances (half the backward pass) only with ``covariance``."""
         first = self.k - len(self._history) + 1
         if not self._history or k0 < first or k1 > self.k or k1 <= k0:
             raise ValueError(f"cannot smooth steps {k0}..{k1}: the history holds {max(first, 0)}..{self.k}")
@@ -256,14 +271,17 @@ class RelativeStateEstimator:
         u, xp, Pp, xf, Pf, d2 = (np.array(column) for column in zip(*window, strict=True))
         fused = d2[np.isfinite(d2)]
         u, xp, Pp = u[1:], xp[1:], Pp[1:]  # the prediction into step i+1, with the input held before it
-        xs, Ps = xf.copy(), Pf.copy()
+        xs, Ps = xf.copy(), Pf.copy() if covariance else None
+        # x_{i+1|i} = F_i x_{i|i} + G u_i is what the filter predicted; the gains C_i = P_i|i F_iᵀ P_{i+1|i}⁻¹ need
+        # nothing of the backward pass, so they are solved all at once (a step's own solve each was most of it)
+        F = self._transitions(u)
+        C = np.linalg.solve(Pp.transpose(0, 2, 1), (Pf[:-1] @ F.transpose(0, 2, 1)).transpose(0, 2, 1))
+        C = C.transpose(0, 2, 1)
         for i in range(len(xf) - 2, -1, -1):
-            # x_{i+1|i} = F x_{i|i} + G u_i is what the filter predicted; the gain C_i = P_i|i F_iᵀ P_{i+1|i}⁻¹.
-            F = self._transition(u[i])
-            C = np.linalg.solve(Pp[i].T, (Pf[i] @ F.T).T).T
-            xs[i] = xf[i] + C @ (xs[i + 1] - xp[i])
-            Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i]) @ C.T
-        return SmoothedWindow(k0=k0, x=xs[:, :6], P=Ps[:, :6, :6], u=u,
+            xs[i] = xf[i] + C[i] @ (xs[i + 1] - xp[i])
+            if Ps is not None:
+                Ps[i] = Pf[i] + C[i] @ (Ps[i + 1] - Pp[i]) @ C[i].T
+        return SmoothedWindow(k0=k0, x=xs[:, :6], P=None if Ps is None else Ps[:, :6, :6], u=u,
                               nis=float(fused.mean()) / 3.0 if fused.size else 0.0, fused=int(fused.size))
 
 
@@ -405,6 +423,8 @@ class MeasurementStream:
         pass of the smoothing filter over the window's measurements, started afresh at its first), with the filters
         rebuilt at it and fed ``record``, and the last step they were fed; None when it does not beat ``current`` by
         REFIT_LR."""
+        import scipy.optimize  # only a window that fails its test is refitted: most flights never need it
+
         assert self.rebuild is not None
         rebuild = self.rebuild
         window = [step for step in record if k0 <= step[0] <= k1]

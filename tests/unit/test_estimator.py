@@ -74,7 +74,7 @@ def test_smoother_with_input_beats_the_filter_and_filterpys_smoother(flight):
     """filterpy's rts_smoother predicts with F x only; on a thrusting vehicle the input matters."""
     _, est, x, filtered = flight
     k0, k1 = 1000, 5999
-    window = est.smooth(k0, k1)
+    window = est.smooth(k0, k1, covariance=True)
     ours = np.abs(window.x - x[k0 : k1 + 1])[:, 3:].max()
     filt = np.abs(np.array([f.x for f in filtered[k0 : k1 + 1]]) - x[k0 : k1 + 1])[:, 3:].max()
     n = k1 - k0 + 1
