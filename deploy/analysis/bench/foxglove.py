@@ -78,7 +78,7 @@ def foxglove_bench(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     shares: dict[str, list[float]] = {case: [] for case in cases}
     last: dict[str, dict[str, Any]] = {}
     seen: dict[str, dict[str, int]] = {}
-    # The cases interleaved, round after round, the order rotated each round (each case once in each place): this
+    # The cases interleaved, round after round, the order rotated each round (each case as often in each place): this
     # machine's speed drifts by more than the effect between two flights minutes apart (measured: the flight
     # without the bridge from 4.4 to 10.9× within ten minutes, every service's CPU time 1.5× in the slow ones)
     order = list(cases.items())
@@ -132,8 +132,9 @@ def foxglove_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
              f"The medians of the speeds alone say {1 - r['layout']['speed_x'] / r['off']['speed_x']:+.1%} for the "
              f"layout's channels: the flight without the bridge itself ran at {min(r['off']['speeds_x']):.1f}–"
              f"{max(r['off']['speeds_x']):.1f}× here, a spread larger than the effect, so neither figure is finer "
-             "than this machine's noise. The bridge's CPU share, which the drift does not move, puts the cost of "
-             "watching the layout at a few per cent on two saturated cores.", "",
+             "than this machine's noise. The bridge's share of the vehicle's CPU, which the drift does not move, "
+             f"was {r['layout']['bridge_cpu_share']:.1%} with the layout's channels watched: on two saturated cores "
+             "the flight loses about that, and its publishers' deliveries to the bridge besides.", "",
              f"**target**: {r['target']['what']}: {r['target']['value']:+.1%} — "
              f"{'met' if r['target']['met'] else '**not met**'}"]
     return (f"`adpdock run {r['scenario']} --foxglove` in lockstep, {r['sim_s']:g} s simulated, on this 2-core "
