@@ -11,8 +11,6 @@ live bridge and the recorder both draw with it.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from foxglove.messages import (
     ArrowPrimitive,
@@ -93,13 +91,23 @@ class Scene:
         self.true_r: np.ndarray | None = None
         self.u: np.ndarray | None = None
         self.v: np.ndarray | None = None
-        self.trail: deque[Point3] = deque(maxlen=cfg.trail)  # each point built once: an update redrew 3,000 in 2 ms
+        # The trajectory so far, at most cfg.trail points spread over the whole flight: one position in ``every``
+        # is kept, and when the trail is full every other point goes and ``every`` doubles. A scene re-sends its
+        # trajectory whole, so a last-N trail of 3,000 made a 300 s docking recording 298 MB (252 MB of scene).
+        self.trail: list[Point3] = []
+        self.every, self.seen = 1, 0
+        self.here: Point3 | None = None  # the latest position: where the line ends, kept or not
 
     def _deputy(self, k: int, t: float, x: list[float], sigma: np.ndarray) -> None:
         self.k, self.t = k, t
         self.r = self.m * np.asarray(x[:3], dtype=float)
         self.sigma = self.m * sigma
-        self.trail.append(Point3(x=float(self.r[0]), y=float(self.r[1]), z=float(self.r[2])))
+        self.here = Point3(x=float(self.r[0]), y=float(self.r[1]), z=float(self.r[2]))
+        if self.seen % self.every == 0:
+            self.trail.append(self.here)
+            if len(self.trail) > self.cfg.trail:
+                self.trail, self.every = self.trail[::2], 2 * self.every
+        self.seen += 1
 
     def on_estimate(self, msg: StateEstimate) -> None:
         P = np.asarray(msg.P, dtype=float).reshape(6, 6)
@@ -145,7 +153,8 @@ class Scene:
                                                              color=_color(0.2, 0.4, 1.0, 0.25))]),
             entity("trajectory", lines=[LinePrimitive(
                 type=LinePrimitiveLineType.LineStrip, pose=_pose(np.zeros(3)), thickness=2.0, scale_invariant=True,
-                points=list(self.trail), color=_color(0.2, 0.4, 1.0, 0.8))]),
+                points=self.trail if self.trail[-1] is self.here else [*self.trail, self.here],
+                color=_color(0.2, 0.4, 1.0, 0.8))]),
         ]
         if self.v is not None:
             port = -self.m * (self.F @ self.v)

@@ -19,4 +19,4 @@ class SceneSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     docking_axis: list[float] = msgspec.field(default_factory=lambda: [0.0, -1.0, 0.0])
     corridor_half_angle_deg: float = 20.0
     corridor_range: float = 0.0  # scenario length (0: none drawn)
-    trail: Annotated[int, Meta(ge=2)] = 3000  # positions kept for the trajectory line
+    trail: Annotated[int, Meta(ge=2)] = 400  # positions at most on the trajectory line, spread over the flight

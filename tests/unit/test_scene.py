@@ -95,13 +95,16 @@ def test_rotations_take_the_primitive_s_axis_onto_any_direction_opposite_include
         np.testing.assert_allclose(rotate(rotation(a, d), a), d, atol=1e-12)
 
 
-def test_the_trajectory_keeps_every_estimate_up_to_its_trail():
+def test_the_trajectory_spans_the_whole_flight_thinned_to_its_trail_and_ends_at_the_deputy():
     s = Scene(SceneSettings(length_m=1.0, F=F, thrust_limit=0.05, trail=5))
     P = np.eye(6).ravel().tolist()
+    drawn = []
     for k in range(8):
         s.on_estimate(StateEstimate(k=k, t=0.01 * k, x=[float(k), 0.0, 0.0, 0.0, 0.0, 0.0], P=P, measured=True))
-    line = entities(s)["trajectory"].lines[0]
-    assert [p.x for p in line.points] == [3.0, 4.0, 5.0, 6.0, 7.0]
+        drawn.append([p.x for p in entities(s)["trajectory"].lines[0].points])
+    assert drawn[4] == [0.0, 1.0, 2.0, 3.0, 4.0]  # full: every position
+    assert drawn[5] == [0.0, 2.0, 4.0, 5.0]  # one more: every other one kept, the deputy's own at the end
+    assert drawn[7] == [0.0, 2.0, 4.0, 6.0, 7.0]
     (frame,) = decoded(s.transforms()).transforms
     assert (frame.parent_frame_id, frame.child_frame_id, frame.translation.x) == ("hill", "deputy", 7.0)
 
