@@ -29,8 +29,8 @@ def layout() -> dict:
     scene = fl.ThreeDeePanel(title="approach (Hill frame, m)", config=fl.ThreeDeeConfig(
         follow_tf=ROOT, topics={SCENE_TOPIC: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
     plots = fl.SplitContainer(direction="column", items=[
-        # the controller's 10 Hz telemetry, not the per-step streams: watching those costs the flight (see the
-        # bridge); the truth is taken in while the scene is watched anyway
+        # the downlink streams (the controller's telemetry, the plant's truth/downlink, 10 Hz simulated), not the
+        # per-step ones: watching those costs the flight (see the bridge)
         fl.SplitItem(content=plot("position (estimate)", "/telemetry.x", "r")),
         fl.SplitItem(content=plot("thrust command", "/telemetry.u", "u")),
         fl.SplitItem(content=plot("tracking error (truth)", "/truth/downlink.e", "e")),

@@ -218,8 +218,8 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
         say = on_progress or (lambda _text: None)
         started = time.monotonic()
         with _ground_node(vehicle, ground_bus, group) as session:
-            # the per-step streams drained by this loop, not a callback per step (see Node.subscribe_drained)
-            session.subscribe_drained("truth/downlink", Truth, telemetry.on("truth"))  # its clock: not every step
+            # the ground's clock: the truth every downlink period, drained by this loop (see Node.subscribe_drained)
+            session.subscribe_drained("truth/downlink", Truth, telemetry.on("truth"))
             session.subscribe("controller/mode", ControllerMode, telemetry.on("mode"))
             session.subscribe("gains", GainSet, telemetry.on("gains"))
             session.subscribe("learner/status", LearnerStatus, telemetry.on("learner"))

@@ -143,8 +143,8 @@ class RelativeStateEstimator:
             self.Gamma_xi, self.Phi_xi = Phi[:6, 6:], Phi[6:, 6:]
         dim = self.d_at + nd
         self.dim = dim
-        # filterpy (and with it scipy.stats, ~1 s) is imported where a filter is built, not where this module is:
-        # the scenario loader, and with it every adpdock command, reads this module and builds no filter
+        # filterpy (and with it scipy.stats, 0.4–0.9 s here) is imported where a filter is built, not where this
+        # module is: the scenario loader, and with it every adpdock command, reads this module and builds no filter
         from filterpy.kalman import KalmanFilter
 
         self.kf = KalmanFilter(dim_x=dim, dim_z=3, dim_u=3)
@@ -187,9 +187,8 @@ class RelativeStateEstimator:
         return T
 
     def _transition(self, u: Array) -> Array:
-        """The step's transition matrix: the coast's, and with the efficiencies G diag(u) in the thrust's place."""
-        if not self.efficiency:
-            return self.T0
+        """With the efficiencies, the step's transition matrix: the coast's with G diag(u) in the thrust's place
+        (without them the thrust enters through B, and F is the coast's)."""
         T = self.T0.copy()
         T[:6, 6:9] = self.G * np.asarray(u, dtype=float)
         return T
