@@ -91,6 +91,8 @@ class LearnOutcome:
             "rank": lc.rank,
             "rank_required": lc.rank_required,
             "intervals": lc.intervals,
+            "whiten": self.scenario.learning.whiten,
+            "phi": lc.phi,
             "algorithm": self.scenario.learning.algorithm,
             "pi_iterations": lc.pi_iterations,
             "step": self.scenario.learning.step,

@@ -122,10 +122,22 @@ class IntervalIntegrals:
     z_start: Array  # (ρ, nz): z(t_l)
     z_end: Array  # (ρ, nz):   z(t_{l+1})
     n: int
+    phi: float = 0.0  # the AR(1) coefficient the data equation's rows are whitened with (0: as integrated)
 
     @property
     def intervals(self) -> int:
         return self.zz.shape[0]
+
+    def whiten(self, rows: Array) -> Array:
+        """Rows of a data matrix (or δ) as the generalised least squares of AR(1) residuals weighs them
+        (Prais–Winsten): row_l − φ row_{l−1}, the first scaled by √(1 − φ²). Every data matrix and δ are linear in
+        the rows, so whitening them all is whitening the data equation."""
+        if self.phi == 0.0:
+            return rows
+        out = np.empty_like(rows)
+        out[0] = np.sqrt(1.0 - self.phi**2) * rows[0]
+        out[1:] = rows[1:] - self.phi * rows[:-1]
+        return out
 
 
 def hold_weights(hold: int, dt: float) -> Array:
@@ -198,8 +210,9 @@ def data_matrices(ints: IntervalIntegrals, Xj: Array) -> DataMatrices:
     rho = ints.intervals
     xs, xe = ints.z_start @ T.T, ints.z_end @ T.T
     delta = upper_rows(np.einsum("ki,kj->kij", xe, xe)) - upper_rows(np.einsum("ki,kj->kij", xs, xs))
-    return DataMatrices(I_xx=upper_rows(xx), G_xx=xx.reshape(rho, -1), G_xu=xu.reshape(rho, -1),
-                        G_xv=xv.reshape(rho, -1), delta=delta, n=n)
+    w = ints.whiten
+    return DataMatrices(I_xx=w(upper_rows(xx)), G_xx=w(xx.reshape(rho, -1)), G_xu=w(xu.reshape(rho, -1)),
+                        G_xv=w(xv.reshape(rho, -1)), delta=w(delta), n=n)
 
 
 def theta(dm: DataMatrices, R: Array) -> Array:
@@ -263,7 +276,7 @@ class JointLeastSquares:
         Q0, R0 = np.linalg.qr(theta0 / norms)
         s0 = np.linalg.svd(R0, compute_uv=False)
         self.rank = int(np.count_nonzero(s0 > RANK_RTOL * s0[0])) if s0[0] > 0 else 0
-        Phi_v = np.hstack([upper_rows(ints.zz[:, n:, n:]), ints.zu[:, n:, :].reshape(ints.intervals, -1)])
+        Phi_v = ints.whiten(np.hstack([upper_rows(ints.zz[:, n:, n:]), ints.zu[:, n:, :].reshape(ints.intervals, -1)]))
         self.extra = Phi_v.shape[1]
         inside = Q0.T @ Phi_v
         self.A = scipy.linalg.solve_triangular(R0, inside) / norms[:, None] if self.full_rank else None
@@ -368,6 +381,7 @@ class LearnedController:
     # function predicts of any fresh data (see bellman_residual)
     prediction: Array | None = None
     pi_iterations: int | None = None  # set when algorithm = "pi"
+    phi: float = 0.0  # the residuals' lag-1 correlation the data equation was whitened with (0: not whitened)
 
 
 class Solver(Protocol):
@@ -397,6 +411,31 @@ def basis_solvers(ints: IntervalIntegrals, dm0: DataMatrices, basis: list[Array]
     joint = JointLeastSquares(ints, theta0, R)
     return [BasisSolver(joint, Xj, joint.cols) if joint.joins(Xj) else
             LeastSquares(theta0 if j == 0 else theta(data_matrices(ints, Xj), R)) for j, Xj in enumerate(basis)]
+
+
+WHITENING = ("ar1", "none")
+PHI_MAX = 0.999  # φ → 1 would drop the first row's weight to nothing
+
+
+def residual_correlation(ints: IntervalIntegrals, dm0: DataMatrices, R: Array) -> float:
+    """φ, the lag-1 correlation of the data equation's residuals from one interval to the next, fitted to the window.
+
+    The smoothed states' errors last seconds (the mark of what the smoother's model gets wrong), far longer than an
+    interval, so consecutive rows of Θ y = δ vecs(P) miss together and ordinary least squares weighs the window
+    as if it held ρ independent rows. The residuals of δ's columns on Θ_0 (unit-norm columns, one QR) give φ: the
+    median of each column's lag-1 correlation, so that no unit decides it and columns Θ_0 all but fits (white
+    round-off) do not pull it down, clipped to [0, PHI_MAX]. (On approach's window the median is 0.979, the
+    residual of the learned value function δ vecs(P) itself 0.985, the mean of the columns 0.70.)"""
+    theta0 = theta(dm0, R)
+    norms = np.linalg.norm(theta0, axis=0)
+    Q0, _ = np.linalg.qr(theta0 / np.where(norms > 0, norms, 1.0))
+    r = dm0.delta - Q0 @ (Q0.T @ dm0.delta)
+    energy = (r * r).sum(axis=0)
+    lagged = (r[1:] * r[:-1]).sum(axis=0)
+    used = energy > 0
+    if not used.any():  # δ lies in Θ's columns: nothing is correlated
+        return 0.0
+    return float(np.clip(np.median(lagged[used] / energy[used]), 0.0, PHI_MAX))
 
 
 def _check_rank(solvers: list[Solver], rho: int, n: int, m: int, q: int) -> int:
@@ -449,6 +488,7 @@ def value_iteration_from_data(
     reset_bound: float = 10.0,
     max_evaluations: int = 100_000,
     algorithm: str = "vi",
+    whiten: str = "ar1",
     pi_initial_gain: Array | None = None,
     pi_threshold: float | None = None,
     pi_max_iterations: int = 50,
@@ -463,9 +503,14 @@ def value_iteration_from_data(
     if algorithm not in ALGORITHMS:
         raise LearningError(f"unknown learning.algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
     n, m, q = traj.x.shape[1], traj.u.shape[1], traj.v.shape[1]
+    if whiten not in WHITENING:
+        raise LearningError(f"unknown learning.whiten {whiten!r}; choose one of {', '.join(WHITENING)}")
     basis = tracking_basis(C, F)
     ints = interval_integrals(traj, interval_steps)
     dm0 = data_matrices(ints, basis[0])
+    if whiten == "ar1":
+        ints = replace(ints, phi=residual_correlation(ints, dm0, R))
+        dm0 = data_matrices(ints, basis[0])
     solvers = basis_solvers(ints, dm0, basis, R)
     rank = _check_rank(solvers, ints.intervals, n, m, q)
     vi_map, linear = vi_map_from_data(solvers[0], dm0.delta, n, m, Q, R)
@@ -494,7 +539,8 @@ def value_iteration_from_data(
     X, U = regulator_equations_from_data(basis, S, B_hat, D_hat, Qbar, Rbar)
     return LearnedController(K=K, L=U + K @ X, P=P, X=X, U=U, B_hat=B_hat, D_hat=D_hat, vi=vi, rank=rank,
                              rank_required=rank_required(n, m, q), intervals=ints.intervals,
-                             pi_iterations=pi_iterations, prediction=solvers[0].solve(dm0.delta @ vecs(P)))
+                             pi_iterations=pi_iterations, phi=ints.phi,
+                             prediction=solvers[0].solve(dm0.delta @ vecs(P)))
 
 
 @dataclass(frozen=True)
@@ -527,7 +573,7 @@ def value_change(ints: IntervalIntegrals, Xj: Array, P: Array) -> Array:
     """δ_{x̄_j} vecs(P): x̄ᵀPx̄ at each interval's end minus at its start, x̄ = x − X_j v."""
     T = np.hstack([np.eye(ints.n), -Xj])
     xs, xe = ints.z_start @ T.T, ints.z_end @ T.T
-    return ((xe @ P) * xe).sum(axis=1) - ((xs @ P) * xs).sum(axis=1)
+    return ints.whiten(((xe @ P) * xe).sum(axis=1) - ((xs @ P) * xs).sum(axis=1))
 
 
 def _disturbance_block(ls: Solver, change: Array, n: int, m: int, q: int) -> Array:

@@ -35,6 +35,10 @@ class LearningSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                                                           "samples_per_command")]
     algorithm: Annotated[Literal["vi", "pi"], Meta(description="\"vi\" (Algorithm 2) or \"pi\" (VI, then "
                                                                "off-policy policy iteration from its K)")]
+    whiten: Annotated[Literal["ar1", "none"], Meta(description="\"ar1\": generalised least squares of the data "
+                                                            "equation, its residuals' correlation from interval to "
+                                                            "interval (AR(1)) fitted to the window; \"none\": the "
+                                                            "paper's ordinary least squares")]
     step: Annotated[Literal["adaptive", "paper"], Meta(description="the VI step rule: \"adaptive\" (step control "
                                                                    "on the Riccati residual) or \"paper\" (ε_k = "
                                                                    "1/k)")]
@@ -92,7 +96,7 @@ def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | No
     return value_iteration_from_data(
         traj, C=m["C"], F=m["F"], Q=m["Q"], R=m["R"], Qbar=m["Qbar"], Rbar=m["Rbar"],
         interval_steps=lrn.interval_steps, P0=m["P0"], threshold=lrn.threshold, step=lrn.step,
-        reset_bound=lrn.reset_bound, max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm,
+        reset_bound=lrn.reset_bound, max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm, whiten=lrn.whiten,
         pi_max_iterations=lrn.pi_max_iterations, callback=callback)
 
 

@@ -164,7 +164,9 @@ class WindowLearner:
         out.messages.append(("learner/status", self._status(k, t, "published", evaluations=lc.vi.evaluations,
                                                             residual=lc.vi.residual, message=lc.vi.stop_reason)))
         out.events.append(EventRecord(Severity.INFO if lc.vi.converged else Severity.WARNING,
-                                      f"gains v{self.version} published: {lc.vi.stop_reason}"))
+                                      f"gains v{self.version} published: {lc.vi.stop_reason}"
+                                      + (f"; least squares whitened for residuals correlated {lc.phi:.3g} from one "
+                                         "interval to the next" if lc.phi else "")))
         if smoothed.refitted:  # the data moved the estimator's model: what the gains rest on
             out.events.append(EventRecord.warning(
                 f"gains v{self.version} learned from a window the estimator smoothed at the mean motion it fitted to "

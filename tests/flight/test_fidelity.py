@@ -56,10 +56,13 @@ def test_the_papers_scenario_flown_from_noisy_measurements_learns_and_docks():
 
 
 def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orbit_matters():
-    """approach (R = 1e10, poles at a few n̄, a 1200 s window): measured learned K 2.5e-5, L 1.4e-3; identified
-    2.3e-5, 5.8e-4 (the learner 2.5× behind in L: issue 15's 2× not met here); no model 9.1e-2, 0.53 (so 3,600×
-    and 370× closer); docked at 4,849 s."""
-    r = fly_mission(load_scenario("approach"))
+    """approach (R = 1e10, poles at a few n̄, a 1200 s window): measured learned K 2.42e-5, L 2.19e-4; identified
+    2.34e-5, 5.76e-4 (the learner 0.38× its error in L); no model 9.1e-2, 0.53 (so 3,800× and 2,400× closer);
+    docked at 4,847 s. The learner's generalised least squares (learning.whiten = "ar1", φ = 0.988 fitted to the
+    window) is what puts it ahead: with ordinary least squares ("none") the same window learned L 1.44e-3, 2.5×
+    behind identification."""
+    s = load_scenario("approach")
+    r = fly_mission(s)
     f = r["fidelity"]
     learned, identified, no_model = f["learned"], f["identified"], f["no_model"]
     assert r["docked"]
@@ -68,8 +71,11 @@ def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orb
     assert r["estimator"]["within_3sigma"] > 0.999
     assert no_model["K_rel_fro"] > 0.05 and no_model["L_rel_fro"] > 0.05  # the orbit matters here
     for G in ("K_rel_fro", "L_rel_fro"):
-        assert learned[G] < no_model[G] / 100
-    assert learned["K_rel_fro"] < 1.3 * identified["K_rel_fro"] and learned["L_rel_fro"] < 3 * identified["L_rel_fro"]
+        assert learned[G] < no_model[G] / 1000
+    assert learned["K_rel_fro"] < 1.1 * identified["K_rel_fro"] and learned["L_rel_fro"] < 0.5 * identified["L_rel_fro"]
+    ordinary = fly_mission(derive(s, {"learning.whiten": "none"}), duration_s=1260.0)["fidelity"]  # to the release
+    assert ordinary["identified"] == identified  # the same window
+    assert ordinary["learned"]["L_rel_fro"] > 2 * identified["L_rel_fro"]
 
 
 def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,8 @@ from deploy.scenario import derive
 from numerics.kron import vec, vecs
 from numerics.metrics import relative_error
 from services.learner.core import (
+    DataMatrices,
+    IntervalIntegrals,
     JointLeastSquares,
     LearningError,
     LeastSquares,
@@ -18,6 +22,7 @@ from services.learner.core import (
     hold_weights,
     interval_integrals,
     policy_iteration_from_data,
+    residual_correlation,
     theta,
     tracking_basis,
     value_iteration_from_data,
@@ -36,6 +41,7 @@ def test_paper_scenario_learns_the_oracle_from_exact_states(paper_outcome):
     model = paper_outcome.scenario.model()
     np.testing.assert_allclose(lc.B_hat, model.B, atol=2e-9)
     np.testing.assert_allclose(lc.D_hat, model.D, atol=1e-9)
+    assert lc.phi == 0.0  # exact states: the residuals are quadrature and round-off, not correlated (clipped at 0)
 
 
 def data_equation_residual(paper, traj, interval_steps):
@@ -249,3 +255,35 @@ def test_one_qr_gives_every_basis_matrix_s_least_squares(name):
         y, y_svd = joint.solve(Xj, rhs), LeastSquares(theta(dm, s.R)).solve(rhs)
         worst = max(worst, float(np.linalg.norm(y - y_svd) / np.linalg.norm(y_svd)))
     assert worst < 1e-10, worst  # measured: 3.2e-12 (paper), 1.3e-12 (docking)
+
+
+def test_correlated_residuals_are_fitted_and_whitened_away():
+    """The data equation's rows with AR(1) errors (φ = 0.95) on slowly varying regressors, as the smoothed states'
+    errors are: the window's φ is fitted from the residuals (measured 0.933: projecting on Θ takes some of the
+    correlation), and generalised least squares with it is 8.0× closer to the true unknowns than ordinary least
+    squares (measured errors 0.110 and 0.0139)."""
+    rng = np.random.default_rng(5)
+    rho = 2000
+    t = np.arange(rho) * 0.5
+
+    def slow(columns):
+        return np.column_stack([np.sin(rng.uniform(0.01, 0.3) * t + rng.uniform(0, 6)) + 0.3 * rng.standard_normal(rho)
+                                for _ in range(columns)])
+
+    R = np.eye(1)  # n = 2, m = q = 1
+    dm = DataMatrices(I_xx=slow(3), G_xx=np.zeros((rho, 4)), G_xu=slow(2), G_xv=slow(2), delta=np.zeros((rho, 3)),
+                      n=2)
+    Th = theta(dm, R)
+    Y = rng.standard_normal((Th.shape[1], 3))
+    noise, e = np.zeros((rho, 3)), rng.standard_normal((rho, 3))
+    for k in range(1, rho):
+        noise[k] = 0.95 * noise[k - 1] + e[k]
+    dm = replace(dm, delta=Th @ Y + 0.1 * noise)
+    ints = IntervalIntegrals(zz=np.zeros((rho, 3, 3)), zu=np.zeros((rho, 3, 1)), z_start=np.zeros((rho, 3)),
+                             z_end=np.zeros((rho, 3)), n=2)
+    phi = residual_correlation(ints, dm, R)
+    assert 0.92 < phi < 0.95
+    white = replace(ints, phi=phi).whiten
+    ols = np.linalg.lstsq(Th, dm.delta, rcond=None)[0]
+    gls = np.linalg.lstsq(white(Th), white(dm.delta), rcond=None)[0]
+    assert np.linalg.norm(gls - Y) < np.linalg.norm(ols - Y) / 6
