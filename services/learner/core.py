@@ -413,6 +413,11 @@ def basis_solvers(ints: IntervalIntegrals, dm0: DataMatrices, basis: list[Array]
             LeastSquares(theta0 if j == 0 else theta(data_matrices(ints, Xj), R)) for j, Xj in enumerate(basis)]
 
 
+# Evaluations the explicit adaptive rule gets before the linearly-implicit step takes over. Every window that
+# converges explicitly (the built-ins, the R sweep of tests/unit/test_value_iteration.py) needs at most ~400; the
+# lightly damped ones that cannot oscillated for the whole 100,000 (25 s of a 33 s learning step on a wide
+# approach). Both rules stop at the same fixed point, so the budget moves time, not the gains.
+EXPLICIT_BUDGET = 10_000
 WHITENING = ("ar1", "none")
 PHI_MAX = 0.999  # φ → 1 would drop the first row's weight to nothing
 
@@ -514,13 +519,14 @@ def value_iteration_from_data(
     solvers = basis_solvers(ints, dm0, basis, R)
     rank = _check_rank(solvers, ints.intervals, n, m, q)
     vi_map, linear = vi_map_from_data(solvers[0], dm0.delta, n, m, Q, R)
+    explicit_cap = min(max_evaluations, EXPLICIT_BUDGET) if step == "adaptive" else max_evaluations
     vi = value_iteration(vi_map, P0, Q=Q, R=R, threshold=threshold, step=step, reset_bound=reset_bound,
-                         max_evaluations=max_evaluations, callback=callback)
-    if not vi.converged and step == "adaptive":
+                         max_evaluations=explicit_cap, callback=callback)
+    if not vi.converged and step == "adaptive" and vi.evaluations < max_evaluations:
         # Explicit Euler cannot follow a lightly damped flow (see implicit_value_iteration): the same flow from P0,
         # integrated A-stably. Its evaluations count on from the explicit rule's.
         implicit = implicit_value_iteration(
-            vi_map, linear, P0, Q=Q, R=R, threshold=threshold, max_evaluations=max_evaluations,
+            vi_map, linear, P0, Q=Q, R=R, threshold=threshold, max_evaluations=max_evaluations - vi.evaluations,
             callback=None if callback is None else lambda e, P, r: callback(vi.evaluations + e, P, r))
         vi = replace(implicit, evaluations=vi.evaluations + implicit.evaluations,
                      stop_reason=f"explicit Euler stopped at the cap of {vi.evaluations} evaluations with the "

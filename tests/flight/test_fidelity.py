@@ -145,14 +145,16 @@ def test_a_refit_lets_the_navigation_filter_answer_meanwhile_and_then_catches_up
 def test_where_explicit_value_iteration_cannot_follow_the_flow_the_linearly_implicit_step_does():
     """A wide approach (run 0 of `adpdock montecarlo approach --disperse wide`): R = 6.3e11, a lightly damped loop.
     Explicit Euler on the data's Riccati flow oscillated about |P| ≈ 2e9 for its 100,000 evaluations (residual 25 %)
-    and the controller refused the unconverged release; the A-stable step from P0 converged in 50 steps. Measured:
-    learned K 0.67 %, L 2.2 % from the optimum (identified from the same window: 9.5e-5, 3.7e-3)."""
+    and the controller refused the unconverged release; now it is given 10,000 and the A-stable step from P0
+    converges in 50 steps. Measured: learned K 0.64 %, L 1.8 % from the optimum (identified from the same window:
+    9.3e-5, 1.4e-3: the bias README's wide campaign names)."""
     from deploy.analysis.montecarlo import Wide, dispersion
 
     s = load_scenario("approach")
     r = fly_mission(derive(s, {**dispersion(s, 1, 0, Wide()), "run.duration_s": 1400.0}))
     published = [e for e in r["events"] if "gains v1 published" in e]
     assert len(published) == 1 and "linearly-implicit steps" in published[0], r["events"]
+    assert "explicit Euler stopped at the cap of 10000 evaluations" in published[0]
     assert not [e for e in r["events"] if "refused" in e]
     learned = r["fidelity"]["learned"]
     assert learned["K_rel_fro"] < 0.01 and learned["L_rel_fro"] < 0.03
