@@ -289,6 +289,14 @@ class JointLeastSquares:
         self.Rf = scipy.linalg.block_diag(R0, np.eye(r))
         self.norms = np.concatenate([norms, np.ones(r)])
         self.theta0, self.Phi_v = theta0, Phi_v  # for the refinement's residual
+        # constraint()'s constant parts: vecs of the vv part, and vec(ŴX) + vec(ŴX)ᵀ before it
+        swap = np.eye(q * q)[np.arange(q * q).reshape(q, q).T.reshape(-1)]  # vec(Mᵀ) = swap · vec(M)
+        self._neg_to_vecs, self._from_vecs = -vec_to_vecs(q), vecs_to_vec(n)
+        self._sym_w = self._neg_to_vecs @ (np.eye(q * q) + swap)
+        # Per basis matrix, what joins() and solve() both need, built once (joins is asked first, for every X_j;
+        # solve then once or twice): (E_j, the LU of I + E_jA, whether it joins) and (C, Y, Ry)
+        self._lu: dict[bytes, tuple[Array, Any, bool]] = {}
+        self._range: dict[bytes, tuple[Array, Array, Array]] = {}
 
     @property
     def full_rank(self) -> bool:
@@ -297,20 +305,35 @@ class JointLeastSquares:
     def joins(self, Xj: Array) -> bool:
         """Whether X_j's Θ_j is served here: full column rank, by I + E_jA invertible (LAPACK's condition
         estimate of its LU factors within the rank tolerance)."""
-        if not self.full_rank:
-            return False
-        IEA = np.eye(self.extra) + self.constraint(Xj) @ self.A
-        lu, _ = scipy.linalg.lu_factor(IEA, check_finite=False)
-        rcond, info = scipy.linalg.lapack.dgecon(lu, np.abs(IEA).sum(axis=0).max(), norm="1")
-        return info == 0 and rcond > RANK_RTOL
+        return self.full_rank and self._factored(Xj)[2]
+
+    def _factored(self, Xj: Array) -> tuple[Array, Any, bool]:
+        """E_j, the LU factors of I + E_jA, and whether they are invertible within the rank tolerance."""
+        key = Xj.tobytes()
+        if key not in self._lu:
+            E = self.constraint(Xj)
+            IEA = np.eye(self.extra) + E @ self.A
+            lu = scipy.linalg.lu_factor(IEA, check_finite=False)
+            rcond, info = scipy.linalg.lapack.dgecon(lu[0], np.abs(IEA).sum(axis=0).max(), norm="1")
+            self._lu[key] = (E, lu, bool(info == 0 and rcond > RANK_RTOL))
+        return self._lu[key]
+
+    def _ranged(self, Xj: Array, E: Array, IEA: Any) -> tuple[Array, Array, Array]:
+        """The range-space method's C (the constraint on the scaled a), Y = Rf⁻ᵀCᵀ and Ry (YᵀY = RyᵀRy)."""
+        key = Xj.tobytes()
+        if key not in self._range:
+            C = np.hstack([-self.G @ scipy.linalg.lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
+            Y = self._tri(self.Rf, C.T, trans="T")
+            # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ; no constraint at all when Φ_v adds nothing to Θ_0's columns
+            Ry = scipy.linalg.qr(Y, mode="r", check_finite=False)[0][: Y.shape[1]] if C.shape[0] else Y
+            self._range[key] = (C, Y, Ry)
+        return self._range[key]
 
     def constraint(self, Xj: Array) -> Array:
         """E_j: s as a linear map of [vecs H; vec K; vec Ŵ] (rows: vecs of the vv part, then vec of the vu part)."""
         n, m, q = self.n, self.m, self.q
-        to_vecs = vec_to_vecs(q)
-        E_h = -to_vecs @ np.kron(Xj.T, Xj.T) @ vecs_to_vec(n)  # vec(XᵀHX) = (Xᵀ⊗Xᵀ) vec H
-        swap = np.eye(q * q)[np.arange(q * q).reshape(q, q).T.reshape(-1)]  # vec(Mᵀ) = swap · vec(M)
-        E_w = -to_vecs @ (np.eye(q * q) + swap) @ np.kron(Xj.T, np.eye(q))  # vec(ŴX) = (Xᵀ⊗I) vec Ŵ
+        E_h = self._neg_to_vecs @ np.kron(Xj.T, Xj.T) @ self._from_vecs  # vec(XᵀHX) = (Xᵀ⊗Xᵀ) vec H
+        E_w = self._sym_w @ np.kron(Xj.T, np.eye(q))  # vec(ŴX) = (Xᵀ⊗I) vec Ŵ
         E_k = -2.0 * np.kron(Xj.T, self.R)  # vec(RKX) = (Xᵀ⊗R) vec K
         return np.block([[E_h, np.zeros((E_h.shape[0], m * n)), E_w],
                          [np.zeros((E_k.shape[0], sym_size(n))), E_k, np.zeros((E_k.shape[0], q * n))]])
@@ -319,12 +342,8 @@ class JointLeastSquares:
         """Θ_j⁺ rhs in Θ_j's own unknowns [vecs H; vec K; vec W] (rhs may have several columns)."""
         single = rhs.ndim == 1
         b = rhs[:, None] if single else rhs
-        E = self.constraint(Xj)
-        IEA = scipy.linalg.lu_factor(np.eye(self.extra) + E @ self.A, check_finite=False)
-        C = np.hstack([-self.G @ scipy.linalg.lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
-        Y = self._tri(self.Rf, C.T, trans="T")
-        # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ; no constraint at all when Φ_v adds nothing to Θ_0's columns
-        Ry = scipy.linalg.qr(Y, mode="r", check_finite=False)[0][: Y.shape[1]] if C.shape[0] else Y
+        E, IEA, _ = self._factored(Xj)
+        C, Y, Ry = self._ranged(Xj, E, IEA)
         y = self._constrained(b, E, IEA, C, Y, Ry)
         # one step of iterative refinement: the range-space method loses accuracy with Θ's conditioning
         # (measured on the paper's window: L 6.9e-9 from the optimum after PI, 9.8e-10 by an SVD of each Θ_j)
