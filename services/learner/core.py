@@ -444,8 +444,8 @@ PHI_MAX = 0.999  # φ → 1 would drop the first row's weight to nothing
 def residual_correlation(ints: IntervalIntegrals, dm0: DataMatrices, R: Array) -> float:
     """φ, the lag-1 correlation of the data equation's residuals from one interval to the next, fitted to the window.
 
-    The smoothed states' errors last seconds (the mark of what the smoother's model gets wrong), far longer than an
-    interval, so consecutive rows of Θ y = δ vecs(P) miss together and ordinary least squares weighs the window
+    The smoothed states' errors last seconds, far longer than an interval (a smoother averages over many
+    measurements), so consecutive rows of Θ y = δ vecs(P) miss together and ordinary least squares weighs the window
     as if it held ρ independent rows. The residuals of δ's columns on Θ_0 (unit-norm columns, one QR) give φ: the
     median of each column's lag-1 correlation, so that no unit decides it and columns Θ_0 all but fits (white
     round-off) do not pull it down, clipped to [0, PHI_MAX]. (On approach's window the median is 0.979, the

@@ -157,4 +157,4 @@ def test_where_explicit_value_iteration_cannot_follow_the_flow_the_linearly_impl
     assert "explicit Euler stopped at the cap of 10000 evaluations" in published[0]
     assert not [e for e in r["events"] if "refused" in e]
     learned = r["fidelity"]["learned"]
-    assert learned["K_rel_fro"] < 0.01 and learned["L_rel_fro"] < 0.03
+    assert learned["K_rel_fro"] < 0.008 and learned["L_rel_fro"] < 0.022
