@@ -318,10 +318,11 @@ class JointLeastSquares:
             self._lu[key] = (E, lu, bool(info == 0 and rcond > RANK_RTOL))
         return self._lu[key]
 
-    def _ranged(self, Xj: Array, E: Array, IEA: Any) -> tuple[Array, Array, Array]:
+    def _ranged(self, Xj: Array) -> tuple[Array, Array, Array]:
         """The range-space method's C (the constraint on the scaled a), Y = Rf⁻ᵀCᵀ and Ry (YᵀY = RyᵀRy)."""
         key = Xj.tobytes()
         if key not in self._range:
+            E, IEA, _ = self._factored(Xj)
             C = np.hstack([-self.G @ scipy.linalg.lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
             Y = self._tri(self.Rf, C.T, trans="T")
             # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ; no constraint at all when Φ_v adds nothing to Θ_0's columns
@@ -343,7 +344,7 @@ class JointLeastSquares:
         single = rhs.ndim == 1
         b = rhs[:, None] if single else rhs
         E, IEA, _ = self._factored(Xj)
-        C, Y, Ry = self._ranged(Xj, E, IEA)
+        C, Y, Ry = self._ranged(Xj)
         y = self._constrained(b, E, IEA, C, Y, Ry)
         # one step of iterative refinement: the range-space method loses accuracy with Θ's conditioning
         # (measured on the paper's window: L 6.9e-9 from the optimum after PI, 9.8e-10 by an SVD of each Θ_j)
@@ -433,9 +434,10 @@ def basis_solvers(ints: IntervalIntegrals, dm0: DataMatrices, basis: list[Array]
 
 
 # Evaluations the explicit adaptive rule gets before the linearly-implicit step takes over. Every window that
-# converges explicitly (the built-ins, the R sweep of tests/unit/test_value_iteration.py) needs at most ~400; the
-# lightly damped ones that cannot oscillated for the whole 100,000 (25 s of a 33 s learning step on a wide
-# approach). Both rules stop at the same fixed point, so the budget moves time, not the gains.
+# converges explicitly (the built-ins 108–276, the R sweep of tests/unit/test_value_iteration.py 40–405) needs at
+# most ~400; the lightly damped ones that cannot oscillated for the whole 100,000 (31 s of a 33 s learning step on a
+# wide approach, 1.4 s with the budget). Both rules stop at the same fixed point, so the budget moves time, not the
+# gains: the 40 runs of the wide campaign learned bit for bit the same with it and without.
 EXPLICIT_BUDGET = 10_000
 WHITENING = ("ar1", "none")
 PHI_MAX = 0.999  # φ → 1 would drop the first row's weight to nothing
@@ -448,7 +450,7 @@ def residual_correlation(ints: IntervalIntegrals, dm0: DataMatrices, R: Array) -
     measurements), so consecutive rows of Θ y = δ vecs(P) miss together and ordinary least squares weighs the window
     as if it held ρ independent rows. The residuals of δ's columns on Θ_0 (unit-norm columns, one QR) give φ: the
     median of each column's lag-1 correlation, so that no unit decides it and columns Θ_0 all but fits (white
-    round-off) do not pull it down, clipped to [0, PHI_MAX]. (On approach's window the median is 0.979, the
+    round-off) do not pull it down, clipped to [0, PHI_MAX]. (On approach's window the median is 0.988, the
     residual of the learned value function δ vecs(P) itself 0.985, the mean of the columns 0.70.)"""
     theta0 = theta(dm0, R)
     norms = np.linalg.norm(theta0, axis=0)

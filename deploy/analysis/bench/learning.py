@@ -128,7 +128,8 @@ def learner_vs_are(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
         vi_s, _ = median_time(lambda vi_map=vi_map, s=s: value_iteration(
             vi_map, s.P0, Q=s.Q, R=s.R, threshold=s.learning.threshold, step=s.learning.step,
             reset_bound=s.learning.reset_bound, max_evaluations=s.learning.max_evaluations), sz.repeats)
-        total_s, lc = median_time(lambda s=s, traj=traj: learn_from(s, traj), sz.repeats)  # 20: this machine drifts
+        # a median of sz.repeats (20 in the full bench): one learning step's time moves ±30 % here
+        total_s, lc = median_time(lambda s=s, traj=traj: learn_from(s, traj), sz.repeats)
         rows.append({"scenario": name, "are_s": are_s, "vi_solve_s": vi_s, "learn_total_s": total_s,
                      "vi_solve_over_are": vi_s / are_s, "learn_total_over_are": total_s / are_s,
                      "intervals": ints.intervals, "evaluations": lc.vi.evaluations, **{
