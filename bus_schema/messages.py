@@ -179,6 +179,8 @@ class GainSet(Message, frozen=True):
     algorithm: Annotated[str, msgspec.Meta(pattern=r"^(vi|pi)$")]
     converged: bool
     schema: int = SCHEMA_VERSION
+    # ‖ΔL‖_F/‖L‖_F at 1σ of the estimator's uncertainty of the window's disturbance; −1: the window gave none
+    L_uncertainty: Annotated[float, msgspec.Meta(ge=-1, le=1e15)] = -1.0
 
     def __post_init__(self) -> None:
         if len(self.L) != 3 * self.q:
@@ -379,11 +381,20 @@ class SmoothedTrajectory(Message, frozen=True):
     fused: Step = 0
     mean_motion: Annotated[float, msgspec.Meta(ge=0, le=1e3)] = 0.0  # the filter's model's, as smoothed (0: none)
     refitted: bool = False  # that mean motion was fitted to the data, the nominal one having failed the χ² test
+    # How uncertain the smoothed disturbance is, shared by the whole window: at steps d_steps the error of ẋ's
+    # disturbance term D v is F_s z, z ~ N(0, I), with d_factor the F_s row-major (S×6×c). Empty: not estimated.
+    d_steps: list[Step] = []
+    d_factor: list[Finite] = []
 
     def __post_init__(self) -> None:
         n = self.k1 - self.k0
         if n < 1 or len(self.x) != 6 * (n + 1) or len(self.u) != 3 * n:
             raise ValueError(f"a window of {n} steps needs {6 * (n + 1)} state and {3 * n} input entries")
+        if any(not self.k0 <= k <= self.k1 for k in self.d_steps):
+            raise ValueError(f"every d_steps entry must lie in the window {self.k0}..{self.k1}")
+        if (len(self.d_factor) % (6 * len(self.d_steps)) if self.d_steps else self.d_factor):
+            raise ValueError(f"d_factor has {len(self.d_factor)} entries: a multiple of 6 per d_steps entry "
+                             f"({len(self.d_steps)})")
 
 
 # stream name (the last part of the key) -> message type

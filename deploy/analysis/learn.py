@@ -93,6 +93,7 @@ class LearnOutcome:
             "intervals": lc.intervals,
             "whiten": self.scenario.learning.whiten,
             "phi": lc.phi,
+            "L_uncertainty": lc.L_uncertainty,
             "algorithm": self.scenario.learning.algorithm,
             "pi_iterations": lc.pi_iterations,
             "step": self.scenario.learning.step,

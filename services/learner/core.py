@@ -15,6 +15,7 @@ so its least-squares solution is one matrix applied to vecs(P_k) at every iterat
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
@@ -91,6 +92,10 @@ class Trajectory:
     u: Array  # (N, m)
     v: Array  # (N+1, q)
     hold: int = 1
+    # The estimator's uncertainty of the disturbance the window shares (SmoothedTrajectory.d_steps, .d_factor): the
+    # samples it is given at, and there the error of ẋ's term D v as F_s z, z ~ N(0, I). None: not given.
+    d_steps: Array | None = None  # (S,) indices into the window's samples
+    d_factor: Array | None = None  # (S, n, c)
 
     def __post_init__(self) -> None:
         N = self.t.shape[0] - 1
@@ -107,6 +112,11 @@ class Trajectory:
         held = self.u.reshape(N // self.hold, self.hold, -1)
         if np.any(held != held[:, :1]):
             raise LearningError(f"the input is not constant over each hold of {self.hold} samples")
+        if (self.d_steps is None) != (self.d_factor is None) or (self.d_factor is not None and (
+                self.d_factor.ndim != 3 or self.d_factor.shape[:2] != (len(self.d_steps), self.x.shape[1])
+                or np.any(self.d_steps < 0) or np.any(self.d_steps > N))):
+            raise LearningError("the disturbance's uncertainty does not fit the window: d_factor must be "
+                                "(steps, n, columns) with every step in the window")
 
 
 @dataclass(frozen=True)
@@ -402,6 +412,8 @@ class LearnedController:
     prediction: Array | None = None
     pi_iterations: int | None = None  # set when algorithm = "pi"
     phi: float = 0.0  # the residuals' lag-1 correlation the data equation was whitened with (0: not whitened)
+    # ‖ΔL‖_F/‖L‖_F at 1σ of the estimator's uncertainty of the window's disturbance (None: the window gave none)
+    L_uncertainty: float | None = None
 
 
 class Solver(Protocol):
@@ -518,6 +530,7 @@ def value_iteration_from_data(
     pi_initial_gain: Array | None = None,
     pi_threshold: float | None = None,
     pi_max_iterations: int = 50,
+    max_uncertainty: float = math.inf,
     callback: ViCallback | None = None,
 ) -> LearnedController:
     """Algorithm 2 on one window of data; ``algorithm = "pi"`` refines with off-policy PI afterwards.
@@ -564,10 +577,37 @@ def value_iteration_from_data(
     S = [D_hat - np.linalg.solve(P, Wj.T) for Wj in W]
     B_hat = np.linalg.solve(P, K.T @ R)
     X, U = regulator_equations_from_data(basis, S, B_hat, D_hat, Qbar, Rbar)
-    return LearnedController(K=K, L=U + K @ X, P=P, X=X, U=U, B_hat=B_hat, D_hat=D_hat, vi=vi, rank=rank,
+    L = U + K @ X
+    L_uncertainty = None
+    if traj.d_factor is not None:
+        L_uncertainty = disturbance_uncertainty(traj.v[traj.d_steps], traj.d_factor, basis, S, B_hat, D_hat, K, L,
+                                                Qbar, Rbar)
+        if L_uncertainty > max_uncertainty:
+            raise LearningError(
+                f"the learned L is uncertain by {100 * L_uncertainty:.2g} % (1σ), beyond learning.max_uncertainty "
+                f"{100 * max_uncertainty:g} %: the estimator's disturbance over the window is that uncertain (every "
+                "interval shares it, so no more of the same data helps); lengthen learning.duration_s, or give the "
+                "sensor a higher rate or a smaller σ")
+    return LearnedController(K=K, L=L, P=P, X=X, U=U, B_hat=B_hat, D_hat=D_hat, vi=vi, rank=rank,
                              rank_required=rank_required(n, m, q), intervals=ints.intervals,
-                             pi_iterations=pi_iterations, phi=ints.phi,
+                             pi_iterations=pi_iterations, phi=ints.phi, L_uncertainty=L_uncertainty,
                              prediction=solvers[0].solve(dm0.delta @ vecs(P)))
+
+
+def disturbance_uncertainty(v_at: Array, factor: Array, basis: list[Array], S: list[Array], B_hat: Array,
+                            D_hat: Array, K: Array, L: Array, Qbar: Array, Rbar: Array) -> float:
+    """‖ΔL‖_F/‖L‖_F at 1σ of the estimator's error of the window's disturbance (``factor`` at exostates ``v_at``).
+
+    The smoothed states carry the disturbance the estimator believes, d̂ = d + F_s z, so the data equation sees
+    D + ΔD with ΔD v_s = F_s z (fitted over the samples): every W_j = (D − S(X_j))ᵀP moves by ΔDᵀP, D̂ by ΔD, and
+    the learned S(X_j) and B̂ not at all. Problem 1 is linear in D̂, so each column of the factor moves L by
+    L(D̂ + ΔD_c) − L, and these add in quadrature."""
+    total = 0.0
+    for c in range(factor.shape[2]):
+        dD_T, *_ = np.linalg.lstsq(v_at, factor[:, :, c], rcond=None)  # ΔD v_s = F_s[:, c], for D's error
+        X, U = regulator_equations_from_data(basis, S, B_hat, D_hat + dD_T.T, Qbar, Rbar)
+        total += float(np.sum((U + K @ X - L) ** 2))
+    return math.sqrt(total) / float(np.linalg.norm(L))
 
 
 @dataclass(frozen=True)

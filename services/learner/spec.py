@@ -48,6 +48,9 @@ class LearningSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     P0: Annotated[float | list[list[float]], Meta(
         description="initial value matrix: a positive number (that multiple of I6) or a 6×6 matrix",
         extra={"kind": "weight", "size": 6})]
+    max_uncertainty: Annotated[float, Meta(gt=0, description="gains whose L the estimator's uncertainty of the "
+                                                             "window's disturbance leaves more uncertain than this "
+                                                             "(relative, 1σ) are refused, saying so")]
     reset_bound: Annotated[float, Meta(gt=0, description="b, the radius of B_0: B_r = {P ⪰ 0, |P| ≤ b·10^r} with the "
                                                          "adaptive step, b(r+1) with the paper's (the paper: 10)")]
     max_evaluations: Annotated[int, Meta(ge=1, description="cap on evaluations of the VI map; reaching it is "
@@ -97,15 +100,17 @@ def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | No
         traj, C=m["C"], F=m["F"], Q=m["Q"], R=m["R"], Qbar=m["Qbar"], Rbar=m["Rbar"],
         interval_steps=lrn.interval_steps, P0=m["P0"], threshold=lrn.threshold, step=lrn.step,
         reset_bound=lrn.reset_bound, max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm, whiten=lrn.whiten,
-        pi_max_iterations=lrn.pi_max_iterations, callback=callback)
+        pi_max_iterations=lrn.pi_max_iterations, max_uncertainty=lrn.max_uncertainty, callback=callback)
 
 
 def trajectory(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> Trajectory:
     """The smoothed window as the core takes it, with the exostate v over it (one row per step k0..k1)."""
     n_steps = window.k1 - window.k0
     t = (window.k0 + np.arange(n_steps + 1)) * cfg.dt
+    given = bool(window.d_steps)
     return Trajectory(t=t, x=np.array(window.x).reshape(n_steps + 1, 6), u=np.array(window.u).reshape(n_steps, 3),
-                      v=v, hold=cfg.hold)
+                      v=v, hold=cfg.hold, d_steps=np.array(window.d_steps) - window.k0 if given else None,
+                      d_factor=np.array(window.d_factor).reshape(len(window.d_steps), 6, -1) if given else None)
 
 
 def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, int], version: int, k: int,
@@ -114,7 +119,8 @@ def gains_message(lc: LearnedController, cfg: LearnerConfig, window: tuple[int, 
     return GainSet(k=k, t=t, version=version, K=lc.K.reshape(-1).tolist(), L=lc.L.reshape(-1).tolist(),
                    P=lc.P.reshape(-1).tolist(), q=lc.L.shape[1], rank=lc.rank, rank_required=lc.rank_required,
                    window_k0=window[0], window_k1=window[1], algorithm=cfg.settings.algorithm,
-                   converged=lc.vi.converged)
+                   converged=lc.vi.converged,
+                   L_uncertainty=-1.0 if lc.L_uncertainty is None else min(lc.L_uncertainty, 1e15))
 
 
 def save_window(path: str, traj: Trajectory) -> None:

@@ -166,7 +166,10 @@ class WindowLearner:
         out.events.append(EventRecord(Severity.INFO if lc.vi.converged else Severity.WARNING,
                                       f"gains v{self.version} published: {lc.vi.stop_reason}"
                                       + (f"; least squares whitened for residuals correlated {lc.phi:.3g} from one "
-                                         "interval to the next" if lc.phi else "")))
+                                         "interval to the next" if lc.phi else "")
+                                      + (f"; L uncertain by {100 * lc.L_uncertainty:.2g} % (1σ) from the estimator's "
+                                         "uncertainty of the window's disturbance" if lc.L_uncertainty is not None
+                                         else "")))
         if smoothed.refitted:  # the data moved the estimator's model: what the gains rest on
             out.events.append(EventRecord.warning(
                 f"gains v{self.version} learned from a window the estimator smoothed at the mean motion it fitted to "

@@ -19,6 +19,7 @@ from bus_schema.messages import (
     GainSet,
     InvalidMessageError,
     Measurement,
+    SmoothedTrajectory,
     StateEstimate,
     ThrustCommand,
     decode,
@@ -61,6 +62,12 @@ def raw(**fields):
          window_k1=9, algorithm="vi", converged=True), GainSet, "3×q needs 9"),
     (raw(k=9, t=1.0, version=1, K=[0.1] * 18, L=[0.2] * 9, P=[1.0] * 36, q=3, rank=1, rank_required=1, window_k0=0,
          window_k1=9, algorithm="dqn", converged=True), GainSet, "$.algorithm"),
+    (raw(k0=2, k1=3, x=[0.0] * 12, u=[0.0] * 3, d_steps=[4], d_factor=[0.0] * 6), SmoothedTrajectory,
+     "in the window 2..3"),
+    (raw(k0=2, k1=3, x=[0.0] * 12, u=[0.0] * 3, d_steps=[2, 3], d_factor=[0.0] * 9), SmoothedTrajectory,
+     "a multiple of 6 per d_steps entry"),
+    (raw(k0=2, k1=3, x=[0.0] * 12, u=[0.0] * 3, d_factor=[0.0] * 6), SmoothedTrajectory,
+     "a multiple of 6 per d_steps entry"),
 ])
 def test_invalid_payloads_are_named(payload, kind, reason):
     with pytest.raises(InvalidMessageError) as err:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 from filterpy.kalman import rts_smoother
 
 from deploy.analysis.closed_loop import within_3sigma
@@ -165,3 +166,34 @@ def test_a_drifting_disturbance_gets_a_learning_smoother_of_its_own():
     window = stream.smoothed(10, 199)
     np.testing.assert_array_equal(np.array(window.x).reshape(-1, 6), stream.smoother.smooth(10, 199).x)
     assert build_stream(service_configs(load_scenario("docking"), steps=200).estimator).smoother is None
+
+
+@pytest.mark.parametrize("name", ["approach", "paper"])
+def test_the_smoothed_window_says_how_uncertain_its_disturbance_is(name):
+    """The disturbance's error the whole window shares, handed to the learner: at each sampled step the factor F_s
+    is (I3 ⊗ hᵀe^{E'(t_s − t_N)}) Σ_ξ^½ in ẋ's velocity rows, Σ_ξ the filter's covariance of the modes at the
+    window's last step, so F_N F_Nᵀ is d's covariance there; positions get none. approach's drag is one constant
+    mode; paper's exosystem oscillates."""
+    from bus_schema.messages import Measurement
+    from services.estimator.core import DISTURBANCE_SAMPLES
+    from services.estimator.spec import build_stream
+
+    s = load_scenario(name)
+    stream = build_stream(service_configs(s, steps=400).estimator)
+    f = stream.smoother or stream.estimator
+    rng = np.random.default_rng(2)
+    for k in range(400):
+        z = (np.array([10.0, -250.0, 3.0]) + 0.01 * rng.standard_normal(3)).tolist()
+        stream.on_measurement(Measurement(k=k, t=k * s.dt, position=z, thrust_prev=[0.0, 0.0, 0.0]))
+    window = stream.smoothed(100, 399)
+    steps, factor = np.array(window.d_steps), np.array(window.d_factor).reshape(len(window.d_steps), 6, -1)
+    assert steps[0] == 100 and steps[-1] == 399 and len(steps) == max(DISTURBANCE_SAMPLES, 4 * f.modes.shape[0])
+    assert not np.any(factor[:, :3])
+    xi = slice(f.d_at, f.dim)
+    Sigma = f.kf.P[xi, xi]
+    readout = np.kron(np.eye(3), f.readout[None, :])
+    last = readout @ Sigma @ readout.T
+    np.testing.assert_allclose(factor[-1, 3:] @ factor[-1, 3:].T, last, rtol=0, atol=1e-9 * np.abs(last).max())
+    back = np.kron(np.eye(3), f.readout[None, :] @ scipy.linalg.expm(f.modes * s.dt * (steps[0] - 399)))
+    first = back @ Sigma @ back.T
+    np.testing.assert_allclose(factor[0, 3:] @ factor[0, 3:].T, first, rtol=0, atol=1e-9 * np.abs(first).max())

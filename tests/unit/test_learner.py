@@ -287,3 +287,23 @@ def test_correlated_residuals_are_fitted_and_whitened_away():
     ols = np.linalg.lstsq(Th, dm.delta, rcond=None)[0]
     gls = np.linalg.lstsq(white(Th), white(dm.delta), rcond=None)[0]
     assert np.linalg.norm(gls - Y) < np.linalg.norm(ols - Y) / 6
+
+
+def test_the_disturbance_s_uncertainty_moves_L_as_the_model_says(paper, paper_trajectory, paper_outcome):
+    """A window whose disturbance may be off by ΔD (one column of the estimator's factor, F_s = ΔD v_s) makes L
+    uncertain by what the oracle's L moves on D + ΔD: the learner propagates it through Problem 1 with no model.
+    Past learning.max_uncertainty the gains are refused, saying why and what would help. Measured: 4.76e-5."""
+    model = paper.model()
+    dD = np.zeros_like(model.D)
+    dD[4] = 0.1 * np.abs(model.D).max()  # the along-track acceleration, through every exostate
+    N = paper_trajectory.u.shape[0]
+    steps = np.linspace(0, N, 16).round().astype(int)
+    traj = replace(paper_trajectory, d_steps=steps, d_factor=(paper_trajectory.v[steps] @ dD.T)[:, :, None])
+    lc = learn_from(paper, traj)
+    moved = optimum(replace(model, D=model.D + dD), paper.Q, paper.R, paper.Qbar, paper.Rbar).L
+    expected = np.linalg.norm(moved - paper_outcome.best.L) / np.linalg.norm(paper_outcome.best.L)
+    assert lc.L_uncertainty == pytest.approx(expected, rel=1e-7)
+    assert paper_outcome.learned.L_uncertainty is None  # exact states: no estimator, no factor
+    with pytest.raises(LearningError, match=r"uncertain by 0\.0048 % \(1σ\), beyond learning\.max_uncertainty "
+                                            r"0\.001 %.*lengthen learning\.duration_s"):
+        learn_from(derive(paper, {"learning.max_uncertainty": 1e-5}), traj)
