@@ -209,12 +209,13 @@ class ViTrace(Message, frozen=True):
 
 
 class LearnerStatus(Message, frozen=True):
-    """learner/status: where the learner is: collecting, learning, published or refused; checked after each check
-    of the release's value function on fresh data (learning.monitor_s)."""
+    """learner/status: where the learner is: collecting, learning, published or refused; extended when its gains were
+    too uncertain and the window grew (window_k1 is the new end); checked after each check of the release's value
+    function on fresh data (learning.monitor_s)."""
 
     k: Step
     t: Seconds
-    state: Annotated[str, msgspec.Meta(pattern=r"^(waiting|collecting|learning|published|refused|checked)$")]
+    state: Annotated[str, msgspec.Meta(pattern=r"^(waiting|collecting|learning|published|refused|extended|checked)$")]
     progress: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]  # fraction of the window collected
     evaluations: Annotated[int, msgspec.Meta(ge=0)]  # evaluations of the VI map so far
     message: Text

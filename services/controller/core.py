@@ -498,6 +498,8 @@ class Controller:
                 self.barrier_since = None
             elif msg.state == "refused" and msg.window_k1 == self.barrier_k:
                 self._report(self.machine.learner_refused(msg.message), msg.k, msg.t, out)
+            elif msg.state == "extended" and self.machine.awaiting_gains and msg.window_k1 > self.barrier_k:
+                self.barrier_k, self.barrier_since = msg.window_k1, None  # the window grew: explore on to its end
 
     def _pump(self, now: float, out: Outputs) -> None:
         """Command every step whose estimate and exostate are in, unless the lockstep barrier holds it."""

@@ -530,7 +530,6 @@ def value_iteration_from_data(
     pi_initial_gain: Array | None = None,
     pi_threshold: float | None = None,
     pi_max_iterations: int = 50,
-    max_uncertainty: float = math.inf,
     callback: ViCallback | None = None,
 ) -> LearnedController:
     """Algorithm 2 on one window of data; ``algorithm = "pi"`` refines with off-policy PI afterwards.
@@ -582,12 +581,6 @@ def value_iteration_from_data(
     if traj.d_factor is not None:
         L_uncertainty = disturbance_uncertainty(traj.v[traj.d_steps], traj.d_factor, basis, S, B_hat, D_hat, K, L,
                                                 Qbar, Rbar)
-        if L_uncertainty > max_uncertainty:
-            raise LearningError(
-                f"the learned L is uncertain by {100 * L_uncertainty:.2g} % (1σ), beyond learning.max_uncertainty "
-                f"{100 * max_uncertainty:g} %: the estimator's disturbance over the window is that uncertain (every "
-                "interval shares it, so no more of the same data helps); lengthen learning.duration_s, or give the "
-                "sensor a higher rate or a smaller σ")
     return LearnedController(K=K, L=L, P=P, X=X, U=U, B_hat=B_hat, D_hat=D_hat, vi=vi, rank=rank,
                              rank_required=rank_required(n, m, q), intervals=ints.intervals,
                              pi_iterations=pi_iterations, phi=ints.phi, L_uncertainty=L_uncertainty,

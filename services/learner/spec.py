@@ -14,7 +14,7 @@ from bus_schema.messages import GainSet, Role, SmoothedTrajectory
 from bus_schema.runtime import write_atomic
 from numerics.value_iteration import ViCallback
 from services.common.params import Param
-from services.learner.core import LearnedController, Trajectory, value_iteration_from_data
+from services.learner.core import LearnedController, LearningError, Trajectory, value_iteration_from_data
 
 ROLE = Role(publishes=("gains", "learner/status", "learner/trace"),
             subscribes=("exostate", "learner/request", "params"),
@@ -51,6 +51,10 @@ class LearningSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_uncertainty: Annotated[float, Meta(gt=0, description="gains whose L the estimator's uncertainty of the "
                                                              "window's disturbance leaves more uncertain than this "
                                                              "(relative, 1σ) are refused, saying so")]
+    extend_uncertainty: Annotated[float, Meta(gt=0, description="an L more uncertain than this (relative, 1σ) is not "
+                                                                "released while the window may grow: the learner "
+                                                                "collects as much again (up to twice "
+                                                                "learning.duration_s) and learns on the whole")]
     reset_bound: Annotated[float, Meta(gt=0, description="b, the radius of B_0: B_r = {P ⪰ 0, |P| ≤ b·10^r} with the "
                                                          "adaptive step, b(r+1) with the paper's (the paper: 10)")]
     max_evaluations: Annotated[int, Meta(ge=1, description="cap on evaluations of the VI map; reaching it is "
@@ -90,17 +94,40 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     gains_path: str = ""  # the last release, kept across a restart ("" keeps nothing)
     monitor_steps: int = 0  # after a release, check the value function on each this many fresh steps (0: never)
     window_path: str = ""  # where the window of the last release is kept for the ground ("" keeps none)
+    max_window_steps: int = 0  # a window too uncertain to release grows up to this many steps (0: never)
 
 
-def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None) -> LearnedController:
-    """Algorithm 2 with the learner's settings: the one place they meet the core (bus, in-process, adpdock learn)."""
+def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None, *,
+                 can_grow: bool = False) -> LearnedController:
+    """Algorithm 2 with the learner's settings: the one place they meet the core (bus, in-process, adpdock learn).
+    Gains too uncertain to release (:func:`too_uncertain`) raise LearningError, unless the window ``can_grow``
+    (the learner then decides)."""
     m = {name: np.array(getattr(cfg, name)) for name in ("C", "F", "Q", "R", "Qbar", "Rbar", "P0")}
     lrn = cfg.settings
-    return value_iteration_from_data(
+    lc = value_iteration_from_data(
         traj, C=m["C"], F=m["F"], Q=m["Q"], R=m["R"], Qbar=m["Qbar"], Rbar=m["Rbar"],
         interval_steps=lrn.interval_steps, P0=m["P0"], threshold=lrn.threshold, step=lrn.step,
         reset_bound=lrn.reset_bound, max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm, whiten=lrn.whiten,
-        pi_max_iterations=lrn.pi_max_iterations, max_uncertainty=lrn.max_uncertainty, callback=callback)
+        pi_max_iterations=lrn.pi_max_iterations, callback=callback)
+    why = None if can_grow else too_uncertain(lc, lrn, can_grow=False)
+    if why:
+        raise LearningError(f"{why}; lengthen learning.duration_s, or give the sensor a higher rate or a smaller σ")
+    return lc
+
+
+def too_uncertain(lc: LearnedController, settings: LearningSettings, *, can_grow: bool) -> str | None:
+    """Why gains this uncertain are not released (None: they are): beyond learning.max_uncertainty, or beyond
+    learning.extend_uncertainty while the window ``can_grow`` (then the learner collects more instead)."""
+    u = lc.L_uncertainty
+    if u is not None and can_grow and u > settings.extend_uncertainty:
+        limit, bound = "learning.extend_uncertainty", settings.extend_uncertainty
+    elif u is not None and u > settings.max_uncertainty:
+        limit, bound = "learning.max_uncertainty", settings.max_uncertainty
+    else:
+        return None
+    return (f"the learned L is uncertain by {100 * u:.2g} % (1σ), beyond {limit} {100 * bound:g} %: the estimator's "
+            "disturbance over the window is that uncertain (every interval shares it, so no resampling of the same "
+            "data helps)")
 
 
 def trajectory(cfg: LearnerConfig, window: SmoothedTrajectory, v: np.ndarray) -> Trajectory:

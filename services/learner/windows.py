@@ -31,7 +31,7 @@ from bus_schema.messages import (
     ViTrace,
 )
 from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual, model_mismatch
-from services.learner.spec import LearnerConfig, gains_message, learn_window, trajectory
+from services.learner.spec import LearnerConfig, gains_message, learn_window, too_uncertain, trajectory
 
 PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
 # A value check whose observed change of the value is under this share of the largest this release has seen is too
@@ -145,7 +145,12 @@ class WindowLearner:
                                     f"(first: step {missing[0]})")
             smoothed = self.fetch(k0, k1)
             window = trajectory(self.cfg, smoothed, self._v(k0, k1))
-            lc = learn_window(self.cfg, window, callback=progress)
+            grows = 2 * (k1 - k0) <= self.cfg.max_window_steps
+            lc = learn_window(self.cfg, window, callback=progress, can_grow=grows)
+            why = too_uncertain(lc, self.cfg.settings, can_grow=True) if grows else None
+            if why:
+                self._grow(k, t, why, out)
+                return
         except (LearningError, InvalidMessageError) as exc:
             text = f"learning refused: {exc}"
             out.messages.append(("learner/status", self._status(k, t, "refused", message=text)))
@@ -179,6 +184,18 @@ class WindowLearner:
         if mismatch:  # released all the same (the controller may still need them), but never silently
             out.events.append(EventRecord(Severity.WARNING, f"gains v{self.version}: {mismatch}",
                                           EventCode.MODEL_MISMATCH, self.version))
+
+    def _grow(self, k: int, t: float, why: str, out: Outputs) -> None:
+        """Gains too uncertain to release from a window that may grow: it grows by its own length from the same
+        start, and is learned again on the whole when that closes. The status says so ("extended", the new window),
+        so that a lockstep controller moves its barrier there and explores on."""
+        k0, k1 = self.window
+        self.window, self.done = (k0, k0 + 2 * (k1 - k0)), False
+        out.messages.append(("learner/status", self._status(k, t, "extended", progress=0.5,
+                                                            message=f"window {k0}..{self.window[1]}")))
+        out.events.append(EventRecord.warning(
+            f"{why}; the window grows to steps {k0}..{self.window[1]} ({2 * (k1 - k0) * self.cfg.dt:g} s of data), "
+            "exploring on"))
 
     def _check(self, k: int, t: float, out: Outputs) -> None:
         """One check of the release in flight, then a "checked" status naming the next (what a lockstep controller

@@ -158,3 +158,23 @@ def test_where_explicit_value_iteration_cannot_follow_the_flow_the_linearly_impl
     assert not [e for e in r["events"] if "refused" in e]
     learned = r["fidelity"]["learned"]
     assert learned["K_rel_fro"] < 0.008 and learned["L_rel_fro"] < 0.022
+
+
+def test_a_window_whose_disturbance_the_sensor_leaves_uncertain_grows_until_its_gains_can_be_released():
+    """A wide approach (run 38 of `adpdock montecarlo approach --disperse wide`: 1 Hz, σ 9.3 cm, the drag 0.9×):
+    over the 1200 s window the smoother's drag is 1.1e-7 m/s² off, which alone moves L by 2.58 %, and the learned L
+    was 2.58 % off (identified from the same window: 2.58 %). The learner's confidence says L ± 1.9 % (1σ), beyond
+    learning.extend_uncertainty (0.5 %): the window grows to 2400 s, and the gains released on it carry ± 0.4 %.
+    Measured: learned L 0.38 % (identified 0.38 %), docked at 5,330 s of the run's 6,118 s."""
+    from deploy.analysis.montecarlo import Wide, dispersion
+
+    s = load_scenario("approach")
+    r = fly_mission(derive(s, dispersion(s, 1, 38, Wide())))
+    grown = [e for e in r["events"] if "grows to steps" in e]
+    assert len(grown) == 1 and "uncertain by 1.9 % (1σ), beyond learning.extend_uncertainty 0.5 %" in grown[0]
+    assert "grows to steps 200..48200 (2400 s of data)" in grown[0]
+    published = [e for e in r["events"] if "gains v1 published" in e]
+    assert len(published) == 1 and "L uncertain by 0.4 % (1σ)" in published[0]
+    learned = r["fidelity"]["learned"]
+    assert learned["L_rel_fro"] < 0.0045 and r["docked"]
+    assert learned["L_rel_fro"] < 1.1 * r["fidelity"]["identified"]["L_rel_fro"]

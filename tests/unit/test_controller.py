@@ -370,3 +370,24 @@ def test_lockstep_waits_at_the_learner_s_value_check_and_gives_way_after_the_tim
     late = exostate_only(ctl, 7, now=1.5)[1]  # no word within 1 s of waiting: fly on
     assert any("gave no word within 1 s" in e.text for e in late.events)
     assert [m.k for name, m in late.messages if name == "cmd/thrust"] == [6]
+
+
+def test_lockstep_explores_on_to_the_end_of_a_window_the_learner_grew():
+    """A window whose gains were too uncertain to release grows (learner/status "extended", its new end in
+    window_k1): a lockstep controller waiting at the old end moves its barrier there and explores on; a status of
+    an older, shorter window moves nothing."""
+    limits = ControllerLimits(thrust_limit=0.05, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
+    timing = Timing(dt=0.01, hold=1, barrier_k=3, lockstep=True, relearn_window_s=10.0, barrier_timeout_s=1.0,
+                    telemetry_every=10)
+    eta = ExplorationSignal.sum_of_sines(axes=3, tones=2, band=(0.1, 1.0), peak=0.01, seed=1)
+    ctl = Controller(ModeMachine(limits, np.zeros((3, 6)), eta, q=3), timing, LIMIT_PARAMS)
+    assert [fly_to(ctl, k, now=0.0) for k in range(3)] == [[Mode.EXPLORE]] * 3
+    assert fly_to(ctl, 3, now=0.0) == []  # waits for the learner at the window's end
+    stale = LearnerStatus(k=3, t=0.03, state="extended", progress=0.5, evaluations=0, message="", window_k0=0,
+                          window_k1=2)
+    assert not [m for name, m in ctl.on_message("learner/status", stale, 0.1).messages if name == "cmd/thrust"]
+    grown = msgspec.structs.replace(stale, window_k1=6)
+    out = ctl.on_message("learner/status", grown, 0.1)
+    assert [(m.k, m.mode) for name, m in out.messages if name == "cmd/thrust"] == [(3, Mode.EXPLORE)]
+    assert [fly_to(ctl, k, now=0.2) for k in (4, 5)] == [[Mode.EXPLORE]] * 2
+    assert fly_to(ctl, 6, now=0.2) == []  # and waits again at the new end
