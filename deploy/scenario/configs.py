@@ -7,6 +7,7 @@ builds the same cores from the same objects, so the two compute the same numbers
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import msgspec
@@ -29,6 +30,7 @@ from services.recorder.spec import RecorderConfig
 from services.safety.core import ABORT_LAG_PERIODS
 from services.scene.spec import SceneSettings
 from sim_bridge.faults import DYNAMICS_FAULTS, WorldFault
+from sim_bridge.model import j2_s
 from sim_bridge.plant.spec import PlantConfig
 
 FLIGHT_SERVICES = ("params", "estimator", "controller", "learner")
@@ -111,7 +113,9 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
         wait_for=[*flight, *(["mavlink_bridge"] if mavlink_url else []),
                   *(["recorder"] if recording_path else []), *(["foxglove_bridge"] if foxglove else [])])
-    estimator = EstimatorConfig(dt=s.dt, mean_motion=s.orbit.mean_motion, sigma=s.sensor.sigma,
+    o = s.orbit
+    s_j2 = float(j2_s(o.reference_radius_km, math.radians(o.inclination_deg), o.j2, o.earth_radius_km))
+    estimator = EstimatorConfig(dt=s.dt, mean_motion=o.mean_motion, sigma=s.sensor.sigma, j2_s=s_j2,
                                 exosystem=s.E.tolist(), history=history, settings=s.estimator)
     controller = ControllerConfig(
         dt=s.dt, hold=s.learning.samples_per_command, q=model.E.shape[0], limits=s.controller,

@@ -1,11 +1,13 @@
 """Kalman filtering and fixed-interval smoothing of the relative state from position measurements.
 
 The filter is filterpy's KalmanFilter with the held thrust command as control input, x_{k+1} = F x_k + G u_k,
-on one of two process models:
+on one of three process models:
 
 * ``"kinematic"``: a double integrator per axis — no orbital knowledge at all;
 * ``"cw"``: the nominal Clohessy–Wiltshire model for a given mean motion (no J2): flight software may know
-  its nominal orbit; the learner still never sees a model.
+  its nominal orbit; the learner still never sees a model;
+* ``"cw_j2"``: the same with the orbit's J2 as Schweighart–Sedwick's linear model has it (c = √(1+s) for the
+  orbit's s): the nominal orbit's linear model, as the oracle solves it.
 
 With ``efficiency_sigma`` > 0 the filter also estimates each thruster axis's efficiency η (the acceleration
 delivered per unit commanded, nominally 1), a random walk of density ``efficiency_noise`` (0: constant):
@@ -46,18 +48,20 @@ from numerics.discretise import zoh
 from numerics.kron import Array
 from numerics.metrics import nis_fits
 
-MODELS = ("kinematic", "cw")
+MODELS = ("kinematic", "cw", "cw_j2")
+ORBITAL = ("cw", "cw_j2")  # the models with a mean motion (that a refit can fit)
 DISTURBANCE_SAMPLES = 16  # steps of a window at which the disturbance's uncertainty is handed to the learner
 UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
 
 
-def process_model(model: str, mean_motion: float) -> tuple[Array, Array]:
-    """Continuous-time (A, B) of the estimator's process model; B = [0; I3] maps thrust acceleration."""
+def process_model(model: str, mean_motion: float, j2_s: float = 0.0) -> tuple[Array, Array]:
+    """Continuous-time (A, B) of the estimator's process model; B = [0; I3] maps thrust acceleration. ``j2_s`` is
+    Schweighart–Sedwick's s of the orbit ("cw_j2" only): ẍ = (5c² − 2)n²x + 2ncẏ, c = √(1+s), which is CW at s = 0."""
     A = np.zeros((6, 6))
     A[:3, 3:] = np.eye(3)
-    if model == "cw":
-        n = mean_motion
-        A[3, 0], A[3, 4], A[4, 3], A[5, 2] = 3 * n**2, 2 * n, -2 * n, -(n**2)
+    if model in ORBITAL:
+        n, c = mean_motion, math.sqrt(1.0 + (j2_s if model == "cw_j2" else 0.0))
+        A[3, 0], A[3, 4], A[4, 3], A[5, 2] = (5 * c**2 - 2) * n**2, 2 * n * c, -2 * n, -(n**2)
     elif model != "kinematic":
         raise ValueError(f"unknown estimator model {model!r}; choose one of {', '.join(MODELS)}")
     return A, np.vstack([np.zeros((3, 3)), np.eye(3)])
@@ -127,11 +131,12 @@ class RelativeStateEstimator:
     """
 
     def __init__(self, *, dt: float, model: str, mean_motion: float, sigma: float, accel_noise: float,
+                 j2_s: float = 0.0,
                  initial_position_sigma: float, initial_velocity_sigma: float, history: int,
                  gate: float = math.inf, max_rejections: int = 10, efficiency_sigma: float = 0.0,
                  efficiency_noise: float = 0.0, disturbance_sigma: float = 0.0,
                  disturbance_noise: float = 0.0, exosystem: Array | None = None) -> None:
-        A, B = process_model(model, mean_motion)
+        A, B = process_model(model, mean_motion, j2_s)
         self.F, self.G = zoh(A, B, dt)
         self.dt = dt
         self.efficiency = efficiency_sigma > 0  # the augmented filter: [x; η; ξ], η and ξ each when estimated

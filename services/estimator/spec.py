@@ -10,7 +10,7 @@ import numpy as np
 from msgspec import Meta
 
 from bus_schema.messages import Role
-from services.estimator.core import MeasurementStream, RelativeStateEstimator
+from services.estimator.core import ORBITAL, MeasurementStream, RelativeStateEstimator
 
 SERVICE = "estimator"
 ROLE = Role(publishes=("estimate",), subscribes=("sensor",), serves=("estimator/smoothed",))
@@ -19,8 +19,9 @@ ROLE = Role(publishes=("estimate",), subscribes=("sensor",), serves=("estimator/
 class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The scenario's [estimator] section: the navigation filter's model and tuning."""
 
-    model: Annotated[Literal["cw", "kinematic"], Meta(description="\"cw\" (nominal Clohessy–Wiltshire, this mean "
-                                                                  "motion) or \"kinematic\" (double integrator)")]
+    model: Annotated[Literal["cw", "cw_j2", "kinematic"], Meta(
+        description="\"cw\" (nominal Clohessy–Wiltshire, this mean motion), \"cw_j2\" (the same with the orbit's J2, "
+                    "Schweighart–Sedwick's linear model) or \"kinematic\" (double integrator)")]
     accel_noise: Annotated[float, Meta(ge=0, description="process noise: white acceleration density, scenario "
                                                          "units/s²·√s")]
     initial_position_sigma: Annotated[float, Meta(gt=0, description="prior σ of the position at the first "
@@ -44,12 +45,14 @@ class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
                                                                "scenario units/s²/√s")] = 0.0
     refit_mean_motion: Annotated[bool, Meta(description="when a window's innovations fail their χ² test, fit the CW "
                                                         "model's mean motion to it by maximum likelihood and fly on "
-                                                        "with the fit if it explains the data (\"cw\" only)")] = True
+                                                        "with the fit if it explains the data (\"cw\", "
+                                                        "\"cw_j2\")")] = True
 
 
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     dt: float
     mean_motion: float  # the nominal model's (the scenario's orbit.mean_motion)
+    j2_s: float  # Schweighart–Sedwick's s of the scenario's orbit (the "cw_j2" model's J2)
     sigma: float  # the sensor's noise σ, as the scenario declares it
     exosystem: list[list[float]]  # E as the operator states it: the modes an unknown disturbance D v can have
     history: int  # filtered steps kept for windows the learner may still ask for
@@ -73,7 +76,7 @@ def build(cfg: EstimatorConfig, *, history: int | None = None, disturbance_noise
           mean_motion: float | None = None) -> RelativeStateEstimator:
     e = cfg.settings
     return RelativeStateEstimator(dt=cfg.dt, model=e.model, mean_motion=cfg.mean_motion if mean_motion is None
-                                  else mean_motion, sigma=cfg.sigma,
+                                  else mean_motion, j2_s=cfg.j2_s, sigma=cfg.sigma,
                                   accel_noise=e.accel_noise, initial_position_sigma=e.initial_position_sigma,
                                   initial_velocity_sigma=e.initial_velocity_sigma,
                                   history=cfg.history if history is None else history,
@@ -102,7 +105,7 @@ def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
                     build(cfg, history=history, disturbance_noise=0.0, mean_motion=mean_motion))
         return build(cfg, history=history, mean_motion=mean_motion), None
 
-    refit = cfg.settings.refit_mean_motion and cfg.settings.model == "cw"
-    return MeasurementStream(*rebuild(cfg.mean_motion, None),
-                             mean_motion=cfg.mean_motion if cfg.settings.model == "cw" else 0.0,
+    orbital = cfg.settings.model in ORBITAL
+    refit = cfg.settings.refit_mean_motion and orbital
+    return MeasurementStream(*rebuild(cfg.mean_motion, None), mean_motion=cfg.mean_motion if orbital else 0.0,
                              rebuild=rebuild if refit else None)

@@ -56,11 +56,12 @@ def test_the_papers_scenario_flown_from_noisy_measurements_learns_and_docks():
 
 
 def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orbit_matters():
-    """approach (R = 1e10, poles at a few n̄, a 1200 s window): measured learned K 2.42e-5, L 2.19e-4; identified
-    2.34e-5, 5.76e-4 (the learner 0.38× its error in L); no model 9.1e-2, 0.53 (so 3,800× and 2,400× closer);
-    docked at 4,847 s. The learner's generalised least squares (learning.whiten = "ar1", φ = 0.988 fitted to the
-    window) is what puts it ahead: with ordinary least squares ("none") the same window learned L 1.44e-3, 2.5×
-    behind identification."""
+    """approach (R = 1e10, poles at a few n̄, a 1200 s window, the estimator holding the orbit's J2): measured
+    learned K 7.61e-7, L 3.46e-4; identified 6.33e-7, 1.99e-4 (the learner 1.20× and 1.74× its error); no model
+    9.1e-2, 0.53 (so 1.2e5× and 1,540× closer); docked at 4,845 s. The learner's generalised least squares
+    (learning.whiten = "ar1") is what keeps it within 2× of identification: with ordinary least squares ("none")
+    the same window learned L 1.62e-3, 8.1× behind. (With the plain CW estimator: learned K 2.42e-5, L 2.19e-4,
+    identified 2.34e-5, 5.76e-4.)"""
     s = load_scenario("approach")
     r = fly_mission(s)
     f = r["fidelity"]
@@ -72,10 +73,10 @@ def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orb
     assert no_model["K_rel_fro"] > 0.05 and no_model["L_rel_fro"] > 0.05  # the orbit matters here
     for G in ("K_rel_fro", "L_rel_fro"):
         assert learned[G] < no_model[G] / 1000
-    assert learned["K_rel_fro"] < 1.1 * identified["K_rel_fro"] and learned["L_rel_fro"] < 0.5 * identified["L_rel_fro"]
+    assert learned["K_rel_fro"] < 1.3 * identified["K_rel_fro"] and learned["L_rel_fro"] < 1.9 * identified["L_rel_fro"]
     ordinary = fly_mission(derive(s, {"learning.whiten": "none"}), duration_s=1260.0)["fidelity"]  # to the release
     assert ordinary["identified"] == identified  # the same window
-    assert ordinary["learned"]["L_rel_fro"] > 2 * identified["L_rel_fro"]
+    assert ordinary["learned"]["L_rel_fro"] > 6 * identified["L_rel_fro"]
 
 
 def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong():
@@ -146,8 +147,9 @@ def test_where_explicit_value_iteration_cannot_follow_the_flow_the_linearly_impl
     """A wide approach (run 0 of `adpdock montecarlo approach --disperse wide`): R = 6.3e11, a lightly damped loop.
     Explicit Euler on the data's Riccati flow oscillated about |P| ≈ 2e9 for its 100,000 evaluations (residual 25 %)
     and the controller refused the unconverged release; now it is given 10,000 and the A-stable step from P0
-    converges in 50 steps. Measured: learned K 0.64 %, L 1.8 % from the optimum (identified from the same window:
-    9.3e-5, 1.4e-3: the bias README's wide campaign names)."""
+    converges in 50 steps. Measured: learned K 2.1e-4, L 0.29 % from the optimum (identified from the same window:
+    4.0e-6, 7.0e-5: the learner is 41× behind it in L here). With the plain CW estimator, whose missing J2 the
+    smoother folded into the drag, it learned K 0.64 %, L 1.8 % (identified 9.3e-5, 1.4e-3)."""
     from deploy.analysis.montecarlo import Wide, dispersion
 
     s = load_scenario("approach")
@@ -157,15 +159,16 @@ def test_where_explicit_value_iteration_cannot_follow_the_flow_the_linearly_impl
     assert "explicit Euler stopped at the cap of 10000 evaluations" in published[0]
     assert not [e for e in r["events"] if "refused" in e]
     learned = r["fidelity"]["learned"]
-    assert learned["K_rel_fro"] < 0.008 and learned["L_rel_fro"] < 0.022
+    assert learned["K_rel_fro"] < 3e-4 and learned["L_rel_fro"] < 3.5e-3
 
 
 def test_a_window_whose_disturbance_the_sensor_leaves_uncertain_grows_until_its_gains_can_be_released():
     """A wide approach (run 38 of `adpdock montecarlo approach --disperse wide`: 1 Hz, σ 9.3 cm, the drag 0.9×):
-    over the 1200 s window the smoother's drag is 1.1e-7 m/s² off, which alone moves L by 2.58 %, and the learned L
-    was 2.58 % off (identified from the same window: 2.58 %). The learner's confidence says L ± 1.9 % (1σ), beyond
-    learning.extend_uncertainty (0.5 %): the window grows to 2400 s, and the gains released on it carry ± 0.4 %.
-    Measured: learned L 0.38 % (identified 0.38 %), docked at 5,330 s of the run's 6,118 s."""
+    over the 1200 s window the smoother's drag was 1.1e-7 m/s² off, which alone moves L by 2.58 %, and the learned L
+    was 2.58 % off (identified from the same window: 2.58 %; measured with the plain CW estimator). The learner's
+    confidence says L ± 1.9 % (1σ), beyond learning.extend_uncertainty (0.5 %): the window grows to 2400 s, and
+    the gains released on it carry ± 0.4 %. Measured: learned L 0.288 % (identified 0.287 %), docked at 5,329 s of
+    the run's 6,118 s."""
     from deploy.analysis.montecarlo import Wide, dispersion
 
     s = load_scenario("approach")
@@ -176,5 +179,5 @@ def test_a_window_whose_disturbance_the_sensor_leaves_uncertain_grows_until_its_
     published = [e for e in r["events"] if "gains v1 published" in e]
     assert len(published) == 1 and "L uncertain by 0.4 % (1σ)" in published[0]
     learned = r["fidelity"]["learned"]
-    assert learned["L_rel_fro"] < 0.0045 and r["docked"]
-    assert learned["L_rel_fro"] < 1.1 * r["fidelity"]["identified"]["L_rel_fro"]
+    assert learned["L_rel_fro"] < 0.0033 and r["docked"]
+    assert learned["L_rel_fro"] < 1.02 * r["fidelity"]["identified"]["L_rel_fro"]
