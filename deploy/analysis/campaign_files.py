@@ -20,7 +20,7 @@ PLAN, RUNS, LOST, REPORT, TABLE, FIGURE = ("plan.json", "runs.jsonl", "lost.json
                                            "results.csv", "dispersion.png")
 # a run's figures, the columns of results.csv before its dispersion's
 FIGURES = ("success", "cause", "docked", "docked_at_s", "gain_error", "learned_rel_fro", "final_error", "delta_v",
-           "mode", "wall_s")
+           "mode", "wall_s", "window_s", "L_uncertainty")
 
 
 class Folder:

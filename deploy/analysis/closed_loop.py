@@ -164,6 +164,15 @@ def relearn_times(events: list[Event]) -> tuple[float | None, float | None]:
     return detected, swapped
 
 
+def release_report(s: Scenario, g: GainSet | None) -> dict[str, Any] | None:
+    """The last release's provenance: its version, how long the window it was learned on was (one whose gains were
+    too uncertain grows) and how uncertain its L is (None: not measured); None when nothing was released."""
+    if g is None:
+        return None
+    return {"version": g.version, "window_s": (g.window_k1 - g.window_k0) * s.dt,
+            "L_uncertainty": None if g.L_uncertainty < 0 else g.L_uncertainty}
+
+
 def release_gains(g: GainSet) -> tuple[int, Array, Array]:
     """A gains release as relearn_report takes it: (version, K, L)."""
     return g.version, np.reshape(g.K, (3, 6)), np.reshape(g.L, (3, g.q))
@@ -286,6 +295,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     K, L = releases[-1][1:] if releases else (None, None)
     docking = docking_summary(s, arrays)
     return {"scenario": s.name, **gains_report(K, L, best), "fidelity": fidelity(s, K, L, learner.learned_from),
+            "release": release_report(s, log.releases[-1] if log.releases else None),
             **({"relearn": relearn_report(s, releases, *relearn_times(log.events))}
                if s.learning.monitor_s > 0 else {}),
             "reference": {"K": best.K.tolist(), "L": best.L.tolist()},

@@ -35,7 +35,7 @@ from deploy.analysis.engine import Lost, map_runs
 from deploy.scenario import Scenario, ScenarioError, derive, scenario_from_json, scenario_json
 from deploy.scenario.dispersion import Dispersion, draw
 
-STATISTICS = ("gain_error", "learned_rel_fro", "final_error", "delta_v", "docked_at_s")
+STATISTICS = ("gain_error", "learned_rel_fro", "final_error", "delta_v", "docked_at_s", "window_s", "L_uncertainty")
 Z95 = 1.959963984540054  # the normal quantile of a two-sided 95 % interval
 
 
@@ -159,6 +159,7 @@ def fly_one(table_json: str, changes: dict[str, Any], bus_dir: str | None = None
 
         r = run_mission(s, vehicle=vehicle, runs_dir=Path(bus_dir))
     rel = r["relative_errors"]
+    release = r["release"] or {}
     f = r["fidelity"]["learned"]
     learned = None if f is None else max(f["K_rel_fro"], f["L_rel_fro"])
     return {"success": bool(r["docked"] and r["passed"]), "docked": r["docked"], "docked_at_s": r["docked_at_s"],
@@ -166,6 +167,7 @@ def fly_one(table_json: str, changes: dict[str, Any], bus_dir: str | None = None
             "cause": failure_cause(r, learned),
             "relative_errors": rel, "fidelity": r["fidelity"], "final_error": r["final_tracking_error"],
             "delta_v": r["delta_v"], "mode": r["mode"], "wall_s": time.perf_counter() - start,
+            "window_s": release.get("window_s"), "L_uncertainty": release.get("L_uncertainty"),
             **({"run_dir": r["run_dir"], "restarts": r["restarts"], "bus_faults": r["bus_faults"]}
                if bus_dir is not None else {})}
 
@@ -196,7 +198,7 @@ def statistics(results: list[dict[str, Any]]) -> dict[str, Any]:
     causes = [r["cause"] for r in results if r["cause"] is not None]
     out["failures"] = {c: causes.count(c) for c in sorted(set(causes), key=lambda c: (-causes.count(c), c))}
     for name in STATISTICS:
-        values = [r[name] for r in results if r[name] is not None]
+        values = [r[name] for r in results if r.get(name) is not None]  # runs recorded before a figure was: none
         out[name] = {"median": float(np.median(values)) if values else None,
                      "p95": float(np.percentile(values, 95)) if values else None, "defined_in": len(values)}
     return out

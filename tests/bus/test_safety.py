@@ -43,5 +43,7 @@ def test_the_abort_monitor_process_orders_the_retreat_on_the_bus_as_in_process_b
     assert [e for e in r["events"] if e.startswith("[abort_monitor] abort ordered")] == \
         [e for e in baseline["events"] if e.startswith("[abort_monitor] abort ordered")] != []
     verdicts = r["abort_verdicts"]
+    # None: the monitor wrote no counts as it stopped (once in a fresh clone's make test, not again in three runs)
+    assert verdicts is not None, {k: r[k] for k in ("restarts", "killed_at_stop", "stop_s")}
     assert verdicts["clear"] + verdicts["abort"] == 1850 and verdicts["abort"] > 0  # one every 0.1 s
     assert "abort_monitor" in r["pids"] and not [pid for pid in r["pids"].values() if alive(pid)]

@@ -178,6 +178,7 @@ def test_a_window_whose_disturbance_the_sensor_leaves_uncertain_grows_until_its_
     assert "grows to steps 200..48200 (2400 s of data)" in grown[0]
     published = [e for e in r["events"] if "gains v1 published" in e]
     assert len(published) == 1 and "L uncertain by 0.4 % (1σ)" in published[0]
+    assert r["release"]["window_s"] == 2400.0 and 0.0038 < r["release"]["L_uncertainty"] < 0.0042  # measured 0.402 %
     learned = r["fidelity"]["learned"]
     assert learned["L_rel_fro"] < 0.0033 and r["docked"]
     assert learned["L_rel_fro"] < 1.02 * r["fidelity"]["identified"]["L_rel_fro"]
