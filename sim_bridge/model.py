@@ -15,6 +15,7 @@ import scipy.linalg
 
 from numerics.discretise import zoh
 from numerics.kron import Array
+from numerics.relative_motion import cw_state_matrix
 
 J2_EARTH = 1.08262668e-3  # Earth's second zonal harmonic (EGM96), dimensionless
 EARTH_RADIUS_KM = 6378.137  # WGS-84 equatorial radius
@@ -66,11 +67,8 @@ def cw_j2_matrices(
     j2: float = J2_EARTH,
     earth_radius: float = EARTH_RADIUS_KM,
 ) -> tuple[Array, Array]:
-    """A and B of the paper's eqs. (xddot)–(zddot), with c = √(1+s).
-
-    The out-of-plane row follows the paper's equation z̈ + n̄² z = … (its eq. CW3 J2), i.e. A[5, 2] = −n̄²;
-    the printed matrix A shows +n̄², which contradicts that equation and would make the cross-track motion
-    exponentially unstable. B = [0; I3]: thrust acceleration on each axis.
+    """A and B of the paper's eqs. (xddot)–(zddot), with c = √(1+s) (numerics.relative_motion.cw_state_matrix).
+    B = [0; I3]: thrust acceleration on each axis.
     """
     if mean_motion <= 0 or reference_radius <= 0:
         raise ModelError("mean motion and reference radius must be positive")
@@ -78,15 +76,8 @@ def cw_j2_matrices(
     s = j2_s(reference_radius, np.deg2rad(inclination_deg), j2, earth_radius)
     if 1.0 + s <= 0:
         raise ModelError(f"1 + s = {1.0 + s:.3g} must be positive for c = √(1+s)")
-    c = np.sqrt(1.0 + s)
-    A = np.zeros((6, 6))
-    A[0:3, 3:6] = np.eye(3)
-    A[3, 0] = (5.0 * c**2 - 2.0) * n**2
-    A[3, 4] = 2.0 * n * c
-    A[4, 3] = -2.0 * n
-    A[5, 2] = -(n**2)
     B = np.vstack([np.zeros((3, 3)), np.eye(3)])
-    return A, B
+    return cw_state_matrix(n, float(s)), B
 
 
 def exosystem_matrix(frequencies: list[float] | Array) -> Array:

@@ -47,6 +47,7 @@ from bus_schema.messages import EventRecord, Measurement, Outputs, SmoothedTraje
 from numerics.discretise import zoh
 from numerics.kron import Array
 from numerics.metrics import nis_fits
+from numerics.relative_motion import cw_state_matrix
 
 MODELS = ("kinematic", "cw", "cw_j2")
 ORBITAL = ("cw", "cw_j2")  # the models with a mean motion (that a refit can fit)
@@ -56,13 +57,13 @@ UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first positi
 
 def process_model(model: str, mean_motion: float, j2_s: float = 0.0) -> tuple[Array, Array]:
     """Continuous-time (A, B) of the estimator's process model; B = [0; I3] maps thrust acceleration. ``j2_s`` is
-    Schweighart–Sedwick's s of the orbit ("cw_j2" only): ẍ = (5c² − 2)n²x + 2ncẏ, c = √(1+s), which is CW at s = 0."""
-    A = np.zeros((6, 6))
-    A[:3, 3:] = np.eye(3)
+    Schweighart–Sedwick's s of the orbit, used by "cw_j2" only (the plant's own matrix, cw_state_matrix)."""
     if model in ORBITAL:
-        n, c = mean_motion, math.sqrt(1.0 + (j2_s if model == "cw_j2" else 0.0))
-        A[3, 0], A[3, 4], A[4, 3], A[5, 2] = (5 * c**2 - 2) * n**2, 2 * n * c, -2 * n, -(n**2)
-    elif model != "kinematic":
+        A = cw_state_matrix(mean_motion, j2_s if model == "cw_j2" else 0.0)
+    elif model == "kinematic":
+        A = np.zeros((6, 6))
+        A[:3, 3:] = np.eye(3)
+    else:
         raise ValueError(f"unknown estimator model {model!r}; choose one of {', '.join(MODELS)}")
     return A, np.vstack([np.zeros((3, 3)), np.eye(3)])
 
@@ -306,10 +307,10 @@ class RelativeStateEstimator:
         Every interval of the window carries the same error of ξ: the smoothing filter holds the modes constant,
         so ξ_j = Φ^{j−N} ξ_N, and at the last step the smoothed covariance is the filtered one. No resampling of
         the window's intervals sees such an error, and it is what limits a slow, noisy sensor's gains: on a wide
-        approach (1 Hz, σ 9.3 cm) the smoother's ξ missed the drag by 1.1e-7 m/s², which alone moved the learned L
-        by 2.58 % (the learned L was 2.58 % off), and this factor's 1σ was 1.9 %. The disturbance enters where
-        thrust does (the filter's B = [0; I3]). ``DISTURBANCE_SAMPLES`` steps, at least four per mode, sample the
-        window evenly: the learner fits D's error to them."""
+        approach (1 Hz, σ 9.3 cm, the plain CW model) the smoother's ξ missed the drag by 1.1e-7 m/s², which alone
+        moved the learned L by 2.58 % (the learned L was 2.58 % off), and this factor's 1σ was 1.9 %. The
+        disturbance enters where thrust does (the filter's B = [0; I3]). ``DISTURBANCE_SAMPLES`` steps, at least four
+        per mode, sample the window evenly: the learner fits D's error to them."""
         Sigma = P_last[self.d_at:, self.d_at:]
         w, V = np.linalg.eigh(0.5 * (Sigma + Sigma.T))
         root = V * np.sqrt(np.clip(w, 0.0, None))  # Σ_ξ = root rootᵀ

@@ -97,11 +97,15 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     max_window_steps: int = 0  # a window too uncertain to release grows up to this many steps (0: never)
 
 
+class WindowTooShortError(LearningError):
+    """Gains too uncertain to release from a window that may grow (learn_window's ``can_grow``): collect more."""
+
+
 def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | None = None, *,
                  can_grow: bool = False) -> LearnedController:
     """Algorithm 2 with the learner's settings: the one place they meet the core (bus, in-process, adpdock learn).
-    Gains too uncertain to release (:func:`too_uncertain`) raise LearningError, unless the window ``can_grow``
-    (the learner then decides)."""
+    Gains too uncertain to release (:func:`too_uncertain`) raise WindowTooShortError when the window ``can_grow``, else
+    LearningError."""
     m = {name: np.array(getattr(cfg, name)) for name in ("C", "F", "Q", "R", "Qbar", "Rbar", "P0")}
     lrn = cfg.settings
     lc = value_iteration_from_data(
@@ -109,7 +113,9 @@ def learn_window(cfg: LearnerConfig, traj: Trajectory, callback: ViCallback | No
         interval_steps=lrn.interval_steps, P0=m["P0"], threshold=lrn.threshold, step=lrn.step,
         reset_bound=lrn.reset_bound, max_evaluations=lrn.max_evaluations, algorithm=lrn.algorithm, whiten=lrn.whiten,
         pi_max_iterations=lrn.pi_max_iterations, callback=callback)
-    why = None if can_grow else too_uncertain(lc, lrn, can_grow=False)
+    why = too_uncertain(lc, lrn, can_grow=can_grow)
+    if why and can_grow:
+        raise WindowTooShortError(why)
     if why:
         raise LearningError(f"{why}; lengthen learning.duration_s, or give the sensor a higher rate or a smaller σ")
     return lc

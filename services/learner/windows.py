@@ -31,7 +31,7 @@ from bus_schema.messages import (
     ViTrace,
 )
 from services.learner.core import LearningError, Trajectory, ValueTrace, bellman_residual, model_mismatch
-from services.learner.spec import LearnerConfig, gains_message, learn_window, too_uncertain, trajectory
+from services.learner.spec import LearnerConfig, WindowTooShortError, gains_message, learn_window, trajectory
 
 PROGRESS_PERIOD_S = 0.2  # wall seconds between progress reports while learning: the bus is not flooded
 # A value check whose observed change of the value is under this share of the largest this release has seen is too
@@ -145,12 +145,11 @@ class WindowLearner:
                                     f"(first: step {missing[0]})")
             smoothed = self.fetch(k0, k1)
             window = trajectory(self.cfg, smoothed, self._v(k0, k1))
-            grows = 2 * (k1 - k0) <= self.cfg.max_window_steps
-            lc = learn_window(self.cfg, window, callback=progress, can_grow=grows)
-            why = too_uncertain(lc, self.cfg.settings, can_grow=True) if grows else None
-            if why:
-                self._grow(k, t, why, out)
-                return
+            lc = learn_window(self.cfg, window, callback=progress,
+                              can_grow=2 * (k1 - k0) <= self.cfg.max_window_steps)
+        except WindowTooShortError as exc:
+            self._grow(k, t, str(exc), out)
+            return
         except (LearningError, InvalidMessageError) as exc:
             text = f"learning refused: {exc}"
             out.messages.append(("learner/status", self._status(k, t, "refused", message=text)))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.linalg
 from filterpy.kalman import rts_smoother
 
 from deploy.analysis.closed_loop import within_3sigma
@@ -172,8 +171,12 @@ def test_a_drifting_disturbance_gets_a_learning_smoother_of_its_own():
 def test_the_smoothed_window_says_how_uncertain_its_disturbance_is(name):
     """The disturbance's error the whole window shares, handed to the learner: at each sampled step the factor F_s
     is (I3 ⊗ hᵀe^{E'(t_s − t_N)}) Σ_ξ^½ in ẋ's velocity rows, Σ_ξ the filter's covariance of the modes at the
-    window's last step, so F_N F_Nᵀ is d's covariance there; positions get none. approach's drag is one constant
-    mode; paper's exosystem oscillates."""
+    window's last step, so F_N F_Nᵀ is d's covariance there; positions get none. Between the first step and the
+    last, F_0 F_Nᵀ is checked against the filter's own one-step transition of the modes run back N steps (not the
+    factor's exponential): a wrong rate fails on paper's oscillating exosystem (measured: twice the step is 22 %
+    off), where F_0 F_0ᵀ alone would not tell (its prior is the same for every phase). A reversed time passes: with
+    that prior d's covariance is even in the lag, and so is what the learner takes from it. approach's drag is one
+    constant mode."""
     from bus_schema.messages import Measurement
     from services.estimator.core import DISTURBANCE_SAMPLES
     from services.estimator.spec import build_stream
@@ -194,6 +197,6 @@ def test_the_smoothed_window_says_how_uncertain_its_disturbance_is(name):
     readout = np.kron(np.eye(3), f.readout[None, :])
     last = readout @ Sigma @ readout.T
     np.testing.assert_allclose(factor[-1, 3:] @ factor[-1, 3:].T, last, rtol=0, atol=1e-9 * np.abs(last).max())
-    back = np.kron(np.eye(3), f.readout[None, :] @ scipy.linalg.expm(f.modes * s.dt * (steps[0] - 399)))
-    first = back @ Sigma @ back.T
-    np.testing.assert_allclose(factor[0, 3:] @ factor[0, 3:].T, first, rtol=0, atol=1e-9 * np.abs(first).max())
+    back = readout @ np.linalg.matrix_power(np.linalg.inv(f.Phi_xi), 399 - steps[0])  # ξ_N back to ξ_first
+    cross = back @ Sigma @ readout.T
+    np.testing.assert_allclose(factor[0, 3:] @ factor[-1, 3:].T, cross, rtol=0, atol=1e-9 * np.abs(cross).max())
