@@ -57,6 +57,15 @@ def wait_until(predicate, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
+def why_no_counts(r: dict, service: str) -> dict:
+    """What a run says of a service that wrote no counts as it stopped: its restarts, whether it was killed or how
+    long it took to end, its exit code, and the last lines it logged."""
+    log = Path(r["run_dir"]) / f"{service}.log"
+    tail = log.read_text(errors="replace").splitlines()[-6:] if log.exists() else None
+    return {"restarts": r["restarts"].get(service), "killed_at_stop": r["killed_at_stop"],
+            "stop_s": r["stop_s"].get(service), "exit_code": r["exit_codes"].get(service), "log": tail}
+
+
 def fly(s, **kwargs) -> tuple[threading.Thread, dict]:
     """``run_mission(s, **kwargs)`` on a thread, so that a test can act on the bus during the run; the summary
     lands in the returned dict when the thread ends (or, if the run failed, the LaunchError under "error")."""

@@ -11,7 +11,7 @@ import numpy as np
 from deploy.analysis.closed_loop import fly_mission
 from deploy.run.launcher import run_mission
 from deploy.scenario import load_scenario
-from tests.support import alive
+from tests.support import alive, why_no_counts
 
 
 def bus_and_in_process(name: str, duration_s: float, tmp_path: Path) -> tuple[dict, dict]:
@@ -44,6 +44,6 @@ def test_the_abort_monitor_process_orders_the_retreat_on_the_bus_as_in_process_b
         [e for e in baseline["events"] if e.startswith("[abort_monitor] abort ordered")] != []
     verdicts = r["abort_verdicts"]
     # None: the monitor wrote no counts as it stopped (once in a fresh clone's make test, not again in three runs)
-    assert verdicts is not None, {k: r[k] for k in ("restarts", "killed_at_stop", "stop_s")}
+    assert verdicts is not None, why_no_counts(r, "abort_monitor")
     assert verdicts["clear"] + verdicts["abort"] == 1850 and verdicts["abort"] > 0  # one every 0.1 s
     assert "abort_monitor" in r["pids"] and not [pid for pid in r["pids"].values() if alive(pid)]

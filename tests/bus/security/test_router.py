@@ -24,7 +24,7 @@ from deploy.scenario import load_scenario
 from deploy.security.keys import init
 from deploy.security.roles import Keys, client_settings, router_settings, zenoh_file
 from tests.conftest import ROOT
-from tests.support import alive, wait_until
+from tests.support import alive, wait_until, why_no_counts
 
 pytestmark = pytest.mark.xdist_group("router")  # make test: one worker builds its module-scoped fixture once
 
@@ -169,6 +169,7 @@ def test_a_secure_run_is_the_local_run_bit_for_bit(keys, tmp_path, tls):
     np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
     np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
     assert not [pid for pid in r["pids"].values() if alive(pid)]
+    assert r["abort_verdicts"] is not None, why_no_counts(r, "abort_monitor")  # None once in a fresh clone's make test
     assert r["abort_verdicts"] == {"clear": 200} and r["received"]["controller"]["abort/verdict"] == 200
     assert not [e for e in r["events"] if "no verdict from the abort monitor" in e]
     if tls:
