@@ -23,7 +23,7 @@ import numpy as np
 import scipy.linalg
 
 from numerics.kron import Array, sym_size, unvec, unvecs, upper_rows, vec, vec_to_vecs, vecs, vecs_to_vec
-from numerics.lsq import InconsistentConstraintsError, equality_constrained_least_squares
+from numerics.lsq import InconsistentConstraintsError, equality_constrained_least_squares, projection_residual
 from numerics.metrics import nis_bound, nis_fits
 from numerics.value_iteration import (
     LinearParts,
@@ -255,6 +255,11 @@ class LeastSquares:
         return self.Vt.T @ ((self.U.T @ rhs) / scale) / norms
 
 
+# float64 LAPACK, called as scipy.linalg's solve_triangular, lu_solve, lu_factor and qr call it, without their wrappers
+_TRTRS, _GETRS, _GETRF, _GEQRF = scipy.linalg.lapack.get_lapack_funcs(("trtrs", "getrs", "getrf", "geqrf"),
+                                                                      (np.zeros(1),))
+
+
 class JointLeastSquares:
     """Θ_j⁺ for every basis matrix X_j from one QR of Θ_0, instead of an SVD of each Θ_j.
 
@@ -283,7 +288,7 @@ class JointLeastSquares:
         self.cols = theta0.shape[1]
         norms = np.linalg.norm(theta0, axis=0)
         norms = np.where(norms > 0, norms, 1.0)
-        Q0, R0 = np.linalg.qr(theta0 / norms)
+        Q0, R0 = scipy.linalg.qr(theta0 / norms, mode="economic", check_finite=False)  # numpy's took 15.5 ms, this 11.6
         s0 = np.linalg.svd(R0, compute_uv=False)
         self.rank = int(np.count_nonzero(s0 > RANK_RTOL * s0[0])) if s0[0] > 0 else 0
         Phi_v = ints.whiten(np.hstack([upper_rows(ints.zz[:, n:, n:]), ints.zu[:, n:, :].reshape(ints.intervals, -1)]))
@@ -317,68 +322,120 @@ class JointLeastSquares:
         estimate of its LU factors within the rank tolerance)."""
         return self.full_rank and self._factored(Xj)[2]
 
+    def factor(self, Xs: list[Array]) -> None:
+        """Build E_j and the LU factors of I + E_jA for every X_j not yet built, their constraints all at once (a
+        matrix product per X_j was most of their cost)."""
+        todo = [X for X in {X.tobytes(): X for X in Xs}.values() if X.tobytes() not in self._lu]
+        if not todo or self.A is None:
+            return
+        for X, E, IEA in zip(todo, (Es := self.constraints(todo)), np.eye(self.extra) + Es @ self.A, strict=True):
+            lu, piv, _info = _GETRF(IEA)  # lu_factor's LAPACK call, without its wrapper; singular: rcond says so
+            lu = (lu, piv)
+            rcond, info = scipy.linalg.lapack.dgecon(lu[0], np.abs(IEA).sum(axis=0).max(), norm="1")
+            self._lu[X.tobytes()] = (E, lu, bool(info == 0 and rcond > RANK_RTOL))
+
     def _factored(self, Xj: Array) -> tuple[Array, Any, bool]:
         """E_j, the LU factors of I + E_jA, and whether they are invertible within the rank tolerance."""
-        key = Xj.tobytes()
-        if key not in self._lu:
-            E = self.constraint(Xj)
-            IEA = np.eye(self.extra) + E @ self.A
-            lu = scipy.linalg.lu_factor(IEA, check_finite=False)
-            rcond, info = scipy.linalg.lapack.dgecon(lu[0], np.abs(IEA).sum(axis=0).max(), norm="1")
-            self._lu[key] = (E, lu, bool(info == 0 and rcond > RANK_RTOL))
-        return self._lu[key]
+        self.factor([Xj])
+        return self._lu[Xj.tobytes()]
 
     def _ranged(self, Xj: Array) -> tuple[Array, Array, Array]:
         """The range-space method's C (the constraint on the scaled a), Y = Rf⁻ᵀCᵀ and Ry (YᵀY = RyᵀRy)."""
         key = Xj.tobytes()
         if key not in self._range:
             E, IEA, _ = self._factored(Xj)
-            C = np.hstack([-self.G @ scipy.linalg.lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
+            C = np.hstack([-self.G @ self._lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
             Y = self._tri(self.Rf, C.T, trans="T")
             # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ; no constraint at all when Φ_v adds nothing to Θ_0's columns
-            Ry = scipy.linalg.qr(Y, mode="r", check_finite=False)[0][: Y.shape[1]] if C.shape[0] else Y
+            Ry = np.triu(_GEQRF(Y)[0][: Y.shape[1]]) if C.shape[0] else Y  # qr(mode="r")'s LAPACK call
             self._range[key] = (C, Y, Ry)
         return self._range[key]
 
-    def constraint(self, Xj: Array) -> Array:
-        """E_j: s as a linear map of [vecs H; vec K; vec Ŵ] (rows: vecs of the vv part, then vec of the vu part)."""
+    def constraints(self, Xs: list[Array]) -> Array:
+        """E_j for each X_j, stacked (J, rows, cols): s as a linear map of [vecs H; vec K; vec Ŵ] (rows: vecs of the
+        vv part, then vec of the vu part). The Kronecker products are written as einsums over every X_j at once:
+        (Xᵀ⊗M)[a·r + c, b·s + d] = Xᵀ[a, b] M[c, d] for M of r×s."""
         n, m, q = self.n, self.m, self.q
-        E_h = self._neg_to_vecs @ np.kron(Xj.T, Xj.T) @ self._from_vecs  # vec(XᵀHX) = (Xᵀ⊗Xᵀ) vec H
-        E_w = self._sym_w @ np.kron(Xj.T, np.eye(q))  # vec(ŴX) = (Xᵀ⊗I) vec Ŵ
-        E_k = -2.0 * np.kron(Xj.T, self.R)  # vec(RKX) = (Xᵀ⊗R) vec K
-        return np.block([[E_h, np.zeros((E_h.shape[0], m * n)), E_w],
-                         [np.zeros((E_k.shape[0], sym_size(n))), E_k, np.zeros((E_k.shape[0], q * n))]])
+        XT = np.stack([X.T for X in Xs])
+        J = len(Xs)
+
+        def kron(M: Array) -> Array:  # Xᵀ_j ⊗ M for every j (M: one matrix, or one per j)
+            return np.einsum("jab,jcd->jacbd" if M.ndim == 3 else "jab,cd->jacbd", XT, M).reshape(
+                J, q * M.shape[-2], n * M.shape[-1])
+
+        ns = sym_size(n)
+        E = np.zeros((J, self.extra, ns + m * n + q * n))
+        E[:, :-q * m, :ns] = self._neg_to_vecs @ kron(XT) @ self._from_vecs  # vec(XᵀHX) = (Xᵀ⊗Xᵀ) vec H
+        E[:, :-q * m, ns + m * n:] = self._sym_w @ kron(np.eye(q))  # vec(ŴX) = (Xᵀ⊗I) vec Ŵ
+        E[:, -q * m:, ns:ns + m * n] = -2.0 * kron(self.R)  # vec(RKX) = (Xᵀ⊗R) vec K
+        return E
+
+    def constraint(self, Xj: Array) -> Array:
+        """E_j of one X_j (see :meth:`constraints`)."""
+        return self.constraints([Xj])[0]
 
     def solve(self, Xj: Array, rhs: Array) -> Array:
         """Θ_j⁺ rhs in Θ_j's own unknowns [vecs H; vec K; vec W] (rhs may have several columns)."""
-        single = rhs.ndim == 1
-        b = rhs[:, None] if single else rhs
-        E, IEA, _ = self._factored(Xj)
-        C, Y, Ry = self._ranged(Xj)
-        y = self._constrained(b, E, IEA, C, Y, Ry)
+        return self.solve_each([Xj], [rhs])[0]
+
+    def solve_each(self, Xs: list[Array], rhs: list[Array]) -> list[Array]:
+        """Θ_j⁺ rhs_j for every pair (X_j, rhs_j) at once: what the X_j share (Qᵀ, Rf, Θ_0) is applied to all their
+        columns together, what each has of its own (E_j, C_j) to its own. On the paper's window the 26 solves of
+        the disturbance blocks took 10.8 ms one by one, 5.0 ms so (with LAPACK called directly, see _tri)."""
+        self.factor(Xs)
+        bs = [r[:, None] if r.ndim == 1 else r for r in rhs]
+        parts = [(self._factored(X), self._ranged(X)) for X in Xs]
+        ys = self._constrained_each(bs, parts)
         # one step of iterative refinement: the range-space method loses accuracy with Θ's conditioning
         # (measured on the paper's window: L 6.9e-9 from the optimum after PI, 9.8e-10 by an SVD of each Θ_j)
-        y = y + self._constrained(b - self.theta0 @ y - self.Phi_v @ (E @ y), E, IEA, C, Y, Ry)
+        fitted = np.split(self.theta0 @ np.hstack(ys), self._cuts(bs), axis=1)
+        res = [b - f - self.Phi_v @ (E @ y) for b, f, y, ((E, _lu, _ok), _r) in zip(bs, fitted, ys, parts, strict=True)]
+        ys = [y + dy for y, dy in zip(ys, self._constrained_each(res, parts), strict=True)]
         n, m, q = self.n, self.m, self.q
         ns = sym_size(n)
-        if np.any(Xj):  # back from Ŵ to W = Ŵ + X_jᵀH, column by column
-            for c in range(y.shape[1]):
-                W = unvec(y[ns + m * n:, c], q, n) + Xj.T @ unvecs(y[:ns, c], n)
-                y[ns + m * n:, c] = vec(W)
-        return y[:, 0] if single else y
+        for Xj, y in zip(Xs, ys, strict=True):
+            if np.any(Xj):  # back from Ŵ to W = Ŵ + X_jᵀH, column by column
+                for c in range(y.shape[1]):
+                    W = unvec(y[ns + m * n:, c], q, n) + Xj.T @ unvecs(y[:ns, c], n)
+                    y[ns + m * n:, c] = vec(W)
+        return [y[:, 0] if r.ndim == 1 else y for y, r in zip(ys, rhs, strict=True)]
 
     @staticmethod
     def _tri(R: Array, b: Array, trans: str = "N") -> Array:
-        return scipy.linalg.solve_triangular(R, b, trans=trans, check_finite=False)
+        """R⁻¹b (Rᵀ⁻¹b with trans "T"), R upper triangular: LAPACK's trtrs, as scipy's solve_triangular calls it,
+        without the wrapper, whose checks cost more than these solves (3,200 of them in a learning step: 5.6 ms
+        of a 10 ms solve_each on the paper's window)."""
+        x, info = _TRTRS(R, b, lower=0, trans=1 if trans == "T" else 0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"singular triangular factor (LAPACK trtrs info {info})")
+        return x
 
-    def _constrained(self, b: Array, E: Array, IEA: Any, C: Array, Y: Array, Ry: Array) -> Array:
-        """ỹ minimising ‖Θ_0 ỹ + Φ_v E ỹ − b‖: min ‖Rf a − Qᵀb‖ over the scaled a subject to C a = 0 (the
-        range-space method), then ỹ = (I + AE)⁻¹ a_1 = a_1 − A (I + EA)⁻¹ E a_1."""
-        a = self._tri(self.Rf, self.Q.T @ b)
-        if C.shape[0]:
-            a = a - self._tri(self.Rf, Y @ self._tri(Ry, self._tri(Ry, C @ a, trans="T")))
-        a1 = (a / self.norms[:, None])[: self.cols]
-        return a1 - self.A @ scipy.linalg.lu_solve(IEA, E @ a1)
+    @staticmethod
+    def _lu_solve(lu: Any, b: Array) -> Array:
+        """(I + E_jA)⁻¹b from its LU factors: LAPACK's getrs, as scipy's lu_solve calls it, without the wrapper."""
+        x, info = _GETRS(lu[0], lu[1], b)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"LAPACK getrs failed (info {info})")
+        return x
+
+    @staticmethod
+    def _cuts(bs: list[Array]) -> Array:
+        return np.cumsum([b.shape[1] for b in bs])[:-1]
+
+    def _constrained_each(self, bs: list[Array], parts: list[Any]) -> list[Array]:
+        """ỹ_j minimising ‖Θ_0 ỹ + Φ_v E_j ỹ − b_j‖ for each j: min ‖Rf a − Qᵀb‖ over the scaled a subject to
+        C_j a = 0 (the range-space method), then ỹ = (I + AE_j)⁻¹ a_1 = a_1 − A (I + E_jA)⁻¹ E_j a_1."""
+        cuts = self._cuts(bs)
+        a = np.split(self._tri(self.Rf, self.Q.T @ np.hstack(bs)), cuts, axis=1)
+        # the constraint's correction Rf⁻¹ Y (RyᵀRy)⁻¹ C a, its last solve with the shared Rf for every j at once
+        pulled = [Y @ self._tri(Ry, self._tri(Ry, C @ aj, trans="T")) if C.shape[0] else np.zeros_like(aj)
+                  for aj, (_f, (C, Y, Ry)) in zip(a, parts, strict=True)]
+        a = [aj - dj for aj, dj in zip(a, np.split(self._tri(self.Rf, np.hstack(pulled)), cuts, axis=1), strict=True)]
+        out = []
+        for aj, ((E, IEA, _ok), _r) in zip(a, parts, strict=True):
+            a1 = (aj / self.norms[:, None])[: self.cols]
+            out.append(a1 - self.A @ self._lu_solve(IEA, E @ a1))
+        return out
 
 
 def tracking_basis(C: Array, F: Array) -> list[Array]:
@@ -441,6 +498,7 @@ def basis_solvers(ints: IntervalIntegrals, dm0: DataMatrices, basis: list[Array]
     SVD of that Θ_j (whose rank then says whether it fails the rank condition)."""
     theta0 = theta(dm0, R)
     joint = JointLeastSquares(ints, theta0, R)
+    joint.factor(basis)
     return [BasisSolver(joint, Xj, joint.cols) if joint.joins(Xj) else
             LeastSquares(theta0 if j == 0 else theta(data_matrices(ints, Xj), R)) for j, Xj in enumerate(basis)]
 
@@ -466,8 +524,7 @@ def residual_correlation(ints: IntervalIntegrals, dm0: DataMatrices, R: Array) -
     residual of the learned value function δ vecs(P) itself 0.985, the mean of the columns 0.70.)"""
     theta0 = theta(dm0, R)
     norms = np.linalg.norm(theta0, axis=0)
-    Q0, _ = np.linalg.qr(theta0 / np.where(norms > 0, norms, 1.0))
-    r = dm0.delta - Q0 @ (Q0.T @ dm0.delta)
+    r = projection_residual(theta0 / np.where(norms > 0, norms, 1.0), dm0.delta)
     energy = (r * r).sum(axis=0)
     lagged = (r[1:] * r[:-1]).sum(axis=0)
     used = energy > 0
@@ -570,7 +627,7 @@ def value_iteration_from_data(
         K_start = vi.K if pi_initial_gain is None else pi_initial_gain
         P, K, pi_iterations = policy_iteration_from_data(dm0, K_start, Q, R, threshold=pi_threshold or threshold,
                                                          max_iterations=pi_max_iterations)
-    W = [_disturbance_block(ls, value_change(ints, Xj, P), n, m, q) for ls, Xj in zip(solvers, basis, strict=True)]
+    W = disturbance_blocks(solvers, [value_change(ints, Xj, P) for Xj in basis], n, m, q)
     # W_j = (D − S(X_j))ᵀP, so D̂ = P⁻¹W_0ᵀ (X_0 = 0) and S(X_j) = D̂ − P⁻¹W_jᵀ.
     D_hat = np.linalg.solve(P, W[0].T)
     S = [D_hat - np.linalg.solve(P, Wj.T) for Wj in W]
@@ -636,10 +693,17 @@ def value_change(ints: IntervalIntegrals, Xj: Array, P: Array) -> Array:
     return ints.whiten(((xe @ P) * xe).sum(axis=1) - ((xs @ P) * xs).sum(axis=1))
 
 
-def _disturbance_block(ls: Solver, change: Array, n: int, m: int, q: int) -> Array:
-    """(D − S(X_j))ᵀP from the third block of Θ_j⁺ δ_j vecs(P) (``change``), reshaped to q×n."""
-    y = ls.solve(change)
-    return unvec(y[sym_size(n) + m * n :], q, n)
+def disturbance_blocks(solvers: list[Solver], changes: list[Array], n: int, m: int, q: int) -> list[Array]:
+    """(D − S(X_j))ᵀP for every X_j from the third block of Θ_j⁺ δ_j vecs(P) (``changes``), reshaped to q×n. The X_j
+    the shared :class:`JointLeastSquares` serves are solved together (:meth:`JointLeastSquares.solve_each`)."""
+    ys: list[Array | None] = [None] * len(solvers)
+    shared = [(i, ls) for i, ls in enumerate(solvers) if isinstance(ls, BasisSolver)]
+    if shared:
+        solved = shared[0][1].joint.solve_each([ls.Xj for _, ls in shared], [changes[i] for i, _ in shared])
+        for (i, _ls), y in zip(shared, solved, strict=True):
+            ys[i] = y
+    return [unvec((ls.solve(change) if y is None else y)[sym_size(n) + m * n:], q, n)
+            for ls, change, y in zip(solvers, changes, ys, strict=True)]
 
 
 def regulator_equations_from_data(basis: list[Array], S: list[Array], B_hat: Array, D_hat: Array,

@@ -248,13 +248,20 @@ def test_one_qr_gives_every_basis_matrix_s_least_squares(name):
     joint = JointLeastSquares(ints, theta(data_matrices(ints, basis[0]), s.R), s.R)
     P = optimum(m, s.Q, s.R, s.Qbar, s.Rbar).P
     worst = 0.0
+    rhss, ys = [], []
     for Xj in basis:
         dm = data_matrices(ints, Xj)
         assert joint.joins(Xj)
         rhs = dm.delta @ vecs(P)
         y, y_svd = joint.solve(Xj, rhs), LeastSquares(theta(dm, s.R)).solve(rhs)
         worst = max(worst, float(np.linalg.norm(y - y_svd) / np.linalg.norm(y_svd)))
+        rhss.append(rhs)
+        ys.append(y)
     assert worst < 1e-10, worst  # measured: 3.2e-12 (paper), 1.3e-12 (docking)
+    # every X_j at once, as the disturbance blocks are solved: the one-by-one solutions up to round-off (measured
+    # 1.2e-12 paper, 2.3e-13 docking: the shared products sum in another order)
+    together = joint.solve_each(basis, rhss)
+    assert max(float(np.linalg.norm(a - b) / np.linalg.norm(b)) for a, b in zip(together, ys, strict=True)) < 1e-11
 
 
 def test_correlated_residuals_are_fitted_and_whitened_away():
