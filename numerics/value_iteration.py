@@ -39,6 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 
 from numerics.kron import Array
 
@@ -65,11 +66,24 @@ class ViResult:
     residual_history: Array = field(repr=False)  # the relative residual at every accepted k
 
 
+_SYEVD = scipy.linalg.lapack.get_lapack_funcs("syevd", (np.zeros(1),))
+
+
+def eigenvalues(M: Array) -> Array:
+    """The eigenvalues of a symmetric matrix, ascending: LAPACK's syevd, as numpy's eigvalsh calls it, without the
+    wrapper (half of its 8.4 µs on a 6×6 here; value iteration asks ~2.5 times per evaluation)."""
+    w, _v, info = _SYEVD(M, compute_v=0, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the eigenvalue solve did not converge (LAPACK syevd info {info})")
+    return w
+
+
 def spectral_norm(M: Array) -> float:
     """Induced 2-norm of a symmetric matrix, the paper's |·|: its largest absolute eigenvalue."""
-    if not np.all(np.isfinite(M)):
+    if not np.isfinite(M).all():
         return float("inf")
-    return float(np.max(np.abs(np.linalg.eigvalsh(M))))
+    w = eigenvalues(M)
+    return float(max(-w[0], w[-1]))
 
 
 def reset_bound_after(resets: int, bound: float, step: str) -> float:
@@ -79,9 +93,9 @@ def reset_bound_after(resets: int, bound: float, step: str) -> float:
 
 def reset_set_violation(P: Array, bound: float) -> str | None:
     """Why P ∉ B_r = {P ⪰ 0, |P| ≤ bound}: ``"bound"``, ``"psd"``, or None when P ∈ B_r."""
-    if not np.all(np.isfinite(P)):
+    if not np.isfinite(P).all():
         return "bound"
-    eig = np.linalg.eigvalsh(P)
+    eig = eigenvalues(P)
     if eig[-1] > bound or -eig[0] > bound:
         return "bound"
     if eig[0] < -1e-12 * max(1.0, eig[-1]):

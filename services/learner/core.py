@@ -627,7 +627,7 @@ def value_iteration_from_data(
         K_start = vi.K if pi_initial_gain is None else pi_initial_gain
         P, K, pi_iterations = policy_iteration_from_data(dm0, K_start, Q, R, threshold=pi_threshold or threshold,
                                                          max_iterations=pi_max_iterations)
-    W = disturbance_blocks(solvers, [value_change(ints, Xj, P) for Xj in basis], n, m, q)
+    W = disturbance_blocks(solvers, value_changes(ints, basis, P), n, m, q)
     # W_j = (D − S(X_j))ᵀP, so D̂ = P⁻¹W_0ᵀ (X_0 = 0) and S(X_j) = D̂ − P⁻¹W_jᵀ.
     D_hat = np.linalg.solve(P, W[0].T)
     S = [D_hat - np.linalg.solve(P, Wj.T) for Wj in W]
@@ -686,11 +686,16 @@ def bellman_residual(traj: Trajectory, P: Array, prediction: Array, R: Array, in
     return BellmanCheck(residual=miss / scale if scale > 0 else 0.0, observed=scale)
 
 
-def value_change(ints: IntervalIntegrals, Xj: Array, P: Array) -> Array:
-    """δ_{x̄_j} vecs(P): x̄ᵀPx̄ at each interval's end minus at its start, x̄ = x − X_j v."""
-    T = np.hstack([np.eye(ints.n), -Xj])
-    xs, xe = ints.z_start @ T.T, ints.z_end @ T.T
-    return ints.whiten(((xe @ P) * xe).sum(axis=1) - ((xs @ P) * xs).sum(axis=1))
+def value_changes(ints: IntervalIntegrals, basis: list[Array], P: Array) -> list[Array]:
+    """δ_{x̄_j} vecs(P) for every X_j: x̄ᵀPx̄ at each interval's end minus at its start, x̄ = x − X_j v (all X_j in
+    one product: one by one they took 3.7 ms of the paper's learning step)."""
+    n, X = ints.n, np.stack(basis)
+
+    def quadratic(z: Array) -> Array:  # (J, ρ): x̄_jᵀ P x̄_j at each interval's sample z
+        xb = z[None, :, :n] - z[:, n:] @ X.transpose(0, 2, 1)
+        return ((xb @ P) * xb).sum(axis=2)
+
+    return list(ints.whiten((quadratic(ints.z_end) - quadratic(ints.z_start)).T).T)
 
 
 def disturbance_blocks(solvers: list[Solver], changes: list[Array], n: int, m: int, q: int) -> list[Array]:
@@ -704,6 +709,14 @@ def disturbance_blocks(solvers: list[Solver], changes: list[Array], n: int, m: i
             ys[i] = y
     return [unvec((ls.solve(change) if y is None else y)[sym_size(n) + m * n:], q, n)
             for ls, change, y in zip(solvers, changes, ys, strict=True)]
+
+
+def psd_sqrt(M: Array) -> Array:
+    """The symmetric square root of a positive semi-definite weight, from its eigendecomposition (scipy's sqrtm, a
+    Schur method for any matrix, took ~1 ms each; Problem 1 is solved once per learning and once per column of the
+    disturbance's uncertainty)."""
+    w, V = np.linalg.eigh(M)
+    return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
 
 
 def regulator_equations_from_data(basis: list[Array], S: list[Array], B_hat: Array, D_hat: Array,
@@ -721,8 +734,8 @@ def regulator_equations_from_data(basis: list[Array], S: list[Array], B_hat: Arr
     NS = np.column_stack([vec(Sj) for Sj in S[2:]]) if kernel else np.zeros((n * q, 0))
     M = np.hstack([NS, -np.kron(Iq, B_hat)])
     b = vec(D_hat - S[1])
-    sqQ = np.kron(Iq, scipy.linalg.sqrtm(Qbar).real)
-    sqR = np.kron(Iq, scipy.linalg.sqrtm(Rbar).real)
+    sqQ = np.kron(Iq, psd_sqrt(Qbar))
+    sqR = np.kron(Iq, psd_sqrt(Rbar))
     G = scipy.linalg.block_diag(sqQ @ NX, sqR)
     g = np.concatenate([-sqQ @ vec(X1), np.zeros(m * q)])
     try:
