@@ -255,6 +255,11 @@ class LeastSquares:
         return self.Vt.T @ ((self.U.T @ rhs) / scale) / norms
 
 
+# X_j built and solved together (constraints in one einsum, solves sharing their products). At n = 24, q = 16 (194
+# X_j, each E_j 328×972) the learning step's peak was 2,138 MB with every X_j's factors kept, 513 MB with chunks of
+# 32, 376 MB with 16, 288 MB with 8 (14.8, 14.5 and 15.9 s); the built-ins have 26 at most
+FACTOR_CHUNK = 16
+CACHE_BYTES = 64e6  # the per-X_j factors JointLeastSquares keeps: all of them for the built-ins (paper: ~0.5 MB)
 # float64 LAPACK, called as scipy.linalg's solve_triangular, lu_solve, lu_factor and qr call it, without their wrappers
 _TRTRS, _GETRS, _GETRF, _GEQRF = scipy.linalg.lapack.get_lapack_funcs(("trtrs", "getrs", "getrf", "geqrf"),
                                                                       (np.zeros(1),))
@@ -309,9 +314,12 @@ class JointLeastSquares:
         self._neg_to_vecs, self._from_vecs = -vec_to_vecs(q), vecs_to_vec(n)
         self._sym_w = self._neg_to_vecs @ (np.eye(q * q) + swap)
         # Per basis matrix, what joins() and solve() both need, built once (joins is asked first, for every X_j;
-        # solve then once or twice): (E_j, the LU of I + E_jA, whether it joins) and (C, Y, Ry)
+        # solve then once or twice): (E_j, the LU of I + E_jA, whether it joins) and (C, Y, Ry), kept while they
+        # fit in CACHE_BYTES, built again when asked for beyond that; whether each joins is always kept
+        self._ok: dict[bytes, bool] = {}
         self._lu: dict[bytes, tuple[Array, Any, bool]] = {}
         self._range: dict[bytes, tuple[Array, Array, Array]] = {}
+        self._cached_bytes = 0
 
     @property
     def full_rank(self) -> bool:
@@ -320,35 +328,57 @@ class JointLeastSquares:
     def joins(self, Xj: Array) -> bool:
         """Whether X_j's Θ_j is served here: full column rank, by I + E_jA invertible (LAPACK's condition
         estimate of its LU factors within the rank tolerance)."""
-        return self.full_rank and self._factored(Xj)[2]
+        if not self.full_rank:
+            return False
+        self.factor([Xj])
+        return self._ok[Xj.tobytes()]
 
     def factor(self, Xs: list[Array]) -> None:
-        """Build E_j and the LU factors of I + E_jA for every X_j not yet built, their constraints all at once (a
-        matrix product per X_j was most of their cost)."""
-        todo = [X for X in {X.tobytes(): X for X in Xs}.values() if X.tobytes() not in self._lu]
-        if not todo or self.A is None:
+        """Build E_j and the LU factors of I + E_jA for every X_j not yet seen, FACTOR_CHUNK of their constraints at
+        once (a matrix product per X_j was most of their cost), and say of each whether it joins."""
+        if self.A is None:
             return
-        for X, E, IEA in zip(todo, (Es := self.constraints(todo)), np.eye(self.extra) + Es @ self.A, strict=True):
+        todo = [X for X in {X.tobytes(): X for X in Xs}.values() if X.tobytes() not in self._ok]
+        for at in range(0, len(todo), FACTOR_CHUNK):
+            chunk = todo[at:at + FACTOR_CHUNK]
+            for X, built in zip(chunk, self._build(chunk), strict=True):
+                self._ok[X.tobytes()] = built[2]
+                self._keep(self._lu, X, built)
+
+    def _build(self, Xs: list[Array]) -> list[tuple[Array, Any, bool]]:
+        Es = self.constraints(Xs)
+        out = []
+        for E, IEA in zip(Es, np.eye(self.extra) + Es @ self.A, strict=True):
             lu, piv, _info = _GETRF(IEA)  # lu_factor's LAPACK call, without its wrapper; singular: rcond says so
-            lu = (lu, piv)
-            rcond, info = scipy.linalg.lapack.dgecon(lu[0], np.abs(IEA).sum(axis=0).max(), norm="1")
-            self._lu[X.tobytes()] = (E, lu, bool(info == 0 and rcond > RANK_RTOL))
+            rcond, info = scipy.linalg.lapack.dgecon(lu, np.abs(IEA).sum(axis=0).max(), norm="1")
+            out.append((E, (lu, piv), bool(info == 0 and rcond > RANK_RTOL)))
+        return out
+
+    def _keep(self, cache: dict[bytes, Any], X: Array, value: tuple[Any, ...]) -> None:
+        """Cache ``value`` for X_j while the caches stay within CACHE_BYTES."""
+        size = sum(a.nbytes for a in value if isinstance(a, np.ndarray)) + (
+            sum(a.nbytes for a in value[1] if isinstance(a, np.ndarray)) if cache is self._lu else 0)
+        if self._cached_bytes + size <= CACHE_BYTES:
+            cache[X.tobytes()] = value
+            self._cached_bytes += size
 
     def _factored(self, Xj: Array) -> tuple[Array, Any, bool]:
         """E_j, the LU factors of I + E_jA, and whether they are invertible within the rank tolerance."""
         self.factor([Xj])
-        return self._lu[Xj.tobytes()]
+        return self._lu.get(Xj.tobytes()) or self._build([Xj])[0]
 
-    def _ranged(self, Xj: Array) -> tuple[Array, Array, Array]:
+    def _ranged(self, Xj: Array, factored: tuple[Array, Any, bool]) -> tuple[Array, Array, Array]:
         """The range-space method's C (the constraint on the scaled a), Y = Rf⁻ᵀCᵀ and Ry (YᵀY = RyᵀRy)."""
         key = Xj.tobytes()
         if key not in self._range:
-            E, IEA, _ = self._factored(Xj)
+            E, IEA, _ = factored
             C = np.hstack([-self.G @ self._lu_solve(IEA, E), np.eye(self.G.shape[0])]) / self.norms
             Y = self._tri(self.Rf, C.T, trans="T")
             # (YᵀY)⁻¹ = Ry⁻¹Ry⁻ᵀ; no constraint at all when Φ_v adds nothing to Θ_0's columns
             Ry = np.triu(_GEQRF(Y)[0][: Y.shape[1]]) if C.shape[0] else Y  # qr(mode="r")'s LAPACK call
-            self._range[key] = (C, Y, Ry)
+            built = (C, Y, Ry)
+            self._keep(self._range, Xj, built)
+            return built
         return self._range[key]
 
     def constraints(self, Xs: list[Array]) -> Array:
@@ -382,9 +412,12 @@ class JointLeastSquares:
         """Θ_j⁺ rhs_j for every pair (X_j, rhs_j) at once: what the X_j share (Qᵀ, Rf, Θ_0) is applied to all their
         columns together, what each has of its own (E_j, C_j) to its own. On the paper's window the 26 solves of
         the disturbance blocks took 10.8 ms one by one, 5.0 ms so (with LAPACK called directly, see _tri)."""
+        if len(Xs) > FACTOR_CHUNK:  # what a chunk's X_j hold at once stays bounded (n = 24, q = 16: 194 X_j)
+            return [y for at in range(0, len(Xs), FACTOR_CHUNK)
+                    for y in self.solve_each(Xs[at:at + FACTOR_CHUNK], rhs[at:at + FACTOR_CHUNK])]
         self.factor(Xs)
         bs = [r[:, None] if r.ndim == 1 else r for r in rhs]
-        parts = [(self._factored(X), self._ranged(X)) for X in Xs]
+        parts = [(f, self._ranged(X, f)) for X in Xs for f in [self._factored(X)]]
         ys = self._constrained_each(bs, parts)
         # one step of iterative refinement: the range-space method loses accuracy with Θ's conditioning
         # (measured on the paper's window: L 6.9e-9 from the optimum after PI, 9.8e-10 by an SVD of each Θ_j)
@@ -689,13 +722,17 @@ def bellman_residual(traj: Trajectory, P: Array, prediction: Array, R: Array, in
 def value_changes(ints: IntervalIntegrals, basis: list[Array], P: Array) -> list[Array]:
     """δ_{x̄_j} vecs(P) for every X_j: x̄ᵀPx̄ at each interval's end minus at its start, x̄ = x − X_j v (all X_j in
     one product: one by one they took 3.7 ms of the paper's learning step)."""
-    n, X = ints.n, np.stack(basis)
+    n = ints.n
 
-    def quadratic(z: Array) -> Array:  # (J, ρ): x̄_jᵀ P x̄_j at each interval's sample z
+    def quadratic(z: Array, X: Array) -> Array:  # (J, ρ): x̄_jᵀ P x̄_j at each interval's sample z
         xb = z[None, :, :n] - z[:, n:] @ X.transpose(0, 2, 1)
         return ((xb @ P) * xb).sum(axis=2)
 
-    return list(ints.whiten((quadratic(ints.z_end) - quadratic(ints.z_start)).T).T)
+    out: list[Array] = []
+    for at in range(0, len(basis), FACTOR_CHUNK):  # J·ρ·n at once stays bounded
+        X = np.stack(basis[at:at + FACTOR_CHUNK])
+        out.extend(ints.whiten((quadratic(ints.z_end, X) - quadratic(ints.z_start, X)).T).T)
+    return out
 
 
 def disturbance_blocks(solvers: list[Solver], changes: list[Array], n: int, m: int, q: int) -> list[Array]:
