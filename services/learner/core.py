@@ -356,8 +356,10 @@ class JointLeastSquares:
 
     def _keep(self, cache: dict[bytes, Any], X: Array, value: tuple[Any, ...]) -> None:
         """Cache ``value`` for X_j while the caches stay within CACHE_BYTES."""
-        size = sum(a.nbytes for a in value if isinstance(a, np.ndarray)) + (
-            sum(a.nbytes for a in value[1] if isinstance(a, np.ndarray)) if cache is self._lu else 0)
+        def nbytes(v: Any) -> int:
+            return v.nbytes if isinstance(v, np.ndarray) else sum(map(nbytes, v)) if isinstance(v, tuple) else 0
+
+        size = nbytes(value)
         if self._cached_bytes + size <= CACHE_BYTES:
             cache[X.tobytes()] = value
             self._cached_bytes += size
@@ -399,10 +401,6 @@ class JointLeastSquares:
         E[:, :-q * m, ns + m * n:] = self._sym_w @ kron(np.eye(q))  # vec(ŴX) = (Xᵀ⊗I) vec Ŵ
         E[:, -q * m:, ns:ns + m * n] = -2.0 * kron(self.R)  # vec(RKX) = (Xᵀ⊗R) vec K
         return E
-
-    def constraint(self, Xj: Array) -> Array:
-        """E_j of one X_j (see :meth:`constraints`)."""
-        return self.constraints([Xj])[0]
 
     def solve(self, Xj: Array, rhs: Array) -> Array:
         """Θ_j⁺ rhs in Θ_j's own unknowns [vecs H; vec K; vec W] (rhs may have several columns)."""
