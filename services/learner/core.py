@@ -209,6 +209,12 @@ class DataMatrices:
     delta: Array  # (ρ, n(n+1)/2) vecv(x̄(t_{l+1})) − vecv(x̄(t_l))
     n: int
 
+    def whitened(self, ints: IntervalIntegrals) -> DataMatrices:
+        """These matrices with their rows whitened as ``ints`` whitens them: what data_matrices gives on ``ints``,
+        without forming them again (each is linear in its rows)."""
+        return replace(self, **{name: ints.whiten(getattr(self, name))
+                                for name in ("I_xx", "G_xx", "G_xu", "G_xv", "delta")})
+
 
 def data_matrices(ints: IntervalIntegrals, Xj: Array) -> DataMatrices:
     """Data matrices of x̄_j = x − X_j v from the joint integrals (Kronecker rows: a⊗b = row-major a bᵀ)."""
@@ -636,7 +642,7 @@ def value_iteration_from_data(
     dm0 = data_matrices(ints, basis[0])
     if whiten == "ar1":
         ints = replace(ints, phi=residual_correlation(ints, dm0, R))
-        dm0 = data_matrices(ints, basis[0])
+        dm0 = dm0.whitened(ints)
     solvers = basis_solvers(ints, dm0, basis, R)
     rank = _check_rank(solvers, ints.intervals, n, m, q)
     vi_map, linear = vi_map_from_data(solvers[0], dm0.delta, n, m, Q, R)
