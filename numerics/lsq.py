@@ -39,16 +39,20 @@ def equality_constrained_least_squares(G: Array, g: Array, M: Array, b: Array, *
     the paper's Assumption 4) and G only matters otherwise.
 
     Args:
-        G: (r, d) cost matrix, g: (r,) cost offset, M: (c, d) constraint matrix, b: (c,) right-hand side.
+        G: (r, d) cost matrix, g: (r,) cost offset, M: (c, d) constraint matrix, b: (c,) right-hand side, or
+        (c, k) for k problems that share G, g and M (solved with one factorisation each of M and G N; z is (d, k)).
     Raises:
-        InconsistentConstraintsError: when |M z_p − b| > rtol·max(1, |b|): no z satisfies the constraints.
+        InconsistentConstraintsError: when |M z_p − b| > rtol·max(1, |b|) for a column: no z satisfies the
+        constraints.
     """
     z_p, *_ = np.linalg.lstsq(M, b, rcond=None)
-    mismatch = float(np.linalg.norm(M @ z_p - b))
-    if mismatch > rtol * max(1.0, float(np.linalg.norm(b))):
-        raise InconsistentConstraintsError(f"the constraints leave a residual of {mismatch:.3g}: no exact solution")
+    mismatch = np.linalg.norm(np.reshape(M @ z_p - b, (len(b), -1)), axis=0)
+    allowed = rtol * np.maximum(1.0, np.linalg.norm(np.reshape(b, (len(b), -1)), axis=0))
+    if np.any(mismatch > allowed):
+        raise InconsistentConstraintsError(f"the constraints leave a residual of {mismatch.max():.3g}: no exact "
+                                           "solution")
     N = scipy.linalg.null_space(M)
     if N.shape[1] == 0:
         return z_p
-    w, *_ = np.linalg.lstsq(G @ N, g - G @ z_p, rcond=None)
+    w, *_ = np.linalg.lstsq(G @ N, (g if b.ndim == 1 else g[:, None]) - G @ z_p, rcond=None)
     return z_p + N @ w

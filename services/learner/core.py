@@ -261,10 +261,11 @@ class LeastSquares:
         return self.Vt.T @ ((self.U.T @ rhs) / scale) / norms
 
 
-# X_j built and solved together (constraints in one einsum, solves sharing their products). At n = 24, q = 16 (194
-# X_j, each E_j 328×972) the learning step's peak was 2,138 MB with every X_j's factors kept, 513 MB with chunks of
-# 32, 376 MB with 16, 288 MB with 8 (14.8, 14.5 and 15.9 s); the built-ins have 26 at most
-FACTOR_CHUNK = 16
+# X_j handled together (constraints in one einsum, solves sharing their products, value changes in one product),
+# and no more, so that what they hold at once stays bounded. At n = 24, q = 16 (194 X_j, each E_j 328×972) the
+# learning step's peak was 2,138 MB with every X_j's factors kept, 513 MB with batches of 32, 376 MB with 16, 288 MB
+# with 8 (14.8, 14.5 and 15.9 s); the built-ins have 26 at most
+BATCH = 16
 CACHE_BYTES = 64e6  # the per-X_j factors JointLeastSquares keeps: all of them for the built-ins (paper: ~0.5 MB)
 # float64 LAPACK, called as scipy.linalg's solve_triangular, lu_solve, lu_factor and qr call it, without their wrappers
 _TRTRS, _GETRS, _GETRF, _GEQRF = scipy.linalg.lapack.get_lapack_funcs(("trtrs", "getrs", "getrf", "geqrf"),
@@ -340,16 +341,23 @@ class JointLeastSquares:
         return self._ok[Xj.tobytes()]
 
     def factor(self, Xs: list[Array]) -> None:
-        """Build E_j and the LU factors of I + E_jA for every X_j not yet seen, FACTOR_CHUNK of their constraints at
-        once (a matrix product per X_j was most of their cost), and say of each whether it joins."""
+        """Say of every X_j not yet seen whether it joins: its factors built BATCH at a time, kept while they fit."""
         if self.A is None:
             return
         todo = [X for X in {X.tobytes(): X for X in Xs}.values() if X.tobytes() not in self._ok]
-        for at in range(0, len(todo), FACTOR_CHUNK):
-            chunk = todo[at:at + FACTOR_CHUNK]
-            for X, built in zip(chunk, self._build(chunk), strict=True):
-                self._ok[X.tobytes()] = built[2]
-                self._keep(self._lu, X, built)
+        for at in range(0, len(todo), BATCH):
+            self._factors(todo[at:at + BATCH])
+
+    def _factors(self, Xs: list[Array]) -> list[tuple[Array, Any, bool]]:
+        """(E_j, the LU factors of I + E_jA, whether they are invertible within the rank tolerance) for each of at
+        most BATCH X_j: the kept ones from the cache, the others built together (their constraints in one einsum: a
+        matrix product per X_j was most of their cost) and kept while within CACHE_BYTES."""
+        missing = list({X.tobytes(): X for X in Xs if X.tobytes() not in self._lu}.values())
+        built = dict(zip((X.tobytes() for X in missing), self._build(missing) if missing else [], strict=True))
+        for X in missing:
+            self._ok[X.tobytes()] = built[X.tobytes()][2]
+            self._keep(self._lu, X, built[X.tobytes()])
+        return [self._lu.get(X.tobytes()) or built[X.tobytes()] for X in Xs]
 
     def _build(self, Xs: list[Array]) -> list[tuple[Array, Any, bool]]:
         Es = self.constraints(Xs)
@@ -369,11 +377,6 @@ class JointLeastSquares:
         if self._cached_bytes + size <= CACHE_BYTES:
             cache[X.tobytes()] = value
             self._cached_bytes += size
-
-    def _factored(self, Xj: Array) -> tuple[Array, Any, bool]:
-        """E_j, the LU factors of I + E_jA, and whether they are invertible within the rank tolerance."""
-        self.factor([Xj])
-        return self._lu.get(Xj.tobytes()) or self._build([Xj])[0]
 
     def _ranged(self, Xj: Array, factored: tuple[Array, Any, bool]) -> tuple[Array, Array, Array]:
         """The range-space method's C (the constraint on the scaled a), Y = Rf⁻ᵀCᵀ and Ry (YᵀY = RyᵀRy)."""
@@ -416,12 +419,11 @@ class JointLeastSquares:
         """Θ_j⁺ rhs_j for every pair (X_j, rhs_j) at once: what the X_j share (Qᵀ, Rf, Θ_0) is applied to all their
         columns together, what each has of its own (E_j, C_j) to its own. On the paper's window the 26 solves of
         the disturbance blocks took 10.8 ms one by one, 5.0 ms so (with LAPACK called directly, see _tri)."""
-        if len(Xs) > FACTOR_CHUNK:  # what a chunk's X_j hold at once stays bounded (n = 24, q = 16: 194 X_j)
-            return [y for at in range(0, len(Xs), FACTOR_CHUNK)
-                    for y in self.solve_each(Xs[at:at + FACTOR_CHUNK], rhs[at:at + FACTOR_CHUNK])]
-        self.factor(Xs)
+        if len(Xs) > BATCH:  # what a chunk's X_j hold at once stays bounded (n = 24, q = 16: 194 X_j)
+            return [y for at in range(0, len(Xs), BATCH)
+                    for y in self.solve_each(Xs[at:at + BATCH], rhs[at:at + BATCH])]
         bs = [r[:, None] if r.ndim == 1 else r for r in rhs]
-        parts = [(f, self._ranged(X, f)) for X in Xs for f in [self._factored(X)]]
+        parts = [(f, self._ranged(X, f)) for X, f in zip(Xs, self._factors(Xs), strict=True)]
         ys = self._constrained_each(bs, parts)
         # one step of iterative refinement: the range-space method loses accuracy with Θ's conditioning
         # (measured on the paper's window: L 6.9e-9 from the optimum after PI, 9.8e-10 by an SVD of each Θ_j)
@@ -689,11 +691,11 @@ def disturbance_uncertainty(v_at: Array, factor: Array, basis: list[Array], S: l
     D + ΔD with ΔD v_s = F_s z (fitted over the samples): every W_j = (D − S(X_j))ᵀP moves by ΔDᵀP, D̂ by ΔD, and
     the learned S(X_j) and B̂ not at all. Problem 1 is linear in D̂, so each column of the factor moves L by
     L(D̂ + ΔD_c) − L, and these add in quadrature."""
-    total = 0.0
-    for c in range(factor.shape[2]):
-        dD_T, *_ = np.linalg.lstsq(v_at, factor[:, :, c], rcond=None)  # ΔD v_s = F_s[:, c], for D's error
-        X, U = regulator_equations_from_data(basis, S, B_hat, D_hat + dD_T.T, Qbar, Rbar)
-        total += float(np.sum((U + K @ X - L) ** 2))
+    S_, n, c = factor.shape
+    dD_T, *_ = np.linalg.lstsq(v_at, factor.reshape(S_, n * c), rcond=None)  # ΔD v_s = F_s[:, c], every c at once
+    moved = regulator_equations_each(basis, S, B_hat, [D_hat + d.T for d in dD_T.reshape(-1, n, c).transpose(2, 0, 1)],
+                                     Qbar, Rbar)
+    total = sum(float(np.sum((U + K @ X - L) ** 2)) for X, U in moved)
     return math.sqrt(total) / float(np.linalg.norm(L))
 
 
@@ -733,8 +735,8 @@ def value_changes(ints: IntervalIntegrals, basis: list[Array], P: Array) -> list
         return ((xb @ P) * xb).sum(axis=2)
 
     out: list[Array] = []
-    for at in range(0, len(basis), FACTOR_CHUNK):  # J·ρ·n at once stays bounded
-        X = np.stack(basis[at:at + FACTOR_CHUNK])
+    for at in range(0, len(basis), BATCH):  # J·ρ·n at once stays bounded
+        X = np.stack(basis[at:at + BATCH])
         out.extend(ints.whiten((quadratic(ints.z_end, X) - quadratic(ints.z_start, X)).T).T)
     return out
 
@@ -767,6 +769,15 @@ def regulator_equations_from_data(basis: list[Array], S: list[Array], B_hat: Arr
     S is linear, so S(X) = S(X_1) + Σ α_j S(X_j); the unknowns are α (h) and vec U (mq), and the cost
     Tr(XᵀQ̄X + UᵀR̄U) is a least-squares objective in them.
     """
+    return regulator_equations_each(basis, S, B_hat, [D_hat], Qbar, Rbar)[0]
+
+
+def regulator_equations_each(basis: list[Array], S: list[Array], B_hat: Array, D_hats: list[Array],
+                             Qbar: Array, Rbar: Array) -> list[tuple[Array, Array]]:
+    """:func:`regulator_equations_from_data` for each D̂ of ``D_hats``: only the constraint's right-hand side
+    differs, so they share one solve (the disturbance's uncertainty asks for one per column of its factor: 27 on
+    the paper's window, under cProfile 49 ms of a flight's 108 ms learning step when each was solved alone, 3 ms
+    together)."""
     X1, kernel = basis[1], basis[2:]
     n, q = X1.shape
     m = B_hat.shape[1]
@@ -774,7 +785,7 @@ def regulator_equations_from_data(basis: list[Array], S: list[Array], B_hat: Arr
     NX = np.column_stack([vec(Xj) for Xj in kernel]) if kernel else np.zeros((n * q, 0))
     NS = np.column_stack([vec(Sj) for Sj in S[2:]]) if kernel else np.zeros((n * q, 0))
     M = np.hstack([NS, -np.kron(Iq, B_hat)])
-    b = vec(D_hat - S[1])
+    b = np.column_stack([vec(D_hat - S[1]) for D_hat in D_hats])
     sqQ = np.kron(Iq, psd_sqrt(Qbar))
     sqR = np.kron(Iq, psd_sqrt(Rbar))
     G = scipy.linalg.block_diag(sqQ @ NX, sqR)
@@ -785,9 +796,7 @@ def regulator_equations_from_data(basis: list[Array], S: list[Array], B_hat: Arr
         raise LearningError(f"Problem 1 has no solution on the learned S(X_j) ({exc}): the data do not fit "
                             "a regulator solution; check the exosystem model and the exploration") from exc
     h = NX.shape[1]
-    X = X1 + unvec(NX @ z[:h], n, q)
-    U = unvec(z[h:], m, q)
-    return X, U
+    return [(X1 + unvec(NX @ zc[:h], n, q), unvec(zc[h:], m, q)) for zc in z.T]
 
 
 def policy_iteration_from_data(dm: DataMatrices, K0: Array, Q: Array, R: Array, *, threshold: float,
