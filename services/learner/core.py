@@ -442,8 +442,8 @@ class JointLeastSquares:
     @staticmethod
     def _tri(R: Array, b: Array, trans: str = "N") -> Array:
         """R⁻¹b (Rᵀ⁻¹b with trans "T"), R upper triangular: LAPACK's trtrs, as scipy's solve_triangular calls it,
-        without the wrapper, whose checks cost more than these solves (3,200 of them in a learning step: 5.6 ms
-        of a 10 ms solve_each on the paper's window)."""
+        without the wrapper, whose checks cost more than these solves (160 calls in one solve_each of the paper's 26
+        disturbance blocks took 5.6 of its 10 ms under cProfile)."""
         x, info = _TRTRS(R, b, lower=0, trans=1 if trans == "T" else 0)
         if info != 0:
             raise np.linalg.LinAlgError(f"singular triangular factor (LAPACK trtrs info {info})")
