@@ -89,13 +89,13 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
 
 @pytest.mark.realtime
 def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_path):
-    """17 s of the real-time scenario (its stall is at 12 s; the whole scenario flies 130 s of wall time)."""
-    r = run_mission(load_scenario("fault-clock-stall"), duration_s=17.0, runs_dir=tmp_path)
+    """8 s of the real-time scenario (its stall is at 3 s; the whole scenario flies 121 s of wall time)."""
+    r = run_mission(load_scenario("fault-clock-stall"), duration_s=8.0, runs_dir=tmp_path)
     assert not _failed(r), _failed(r)
-    assert [e for e in r["events"] if "clock stalled" in e] == ["[plant] clock stalled at t = 12.00 s for 2 s (fault)"]
+    assert [e for e in r["events"] if "clock stalled" in e] == ["[plant] clock stalled at t = 3.00 s for 2 s (fault)"]
     record = np.load(Path(r["run_dir"]) / "record.npz")
-    assert len(record["t"]) == 1700  # no step skipped
-    assert 17.0 + 2.0 <= r["wall_s"] - r["startup_s"] < 17.0 + 2.0 + 3.0  # the stall, no more: no catch-up burst
+    assert len(record["t"]) == 800  # no step skipped
+    assert 8.0 + 2.0 <= r["wall_s"] - r["startup_s"] < 8.0 + 2.0 + 3.0  # the stall, no more: no catch-up burst
     assert not [pid for pid in r["pids"].values() if alive(pid)]
 
 
@@ -103,7 +103,7 @@ def test_a_real_time_clock_stall_goes_safe_hands_back_and_restarts_nothing(tmp_p
 def test_negative_a_controller_that_tolerates_long_silences_does_not_go_safe_on_a_stall(tmp_path):
     """stale_s = 10 s: a 2 s stall of the real-time clock passes unnoticed, and the expectation says so."""
     s = _variant(tmp_path, "fault-clock-stall", "[controller]\nstale_s = 10.0\n")
-    r = run_mission(s, duration_s=13.0, runs_dir=tmp_path)
+    r = run_mission(s, duration_s=4.0, runs_dir=tmp_path)  # to 1 s past the stall; SAFE is looked for 0.1 s past it
     assert _failed(r)["SAFE from the first step after the stall"] == "never SAFE after the fault's start"
 
 
@@ -168,7 +168,7 @@ def test_negative_a_delay_beyond_the_period_misses_deadlines_in_real_time(tmp_pa
                  '[[faults]]\nkind = "message_delay"\nkey = "estimate"\ndelay_s = 0.03\njitter_s = 0.0\nat = 3.0\n'
                  'duration = 2.0\n'
                  '[[expect]]\nname = "every deadline met"\nkind = "deadlines_met"\n')
-    r = run_mission(s, duration_s=8.0, runs_dir=tmp_path)
+    r = run_mission(s, duration_s=6.0, runs_dir=tmp_path)
     misses = int(_failed(r)["every deadline met"].split()[0])
     assert 150 <= misses <= 210, misses  # the 200 steps of the delay (3 at each edge)
     record = np.load(Path(r["run_dir"]) / "record.npz")

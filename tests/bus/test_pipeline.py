@@ -170,10 +170,11 @@ def test_service_with_a_bad_configuration_exits_2_in_one_line(tmp_path):
 @pytest.mark.realtime
 def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_path):
     """Real time (HIL mode): the estimator hangs (SIGSTOP); the controller goes SAFE on the stale estimate,
-    commands zero thrust, and hands back once estimates flow again (SIGCONT)."""
+    commands zero thrust, and hands back once estimates flow again (SIGCONT). The flight ends once it has."""
     s = load_scenario("docking")
     port = free_port()
-    thread, result = fly(s, duration_s=12.0, realtime=True, runs_dir=tmp_path, hub_port=port)
+    stop = threading.Event()
+    thread, result = fly(s, duration_s=60.0, realtime=True, runs_dir=tmp_path, hub_port=port, stop=stop)
     events: list[Event] = []
     modes: list[int] = []  # every command carries the mode it was flown in: a stream no test can miss
     with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
@@ -189,6 +190,7 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
             os.kill(estimator, signal.SIGCONT)
         wait_until(lambda: Mode.EXPLORE in modes[modes.index(Mode.SAFE):], 10, "recovery to EXPLORE")
         wait_until(lambda: any("-> SAFE" in e.text for e in events), 10, "the SAFE event")
+    stop.set()
     thread.join(timeout=60)
     assert not thread.is_alive()
     safe = next(e.text for e in events if "-> SAFE" in e.text)
