@@ -1,5 +1,7 @@
 # Two commands: `make run` and `make test`. Both create .venv from Python >= 3.11 and install the project: with uv
-# (from PyPI), which installed it here in 10-12 s where pip took 44 s, a fresh clone's CI included.
+# (from PyPI), which installed it here in 18.5 s where pip took 44 s. --compile-bytecode as pip does: this machine
+# sets PYTHONDONTWRITEBYTECODE, so without it every process compiled numpy, scipy and zenoh's wrappers afresh (a
+# fresh clone's make test took 783 s instead of ~690).
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
@@ -14,7 +16,7 @@ $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "adpdock needs Python >= 3.11; set PYTHON=/path/to/python3.11")'
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet uv
-	$(BIN)/uv pip install --quiet --python $(BIN)/python -e '.[test]'
+	$(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e '.[test]'
 	@touch $@
 
 run: $(STAMP)
