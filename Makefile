@@ -19,7 +19,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e '.[test]'
 	@touch $@
 
+# The project's own bytecode, compiled before a run for the same reason (0.1 s of CPU a process importing the
+# launcher and three services' nodes, here; a stale file is compiled again, a fresh one is kept)
+COMPILE := $(BIN)/python -m compileall -q numerics bus_schema sim_bridge services deploy tests
+
 run: $(STAMP)
+	@$(COMPILE) > /dev/null
 	$(BIN)/adpdock run docking
 
 # Two workers for everything that runs in lockstep or in one process (its timing is simulated), test by test; the
@@ -28,6 +33,7 @@ run: $(STAMP)
 # misses where a 2 s delay makes 200 (the test allows 210).
 test: $(STAMP)
 	$(BIN)/ruff check .
+	@$(COMPILE) > /dev/null
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not realtime" --durations=15
 	$(BIN)/python -m pytest -q -m realtime --durations=5
 
