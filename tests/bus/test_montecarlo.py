@@ -113,20 +113,11 @@ def test_the_campaign_folder_keeps_every_run_as_a_table(campaign):
     assert (folder / "dispersion.png").stat().st_size > 10_000
 
 
-def test_a_campaign_on_a_dask_scheduler_and_two_workers_flies_the_same_runs(campaign, cluster, tmp_path):
-    report, _ = campaign
-    address, _client = cluster
-    proc = run_cli("montecarlo", "docking", "--runs", "3", "--seed", "5", "--cluster", address, "--json",
-                   "--runs-dir", str(tmp_path))
-    assert proc.returncode == 0, proc.stderr
-    on_cluster = json.loads(proc.stdout)
-    assert on_cluster["engine"] == {"cluster": address, "workers": 2}
-    assert [numbers(r) for r in on_cluster["runs"]] == [numbers(r) for r in report["runs"]]
-
-
-def test_a_worker_killed_mid_campaign_loses_no_run_and_is_counted(campaign, cluster, tmp_path):
-    """Four runs over the two workers; once the first is in, both workers are busy: one is SIGKILLed. Its nanny
-    starts it again, Dask sends its run elsewhere, and every run is reported once."""
+def test_a_campaign_on_a_dask_scheduler_flies_the_same_runs_and_a_worker_killed_mid_way_loses_none(campaign, cluster,
+                                                                                                 tmp_path):
+    """Four runs over a user's scheduler and two workers; once the first is in, both workers are busy: one is
+    SIGKILLed. Its nanny starts it again, Dask sends its run elsewhere, every run is reported once, and the runs are
+    the embedded cluster's, number for number."""
     address, client = cluster
     with cli_background("montecarlo", "docking", "--runs", "4", "--seed", "5", "--cluster", address, "--json",
                         "--runs-dir", str(tmp_path)) as cli:
@@ -136,12 +127,13 @@ def test_a_worker_killed_mid_campaign_loses_no_run_and_is_counted(campaign, clus
         out, err = cli.communicate(timeout=180)
     assert cli.returncode == 0, err
     report = json.loads(out)
+    assert report["engine"] == {"cluster": address, "workers": 2}
     recorded = [json.loads(line)["index"] for line in runs_file.read_text().splitlines()]
     assert sorted(recorded) == [0, 1, 2, 3]  # each once
     assert report["workers_lost"] == 1 and len(report["rescheduled"]) >= 1, report["rescheduled"]
     assert report["success_rate"] == 1.0
     first = campaign[0]["runs"]
-    assert [numbers(r) for r in report["runs"][:3]] == [numbers(r) for r in first]  # a rescheduled run: same numbers
+    assert [numbers(r) for r in report["runs"][:3]] == [numbers(r) for r in first]  # wherever each flew
     lost = [json.loads(line) for line in (Path(report["folder"]) / "lost.jsonl").read_text().splitlines()]
     assert len(lost) == 1 and lost[0]["runs"] == report["rescheduled"]
 
