@@ -177,20 +177,22 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
     thread, result = fly(s, duration_s=60.0, realtime=True, runs_dir=tmp_path, hub_port=port, stop=stop)
     events: list[Event] = []
     modes: list[int] = []  # every command carries the mode it was flown in: a stream no test can miss
-    with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
-        tester.subscribe("events", Event, events.append)
-        tester.subscribe("cmd/thrust", ThrustCommand, lambda c: modes.append(c.mode))
-        wait_until(lambda: Mode.EXPLORE in modes, 60, "exploration to begin")
-        estimator = next(pid for pid in children_of(os.getpid())
-                         if b"services.estimator" in cmdline(pid))
-        os.kill(estimator, signal.SIGSTOP)
-        try:
-            wait_until(lambda: Mode.SAFE in modes, 10, "SAFE on the stale estimate")
-        finally:
-            os.kill(estimator, signal.SIGCONT)
-        wait_until(lambda: Mode.EXPLORE in modes[modes.index(Mode.SAFE):], 10, "recovery to EXPLORE")
-        wait_until(lambda: any("-> SAFE" in e.text for e in events), 10, "the SAFE event")
-    stop.set()
+    try:
+        with Node("tester", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as tester:
+            tester.subscribe("events", Event, events.append)
+            tester.subscribe("cmd/thrust", ThrustCommand, lambda c: modes.append(c.mode))
+            wait_until(lambda: Mode.EXPLORE in modes, 60, "exploration to begin")
+            estimator = next(pid for pid in children_of(os.getpid())
+                             if b"services.estimator" in cmdline(pid))
+            os.kill(estimator, signal.SIGSTOP)
+            try:
+                wait_until(lambda: Mode.SAFE in modes, 10, "SAFE on the stale estimate")
+            finally:
+                os.kill(estimator, signal.SIGCONT)
+            wait_until(lambda: Mode.EXPLORE in modes[modes.index(Mode.SAFE):], 10, "recovery to EXPLORE")
+            wait_until(lambda: any("-> SAFE" in e.text for e in events), 10, "the SAFE event")
+    finally:
+        stop.set()  # seen or not, the flight ends here
     thread.join(timeout=60)
     assert not thread.is_alive()
     safe = next(e.text for e in events if "-> SAFE" in e.text)
