@@ -117,7 +117,7 @@ class TwoBodyPlant:
     def step(self, u: Array) -> None:
         """Hold ``u`` (Hill frame) over [t_k, t_{k+1}) and advance to step k+1."""
         u = np.asarray(u, dtype=float)
-        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
+        if u.shape != (self.m,) or not np.isfinite(u).all():
             raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
         # Within one step the disturbance is D v0 + t D E v0 (the exosystem's ω·dt is ~1e-3, its square negligible)
         D = self.model.D[3:]

@@ -324,10 +324,11 @@ class ModeMachine:
             return "no exostate"
         if t - estimate_t > self.limits.stale_s:
             return f"no measurement for {t - estimate_t:.3g} s (limit {self.limits.stale_s:g} s)"
-        sigma = float(np.sqrt(np.max(np.diag(P)[:3])))
+        variances = P.diagonal()  # ndarray methods, not np.max(np.diag(…)): this runs every command step
+        sigma = float(np.sqrt(variances[:3].max()))
         if not np.isfinite(sigma) or sigma > self.limits.max_position_sigma:
             return f"position σ {sigma:.3g} exceeds {self.limits.max_position_sigma:g}"
-        speed_sigma = float(np.sqrt(np.max(np.diag(P)[3:6])))
+        speed_sigma = float(np.sqrt(variances[3:6].max()))
         if self.limits.max_velocity_sigma > 0 and not speed_sigma <= self.limits.max_velocity_sigma:
             return f"velocity σ {speed_sigma:.3g} exceeds {self.limits.max_velocity_sigma:g}"
         return None
@@ -578,11 +579,11 @@ class Controller:
         self._drop_through(k)
         if est.measured:
             self.measured_t = est.t
-        P = np.array(est.P).reshape(6, 6)
         self.first_k = k if self.first_k is None else self.first_k
         if self.verdicts and k % self.timing.hold == 0:
             self._heed_verdicts(k, est.t, out)
-        if k % self.timing.hold == 0:
+        if k % self.timing.hold == 0:  # a new command; between them the held one is sent again
+            P = np.array(est.P).reshape(6, 6)
             result = self.machine.step(est.t, np.array(est.x), P, self.measured_t, np.array(exo.v))
             self.command = result.u
             self._report(result.events, k, est.t, out)
@@ -590,7 +591,7 @@ class Controller:
         if k % self.timing.telemetry_every == 0:
             g = self.machine.gains
             out.messages.append(("telemetry", ControllerTelemetry(
-                k=k, t=est.t, x=est.x, sigma=np.sqrt(np.diag(P)).tolist(), v=exo.v, u=self.command.tolist(),
+                k=k, t=est.t, x=est.x, sigma=np.sqrt(est.variances()).tolist(), v=exo.v, u=self.command.tolist(),
                 mode=int(self.machine.mode), gains_version=0 if g is None else g.version,
                 interventions=self.machine.interventions, aborts=self.machine.aborts)))
 

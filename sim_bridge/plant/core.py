@@ -50,7 +50,7 @@ class Plant:
     def step(self, u: Array) -> None:
         """Hold ``u`` over [t_k, t_{k+1}) and advance to step k+1."""
         u = np.asarray(u, dtype=float)
-        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
+        if u.shape != (self.m,) or not np.isfinite(u).all():  # the method: np.all's wrapper cost more than the step
             raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
         self.z = self.Phi @ self.z + self.Gamma @ u
         self.k += 1
