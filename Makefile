@@ -1,7 +1,9 @@
 # Two commands: `make run` and `make test`. Both create .venv from Python >= 3.11 and install the project: with uv
 # (from PyPI), which installed it here in 18.5 s where pip took 44 s. --compile-bytecode as pip does: this machine
 # sets PYTHONDONTWRITEBYTECODE, so without it every process compiled numpy, scipy and zenoh's wrappers afresh (a
-# fresh clone's make test took 783 s instead of ~690).
+# fresh clone's make test took 783 s instead of ~690). --system-certs: the machine's certificate store, as pip's own
+# configuration gives it; with uv's bundled roots alone and SSL_CERT_FILE unset, PyPI failed here ("invalid peer
+# certificate: UnknownIssuer").
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
@@ -15,8 +17,8 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "adpdock needs Python >= 3.11; set PYTHON=/path/to/python3.11")'
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet uv
-	$(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e '.[test]'
+	$(BIN)/python -m pip install --quiet 'uv>=0.13'
+	$(BIN)/uv pip install --quiet --system-certs --compile-bytecode --python $(BIN)/python -e '.[test]'
 	@touch $@
 
 # The project's own bytecode, compiled before a run for the same reason (0.1 s of CPU a process importing the
