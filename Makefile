@@ -17,8 +17,9 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "adpdock needs Python >= 3.11; set PYTHON=/path/to/python3.11")'
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet 'uv>=0.13'
-	$(BIN)/uv pip install --quiet --system-certs --compile-bytecode --python $(BIN)/python -e '.[test]'
+	$(BIN)/python -m pip install --quiet 'uv>=0.13' \
+		&& $(BIN)/uv pip install --quiet --system-certs --compile-bytecode --python $(BIN)/python -e '.[test]' \
+		|| $(BIN)/python -m pip install --quiet -e '.[test]'  # uv's error stays on screen; pip is slower, not worse
 	@touch $@
 
 # The project's own bytecode, compiled before a run for the same reason (0.1 s of CPU a process importing the
