@@ -352,12 +352,13 @@ class JointLeastSquares:
         """(E_j, the LU factors of I + E_jA, whether they are invertible within the rank tolerance) for each of at
         most BATCH X_j: the kept ones from the cache, the others built together (their constraints in one einsum: a
         matrix product per X_j was most of their cost) and kept while within CACHE_BYTES."""
-        missing = list({X.tobytes(): X for X in Xs if X.tobytes() not in self._lu}.values())
-        built = dict(zip((X.tobytes() for X in missing), self._build(missing) if missing else [], strict=True))
-        for X in missing:
-            self._ok[X.tobytes()] = built[X.tobytes()][2]
-            self._keep(self._lu, X, built[X.tobytes()])
-        return [self._lu.get(X.tobytes()) or built[X.tobytes()] for X in Xs]
+        keys = [X.tobytes() for X in Xs]
+        missing = {key: X for key, X in zip(keys, Xs, strict=True) if key not in self._lu}
+        built = dict(zip(missing, self._build(list(missing.values())), strict=True)) if missing else {}
+        for key, X in missing.items():
+            self._ok[key] = built[key][2]
+            self._keep(self._lu, X, built[key])
+        return [self._lu.get(key) or built[key] for key in keys]
 
     def _build(self, Xs: list[Array]) -> list[tuple[Array, Any, bool]]:
         Es = self.constraints(Xs)
@@ -419,7 +420,7 @@ class JointLeastSquares:
         """Θ_j⁺ rhs_j for every pair (X_j, rhs_j) at once: what the X_j share (Qᵀ, Rf, Θ_0) is applied to all their
         columns together, what each has of its own (E_j, C_j) to its own. On the paper's window the 26 solves of
         the disturbance blocks took 10.8 ms one by one, 5.0 ms so (with LAPACK called directly, see _tri)."""
-        if len(Xs) > BATCH:  # what a chunk's X_j hold at once stays bounded (n = 24, q = 16: 194 X_j)
+        if len(Xs) > BATCH:  # what a batch's X_j hold at once stays bounded (n = 24, q = 16: 194 X_j)
             return [y for at in range(0, len(Xs), BATCH)
                     for y in self.solve_each(Xs[at:at + BATCH], rhs[at:at + BATCH])]
         bs = [r[:, None] if r.ndim == 1 else r for r in rhs]
@@ -691,8 +692,8 @@ def disturbance_uncertainty(v_at: Array, factor: Array, basis: list[Array], S: l
     D + ΔD with ΔD v_s = F_s z (fitted over the samples): every W_j = (D − S(X_j))ᵀP moves by ΔDᵀP, D̂ by ΔD, and
     the learned S(X_j) and B̂ not at all. Problem 1 is linear in D̂, so each column of the factor moves L by
     L(D̂ + ΔD_c) − L, and these add in quadrature."""
-    S_, n, c = factor.shape
-    dD_T, *_ = np.linalg.lstsq(v_at, factor.reshape(S_, n * c), rcond=None)  # ΔD v_s = F_s[:, c], every c at once
+    samples, n, c = factor.shape
+    dD_T, *_ = np.linalg.lstsq(v_at, factor.reshape(samples, n * c), rcond=None)  # ΔD v_s = F_s[:, c], every c
     moved = regulator_equations_each(basis, S, B_hat, [D_hat + d.T for d in dD_T.reshape(-1, n, c).transpose(2, 0, 1)],
                                      Qbar, Rbar)
     total = sum(float(np.sum((U + K @ X - L) ** 2)) for X, U in moved)
