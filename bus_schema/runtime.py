@@ -199,6 +199,8 @@ class Node:
         # Callbacks need the GIL while the main loop computes; a short switch interval keeps them prompt.
         sys.setswitchinterval(0.0005)
         self.session = bus.open()
+        self._beat_key = zenoh.KeyExpr(self.key(f"heartbeat/{service}"))
+        self._beat_seq = 0
         self._beat = threading.Thread(target=self._heartbeat, name=f"{service}-heartbeat", daemon=True)
         self._beat.start()
         if not quiet and threading.current_thread() is threading.main_thread():
@@ -212,6 +214,10 @@ class Node:
     def ready(self) -> None:
         """Declare the liveliness token: call once every subscription is in place, so that a live token
         means the service hears its inputs (declarations travel in order on a session's links)."""
+        # A first beat before the token: whoever sees the service live has heard it beat, so a process that hangs
+        # at once is judged by its silence too (the watchers judge only services they have heard; measured: a
+        # learner stopped 0.07 s into its flight, before its first periodic beat, was never found hung)
+        self._send_beat()
         self._token = self.session.liveliness().declare_token(self.key(f"alive/{self.service}"))
         self.ready_cpu_s = time.process_time()  # start-up (imports, session) apart from the flight's own CPU
 
@@ -437,13 +443,16 @@ class Node:
             return sum(self.counters.invalid.values())
 
     def _heartbeat(self) -> None:
-        where = zenoh.KeyExpr(self.key(f"heartbeat/{self.service}"))
-        seq = 0
         while not self.stop.wait(HEARTBEAT_PERIOD_S):
-            beat = Heartbeat(k=self.last_k, uptime_s=time.monotonic() - self._started, service=self.service, seq=seq,
-                             pid=os.getpid(), invalid=self.invalid_total())
-            self.session.put(where, encode(beat))
-            seq += 1
+            self._send_beat()
+
+    def _send_beat(self) -> None:
+        invalid = self.invalid_total()
+        with self._lock:
+            seq, self._beat_seq = self._beat_seq, self._beat_seq + 1
+        beat = Heartbeat(k=self.last_k, uptime_s=time.monotonic() - self._started, service=self.service, seq=seq,
+                         pid=os.getpid(), invalid=invalid)
+        self.session.put(self._beat_key, encode(beat))
 
     def counts(self) -> dict[str, dict[str, int]]:
         with self._lock:
