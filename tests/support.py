@@ -28,16 +28,23 @@ def alive(pid: int) -> bool:
     return stat.exists() and stat.read_text().split()[2] != "Z"
 
 
-def children_of(pid: int) -> list[int]:
-    kids = []
+def descendants_of(pid: int) -> list[int]:
+    """Every live process below ``pid``: its children, and theirs (a run's services are the children of its fork
+    server, deploy/run/forked.py)."""
+    parents = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            fields = stat.read_text().split()
-        except OSError:
+            fields = stat.read_text().rsplit(")", 1)[1].split()  # after the name, which may hold spaces
+        except (OSError, IndexError):
             continue
-        if int(fields[3]) == pid and fields[2] != "Z":
-            kids.append(int(fields[0]))
-    return kids
+        if fields[0] != "Z":
+            parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = [], [pid]
+    while frontier:
+        kids = [p for p, parent in parents.items() if parent in frontier]
+        found += kids
+        frontier = kids
+    return found
 
 
 def cmdline(pid: int) -> bytes:

@@ -106,6 +106,8 @@ def _wait_live(ground: Node, group: ProcessGroup, telemetry: Telemetry, services
     while True:
         _check_hung(group, telemetry, services)
         died = group.dead()
+        if died == {"plant": 0}:  # a short flight, flown before its liveliness reached us: not a failure
+            return
         if died:
             name, code = next(iter(died.items()))
             raise LaunchError(f"service {name} exited with code {code} during start-up "

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from deploy.run.forked import Forked, forkable, warm
 from deploy.run.process_faults import ProcessFault
 
 if TYPE_CHECKING:
@@ -39,12 +40,13 @@ class ProcessGroup:
 
     def __init__(self, env: dict[str, str]) -> None:
         self.env = env
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, subprocess.Popen | Forked] = {}
         self.logs: dict[str, Path] = {}
         self.argv: dict[str, list[str]] = {}
         self.stop_s: dict[str, float] = {}  # by stop(): seconds from SIGTERM to exit
         self.killed: list[str] = []  # by stop(): those that did not end within its grace
         self.hosted: dict[str, str] = {}  # service -> the process hosting it (compose)
+        warm(env)  # the fork server imports while the launcher opens its session and the router starts
 
     def start(self, name: str, argv: list[str], log_path: Path) -> None:
         self.logs[name], self.argv[name] = log_path, argv
@@ -68,9 +70,15 @@ class ProcessGroup:
         return self._spawn(name, "ab")
 
     def _spawn(self, name: str, log_mode: str) -> int:
-        with open(self.logs[name], log_mode) as log:
-            self.procs[name] = subprocess.Popen(self.argv[name], stdout=log, stderr=subprocess.STDOUT,
-                                                stdin=subprocess.DEVNULL, env=self.env)
+        """Forked from the server that has the flight software imported where it can be (deploy/run/forked.py),
+        exec'd otherwise."""
+        argv = self.argv[name]
+        if forkable(argv):
+            self.procs[name] = Forked(argv, self.logs[name], log_mode, self.env)
+        else:
+            with open(self.logs[name], log_mode) as log:
+                self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
+                                                    stdin=subprocess.DEVNULL, env=self.env)
         return self.procs[name].pid
 
     def kill(self, name: str) -> None:
@@ -162,7 +170,7 @@ class ProcessFaultInjector:
 
     def __init__(self, faults: list[ProcessFault], group: ProcessGroup, telemetry: Telemetry) -> None:
         self.waiting, self.group, self.telemetry = list(faults), group, telemetry
-        self.resume: list[tuple[float, subprocess.Popen]] = []  # SIGCONT due for a hung process
+        self.resume: list[tuple[float, subprocess.Popen | Forked]] = []  # SIGCONT due for a hung process
         self.fired: list[dict[str, Any]] = []
 
     def check(self) -> None:

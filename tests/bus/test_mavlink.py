@@ -101,6 +101,9 @@ class MAVProxy:
 def mavproxy(tmp_path):
     port = free_udp_port()
     gcs = MAVProxy(port, tmp_path)
+    # listening before the vehicle starts: a run is live within ~0.4 s, its first events sooner than MAVProxy
+    # starts (measured: the bridge's first STATUSTEXT 0.35 s before MAVProxy logged its first message)
+    gcs.wait_for(r"Waiting for heartbeat", timeout_s=60)
     yield port, gcs
     gcs.close()
 

@@ -24,7 +24,7 @@ from deploy.run.launcher import run_mission
 from deploy.run.processes import LaunchError, free_port
 from deploy.scenario import load_scenario
 from services.controller.core import Mode
-from tests.support import ROOT, alive, children_of, cmdline, fly, wait_until
+from tests.support import ROOT, alive, cmdline, descendants_of, fly, wait_until
 
 pytestmark = pytest.mark.xdist_group("docking_run")  # make test: one worker flies docking_run once
 
@@ -140,11 +140,15 @@ def test_ctrl_c_ends_every_process(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "docking", "--runs-dir", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+    def services() -> list[int]:  # below the fork server, which is the launcher's child
+        return [pid for pid in descendants_of(proc.pid) if b"deploy.run.forked" not in cmdline(pid)]
+
     try:
-        wait_until(lambda: len(children_of(proc.pid)) == 5 and any(tmp_path.glob("*/plant.log"))
+        wait_until(lambda: len(services()) == 5 and any(tmp_path.glob("*/plant.log"))
                    and "finished" not in next(tmp_path.glob("*/plant.log")).read_text()
                    and '"started"' in next(tmp_path.glob("*/plant.log")).read_text(), 60, "five services running")
-        kids = children_of(proc.pid)
+        kids = descendants_of(proc.pid)  # the server too: it ends with the launcher
+        assert len(kids) == 6
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
         assert proc.returncode == 130
@@ -182,7 +186,7 @@ def test_realtime_controller_enters_safe_when_estimates_stop_and_recovers(tmp_pa
             tester.subscribe("events", Event, events.append)
             tester.subscribe("cmd/thrust", ThrustCommand, lambda c: modes.append(c.mode))
             wait_until(lambda: Mode.EXPLORE in modes, 60, "exploration to begin")
-            estimator = next(pid for pid in children_of(os.getpid())
+            estimator = next(pid for pid in descendants_of(os.getpid())
                              if b"services.estimator" in cmdline(pid))
             os.kill(estimator, signal.SIGSTOP)
             try:
@@ -215,7 +219,7 @@ def test_a_hung_service_is_caught_by_its_heartbeat_and_replaced(tmp_path):
         wait_until(lambda: not tester.wait_for(["plant", "estimator", "controller", "learner"], 0.2), 60,
                    "every service live")
     def learners() -> list[int]:
-        return [pid for pid in children_of(os.getpid()) if b"services.learner" in cmdline(pid)]
+        return [pid for pid in descendants_of(os.getpid()) if b"services.learner" in cmdline(pid)]
 
     (learner,) = learners()
     os.kill(learner, signal.SIGSTOP)

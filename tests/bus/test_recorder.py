@@ -17,7 +17,7 @@ from deploy.run.launcher import run_mission
 from deploy.run.processes import free_port
 from deploy.scenario import load_scenario
 from services.recorder.core import read_messages, stream_of
-from tests.support import children_of, cmdline, fly, wait_until
+from tests.support import cmdline, descendants_of, fly, wait_until
 
 
 def test_a_recorded_run_holds_every_message_with_its_schema(tmp_path):
@@ -63,7 +63,7 @@ def test_a_killed_recorder_leaves_a_readable_file_missing_at_most_its_last_flush
     with Node("watch", "deputy", BusConfig(connect=(f"tcp/127.0.0.1:{port}",)), quiet=True) as watch:
         watch.subscribe("truth", Truth, truth.append)
         wait_until(lambda: truth and truth[-1].k > 2000, 120, "20 s flown")
-        recorder = next(pid for pid in children_of(os.getpid())
+        recorder = next(pid for pid in descendants_of(os.getpid())
                         if b"services.recorder" in cmdline(pid))
         os.kill(recorder, signal.SIGKILL)
         k_kill = truth[-1].k

@@ -17,7 +17,7 @@ from deploy.run.netns import Hosts, NamespaceError
 from deploy.scenario import load_scenario
 from deploy.security.keys import init
 from tests.conftest import ROOT
-from tests.support import alive, children_of, cmdline, fly, wait_until
+from tests.support import alive, cmdline, descendants_of, fly, wait_until
 
 
 def _namespaces_permitted() -> str | None:
@@ -43,7 +43,7 @@ def test_the_namespaced_run_learns_the_local_runs_gains_and_flies_its_record_bit
 
     def spread() -> bool:  # every service up, each in a network namespace of its own
         found = {}
-        for pid in children_of(os.getpid()):
+        for pid in descendants_of(os.getpid()):
             cmd = cmdline(pid).split(b"\0")
             name = next((c.decode().split(".")[-1] for c in cmd if c.startswith((b"services.", b"sim_bridge."))), None)
             if name in services:
