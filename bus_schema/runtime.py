@@ -61,6 +61,14 @@ DRAIN_CAPACITY = 8192  # samples a drained subscription holds: 2.7 s of a 100 Hz
 # The niceness of an onlooker (the MAVLink and Foxglove bridges: never in the control loop, never hosted with a
 # flight service): under load the flight services go first, and a flood on a ground link cannot delay the loop
 ONLOOKER_NICE = 10
+# A process that hosts one service hands all of Zenoh's runtimes to one worker thread (its defaults: two for rx,
+# one each for tx, net, acc and app): it handles one message at a time and pays only for the hand-offs between
+# threads. Measured here over four alternated pairs of 40 s lockstep docking flights: 2.7-3.1 s of the services'
+# CPU against 3.2-3.7 s, 2.2-2.6 s of wall against 2.5-3.5 s. Not in a process with several sessions: with it in
+# every process, 16 composed vehicles and the launcher's 16 ground sessions deadlocked at the end of a fleet run
+# (every thread waiting, the one runtime thread idle). Set by service_main; a user's own ZENOH_RUNTIME is kept.
+ONE_SERVICE_RUNTIME = ("(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app), "
+                       "app: (worker_threads: 1))")
 
 
 @dataclass(frozen=True)
@@ -567,6 +575,7 @@ def service_main(service: str, run: Callable[[Any], int], argv: list[str] | None
     parser = Parser(prog=f"python -m {service}", description=description)
     bus_arguments(parser)
     args = parser.parse_args(argv)
+    os.environ.setdefault("ZENOH_RUNTIME", ONE_SERVICE_RUNTIME)  # read as this process's first session opens
     try:
         code = run(args)
     except (ConfigError, ValueError) as exc:

@@ -23,7 +23,7 @@ import time
 
 import zenoh
 
-from bus_schema.runtime import BusConfig
+from bus_schema.runtime import ONE_SERVICE_RUNTIME, BusConfig
 from deploy import ROOT
 
 PAYLOAD = b"x" * 200
@@ -56,7 +56,7 @@ def bare_chain(steps: int = 5000, warmup: int = 500) -> float:
     from deploy.run.processes import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {"ZENOH_RUNTIME": ONE_SERVICE_RUNTIME, **os.environ, "PYTHONPATH": str(ROOT)}  # as a service's
     relays: list[subprocess.Popen] = []
     with BusConfig(listen=(endpoint,)).open() as session:
         sub = session.declare_subscriber(HOPS[-1], zenoh.handlers.FifoChannel(64))

@@ -53,7 +53,7 @@ class _Server:
                                      stdout=subprocess.PIPE, env=env)
         self.exits: dict[int, int] = {}
         self.changed = threading.Condition()
-        self._pids: list[int] = []
+        self._pids: list[int | str] = []
         self._request = threading.Lock()
         threading.Thread(target=self._read, name="forked-server", daemon=True).start()
 
@@ -69,8 +69,8 @@ class _Server:
                 with self.changed:
                     if "exit" in answer:
                         self.exits[answer["exit"]] = answer["code"]
-                    else:
-                        self._pids.append(answer["pid"])
+                    else:  # a pid, or why the server could not start the process
+                        self._pids.append(answer.get("pid", answer.get("error")))
                     self.changed.notify_all()
         with self.changed:  # the server is gone: nothing it forked can be heard of again
             self.changed.notify_all()
@@ -90,7 +90,10 @@ class _Server:
             self.proc.stdin.flush()
             if not self.changed.wait_for(lambda: self._pids or not self.alive(), timeout=30.0) or not self._pids:
                 raise OSError(f"the fork server did not start {argv[2]}")
-            return self._pids.pop(0)
+            pid = self._pids.pop(0)
+        if isinstance(pid, str):
+            raise OSError(pid)
+        return pid
 
 
 _SERVER: _Server | None = None
@@ -146,7 +149,7 @@ class Forked:
         self.send_signal(signal.SIGKILL)
 
 
-def _child(request: dict) -> None:
+def _child(request: dict, log: int) -> None:
     """In the forked child: the log as stdout and stderr, no stdin, the run's environment, the service's title
     and arguments, then ``python -m MODULE`` as the interpreter runs it. Never returns."""
     import setproctitle
@@ -155,8 +158,6 @@ def _child(request: dict) -> None:
     try:
         signal.signal(signal.SIGCHLD, signal.SIG_DFL)
         signal.signal(signal.SIGINT, signal.default_int_handler)  # the server's own ignores it
-        flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if request["mode"] == "ab" else os.O_TRUNC)
-        log = os.open(request["log"], flags, 0o644)
         null = os.open(os.devnull, os.O_RDONLY)
         for fd, target in ((null, 0), (log, 1), (log, 2)):
             os.dup2(fd, target)
@@ -227,12 +228,20 @@ def serve() -> None:
             while b"\n" in pending:
                 line, pending = pending.split(b"\n", 1)
                 request = json.loads(line)
+                # the log opened here, before the fork: it exists once the pid is answered, as an exec'd one's
+                flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if request["mode"] == "ab" else os.O_TRUNC)
+                try:
+                    log = os.open(request["log"], flags, 0o644)
+                except OSError as exc:  # the launcher raises it, as opening the log for an exec'd one would
+                    os.write(out, (json.dumps({"error": f"{request['log']}: {exc.strerror}"}) + "\n").encode())
+                    continue
                 pid = os.fork()
                 if pid == 0:
                     signal.set_wakeup_fd(-1)
                     os.close(wake_r)
                     os.close(wake_w)
-                    _child(request)
+                    _child(request, log)
+                os.close(log)
                 os.write(out, (json.dumps({"pid": pid}) + "\n").encode())
 
 

@@ -1,5 +1,6 @@
-"""A run's processes: started with subprocess, supervised (restarted after an exit or a hang, with backoff),
-hit by the scenario's process faults, and ended whatever state they are in; what each wrote as it stopped."""
+"""A run's processes: forked from the fork server (deploy/run/forked.py) or exec'd, supervised (restarted after an
+exit or a hang, with backoff), hit by the scenario's process faults, and ended whatever state they are in; what
+each wrote as it stopped."""
 
 from __future__ import annotations
 
