@@ -455,8 +455,8 @@ class Node:
             self._send_beat()
 
     def _send_beat(self) -> None:
-        invalid = self.invalid_total()
         with self._lock:
+            invalid = sum(self.counters.invalid.values())
             seq, self._beat_seq = self._beat_seq, self._beat_seq + 1
         beat = Heartbeat(k=self.last_k, uptime_s=time.monotonic() - self._started, service=self.service, seq=seq,
                          pid=os.getpid(), invalid=invalid)

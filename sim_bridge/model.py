@@ -54,6 +54,15 @@ class OutputRegulationModel:
         return self.A.shape[0], self.B.shape[1], self.C.shape[0], self.E.shape[0]
 
 
+def finite_thrust(u: Array, m: int) -> Array:
+    """``u`` as ``m`` finite floats, or ValueError saying what came: the input check of both plants (the linear one
+    and the nonlinear truth). ndarray's .all(), not np.all: the wrapper had cost more than a linear step."""
+    u = np.asarray(u, dtype=float)
+    if u.shape != (m,) or not np.isfinite(u).all():
+        raise ValueError(f"thrust must be {m} finite numbers, got {u!r}")
+    return u
+
+
 def j2_s(reference_radius: float, inclination_rad: float, j2: float, earth_radius: float) -> float:
     """Schweighart–Sedwick s = 3 J2 Re² / (8 r_ref²) · (1 + 3 cos 2i)."""
     return 3.0 * j2 * earth_radius**2 / (8.0 * reference_radius**2) * (1.0 + 3.0 * np.cos(2.0 * inclination_rad))

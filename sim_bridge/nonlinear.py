@@ -23,7 +23,7 @@ import numpy as np
 import scipy.linalg
 
 from numerics.kron import Array
-from sim_bridge.model import OutputRegulationModel
+from sim_bridge.model import OutputRegulationModel, finite_thrust
 
 # The largest orbital phase n·h of one RK4 step. RK4's local error is O((n h)^5): at 2e-3 rad that is ~3e-14 of
 # the state per step, below what the offset's own round-off allows, and energy and h_z hold to 1e-12 over a third
@@ -116,9 +116,7 @@ class TwoBodyPlant:
 
     def step(self, u: Array) -> None:
         """Hold ``u`` (Hill frame) over [t_k, t_{k+1}) and advance to step k+1."""
-        u = np.asarray(u, dtype=float)
-        if u.shape != (self.m,) or not np.isfinite(u).all():
-            raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
+        u = finite_thrust(u, self.m)
         # Within one step the disturbance is D v0 + t D E v0 (the exosystem's ω·dt is ~1e-3, its square negligible)
         D = self.model.D[3:]
         push0, push1 = (u + D @ self._v).tolist(), (D @ (self.model.E @ self._v)).tolist()

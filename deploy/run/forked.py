@@ -40,6 +40,12 @@ PRELOAD = ("sim_bridge.plant.node", "services.estimator.node", "filterpy.kalman"
            "services.abort_monitor.node", "deploy.run.compose", "deploy.run.router")
 
 
+def _lines(buffer: bytes) -> tuple[list[bytes], bytes]:
+    """The complete lines of what a pipe gave so far, and the partial line after them (both ends of the server)."""
+    *lines, rest = buffer.split(b"\n")
+    return lines, rest
+
+
 def forkable(argv: list[str]) -> bool:
     """Whether ``argv`` can be forked from the server: ``python -m MODULE …`` with this interpreter."""
     return len(argv) >= 3 and argv[0] == sys.executable and argv[1] == "-m"
@@ -62,9 +68,8 @@ class _Server:
         # for its lock, which a blocked read holds (measured: `adpdock run` hung at exit after Ctrl-C)
         fd, pending = self.proc.stdout.fileno(), b""
         while chunk := os.read(fd, 65536):
-            pending += chunk
-            while b"\n" in pending:
-                line, pending = pending.split(b"\n", 1)
+            lines, pending = _lines(pending + chunk)
+            for line in lines:
                 answer = json.loads(line)
                 with self.changed:
                     if "exit" in answer:
@@ -88,7 +93,8 @@ class _Server:
         with self._request, self.changed:
             self.proc.stdin.write(request.encode())
             self.proc.stdin.flush()
-            if not self.changed.wait_for(lambda: self._pids or not self.alive(), timeout=30.0) or not self._pids:
+            self.changed.wait_for(lambda: self._pids or not self.alive(), timeout=30.0)
+            if not self._pids:
                 raise OSError(f"the fork server did not start {argv[2]}")
             pid = self._pids.pop(0)
         if isinstance(pid, str):
@@ -171,8 +177,9 @@ def _child(request: dict, log: int) -> None:
         runpy.run_module(argv[2], run_name="__main__", alter_sys=True)
         code = 0
     except SystemExit as exc:  # sys.exit and argparse's usage errors, as the interpreter would end
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-        if exc.code is not None and not isinstance(exc.code, int):
+        if exc.code is None or isinstance(exc.code, int):
+            code = exc.code or 0
+        else:  # a message: printed, and exit 1
             sys.stderr.write(f"{exc.code}\n")
     except BaseException:
         import traceback
@@ -206,8 +213,11 @@ def serve() -> None:
     signal.signal(signal.SIGCHLD, lambda *_: None)  # a handler, so that SIGCHLD writes to the wakeup fd
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # an operator's Ctrl-C is the launcher's to act on
     requests = os.fdopen(sys.stdin.fileno(), "rb", buffering=0)
-    out = sys.stdout.fileno()
     pending = b""
+
+    def answer(what: dict) -> None:
+        os.write(sys.stdout.fileno(), (json.dumps(what) + "\n").encode())
+
     while True:
         ready, _, _ = select.select([requests, wake_r], [], [])
         if wake_r in ready:
@@ -219,21 +229,20 @@ def serve() -> None:
                     break
                 if pid == 0:
                     break
-                os.write(out, (json.dumps({"exit": pid, "code": os.waitstatus_to_exitcode(status)}) + "\n").encode())
+                answer({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
         if requests in ready:
             chunk = os.read(requests.fileno(), 65536)
             if not chunk:
                 return  # the launcher is gone
-            pending += chunk
-            while b"\n" in pending:
-                line, pending = pending.split(b"\n", 1)
+            lines, pending = _lines(pending + chunk)
+            for line in lines:
                 request = json.loads(line)
                 # the log opened here, before the fork: it exists once the pid is answered, as an exec'd one's
                 flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if request["mode"] == "ab" else os.O_TRUNC)
                 try:
                     log = os.open(request["log"], flags, 0o644)
                 except OSError as exc:  # the launcher raises it, as opening the log for an exec'd one would
-                    os.write(out, (json.dumps({"error": f"{request['log']}: {exc.strerror}"}) + "\n").encode())
+                    answer({"error": f"{request['log']}: {exc.strerror}"})
                     continue
                 pid = os.fork()
                 if pid == 0:
@@ -242,7 +251,7 @@ def serve() -> None:
                     os.close(wake_w)
                     _child(request, log)
                 os.close(log)
-                os.write(out, (json.dumps({"pid": pid}) + "\n").encode())
+                answer({"pid": pid})
 
 
 if __name__ == "__main__":

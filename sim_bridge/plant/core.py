@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from numerics.kron import Array
-from sim_bridge.model import OutputRegulationModel, zoh_discretise
+from sim_bridge.model import OutputRegulationModel, finite_thrust, zoh_discretise
 
 
 class Plant:
@@ -49,9 +49,7 @@ class Plant:
 
     def step(self, u: Array) -> None:
         """Hold ``u`` over [t_k, t_{k+1}) and advance to step k+1."""
-        u = np.asarray(u, dtype=float)
-        if u.shape != (self.m,) or not np.isfinite(u).all():  # the method: np.all's wrapper cost more than the step
-            raise ValueError(f"thrust must be {self.m} finite numbers, got {u!r}")
+        u = finite_thrust(u, self.m)
         self.z = self.Phi @ self.z + self.Gamma @ u
         self.k += 1
 
