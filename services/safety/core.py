@@ -11,17 +11,21 @@ deputy's position and velocity, the first and last three states. The constraints
   (ν₀ = 0.2 m/s, ν₁ = 4n̄ in 3-D; ν₁ = 2n̄ in their 2-D case);
 * **thrust**: |u_i| ≤ the controller's per-axis thrust limit;
 * **passive safety**: outside the corridor's range, the thrust-free drift from the state (the nominal CW
-  model) does not enter the keep-out sphere within a horizon. Judged and reported; the filter does not
-  enforce it (inside r_c, where a final approach is never passively safe, the corridor takes over).
+  model) does not enter the keep-out sphere within a horizon: were the thrusters to fail now, the deputy would
+  miss the chief. Inside r_c, where a final approach is never passively safe, the corridor takes over.
 
 **The filter** (``SafetyFilter``) changes the desired command as little as possible, min ½‖u − u_d‖², subject
 to one control barrier function constraint per active constraint and the thrust box. Keep-out and corridor have
 relative degree two in u, so they enter as exponential CBFs, ḧ + (α₁+α₂)ḣ + α₁α₂h ≥ 0 (α₁ = α₂ = α, the
 ``barrier_rate``); the speed limit has relative degree one, ḣ + αh ≥ 0. h's derivatives use the nominal CW
 drift for the mean motion the vehicle holds, as the estimator does (no J2, no unknown drag); the filter acts on
-the estimate, never the truth. Each CBF row has a slack, weighed 1e6 against the command's change: where the
-thrust box cannot keep a constraint the QP is still solved, keeps it as nearly as the thrusters allow, and the
-result says so (``unkept``).
+the estimate, never the truth. Passive safety is a first-order CBF on h = min over the horizon of the drift's
+distance minus ρ: the drift from x is Φ(τ)x, so at the closest sample τ* (unit direction n̂ from the chief)
+ḣ = n̂ᵀṙ(τ*) + n̂ᵀΦ_rv(τ*) u (the envelope theorem: the minimum moves with its own point), and the row is
+n̂ᵀΦ_rv(τ*) u ≥ −α h − n̂ᵀṙ(τ*). A command moves the closest approach through the velocity it adds, so the
+row steers the drift off the sphere long before the deputy is near it. Each CBF row has a slack, weighed 1e6
+against the command's change: where the thrust box cannot keep a constraint the QP is still solved, keeps it as
+nearly as the thrusters allow, and the result says so (``unkept``).
 
 **Why quadprog** (Goldfarb–Idnani, dense, active set): the QP has three unknowns plus one slack per CBF row,
 and its matrix changes every step. Measured here on 2,000 random problems of this shape: quadprog 26 µs p50,
@@ -45,7 +49,10 @@ from numerics.kron import Array
 CONSTRAINTS = ("keep_out", "corridor", "speed", "passive_safety")
 SLACK_WEIGHT = 1e6  # a unit of slack (in h's units) against a unit of command change: keep the constraint first
 UNKEPT = 1e-9  # slack beyond this: the thrust box could not keep the constraint this step
-PASSIVE_SAMPLES = 50  # points of the drift checked over the horizon
+# Points of the drift over the horizon, for the filter and the judge alike: 600 s in 3 s steps, where the
+# closest approach of a drift at 0.1 m/s moves 0.3 m between two (50 points, 12 s apart, moved it 1.2 m)
+PASSIVE_SAMPLES = 201
+MARGIN_CHUNK = 4096  # states judged at once: the drifts of a chunk take 19 MB
 CORRIDOR_REACH = 1.5  # inside the cone the wall's barrier acts from this multiple of r_c inward
 ABORT_PERIOD_S = 0.1  # the abort monitor judges every this long (rounded to whole command holds)
 ABORT_LAG_PERIODS = 2  # its verdict is heeded this many periods after the step judged. Lockstep waits for it: with
@@ -69,9 +76,9 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     speed_base: Annotated[float, Meta(ge=0, description="ν₀ of the speed limit ‖ṙ‖ ≤ ν₀ + ν₁‖r‖, scenario "
                                                         "length/s (0 with ν₁ 0: no limit)")] = 0.0
     speed_slope: Annotated[float, Meta(ge=0, description="ν₁ of the speed limit, 1/s")] = 0.0
-    passive_horizon_s: Annotated[float, Meta(ge=0, description="passive safety: the thrust-free drift may not "
-                                                               "enter the keep-out sphere within this long, s "
-                                                               "(0: not judged)")] = 0.0
+    passive_horizon_s: Annotated[float, Meta(ge=0, description="passive safety: outside corridor_range the "
+                                                               "thrust-free drift may not enter the keep-out "
+                                                               "sphere within this long, s (0: none)")] = 0.0
     barrier_rate: Annotated[float, Meta(gt=0, description="α of the barrier constraints, 1/s: how fast the "
                                                           "filter lets a constraint's margin close")] = 0.1
     disturbance_bound: Annotated[float, Meta(ge=0, description="an acceleration the filter and the abort monitor "
@@ -107,6 +114,11 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     @property
     def speeds(self) -> bool:
         return self.speed_base > 0 or self.speed_slope > 0
+
+    @property
+    def passives(self) -> bool:
+        """Passive safety is declared (it needs a sphere to miss)."""
+        return self.passive_horizon_s > 0 and self.keep_out_radius > 0
 
     def check(self) -> str | None:
         """Why the section cannot be flown, or None (what msgspec's bounds cannot say)."""
@@ -184,13 +196,21 @@ def margins(limits: SafetyLimits, x: Array, n: float) -> dict[str, Array]:
         out["corridor"] = np.where(dist <= limits.corridor_range, cone, np.nan)
     if limits.speeds:
         out["speed"] = limits.speed_base + limits.speed_slope * dist - np.linalg.norm(v, axis=1)
-    if limits.passive_horizon_s > 0 and limits.keep_out_radius > 0:
-        t = np.linspace(0.0, limits.passive_horizon_s, PASSIVE_SAMPLES)
-        drift = np.einsum("tij,nj->nti", cw_transition(n, t), x)[:, :, :3]  # (N, samples, 3)
-        closest = np.linalg.norm(drift, axis=2).min(axis=1) - limits.keep_out_radius
+    if limits.passives:
+        to_r = drift_positions(limits.passive_horizon_s, n).reshape(-1, 6)  # (samples·3, 6)
+        closest = np.empty(len(x))
+        for i in range(0, len(x), MARGIN_CHUNK):  # one product per chunk, not an einsum over every state
+            drift = (to_r @ x[i:i + MARGIN_CHUNK].T).reshape(PASSIVE_SAMPLES, 3, -1)
+            closest[i:i + MARGIN_CHUNK] = np.sqrt(np.einsum("sin,sin->sn", drift, drift)).min(axis=0)
         outside = dist > max(limits.corridor_range, limits.keep_out_radius)
-        out["passive_safety"] = np.where(outside, closest, np.nan)
+        out["passive_safety"] = np.where(outside, closest - limits.keep_out_radius, np.nan)
     return out
+
+
+def drift_positions(horizon_s: float, n: float) -> Array:
+    """The position rows of Φ(τ) at the passive-safety samples, (PASSIVE_SAMPLES, 3, 6): the drift's position
+    at each τ is this times the state."""
+    return cw_transition(n, np.linspace(0.0, horizon_s, PASSIVE_SAMPLES))[:, :3, :]
 
 
 def judged(limits: SafetyLimits, t: Array, x: Array, n: float) -> dict[str, dict[str, float | int | None]]:
@@ -235,6 +255,13 @@ class SafetyFilter:
         self.limits, self.n, self.hold_s = limits, n, hold_s
         self.axis: Vec = tuple(float(c) for c in limits.axis)  # type: ignore[assignment]
         self.cos = math.cos(math.radians(limits.corridor_half_angle_deg))
+        # The drift at the horizon's samples, fixed by n: Φ(τ) (samples, 6, 6); the squared distance of each sample
+        # as one product, ‖Φ_r(τ)x‖² = vec(Φ_rᵀΦ_r)·vec(xxᵀ) (samples, 36), which took a third of the time of the
+        # drift's positions and their norms; and Φ_rv as plain floats (see passive_row)
+        self.drift = cw_transition(n, np.linspace(0.0, limits.passive_horizon_s, PASSIVE_SAMPLES))
+        r = self.drift[:, :3, :]
+        self.drift_gram = np.ascontiguousarray(np.einsum("sji,sjk->sik", r, r).reshape(PASSIVE_SAMPLES, 36))
+        self.drift_rv = r[:, :, 3:].tolist()
 
     def rows(self, x: Array, thrust_limit: float) -> list[tuple[str, Vec, float]]:
         """The barrier constraints at the estimate x as rows g·u ≥ b: (constraint, g, b). Each is tightened by
@@ -278,6 +305,10 @@ class SafetyFilter:
                 g = (a[0] - cos * rhat[0], a[1] - cos * rhat[1], a[2] - cos * rhat[2])  # h'' = g·(a0 + u) − cos·curv
                 out.append(("corridor", g, -(_dot(g, a0) - cos * curv + 2 * alpha * dh + alpha**2 * h)
                             + delta * math.sqrt(_dot(g, g))))
+        if lim.passives and dist > max(lim.corridor_range, lim.keep_out_radius):
+            row = self.passive_row(np.asarray(x[:6], dtype=float), dv, alpha, delta)
+            if row is not None:
+                out.append(row)
         if lim.speeds:
             cap = max(0.0, lim.speed_base + lim.speed_slope * dist - dv)
             h = cap**2 - speed2
@@ -286,6 +317,25 @@ class SafetyFilter:
                         -alpha * h - 2 * cap * lim.speed_slope * d_dist + 2 * _dot(v, a0)
                         + 2 * delta * math.sqrt(speed2)))
         return out
+
+    def passive_row(self, x: Array, dv: float, alpha: float, delta: float) -> tuple[str, Vec, float] | None:
+        """Passive safety's row (module docstring): at the drift's closest sample τ*, g = n̂ᵀΦ_rv(τ*) is what a
+        velocity change does to the closest distance. Tightened by what one hold's velocity (dv) moves it; None
+        when the drift passes through the chief's centre, where no direction is defined."""
+        j = int((self.drift_gram @ (x[:, None] * x).ravel()).argmin())  # the closest sample τ*
+        px, py, pz, vx, vy, vz = (self.drift[j] @ x).tolist()  # the drift's position and velocity at τ*
+        dist = math.sqrt(px * px + py * py + pz * pz)
+        if dist == 0:
+            return None
+        n0, n1, n2 = px / dist, py / dist, pz / dist
+        # g = n̂ᵀΦ_rv(τ*) in plain floats: on 3-vectors numpy's per-call overhead was half the row's time
+        r0, r1, r2 = self.drift_rv[j]
+        g = (n0 * r0[0] + n1 * r1[0] + n2 * r2[0], n0 * r0[1] + n1 * r1[1] + n2 * r2[1],
+             n0 * r0[2] + n1 * r1[2] + n2 * r2[2])
+        gn = math.sqrt(_dot(g, g))
+        h = dist - self.limits.keep_out_radius - gn * dv
+        closing = n0 * vx + n1 * vy + n2 * vz  # n̂ᵀṙ(τ*): ~0 at a minimum inside the horizon
+        return "passive_safety", g, -alpha * h - closing + delta * gn
 
     def filter(self, x: Array, u_desired: Array, thrust_limit: float) -> Filtered:
         """The command nearest ``u_desired`` that keeps every barrier constraint within the thrust box."""

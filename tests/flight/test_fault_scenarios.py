@@ -35,9 +35,10 @@ NEGATIVE = {
     # tracked (measured: 0.92 m)
     "fault-gains-corrupt": ("[safety]\nenabled = false\nabort = false\n", "never inside the keep-out sphere"),
     "fault-gains-corrupt-abort": ("[safety]\nabort = false\n", "never inside the keep-out sphere"),
-    # the filter and the monitor not told of the leak, and no escape on the fault the estimator then sees: 2.8 cm
-    # inside (measured); with no assurance, 0.14 m from the chief's centre
-    "fault-thruster-leak": ("[safety]\ndisturbance_bound = 0.0\nescape_range = 0.0\n",
+    # the filter alone, not told of the leak, with no escape and no monitor: 1.08 m inside (measured). With the
+    # monitor, also not told, its retreat at 224.5 s held the sphere by 45 µm: too close to be a negative. With no
+    # assurance at all, 0.14 m from the chief's centre (tests/flight/test_safety.py)
+    "fault-thruster-leak": ("[safety]\ndisturbance_bound = 0.0\nescape_range = 0.0\nabort = false\n",
                             "never inside the keep-out sphere"),
     # no escape: SAFE, re-initialised on the jumped sensor, handed back, and the approach tracks the port 0.7 m
     # short, inside the sphere

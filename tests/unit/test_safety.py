@@ -102,6 +102,37 @@ def test_a_deputy_that_cuts_the_corner_never_enters_the_corridor_s_range_outside
     assert np.isnan(margins(lim, held, N)["corridor"]).all() and np.linalg.norm(held[:, :3], axis=1).min() > 10.0
 
 
+def test_a_drift_that_would_hit_the_chief_is_bent_off_it_while_the_deputy_is_far():
+    """Passive safety: 30 m out, coasting cross-track at 0.2 m/s at a point 0.5 m from the chief's centre. Were
+    the thrusters to fail, it would hit; coasting on, the drift stays on the chief. The filter's row bends the
+    drift off the sphere in 5.5 s (measured) with 1.5 cm/s of along-track velocity, 18 m and more from the chief."""
+    coast = lambda x: np.zeros(3)  # noqa: E731
+    x0 = [0.0, 0.5, -30.0, 0.0, 0.0, 0.2]
+    free = margins(LIMITS, fly(None, x0, coast, 60.0), N)["passive_safety"]
+    flown = fly(LIMITS, x0, coast, 60.0)
+    held = margins(LIMITS, flown, N)["passive_safety"]
+    assert np.nanmax(free) < -0.9
+    assert held[0] < 0 and (held[55:] >= 0).all() and held[50] < 0  # clear from 5.6 s on, and not before 5.1 s
+    assert np.linalg.norm(flown[:, :3], axis=1).min() > 18.0
+    assert np.abs(flown[-1, 3:] - x0[3:]).max() < 0.02
+
+
+def test_the_passive_row_is_the_derivative_of_the_drift_s_closest_approach():
+    """ḣ = n̂ᵀṙ(τ*) + n̂ᵀΦ_rv(τ*) u at the closest sample (the envelope theorem), against a central difference of
+    h along ẋ = Ax + Bu: equal to 1e-7 (measured 3.9429188 against 3.9429190)."""
+    f = SafetyFilter(LIMITS, N, 0.02)
+    x, u = np.array([3.0, -25.0, 1.0, 0.01, 0.08, -0.005]), np.array([0.01, -0.02, 0.005])
+    name, g, b = f.passive_row(x, dv=0.0, alpha=0.0, delta=0.0)  # b = −(n̂ᵀṙ(τ*)) with no rate and no margin
+
+    def h(state: np.ndarray) -> float:
+        p = f.drift[:, :3, :] @ state
+        return float(np.sqrt((p * p).sum(axis=1)).min()) - LIMITS.keep_out_radius
+
+    xdot = cw_matrix(N) @ x + np.concatenate([np.zeros(3), u])
+    numeric = (h(x + 1e-3 * xdot) - h(x - 1e-3 * xdot)) / 2e-3
+    assert name == "passive_safety" and numeric == pytest.approx(np.dot(g, u) - b, rel=1e-7)
+
+
 def test_where_the_thrusters_cannot_keep_a_constraint_the_filter_brakes_as_hard_as_it_can_and_says_so():
     f = SafetyFilter(LIMITS, N, 0.02)
     out = f.filter(np.array([0.0, -2.0, 0.0, 0.0, 1.0, 0.0]), np.zeros(3), 0.05)  # 1 m/s, 0.5 m from the sphere

@@ -131,7 +131,7 @@ def safety_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
              target(r["target_lockstep"])]
     return ("Run-time assurance on (the filter, and the abort monitor where the scenario runs it) and off (neither), "
             "the same seeds. Each constraint's smallest margin on the truth (< 0: broken) and the steps that broke "
-            "it; passive safety is judged, not enforced.",
+            f"it; passive safety judged at {safety.PASSIVE_SAMPLES} points of each state's drift over its horizon.",
             table(["scenario", "constraint", "margin without", "steps broken", "margin with", "steps broken"], rows),
             after)
 
