@@ -128,7 +128,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         dt=s.dt, hold=lrn.samples_per_command, k0=k0, k1=k1, C=model.C.tolist(), F=model.F.tolist(), Q=s.Q.tolist(),
         R=s.R.tolist(), Qbar=s.Qbar.tolist(), Rbar=s.Rbar.tolist(), P0=s.P0.tolist(), history=history, settings=lrn,
         monitor_steps=round(lrn.monitor_s * lrn.sample_rate_hz) // lrn.samples_per_command * lrn.samples_per_command,
-        max_window_steps=round(RELEARN_WINDOW_MAX * s.steps))  # the history holds that much (see above)
+        max_window_steps=round(RELEARN_WINDOW_MAX * s.steps),  # the history holds that much (see above)
+        lockstep=not realtime)
     params = ParamsConfig(params=[(p.name, p.value, p.minimum, p.maximum) for p in parameter_specs(s)])
     bridge = None
     if mavlink_url:

@@ -43,7 +43,12 @@ from services.learner.core import LearningError
 from services.learner.spec import ROLE, SERVICE, LearnerConfig, save_window
 from services.learner.windows import WindowLearner
 
-DRAIN_S = 0.002  # how long the main loop waits for a request before it looks at the exostates again
+# How long the main loop waits for a request before it looks at the exostates again. In lockstep the controller
+# waits at a window's end for the learner's answer, so its last exostate must be seen at once. In real time nothing
+# waits on it, and each wake cost the learner's process CPU: at 100 Hz real time, polling every 2 ms took 1.2 s of
+# CPU per 30 s, every 50 ms 0.51 s (the exostates' own delivery most of the rest)
+DRAIN_S = 0.002
+REALTIME_DRAIN_S = 0.05
 
 
 def fetch_window(node: Node, cfg: LearnerConfig, window: tuple[int, int]) -> SmoothedTrajectory:
@@ -129,10 +134,11 @@ def run(args) -> int:
             node.announce(reloaded)  # once the plant is met: what it publishes now is heard
             node.emit(restored)
         handlers = {"learner/request": learner.on_request, "params": learner.core.apply_params}
+        period = DRAIN_S if cfg.lockstep else REALTIME_DRAIN_S
         while not node.stop.is_set():
             drained = node.drain()
-            try:  # a window's last exostate is seen within DRAIN_S; in lockstep the controller waits for it
-                stream, msg = inbox.get(timeout=0.0 if drained else DRAIN_S)
+            try:  # a window's last exostate is seen within the period; in lockstep the controller waits for it
+                stream, msg = inbox.get(timeout=0.0 if drained else period)
             except queue.Empty:
                 continue
             handlers[stream](msg)

@@ -95,6 +95,7 @@ class LearnerConfig(msgspec.Struct, forbid_unknown_fields=True):
     monitor_steps: int = 0  # after a release, check the value function on each this many fresh steps (0: never)
     window_path: str = ""  # where the window of the last release is kept for the ground ("" keeps none)
     max_window_steps: int = 0  # a window too uncertain to release grows up to this many steps (0: never)
+    lockstep: bool = True  # the controller waits for the learner's answer at a window's end (real time: nothing does)
 
 
 class WindowTooShortError(LearningError):

@@ -314,3 +314,15 @@ def test_the_disturbance_s_uncertainty_moves_L_as_the_model_says(paper, paper_tr
     with pytest.raises(LearningError, match=r"uncertain by 0\.0048 % \(1σ\), beyond learning\.max_uncertainty "
                                             r"0\.001 %.*lengthen learning\.duration_s"):
         learn_from(derive(paper, {"learning.max_uncertainty": 1e-5}), traj)
+
+
+def test_only_a_lockstep_learner_looks_at_its_exostates_every_2_ms():
+    """In lockstep the controller waits at a window's end for the learner's answer; in real time nothing does, and
+    each look costs the learner's process a wake (measured at 100 Hz: 1.2 s of CPU per 30 s every 2 ms, 0.51 s
+    every 50 ms)."""
+    from deploy.scenario import load_scenario
+    from deploy.scenario.configs import service_configs
+
+    s = load_scenario("docking")
+    assert service_configs(s, steps=10).learner.lockstep
+    assert not service_configs(s, steps=10, realtime=True).learner.lockstep
