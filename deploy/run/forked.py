@@ -31,6 +31,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 # What the server imports before its first fork: every node the launcher starts, and filterpy's filter, which the
@@ -120,19 +121,41 @@ def _server(env: dict[str, str]) -> _Server:
         return _SERVER
 
 
+# The exit code of a service whose fork server died before it: the server was its parent, so no one can tell its
+# code any more (the orphan is reaped by init). Outside 0–255 and not a signal's negative number.
+LOST = 1000
+ORPHAN_POLL_S = 0.01  # how often a wait looks again at an orphan, which no one will report
+
+
+def _gone(pid: int) -> bool:
+    """Whether the process has ended (a zombie that its new parent has not reaped yet counts as ended)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+
+
 class Forked:
     """A service forked from the server, with the part of ``subprocess.Popen``'s interface the process group
-    uses (pid, poll, wait, send_signal, kill, returncode)."""
+    uses (pid, poll, wait, send_signal, kill, returncode).
+
+    If the server dies first (killed by an operator, out of memory), its services run on as orphans: they are
+    still signalled by pid and waited for by watching /proc, and one that ended says ``LOST`` for its code."""
 
     def __init__(self, argv: list[str], log_path: Path, log_mode: str, env: dict[str, str]) -> None:
         self.args = argv
         self._server = _server(env)
         self.pid = self._server.fork(argv, str(log_path), log_mode, env)
+        self._lost = False  # it ended after its server: its code is LOST
 
     @property
     def returncode(self) -> int | None:
         with self._server.changed:
-            return self._server.exits.get(self.pid)
+            code = self._server.exits.get(self.pid)
+        if code is None and not self._lost and not self._server.alive() and _gone(self.pid):
+            self._lost = True
+        return LOST if code is None and self._lost else code
 
     def poll(self) -> int | None:
         return self.returncode
@@ -141,13 +164,15 @@ class Forked:
         with self._server.changed:
             self._server.changed.wait_for(lambda: self.pid in self._server.exits or not self._server.alive(),
                                           timeout)
-            code = self._server.exits.get(self.pid)
-        if code is None:
-            raise subprocess.TimeoutExpired(self.args, timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while (code := self.returncode) is None:  # an orphan: nothing will say when it ends, so look
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            time.sleep(ORPHAN_POLL_S)
         return code
 
     def send_signal(self, sig: int) -> None:
-        if self.returncode is None:  # not yet reaped: the pid is still this process's
+        if self.returncode is None:  # not yet ended: the pid is still this process's (or its orphan's)
             with contextlib.suppress(ProcessLookupError):
                 os.kill(self.pid, sig)
 

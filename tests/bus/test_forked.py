@@ -66,3 +66,31 @@ def test_the_server_ends_with_the_process_that_started_it(tmp_path):
                           timeout=60, check=True)
     server = int(proc.stdout)
     wait_until(lambda: not alive(server), 10, "the server to end after its launcher")
+
+
+def test_a_service_whose_fork_server_died_still_stops_and_says_its_code_was_lost(tmp_path):
+    """The server killed under a running router: the router runs on (an orphan), a SIGTERM still ends it, and
+    waiting for it neither raises nor hangs; it says LOST for its code, which died with its parent. The next
+    service forks from a new server."""
+    from deploy.run import forked
+
+    config = tmp_path / "router.json5"
+    config.write_text('{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:0"]}, '
+                      'scouting: {multicast: {enabled: false}}}')
+    argv = [sys.executable, "-m", "deploy.run.router", "--config", str(config)]
+    log = tmp_path / "router.log"
+    orphan = Forked(argv, log, "wb", env())
+    wait_until(lambda: '"started"' in log.read_text(), 30, "the router started")
+    server = forked._server(env()).proc
+    server.kill()
+    server.wait(timeout=10)
+    assert orphan.poll() is None and alive(orphan.pid)
+    with pytest.raises(subprocess.TimeoutExpired):
+        orphan.wait(timeout=0.2)  # still running: a wait with a timeout says so, as Popen's does
+    orphan.send_signal(signal.SIGTERM)
+    assert orphan.wait(timeout=10) == forked.LOST and orphan.poll() == forked.LOST
+    assert '"stopped"' in log.read_text()
+    after = Forked(argv, tmp_path / "after.log", "wb", env())
+    assert forked._server(env()).proc.pid != server.pid
+    after.kill()
+    assert after.wait(timeout=10) == -signal.SIGKILL
