@@ -39,6 +39,7 @@ from deploy.run.ground import Telemetry, latency_stats, progress_line, save_tele
 from deploy.run.netns import Hosts, NamespaceError
 from deploy.run.process_faults import ProcessFault
 from deploy.run.processes import (
+    HANG_S,
     HEARTBEAT_STALE_S,
     LaunchError,
     MemoryTrack,
@@ -263,6 +264,12 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                     if "router" in group.dead():
                         raise LaunchError(f"the router exited with code {group.dead()['router']} during the run "
                                           f"({last_error(group.logs['router'])}); see {group.logs['router']}")
+                    # The plant is the rig, never restarted: a hung one would hold this loop for ever (seen: a
+                    # plant whose Zenoh session wedged as a fleet's peers meshed, its liveliness query never
+                    # timing out). Its heartbeat thread beats on through lockstep waits, so silence is a hang.
+                    for name, silent in telemetry.stale(("plant",), HANG_S).items():
+                        raise LaunchError(f"the plant is hung: no heartbeat for {silent:.1f} s (pid "
+                                          f"{group.procs[name].pid}); see {group.logs[name]}")
                     session.drain()
                     injector.check()
                     supervisor.check()

@@ -159,6 +159,33 @@ def test_ctrl_c_ends_every_process(tmp_path):
             proc.wait()
 
 
+def test_a_hung_plant_ends_the_run_with_an_error_instead_of_holding_it_for_ever(tmp_path):
+    """The plant is never restarted (it is the world); SIGSTOPped mid-flight, its heartbeat stops, and the run ends
+    within seconds saying so, every process ended (it used to wait for the plant for ever)."""
+    def plant() -> list[int]:
+        return [pid for pid in descendants_of(os.getpid()) if b"sim_bridge.plant" in cmdline(pid)]
+
+    def flying() -> bool:  # its own CPU time: ~0 when forked, ~0.1 s per 1,000 steps flown
+        with open(f"/proc/{plant()[0]}/stat") as fh:
+            return sum(int(x) for x in fh.read().rsplit(")", 1)[1].split()[11:13]) / os.sysconf("SC_CLK_TCK") > 0.2
+
+    thread, result = fly(load_scenario("docking"), duration_s=300.0, runs_dir=tmp_path)
+    try:
+        wait_until(lambda: plant() and flying(), 60, "the plant flying")
+        (pid,) = plant()
+        kids = [k for k in descendants_of(os.getpid()) if b"deploy.run.forked" not in cmdline(k)]
+        os.kill(pid, signal.SIGSTOP)
+        thread.join(timeout=30)
+        assert not thread.is_alive()
+        assert isinstance(result.get("error"), LaunchError) and "the plant is hung: no heartbeat for" in str(
+            result["error"])
+        wait_until(lambda: not [k for k in kids if alive(k)], 15, "every process to end")
+    finally:
+        for pid in plant():
+            os.kill(pid, signal.SIGKILL)
+        thread.join(timeout=30)
+
+
 def test_service_with_a_bad_configuration_exits_2_in_one_line(tmp_path):
     bad = tmp_path / "learner.json"
     bad.write_text('{"dt": "fast"}')
