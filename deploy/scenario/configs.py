@@ -100,7 +100,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     eta = exploration_signal(s)
     every = period_steps(s.dt, s.learning.samples_per_command) if s.safety.abort else 0
     monitor = AbortMonitorConfig(every=every, safety=s.safety, mean_motion=s.orbit.mean_motion,
-                                 thrust_limit=s.controller.thrust_limit) if every else None
+                                 thrust_limit=s.controller.thrust_limit, lockstep=not realtime) if every else None
     flight = [*FLIGHT_SERVICES, *(["abort_monitor"] if monitor else [])]
     # An operator's re-learn may ask for any window up to the longest LRN_WIN_S that ends at the current step.
     history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.learning.sample_rate_hz))

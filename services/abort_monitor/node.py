@@ -15,7 +15,11 @@ from bus_schema.messages import StateEstimate, ThrustCommand
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.abort_monitor.spec import ROLE, SERVICE, AbortMonitorConfig, build
 
-DRAIN_S = 0.001  # how often the per-step inputs are taken in: lockstep waits for a verdict two periods on
+# How often the per-step inputs are taken in. Lockstep waits for each verdict two periods on, so at once; in real
+# time a verdict is heeded two periods (0.2 s) after the step it judges, and a look every step (10 ms at 100 Hz)
+# is in time for it without waking the process a thousand times a second
+DRAIN_S = 0.001
+REALTIME_DRAIN_S = 0.01
 
 
 def run(args) -> int:
@@ -35,9 +39,10 @@ def run(args) -> int:
         node.subscribe_drained("estimate", StateEstimate, on("estimate"))
         node.subscribe_drained("cmd/thrust", ThrustCommand, on("cmd/thrust"))
         node.ready()
+        period = DRAIN_S if cfg.lockstep else REALTIME_DRAIN_S
         while not node.stop.is_set():
             if not node.drain():
-                node.stop.wait(DRAIN_S)
+                node.stop.wait(period)
     return 0
 
 

@@ -19,6 +19,7 @@ class AbortMonitorConfig(msgspec.Struct, forbid_unknown_fields=True):
     safety: SafetyLimits
     mean_motion: float  # the nominal orbit's, as the estimator holds it
     thrust_limit: float  # the controller's configured per-axis limit: what the retreat can count on
+    lockstep: bool = True  # the controller waits for each verdict (real time: it heeds one when it comes)
 
 
 def period_steps(dt: float, hold: int) -> int:

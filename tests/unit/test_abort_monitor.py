@@ -206,3 +206,15 @@ def test_a_silent_monitor_holds_a_step_no_longer_than_the_timeout_and_a_restart_
 ])
 def test_an_abort_monitor_that_cannot_guard_is_refused_with_a_reason(change, why):
     assert msgspec.structs.replace(LIMITS, **change).check().startswith(why)
+
+
+def test_only_a_lockstep_monitor_looks_at_its_inputs_every_millisecond():
+    """Lockstep waits for each verdict; in real time one is heeded two periods (0.2 s) after the step it judges, so
+    a look every 10 ms is in time (measured on docking-assured at 100 Hz for 30 s: the monitor's CPU 1.48 s with
+    a look every 1 ms, 0.93 s every 10 ms)."""
+    from deploy.scenario import load_scenario
+    from deploy.scenario.configs import service_configs
+
+    s = load_scenario("docking-assured")
+    assert service_configs(s, steps=10).abort_monitor.lockstep
+    assert not service_configs(s, steps=10, realtime=True).abort_monitor.lockstep
