@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -17,6 +18,21 @@ from tests.support import ROOT, alive, cmdline, wait_until
 
 def env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def router(folder: Path) -> tuple[list[str], Path]:
+    """A router's command line and log: a long-lived service that needs no bus peers and ends on SIGTERM."""
+    config = folder / "router.json5"
+    config.write_text('{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:0"]}, '
+                      'scouting: {multicast: {enabled: false}}}')
+    return [sys.executable, "-m", "deploy.run.router", "--config", str(config)], folder / "router.log"
+
+
+def started(argv: list[str], log: Path) -> Forked:
+    """The router forked, once it has said it started."""
+    proc = Forked(argv, log, "wb", env())
+    wait_until(lambda: '"started"' in log.read_text(), 30, "the router started")
+    return proc
 
 
 def test_a_bad_configuration_exits_2_in_one_line_as_exec_d(tmp_path):
@@ -36,13 +52,8 @@ def test_a_bad_configuration_exits_2_in_one_line_as_exec_d(tmp_path):
 
 def test_a_forked_service_has_its_own_command_line_cpu_and_signals(tmp_path):
     """The router reads its configuration and waits for SIGTERM: a long-lived service with no bus peers needed."""
-    config = tmp_path / "router.json5"
-    config.write_text('{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:0"]}, '
-                      'scouting: {multicast: {enabled: false}}}')
-    argv = [sys.executable, "-m", "deploy.run.router", "--config", str(config)]
-    log = tmp_path / "router.log"
-    first = Forked(argv, log, "wb", env())
-    wait_until(lambda: '"started"' in log.read_text(), 30, "the router started")
+    argv, log = router(tmp_path)
+    first = started(argv, log)
     assert cmdline(first.pid).rstrip(b"\0") == " ".join(argv).encode()
     with open(f"/proc/{first.pid}/stat") as fh:
         utime, stime = (int(x) for x in fh.read().rsplit(")", 1)[1].split()[11:13])
@@ -74,13 +85,8 @@ def test_a_service_whose_fork_server_died_still_stops_and_says_its_code_was_lost
     service forks from a new server."""
     from deploy.run import forked
 
-    config = tmp_path / "router.json5"
-    config.write_text('{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:0"]}, '
-                      'scouting: {multicast: {enabled: false}}}')
-    argv = [sys.executable, "-m", "deploy.run.router", "--config", str(config)]
-    log = tmp_path / "router.log"
-    orphan = Forked(argv, log, "wb", env())
-    wait_until(lambda: '"started"' in log.read_text(), 30, "the router started")
+    argv, log = router(tmp_path)
+    orphan = started(argv, log)
     server = forked._server(env()).proc
     server.kill()
     server.wait(timeout=10)
