@@ -267,9 +267,10 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
                     # The plant is the rig, never restarted: a hung one would hold this loop for ever (seen: a
                     # plant whose Zenoh session wedged as a fleet's peers meshed, its liveliness query never
                     # timing out). Its heartbeat thread beats on through lockstep waits, so silence is a hang.
-                    for name, silent in telemetry.stale(("plant",), HANG_S).items():
+                    silent = telemetry.stale(("plant",), HANG_S).get("plant")
+                    if silent is not None:
                         raise LaunchError(f"the plant is hung: no heartbeat for {silent:.1f} s (pid "
-                                          f"{group.procs[name].pid}); see {group.logs[name]}")
+                                          f"{group.procs['plant'].pid}); see {group.logs['plant']}")
                     session.drain()
                     injector.check()
                     supervisor.check()

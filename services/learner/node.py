@@ -46,7 +46,7 @@ from services.learner.windows import WindowLearner
 # How long the main loop waits for a request before it looks at the exostates again. In lockstep the controller
 # waits at a window's end for the learner's answer, so its last exostate must be seen at once. In real time nothing
 # waits on it, and each wake cost the learner's process CPU: at 100 Hz real time, polling every 2 ms took 1.2 s of
-# CPU per 30 s, every 50 ms 0.51 s (the exostates' own delivery most of the rest)
+# CPU per 30 s, every 50 ms 0.43-0.51 s (the exostates' own delivery most of the rest)
 DRAIN_S = 0.002
 REALTIME_DRAIN_S = 0.05
 

@@ -197,7 +197,7 @@ def margins(limits: SafetyLimits, x: Array, n: float) -> dict[str, Array]:
     if limits.speeds:
         out["speed"] = limits.speed_base + limits.speed_slope * dist - np.linalg.norm(v, axis=1)
     if limits.passives:
-        to_r = drift_positions(limits.passive_horizon_s, n).reshape(-1, 6)  # (samples·3, 6)
+        to_r = drift_samples(limits.passive_horizon_s, n)[:, :3, :].reshape(-1, 6)  # positions (samples·3, 6)
         closest = np.empty(len(x))
         for i in range(0, len(x), MARGIN_CHUNK):  # one product per chunk, not an einsum over every state
             drift = (to_r @ x[i:i + MARGIN_CHUNK].T).reshape(PASSIVE_SAMPLES, 3, -1)
@@ -207,10 +207,10 @@ def margins(limits: SafetyLimits, x: Array, n: float) -> dict[str, Array]:
     return out
 
 
-def drift_positions(horizon_s: float, n: float) -> Array:
-    """The position rows of Φ(τ) at the passive-safety samples, (PASSIVE_SAMPLES, 3, 6): the drift's position
-    at each τ is this times the state."""
-    return cw_transition(n, np.linspace(0.0, horizon_s, PASSIVE_SAMPLES))[:, :3, :]
+def drift_samples(horizon_s: float, n: float) -> Array:
+    """Φ(τ) at the passive-safety samples over the horizon, (PASSIVE_SAMPLES, 6, 6): the thrust-free drift at
+    each τ is this times the state. The judge and the filter look at the same points."""
+    return cw_transition(n, np.linspace(0.0, horizon_s, PASSIVE_SAMPLES))
 
 
 def judged(limits: SafetyLimits, t: Array, x: Array, n: float) -> dict[str, dict[str, float | int | None]]:
@@ -255,10 +255,10 @@ class SafetyFilter:
         self.limits, self.n, self.hold_s = limits, n, hold_s
         self.axis: Vec = tuple(float(c) for c in limits.axis)  # type: ignore[assignment]
         self.cos = math.cos(math.radians(limits.corridor_half_angle_deg))
-        # The drift at the horizon's samples, fixed by n: Φ(τ) (samples, 6, 6); the squared distance of each sample
-        # as one product, ‖Φ_r(τ)x‖² = vec(Φ_rᵀΦ_r)·vec(xxᵀ) (samples, 36), which took a third of the time of the
-        # drift's positions and their norms; and Φ_rv as plain floats (see passive_row)
-        self.drift = cw_transition(n, np.linspace(0.0, limits.passive_horizon_s, PASSIVE_SAMPLES))
+        # The drift at the horizon's samples, fixed by n: Φ(τ) (samples, 6, 6); the squared distance of every sample
+        # in one product, ‖Φ_r(τ)x‖² = vec(Φ_rᵀΦ_r)·vec(xxᵀ) (samples, 36), a third of the time the drift's positions
+        # and their norms took; and Φ_rv as plain floats (see passive_row)
+        self.drift = drift_samples(limits.passive_horizon_s, n)
         r = self.drift[:, :3, :]
         self.drift_gram = np.ascontiguousarray(np.einsum("sji,sjk->sik", r, r).reshape(PASSIVE_SAMPLES, 36))
         self.drift_rv = r[:, :, 3:].tolist()
