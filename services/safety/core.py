@@ -262,6 +262,7 @@ class SafetyFilter:
         r = self.drift[:, :3, :]
         self.drift_gram = np.ascontiguousarray(np.einsum("sji,sjk->sik", r, r).reshape(PASSIVE_SAMPLES, 36))
         self.drift_rv = r[:, :, 3:].tolist()
+        self._programs: dict[int, tuple[Array, Array]] = {}  # see _program
 
     def rows(self, x: Array, thrust_limit: float) -> list[tuple[str, Vec, float]]:
         """The barrier constraints at the estimate x as rows g·u ≥ b: (constraint, g, b). Each is tightened by
@@ -318,6 +319,20 @@ class SafetyFilter:
                         + 2 * delta * math.sqrt(speed2)))
         return out
 
+    def _program(self, k: int) -> tuple[Array, Array]:
+        """The QP's matrices for k barrier rows, all but the rows' gradients fixed by k: unknowns z = (u, s),
+        ½‖u − u_d‖² + ½ w‖s‖² s.t. g_i·u + s_i ≥ b_i, s ≥ 0, −limit ≤ u ≤ limit. (H, Cᵀ) as quadprog takes them,
+        Cᵀ a fresh copy for the caller to fill (built once per k: assembling them each time was a quarter of an
+        intervening command's time)."""
+        if k not in self._programs:
+            H = np.diag(np.concatenate([np.ones(3), np.full(k, SLACK_WEIGHT)]))
+            C = np.zeros((2 * k + 6, 3 + k))
+            C[:k, 3:] = C[k:2 * k, 3:] = np.eye(k)  # each row's slack, and the slack's own s ≥ 0
+            C[2 * k:2 * k + 3, :3], C[2 * k + 3:, :3] = -np.eye(3), np.eye(3)  # the thrust box
+            self._programs[k] = (H, np.ascontiguousarray(C.T))
+        H, CT = self._programs[k]
+        return H, CT.copy()
+
     def passive_row(self, x: Array, dv: float, alpha: float, delta: float) -> tuple[str, Vec, float] | None:
         """Passive safety's row (module docstring): at the drift's closest sample τ*, g = n̂ᵀΦ_rv(τ*) is what a
         velocity change does to the closest distance. Tightened by what one hold's velocity (dv) moves it; None
@@ -346,17 +361,14 @@ class SafetyFilter:
         if not broken:
             return Filtered(u_d, (), ())  # the desired command keeps every constraint: nothing to solve
         k = len(rows)
-        # unknowns z = (u, s): ½‖u − u_d‖² + ½ w‖s‖², s.t. g_i·u + s_i ≥ b_i, s ≥ 0, −limit ≤ u ≤ limit
-        H = np.diag(np.concatenate([np.ones(3), np.full(k, SLACK_WEIGHT)]))
-        a = np.concatenate([u_d, np.zeros(k)])
-        G = np.zeros((k, 3 + k))
-        for i, (_name, g, _b) in enumerate(rows):
-            G[i, :3], G[i, 3 + i] = g, 1.0
-        box = np.hstack([np.eye(3), np.zeros((3, k))])
-        C = np.vstack([G, np.hstack([np.zeros((k, 3)), np.eye(k)]), -box, box])
-        b = np.concatenate([[b for _name, _g, b in rows], np.zeros(k), np.full(3, -thrust_limit),
-                            np.full(3, -thrust_limit)])
-        z = quadprog.solve_qp(H, a, C.T, b)[0]
+        H, CT = self._program(k)
+        CT[:3, :k] = np.array([g for _name, g, _b in rows]).T  # the rows' gradients; the rest is fixed by k
+        a = np.zeros(3 + k)
+        a[:3] = u_d
+        b = np.zeros(2 * k + 6)
+        b[:k] = [b for _name, _g, b in rows]
+        b[2 * k:] = -thrust_limit
+        z = quadprog.solve_qp(H, a, CT, b)[0]
         u = np.clip(z[:3], -thrust_limit, thrust_limit)  # the solver's last ulp outside the box
         unkept = tuple(name for (name, _g, _b), s in zip(rows, z[3:], strict=True) if s > UNKEPT)
         return Filtered(u, tuple(name for name, _g, _b in broken), unkept)
