@@ -135,6 +135,17 @@ def log(service: str, level: str, message: str, **fields: Any) -> None:
     sys.stderr.flush()
 
 
+def become_onlooker() -> None:
+    """Lower this process below the flight services (``ONLOOKER_NICE``) and keep it to one core, the last it may
+    use, so that the control loop has the others to itself. Niceness alone did not keep a flood off the loop: a
+    runnable onlooker on every core still delayed the services it shared them with. Measured beside real-time
+    docking at 100 Hz with 10,000 hostile MAVLink messages a second: the flooded p99 1.40 and 1.54 ms with the
+    bridge on one core, 4.65 and 3.75 ms without (quiet 1.42–2.11 and 1.75–1.86 ms)."""
+    os.nice(ONLOOKER_NICE)
+    cores = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(cores)})
+
+
 @dataclass
 class Counters:
     received: dict[str, int] = field(default_factory=dict)

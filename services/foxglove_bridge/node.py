@@ -24,7 +24,6 @@ state.
 from __future__ import annotations
 
 import dataclasses
-import os
 import queue
 import sys
 import time
@@ -37,7 +36,7 @@ from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateCha
 from foxglove.messages import Log, LogLevel, Timestamp
 
 from bus_schema.messages import STREAMS, Event, Message, Severity, key, message_schema
-from bus_schema.runtime import ONLOOKER_NICE, Node, bus_config, load_config, log, service_main
+from bus_schema.runtime import Node, become_onlooker, bus_config, load_config, log, service_main
 from services.foxglove_bridge.spec import HEARTBEATS, ROLE, SERVICE, FoxgloveBridgeConfig
 from services.scene.core import SCENE_TOPIC, TRANSFORMS_TOPIC, Scene
 
@@ -85,7 +84,7 @@ class Watchers:
 
 def run(args) -> int:
     cfg: FoxgloveBridgeConfig = load_config(args.config, FoxgloveBridgeConfig)
-    os.nice(ONLOOKER_NICE)
+    become_onlooker()
     ctx = foxglove.Context()  # this bridge's own channels and sinks, not the SDK's global ones
     watchers = Watchers()
     try:

@@ -44,10 +44,10 @@ from bus_schema.messages import (
     ParamSet,
 )
 from bus_schema.runtime import (
-    ONLOOKER_NICE,
     ConfigError,
     Node,
     QueryRefusedError,
+    become_onlooker,
     bus_config,
     load_config,
     service_main,
@@ -352,7 +352,7 @@ class Bridge:
 
 def run(args) -> int:
     cfg: BridgeConfig = load_config(args.config, BridgeConfig)
-    os.nice(ONLOOKER_NICE)
+    become_onlooker()
     view = BusView()
     with Node(SERVICE, args.vehicle, bus_config(args), role=ROLE) as node:
         for stream, kind, attr in (("telemetry", ControllerTelemetry, "telemetry"),

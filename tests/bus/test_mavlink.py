@@ -294,6 +294,9 @@ def test_protocol_details_with_a_raw_ground_station(tmp_path):
     with Node("hub", "deputy", BusConfig(listen=(hub,)), quiet=True), store, bridge:
         hb = ground.expect("HEARTBEAT", timeout_s=30)
         assert hb.get_srcSystem() == 42 and hb.system_status == mavlink.MAV_STATE_BOOT  # no controller yet
+        # an onlooker: below the flight services, and on one core (the last), the others the control loop's
+        assert os.getpriority(os.PRIO_PROCESS, bridge.proc.pid) == os.getpriority(os.PRIO_PROCESS, 0) + 10
+        assert os.sched_getaffinity(bridge.proc.pid) == {max(os.sched_getaffinity(0))}
         mav = ground.link.mav
         ground.link.target_system, ground.link.target_component = 42, 1
 
