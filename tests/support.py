@@ -56,6 +56,13 @@ def cmdline(pid: int) -> bytes:
         return b""
 
 
+def cpu_s(pid: int) -> float:
+    """A running process's own CPU time so far (user + system, /proc/PID/stat), seconds."""
+    with open(f"/proc/{pid}/stat") as fh:
+        utime, stime = (int(x) for x in fh.read().rsplit(")", 1)[1].split()[11:13])
+    return (utime + stime) / os.sysconf("SC_CLK_TCK")
+
+
 def wait_until(predicate, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from deploy.run.forked import Forked, forkable
-from tests.support import ROOT, alive, cmdline, wait_until
+from tests.support import ROOT, alive, cmdline, cpu_s, wait_until
 
 
 def env() -> dict[str, str]:
@@ -55,10 +55,8 @@ def test_a_forked_service_has_its_own_command_line_cpu_and_signals(tmp_path):
     argv, log = router(tmp_path)
     first = started(argv, log)
     assert cmdline(first.pid).rstrip(b"\0") == " ".join(argv).encode()
-    with open(f"/proc/{first.pid}/stat") as fh:
-        utime, stime = (int(x) for x in fh.read().rsplit(")", 1)[1].split()[11:13])
     # the server's imports are not its own to repeat: measured 0.00 s forked, 0.13-0.15 s exec'd at "started"
-    assert (utime + stime) / os.sysconf("SC_CLK_TCK") < 0.05
+    assert cpu_s(first.pid) < 0.05
     first.send_signal(signal.SIGTERM)
     assert first.wait(timeout=10) == 0 and '"stopped"' in log.read_text()
     second = Forked(argv, log, "ab", env())  # a restart: the log continued

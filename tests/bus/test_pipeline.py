@@ -24,7 +24,7 @@ from deploy.run.launcher import run_mission
 from deploy.run.processes import LaunchError, free_port
 from deploy.scenario import load_scenario
 from services.controller.core import Mode
-from tests.support import ROOT, alive, cmdline, descendants_of, fly, wait_until
+from tests.support import ROOT, alive, cmdline, cpu_s, descendants_of, fly, wait_until
 
 pytestmark = pytest.mark.xdist_group("docking_run")  # make test: one worker flies docking_run once
 
@@ -165,13 +165,9 @@ def test_a_hung_plant_ends_the_run_with_an_error_instead_of_holding_it_for_ever(
     def plant() -> list[int]:
         return [pid for pid in descendants_of(os.getpid()) if b"sim_bridge.plant" in cmdline(pid)]
 
-    def flying() -> bool:  # its own CPU time: ~0 when forked, ~0.1 s per 1,000 steps flown
-        with open(f"/proc/{plant()[0]}/stat") as fh:
-            return sum(int(x) for x in fh.read().rsplit(")", 1)[1].split()[11:13]) / os.sysconf("SC_CLK_TCK") > 0.2
-
     thread, result = fly(load_scenario("docking"), duration_s=300.0, runs_dir=tmp_path)
-    try:
-        wait_until(lambda: plant() and flying(), 60, "the plant flying")
+    try:  # its own CPU time: ~0 when forked, ~0.1 s per 1,000 steps flown
+        wait_until(lambda: plant() and cpu_s(plant()[0]) > 0.2, 60, "the plant flying")
         (pid,) = plant()
         kids = [k for k in descendants_of(os.getpid()) if b"deploy.run.forked" not in cmdline(k)]
         os.kill(pid, signal.SIGSTOP)
