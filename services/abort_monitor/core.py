@@ -54,6 +54,10 @@ class AbortMonitor:
         self.limits, self.retreat, self.thrust_limit, self.every = limits, retreat, thrust_limit, every
         self.react = max(1, round(limits.abort_reaction_s / PREDICT_STEP_S))
         self.Phi, self.Psi = cw_flow(n, PREDICT_STEP_S, self.react + round(limits.abort_horizon_s / PREDICT_STEP_S) + 1)
+        # The positions' rows of every sample stacked, (samples·3, 6) and (samples·3, 3): a path is then one
+        # matrix-vector product; the batched (samples, 3, 6) @ (6,) products were most of a verdict's time
+        self.Phi_r = np.ascontiguousarray(self.Phi[:, :3].reshape(-1, 6))
+        self.Psi_r = np.ascontiguousarray(self.Psi[:, :3].reshape(-1, 3))
         self.estimates: dict[int, StateEstimate] = {}
         self.commands: dict[int, ThrustCommand] = {}
         self.aborting = False  # the last verdict ordered the retreat: said once per episode
@@ -61,23 +65,23 @@ class AbortMonitor:
 
     def closest(self, x: Array, u: Array) -> float:
         """The worst case's closest approach to the keep-out sphere's surface (< 0: inside it)."""
-        Phi, Psi, i1 = self.Phi, self.Psi, self.react
+        Phi, Psi, Phi_r, Psi_r, i1 = self.Phi, self.Psi, self.Phi_r, self.Psi_r, self.react
         # the worst disturbance the scenario declares, toward the chief, while the command is held and the retreat
         # burns (the coast after it is the filter's and the next verdict's: a steady push would bring any coast in)
         push = -self.limits.disturbance_bound * self.retreat.direction(x[:3])
         u = u + push
-        held = Phi[: i1 + 1, :3] @ x + Psi[: i1 + 1, :3] @ u  # the command held for the reaction time
+        held = Phi_r[: 3 * (i1 + 1)] @ x + Psi_r[: 3 * (i1 + 1)] @ u  # the command held for the reaction time
         x1 = Phi[i1] @ x + Psi[i1] @ u
         d = self.retreat.direction(x1[:3])
         delta = self.limits.disturbance_bound
         u_r = self.retreat.thrust(d, self.thrust_limit) - delta * d
         burn = min(len(Phi) - 1 - i1,
                    math.ceil(self.retreat.burn_s(d, x1[3:], self.thrust_limit, against=delta) / PREDICT_STEP_S))
-        thrusting = Phi[: burn + 1, :3] @ x1 + Psi[: burn + 1, :3] @ u_r
+        thrusting = Phi_r[: 3 * (burn + 1)] @ x1 + Psi_r[: 3 * (burn + 1)] @ u_r
         x2 = Phi[burn] @ x1 + Psi[burn] @ u_r
-        coast = Phi[: len(Phi) - i1 - burn, :3] @ x2
-        nearest = min(float(np.min(np.linalg.norm(p, axis=1))) for p in (held, thrusting, coast))
-        return nearest - self.limits.keep_out_radius
+        coast = Phi_r[: 3 * (len(Phi) - i1 - burn)] @ x2
+        nearest2 = min(float((p * p).reshape(-1, 3).sum(axis=1).min()) for p in (held, thrusting, coast))
+        return math.sqrt(nearest2) - self.limits.keep_out_radius
 
     def on_message(self, stream: str, msg: Message) -> Outputs:
         """An estimate or a command; when both of a judged step are in, its verdict."""
