@@ -345,10 +345,12 @@ class Node:
             entry[3].undeclare()
 
     def drain(self) -> int:
-        """Handle what the drained subscriptions hold, stream by stream in arrival order; returns how many."""
+        """Handle what the drained subscriptions hold, stream by stream in arrival order; returns how many. A stop
+        ends it between two samples: a backlog left at a stop is of no use, and must not hold the stop back (a
+        process ends within 2 s of its SIGTERM; under the whole test suite's load the abort monitor once did not)."""
         n = 0
         for stream, kind, handler, sub in self._drained:
-            while (sample := sub.try_recv()) is not None:
+            while not self.stop.is_set() and (sample := sub.try_recv()) is not None:
                 self._deliver(stream, kind, handler, sample)
                 n += 1
         return n

@@ -23,11 +23,11 @@ def relative_error(a: Array, b: Array) -> float:
 NIS_SIGMAS = 5.0
 
 
-def nis_bound(fused: int) -> float:
+def nis_bound(fused: int, sigmas: float = NIS_SIGMAS) -> float:
     """The largest mean NIS per degree of freedom that N = ``fused`` position measurements pass the test with."""
-    return 1.0 + NIS_SIGMAS * (2.0 / (3.0 * fused)) ** 0.5
+    return 1.0 + sigmas * (2.0 / (3.0 * fused)) ** 0.5
 
 
-def nis_fits(nis: float, fused: int) -> bool:
+def nis_fits(nis: float, fused: int, sigmas: float = NIS_SIGMAS) -> bool:
     """The innovations say nothing against the filter's model (or there were none to say it)."""
-    return fused < 1 or nis <= nis_bound(fused)
+    return fused < 1 or nis <= nis_bound(fused, sigmas)

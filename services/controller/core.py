@@ -125,7 +125,9 @@ class ModeMachine:
         self.retreat_line: Array | None = None  # the open retreat's direction, fixed at its first step
         self.retreat_until = math.inf  # when it ends at the latest, whatever the estimate says
         self.aborts = 0  # retreats ordered (the monitor's, operators' and faults' near the chief)
-        self.last_r: Array | None = None  # the last estimated position (a fault near the chief escapes from it)
+        # the last healthy estimate's position: a fault near the chief escapes from it. An unhealthy estimate's is
+        # not where the deputy is (a restarted estimator's first, uninitialised, says 0: at the chief's centre)
+        self.last_r: Array | None = None
         self.interventions = 0  # commands the filter changed
         self.assuring = False  # an episode of interventions is open (said when it starts and when it ends)
         self.intervened = False  # whether the last command was changed by it
@@ -239,7 +241,7 @@ class ModeMachine:
         and exostate v."""
         events: list[EventRecord] = []
         problem = self._health_problem(t, x_hat, P, estimate_t, v)
-        if x_hat is not None:
+        if x_hat is not None and problem is None:
             self.last_r = np.asarray(x_hat[:3], dtype=float)
         if problem is not None:
             self.healthy_since = None
@@ -277,16 +279,17 @@ class ModeMachine:
         u = np.clip(u, -self.limits.thrust_limit, self.limits.thrust_limit)
         self.intervened = False
         if self.safety is not None and x_hat is not None:
-            u = self._assure(t, x_hat, u, events)
+            u = self._assure(t, x_hat, P, u, events)
         self.last_u = u
         return StepResult(u=u, mode=self.mode, events=events)
 
-    def _assure(self, t: float, x_hat: Array, u: Array, events: list[EventRecord]) -> Array:
+    def _assure(self, t: float, x_hat: Array, P: Array | None, u: Array, events: list[EventRecord]) -> Array:
         """The command through the run-time assurance filter, in every mode (SAFE's zero thrust too: a free drift
         may close on the chief). An episode of interventions is said when it starts and once RELEASE_COMMANDS
         commands in a row have passed unchanged (a filter riding a limit would otherwise say so every step)."""
         assert self.safety is not None
-        out = self.safety.filter(x_hat, u, self.limits.thrust_limit)
+        speed_sigma = math.sqrt(max(0.0, float(P[3, 3] + P[4, 4] + P[5, 5]))) if P is not None else 0.0
+        out = self.safety.filter(x_hat, u, self.limits.thrust_limit, speed_sigma)
         self.intervened = out.intervened
         self.interventions += out.intervened
         self.clean = 0 if out.intervened else self.clean + 1

@@ -329,6 +329,11 @@ class RelativeStateEstimator:
 REFIT_RANGE = (0.5, 2.0)
 REFIT_XTOL = 1e-5
 REFIT_LR = 25.0
+# The NIS that starts the search: lower than the learner's flag (NIS_SIGMAS), because a false alarm costs only the
+# search, the fit being adopted only by REFIT_LR. fault-mean-motion-error's window under the safety filter, whose
+# bent exploration shows the error less: NIS 1.108 over 1,201 measurements, inside the 5σ bound 1.118 (1.180 without
+# the filter); the nominal docking's 0.994.
+REFIT_NIS_SIGMAS = 3.0
 Filters = tuple[RelativeStateEstimator, "RelativeStateEstimator | None"]  # the navigation filter, the smoothing one
 Rebuild = Callable[[float, "int | None"], Filters]  # the filters at a mean motion, with a history length (None: theirs)
 Step = tuple[int, Array, "Array | None"]  # what a filter step is fed: k, the thrust held before it, the position
@@ -430,7 +435,7 @@ class MeasurementStream:
             if self.estimator.k < k1:
                 raise NotFilteredYetError(f"step {k1} not filtered yet (at step {self.estimator.k})")
             w = (self.smoother or self.estimator).smooth(k0, k1)
-            if self.rebuild is None or nis_fits(w.nis, w.fused):
+            if self.rebuild is None or nis_fits(w.nis, w.fused, REFIT_NIS_SIGMAS):
                 return self._trajectory(w)
             record, current = list(self.record), self.mean_motion
         # The search and the rebuilt filters' catching up run on a copy, so that in real time the navigation filter

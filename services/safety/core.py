@@ -53,6 +53,9 @@ UNKEPT = 1e-9  # slack beyond this: the thrust box could not keep the constraint
 # closest approach of a drift at 0.1 m/s moves 0.3 m between two (50 points, 12 s apart, moved it 1.2 m)
 PASSIVE_SAMPLES = 201
 MARGIN_CHUNK = 4096  # states judged at once: the drifts of a chunk take 19 MB
+# The filter limits the estimate's speed; the truth's may be faster by the estimate's error. Holding the limit this
+# many σ inside keeps the truth under it wherever the estimator is consistent (the 3σ band it is judged by).
+SPEED_SIGMAS = 3.0
 CORRIDOR_REACH = 1.5  # inside the cone the wall's barrier acts from this multiple of r_c inward
 ABORT_PERIOD_S = 0.1  # the abort monitor judges every this long (rounded to whole command holds)
 ABORT_LAG_PERIODS = 2  # its verdict is heeded this many periods after the step judged. Lockstep waits for it: with
@@ -76,9 +79,14 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     speed_base: Annotated[float, Meta(ge=0, description="ν₀ of the speed limit ‖ṙ‖ ≤ ν₀ + ν₁‖r‖, scenario "
                                                         "length/s (0 with ν₁ 0: no limit)")] = 0.0
     speed_slope: Annotated[float, Meta(ge=0, description="ν₁ of the speed limit, 1/s")] = 0.0
-    passive_horizon_s: Annotated[float, Meta(ge=0, description="passive safety: outside corridor_range the "
-                                                               "thrust-free drift may not enter the keep-out "
-                                                               "sphere within this long, s (0: none)")] = 0.0
+    passive_horizon_s: Annotated[float, Meta(ge=0, description="passive safety: outside corridor_range and "
+                                                               "passive_range the thrust-free drift may not enter "
+                                                               "the keep-out sphere within this long, s (0: none)")
+                                 ] = 0.0
+    passive_range: Annotated[float, Meta(ge=0, description="passive safety is asked only outside this range too, "
+                                                           "scenario length: the final approach to a port near "
+                                                           "the sphere cannot be passively safe, and a corridor's "
+                                                           "range marks it where there is one")] = 0.0
     barrier_rate: Annotated[float, Meta(gt=0, description="α of the barrier constraints, 1/s: how fast the "
                                                           "filter lets a constraint's margin close")] = 0.1
     disturbance_bound: Annotated[float, Meta(ge=0, description="an acceleration the filter and the abort monitor "
@@ -119,6 +127,11 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def passives(self) -> bool:
         """Passive safety is declared (it needs a sphere to miss)."""
         return self.passive_horizon_s > 0 and self.keep_out_radius > 0
+
+    @property
+    def passive_from(self) -> float:
+        """The range outside which passive safety is asked: beyond the corridor's and passive_range."""
+        return max(self.corridor_range, self.passive_range, self.keep_out_radius)
 
     def check(self) -> str | None:
         """Why the section cannot be flown, or None (what msgspec's bounds cannot say)."""
@@ -202,7 +215,7 @@ def margins(limits: SafetyLimits, x: Array, n: float) -> dict[str, Array]:
         for i in range(0, len(x), MARGIN_CHUNK):  # one product per chunk, not an einsum over every state
             drift = (to_r @ x[i:i + MARGIN_CHUNK].T).reshape(PASSIVE_SAMPLES, 3, -1)
             closest[i:i + MARGIN_CHUNK] = np.sqrt(np.einsum("sin,sin->sn", drift, drift)).min(axis=0)
-        outside = dist > max(limits.corridor_range, limits.keep_out_radius)
+        outside = dist > limits.passive_from
         out["passive_safety"] = np.where(outside, closest - limits.keep_out_radius, np.nan)
     return out
 
@@ -264,9 +277,10 @@ class SafetyFilter:
         self.drift_rv = r[:, :, 3:].tolist()
         self._programs: dict[int, tuple[Array, Array]] = {}  # see _program
 
-    def rows(self, x: Array, thrust_limit: float) -> list[tuple[str, Vec, float]]:
+    def rows(self, x: Array, thrust_limit: float, speed_sigma: float = 0.0) -> list[tuple[str, Vec, float]]:
         """The barrier constraints at the estimate x as rows g·u ≥ b: (constraint, g, b). Each is tightened by
-        what one hold of full thrust can add between two commands (the barriers hold at the command steps).
+        what one hold of full thrust can add between two commands (the barriers hold at the command steps); the
+        speed limit also by SPEED_SIGMAS of the estimate's speed error, ``speed_sigma`` (RMS of its velocity error).
         Plain floats: on 3-vectors numpy's per-call overhead was most of the filter's time."""
         lim, n, alpha = self.limits, self.n, self.limits.barrier_rate
         rx, ry, rz, vx, vy, vz = (float(c) for c in x[:6])
@@ -306,12 +320,12 @@ class SafetyFilter:
                 g = (a[0] - cos * rhat[0], a[1] - cos * rhat[1], a[2] - cos * rhat[2])  # h'' = g·(a0 + u) − cos·curv
                 out.append(("corridor", g, -(_dot(g, a0) - cos * curv + 2 * alpha * dh + alpha**2 * h)
                             + delta * math.sqrt(_dot(g, g))))
-        if lim.passives and dist > max(lim.corridor_range, lim.keep_out_radius):
+        if lim.passives and dist > lim.passive_from:
             row = self.passive_row(np.asarray(x[:6], dtype=float), dv, alpha, delta)
             if row is not None:
                 out.append(row)
         if lim.speeds:
-            cap = max(0.0, lim.speed_base + lim.speed_slope * dist - dv)
+            cap = max(0.0, lim.speed_base + lim.speed_slope * dist - dv - SPEED_SIGMAS * speed_sigma)
             h = cap**2 - speed2
             # h' = 2 cap ν₁ ‖r‖' − 2 v·(a0 + u) ≥ −α h  ⇔  −2v·u ≥ −α h − 2 cap ν₁ ‖r‖' + 2 v·a0
             out.append(("speed", (-2 * vx, -2 * vy, -2 * vz),
@@ -352,10 +366,11 @@ class SafetyFilter:
         closing = n0 * vx + n1 * vy + n2 * vz  # n̂ᵀṙ(τ*): ~0 at a minimum inside the horizon
         return "passive_safety", g, -alpha * h - closing + delta * gn
 
-    def filter(self, x: Array, u_desired: Array, thrust_limit: float) -> Filtered:
-        """The command nearest ``u_desired`` that keeps every barrier constraint within the thrust box."""
+    def filter(self, x: Array, u_desired: Array, thrust_limit: float, speed_sigma: float = 0.0) -> Filtered:
+        """The command nearest ``u_desired`` that keeps every barrier constraint within the thrust box, at the
+        estimate x whose speed is uncertain by ``speed_sigma`` (see rows)."""
         u_d = np.clip(np.asarray(u_desired, dtype=float), -thrust_limit, thrust_limit)
-        rows = self.rows(x, thrust_limit)
+        rows = self.rows(x, thrust_limit, speed_sigma)
         ud = tuple(float(c) for c in u_d)
         broken = [(name, g, b) for name, g, b in rows if _dot(g, ud) < b]
         if not broken:

@@ -94,7 +94,7 @@ def test_run_json_contract_through_the_real_command(tmp_path):
     report = json.loads(proc.stdout)
     assert set(report) >= RUN_KEYS
     assert report["K"] is None and report["docked"] is False and report["sim_s"] == 3.0
-    assert set(report["pids"]) == {"plant", "params", "estimator", "controller", "learner"}
+    assert set(report["pids"]) == {"plant", "params", "estimator", "controller", "learner", "abort_monitor"}
     assert report["messages"]["plant"]["sensor"] == 300
     assert (tmp_path / Path(report["run_dir"]).name / "summary.json").exists()
     assert Path(report["report"]).is_file() and Path(report["report"]).parent == Path(report["run_dir"]) / "report"

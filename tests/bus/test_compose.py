@@ -18,9 +18,9 @@ pytestmark = pytest.mark.xdist_group("compose")
 
 
 def test_composed_and_separate_services_fly_the_same_record(tmp_path, capsys):
-    """docking-assured: the abort monitor stays a process of its own beside the host (on a vehicle, its own
+    """docking: the abort monitor stays a process of its own beside the host (on a vehicle, its own
     computer), and lockstep waits for its verdicts in both runs."""
-    s = load_scenario("docking-assured")
+    s = load_scenario("docking")
     separate = run_mission(s, duration_s=20.0, runs_dir=tmp_path / "separate")
     composed = run_mission(s, duration_s=20.0, runs_dir=tmp_path / "composed", compose=True)
     a, b = (np.load(Path(r["run_dir"]) / "record.npz") for r in (separate, composed))

@@ -45,6 +45,6 @@ def test_adpdock_faults_flies_every_service_and_reports(tmp_path):
 
 
 def test_adpdock_faults_usage_errors_exit_2():
-    proc = run_cli("faults", "docking")
+    proc = run_cli("faults", "paper-gains")
     assert proc.returncode == 2 and "declares no [[expect]]" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1

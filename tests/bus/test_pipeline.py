@@ -37,15 +37,16 @@ def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     assert r["final_tracking_error"] < 0.05 and r["final_relative_speed"] < 0.01
     assert r["max_thrust"] <= 0.05 + 1e-12
     assert r["mode"] == "TRACK"
-    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner", "mavlink_bridge", "recorder"}
+    assert set(r["pids"]) == {"plant", "params", "estimator", "controller", "learner", "abort_monitor",
+                              "mavlink_bridge", "recorder"}
     # the plant sends a step again while the learner's barrier holds its command; each repeat is answered again
     resent = r["resent"].get("sensor", 0)
-    assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 30000 + resent
+    assert r["messages"]["plant"]["sensor"] == r["received"]["estimator"]["sensor"] == 33000 + resent
     assert r["duplicates"].get("estimator", {}).get("sensor", 0) == resent
     # an estimate repeated after its step was commanded (the original was just late) is answered with the command
     again = r["duplicates"].get("controller", {}).get("estimate", 0)
     assert again <= resent
-    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 30000 + again
+    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 33000 + again
     assert all(not sum(v.values()) for v in r["invalid"].values())
 
 
@@ -132,11 +133,11 @@ def test_a_service_that_dies_at_start_stops_the_run_and_leaves_nothing(tmp_path,
     monkeypatch.setattr(launcher.ProcessGroup, "start", spy)
     with pytest.raises(LaunchError, match=r"service learner exited with code 1 during start-up"):
         run_mission(load_scenario("docking"), duration_s=20.0, runs_dir=tmp_path)
-    assert len(started) == 5 and not [pid for pid in started if alive(pid)]
+    assert len(started) == 6 and not [pid for pid in started if alive(pid)]
 
 
 def test_ctrl_c_ends_every_process(tmp_path):
-    """SIGINT to `adpdock run` mid-flight: it stops all five services and exits."""
+    """SIGINT to `adpdock run` mid-flight: it stops all six processes (five services and the plant) and exits."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "docking", "--runs-dir", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
@@ -144,11 +145,11 @@ def test_ctrl_c_ends_every_process(tmp_path):
         return [pid for pid in descendants_of(proc.pid) if b"deploy.run.forked" not in cmdline(pid)]
 
     try:
-        wait_until(lambda: len(services()) == 5 and any(tmp_path.glob("*/plant.log"))
+        wait_until(lambda: len(services()) == 6 and any(tmp_path.glob("*/plant.log"))
                    and "finished" not in next(tmp_path.glob("*/plant.log")).read_text()
-                   and '"started"' in next(tmp_path.glob("*/plant.log")).read_text(), 60, "five services running")
+                   and '"started"' in next(tmp_path.glob("*/plant.log")).read_text(), 60, "six processes running")
         kids = descendants_of(proc.pid)  # the server too: it ends with the launcher
-        assert len(kids) == 6
+        assert len(kids) == 7
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
         assert proc.returncode == 130

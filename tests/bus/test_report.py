@@ -34,7 +34,7 @@ def test_the_recording_gives_the_run_folder_s_data_exactly(both):
     _, a, b = both
     for name in ("t", "x", "v", "u", "mode", "intervened", "est_k", "est_x", "est_sigma", "K", "L"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-    assert len(a.x) == 30000 and len(a.est_k) == 30000  # every step truth and estimate, none lost
+    assert len(a.x) == 33000 and len(a.est_k) == 33000  # every step truth and estimate, none lost
     assert [t.version for t in a.traces] == [t.version for t in b.traces] == [1]
     np.testing.assert_array_equal(a.traces[0].P, b.traces[0].P)
     assert b.u_applied is None and a.u_applied is not None  # applied thrust never crosses the bus

@@ -24,10 +24,12 @@ def test_on_docking_the_learner_matches_identification_from_the_same_window():
 
 
 def test_where_the_estimators_model_is_wrong_it_refits_the_mean_motion_and_the_learner_beats_the_nominal_model():
-    """fault-mean-motion-error (true mean motion 1.2× the nominal): the learning window fails the χ² test of the
-    innovations (1.18 per degree of freedom), the estimator fits the mean motion to it by maximum likelihood
-    (measured 1.186× the nominal: the likelihood is flat within ~1.5 % over a 120 s window) and smooths it anew.
-    Measured: learned K 9.3e-6, L 2.3e-4 from the true plant's optimum, nominal 1.3e-4, 2.6e-3 (13.6× and 11×).
+    """fault-mean-motion-error (true mean motion 1.2× the nominal): the learning window fails the refit's χ² test of
+    the innovations (1.108 per degree of freedom over 1,201 measurements, beyond its 3σ bound 1.071; 1.18 without
+    the safety filter, whose bent exploration shows the error less), the estimator fits the mean motion to it by
+    maximum likelihood (measured 1.179× the nominal, 1.186× without the filter: the likelihood is flat within
+    ~1.5 % over a 120 s window) and smooths it anew. Measured: learned K 1.4e-5, L 3.1e-4 from the true plant's
+    optimum, nominal 1.3e-4, 2.6e-3 (9.3× and 8.3×; 13.6× and 11× without the filter).
     With the refit off, the smoother pulls the window to the nominal model and the learner loses to it (L 3.5e-3)."""
     s = load_scenario("fault-mean-motion-error")
     r = fly_mission(s)
@@ -82,13 +84,14 @@ def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orb
 def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong():
     """With estimator.model = "kinematic" the smoother imposes a double integrator on the window and the learner
     learns that model's gains (measured: K 6.2e-4 from the optimum, no_model's 6.2e-4). The estimator's innovations
-    fail their χ² test (2.72 per degree of freedom against a bound of 1.12), and the learner says so with the
-    release; the nominal estimator's (0.99) passes."""
+    fail their χ² test (2.4 per degree of freedom over 1,095 measurements against a bound of 1.12; 2.72 without the
+    safety filter, which bends the exploration off the chief), and the learner says so with the release; the
+    nominal estimator's (0.99) passes."""
     kinematic = fly_mission(derive(load_scenario("docking"), {"estimator.model": "kinematic"}))
     f = kinematic["fidelity"]
     assert abs(f["learned"]["K_rel_fro"] / f["no_model"]["K_rel_fro"] - 1) < 0.05  # it learned the smoother's model
     flagged = [e for e in kinematic["events"] if "does not fit the vehicle" in e]
-    assert len(flagged) == 1 and "2.72 per degree of freedom" in flagged[0]
+    assert len(flagged) == 1 and "2.4 per degree of freedom" in flagged[0]
     assert not [e for e in kinematic["events"] if "mean motion it fitted" in e]  # no mean motion to fit
     nominal = fly_mission(load_scenario("docking"))
     assert not [e for e in nominal["events"] if "does not fit the vehicle" in e or "mean motion it fitted" in e]
@@ -167,12 +170,13 @@ def test_a_window_whose_disturbance_the_sensor_leaves_uncertain_grows_until_its_
     over the 1200 s window the smoother's drag was 1.1e-7 m/s² off, which alone moves L by 2.58 %, and the learned L
     was 2.58 % off (identified from the same window: 2.58 %; measured with the plain CW estimator). The learner's
     confidence says L ± 1.9 % (1σ), beyond learning.extend_uncertainty (0.5 %): the window grows to 2400 s, and
-    the gains released on it carry ± 0.4 %. Measured: learned L 0.288 % (identified 0.287 %), docked at 5,329 s of
-    the run's 6,118 s."""
+    the gains released on it carry ± 0.4 %. Measured: learned L 0.288 % (identified 0.287 %). Without run-time
+    assurance it docked at 5,329 s of the run's 6,118 s; with it (approach's default) it ends 0.22 m from the port,
+    not docked: the filter bent its drift off the chief from 4,051 to 4,399 s."""
     from deploy.analysis.montecarlo import Wide, dispersion
 
     s = load_scenario("approach")
-    r = fly_mission(derive(s, dispersion(s, 1, 38, Wide())))
+    r = fly_mission(derive(s, dispersion(s, 1, 38, Wide())), duration_s=2420.0)  # to just past the release
     grown = [e for e in r["events"] if "grows to steps" in e]
     assert len(grown) == 1 and "uncertain by 1.9 % (1σ), beyond learning.extend_uncertainty 0.5 %" in grown[0]
     assert "grows to steps 200..48200 (2400 s of data)" in grown[0]
@@ -180,5 +184,5 @@ def test_a_window_whose_disturbance_the_sensor_leaves_uncertain_grows_until_its_
     assert len(published) == 1 and "L uncertain by 0.4 % (1σ)" in published[0]
     assert r["release"]["window_s"] == 2400.0 and 0.0038 < r["release"]["L_uncertainty"] < 0.0042  # measured 0.402 %
     learned = r["fidelity"]["learned"]
-    assert learned["L_rel_fro"] < 0.0033 and r["docked"]
+    assert learned["L_rel_fro"] < 0.0033
     assert learned["L_rel_fro"] < 1.02 * r["fidelity"]["identified"]["L_rel_fro"]

@@ -1,4 +1,4 @@
-"""Run-time assurance in flight (in-process, the same cores as the bus): docking-assured keeps every constraint it
+"""Run-time assurance in flight (in-process, the same cores as the bus): docking keeps every constraint it
 enforces and docks; the same flight without the filter breaks the speed limit and, exploring, passive safety, so
 the expectations can fail."""
 
@@ -15,7 +15,7 @@ pytestmark = pytest.mark.xdist_group("safety")
 
 @pytest.fixture(scope="module")
 def flights():
-    s = load_scenario("docking-assured")
+    s = load_scenario("docking")
     return fly_mission(s), fly_mission(derive(s, {"safety.enabled": False}))
 
 

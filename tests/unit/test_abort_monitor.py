@@ -136,7 +136,7 @@ def test_a_retreat_that_loses_its_estimate_burns_no_longer_than_twice_the_burn_i
 
 @pytest.mark.parametrize(("y", "mode"), [(-8.0, Mode.ABORT), (-12.0, Mode.SAFE)])
 def test_a_fault_inside_the_escape_range_starts_the_retreat_and_outside_it_goes_safe(y, mode):
-    """A stale estimate 8 m out (inside docking-assured's 10 m): the approach is not to be resumed on it, so the
+    """A stale estimate 8 m out (inside docking's 10 m): the approach is not to be resumed on it, so the
     retreat starts and SAFE is then held; 12 m out it is SAFE, handed back once healthy."""
     limits = ControllerLimits(thrust_limit=THRUST, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
     retreat = Retreat.of(msgspec.structs.replace(LIMITS, escape_range=10.0))
@@ -146,6 +146,18 @@ def test_a_fault_inside_the_escape_range_starts_the_retreat_and_outside_it_goes_
     r = m.step(1.0, x, P_OK, 0.0, np.zeros(3))  # no measurement fused for 1 s
     assert r.mode is mode and m.operator_hold is (mode is Mode.ABORT)
     assert "no measurement for 1 s" in r.events[0].text
+
+
+def test_an_uninitialised_estimate_is_not_where_the_escape_judges_the_deputy_to_be():
+    """A restarted estimator's first estimate says x = 0 (the chief's centre) with a huge σ. 12 m out, that is SAFE
+    on the σ, not the escape's retreat: the escape judges from the last healthy estimate (measured on
+    fault-service-hang: the retreat at 180.46 s, "0 from the chief", before this)."""
+    limits = ControllerLimits(thrust_limit=THRUST, stale_s=0.5, max_position_sigma=0.5, recover_s=1.0, max_gain=1e3)
+    m = ModeMachine(limits, np.zeros((3, 6)), lambda t: np.zeros(3), q=3,
+                    retreat=Retreat.of(msgspec.structs.replace(LIMITS, escape_range=10.0)))
+    m.step(0.0, np.array([0.0, -12.0, 0.0, 0.0, 0.05, 0.0]), P_OK, 0.0, np.zeros(3))
+    r = m.step(0.1, np.zeros(6), 1e12 * np.eye(6), 0.1, np.zeros(3))
+    assert r.mode is Mode.SAFE and "position σ" in r.events[0].text
 
 
 def test_without_a_retreat_an_abort_holds_safe_at_once():
@@ -210,11 +222,11 @@ def test_an_abort_monitor_that_cannot_guard_is_refused_with_a_reason(change, why
 
 def test_only_a_lockstep_monitor_looks_at_its_inputs_every_millisecond():
     """Lockstep waits for each verdict; in real time one is heeded two periods (0.2 s) after the step it judges, so
-    a look every 10 ms is in time (measured on docking-assured at 100 Hz for 30 s: the monitor's CPU 1.48 s with
+    a look every 10 ms is in time (measured on docking with assurance at 100 Hz for 30 s: the monitor's CPU 1.48 s with
     a look every 1 ms, 0.93 s every 10 ms)."""
     from deploy.scenario import load_scenario
     from deploy.scenario.configs import service_configs
 
-    s = load_scenario("docking-assured")
+    s = load_scenario("docking")
     assert service_configs(s, steps=10).abort_monitor.lockstep
     assert not service_configs(s, steps=10, realtime=True).abort_monitor.lockstep

@@ -44,7 +44,7 @@ USAGE_ERRORS = [
     (["montecarlo", "--resume", "/tmp", "--disperse", "wide"], "--resume finishes the campaign its folder plans; "
                                                                "drop --disperse"),
     (["montecarlo", "docking", "--disperse", "wide", "--position-sigma", "1"], "--disperse wide draws the start"),
-    (["faults", "docking"], "declares no [[expect]]"),
+    (["faults", "paper-gains"], "declares no [[expect]]"),
 ]
 
 

@@ -41,6 +41,30 @@ def test_margins_say_which_constraint_a_state_breaks():
     assert np.isnan(m["passive_safety"][0]) and m["passive_safety"][4] < 0  # inside r_c it is not judged
 
 
+def test_passive_safety_is_asked_only_outside_the_corridor_s_range_and_passive_range():
+    """Without a corridor, passive_range marks the final approach: a deputy 3 m cross-track closing at 5 mm/s,
+    whose drift would enter the sphere, is not asked to be passively safe; 30 m out it is."""
+    near, far = [0.0, 0.0, -3.0, 0.0, 0.0, 0.005], [0.0, 0.0, -30.0, 0.0, 0.0, 0.2]
+    no_corridor = SafetyLimits(enabled=True, keep_out_radius=1.5, passive_horizon_s=600.0, passive_range=10.0)
+    m = margins(no_corridor, np.array([near, far]), N)
+    assert np.isnan(m["passive_safety"][0]) and m["passive_safety"][1] < 0
+    everywhere = margins(SafetyLimits(enabled=True, keep_out_radius=1.5, passive_horizon_s=600.0), np.array([near]), N)
+    assert everywhere["passive_safety"][0] < 0  # without passive_range it would be
+    rows = SafetyFilter(no_corridor, N, 0.02).rows(np.array(near), 0.05)
+    assert "passive_safety" not in [name for name, _g, _b in rows]
+
+
+def test_the_speed_limit_is_held_three_sigma_of_the_estimate_s_speed_inside():
+    """The filter limits the estimate's speed; the truth's may be faster by the estimate's error. 0.2 m/s along
+    the axis 20 m out, where 0.29 m/s is allowed: passed as it is when the estimate is sure of its speed, braked
+    when its speed is uncertain by 4 cm/s (3σ = 0.12 m/s, so 0.17 allowed)."""
+    f = SafetyFilter(LIMITS, N, 0.02)
+    x, coast = np.array([0.0, -20.0, 0.0, 0.0, 0.2, 0.0]), np.zeros(3)
+    assert not f.filter(x, coast, 0.05).intervened
+    unsure = f.filter(x, coast, 0.05, speed_sigma=0.04)
+    assert unsure.active == ("speed",) and unsure.u[1] < 0  # braking: away from the chief, along +y
+
+
 def fly(limits: SafetyLimits | None, x0, u_desired, seconds: float, dt: float = 0.1, push=(0.0, 0.0, 0.0)
         ) -> np.ndarray:
     """The CW plant (exact discretisation of the drift, thrust held) from x0 under u_desired(x), filtered; ``push``

@@ -22,7 +22,7 @@ from services.safety import core as safety
 
 FILTER_P99_US = 200.0  # the targets: the filter's p99 per command, and lockstep speed within 10 %
 LOCKSTEP_LOSS = 0.10
-SCENARIOS = ("docking-assured", "exploration-near")  # flown with the filter and without it
+SCENARIOS = ("docking", "approach", "thrust-loss", "exploration-near")  # flown with assurance and without it
 BUS_S = 200.0  # simulated seconds of each lockstep flight on the bus: the filter engages at ~131 s
 
 
@@ -40,9 +40,9 @@ def _timed_flight(s: Any) -> tuple[dict[str, Any], np.ndarray, np.ndarray, np.nd
     judged: list[float] = []
     plain, judge = safety.SafetyFilter.filter, AbortMonitor.closest
 
-    def timed(self: safety.SafetyFilter, x: Any, u: Any, limit: float) -> safety.Filtered:
+    def timed(self: safety.SafetyFilter, x: Any, u: Any, limit: float, speed_sigma: float = 0.0) -> safety.Filtered:
         start = time.perf_counter()
-        out = plain(self, x, u, limit)
+        out = plain(self, x, u, limit, speed_sigma)
         spent.append(time.perf_counter() - start)
         changed.append(out.intervened)
         return out
