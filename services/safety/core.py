@@ -10,9 +10,10 @@ deputy's position and velocity, the first and last three states. The constraints
   "Comparing Run Time Assurance Approaches for Safe Spacecraft Docking", IEEE Control Systems Letters 6, 2022
   (ν₀ = 0.2 m/s, ν₁ = 4n̄ in 3-D; ν₁ = 2n̄ in their 2-D case);
 * **thrust**: |u_i| ≤ the controller's per-axis thrust limit;
-* **passive safety**: outside the corridor's range, the thrust-free drift from the state (the nominal CW
-  model) does not enter the keep-out sphere within a horizon: were the thrusters to fail now, the deputy would
-  miss the chief. Inside r_c, where a final approach is never passively safe, the corridor takes over.
+* **passive safety**: outside the corridor's range (and ``passive_range``), the thrust-free drift from the state
+  (the nominal CW model) does not enter the keep-out sphere within a horizon: were the thrusters to fail now, the
+  deputy would miss the chief. Inside r_c, where a final approach is never passively safe, the corridor takes
+  over; a scenario with no corridor marks its final approach with ``passive_range``.
 
 **The filter** (``SafetyFilter``) changes the desired command as little as possible, min ½‖u − u_d‖², subject
 to one control barrier function constraint per active constraint and the thrust box. Keep-out and corridor have
