@@ -28,7 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from bus_schema.messages import Truth
 from bus_schema.runtime import BusConfig, Node
 from deploy.run.processes import free_port
-from deploy.scenario import load_scenario
+from deploy.scenario import derive, load_scenario
 from deploy.scenario.configs import PARAMS, service_configs
 from tests.support import ServiceProcess, alive, fly, wait_until
 
@@ -117,12 +117,18 @@ def event_time(events: list[str], pattern: str) -> float:
     return float(re.search(r"at t = ([\d.]+) s", next(e for e in events if re.search(pattern, e))).group(1))
 
 
+# Docking with no retreat (and so no abort monitor, which orders one): an operator's abort holds SAFE at once, so
+# these tests can resume at once. With docking's retreat the abort flies it first and a resume is refused while it
+# burns (tests/unit/test_abort_monitor.py; the retreat on the bus: tests/bus/test_safety.py).
+NO_RETREAT = {"safety.retreat_speed": 0.0, "safety.escape_range": 0.0, "safety.abort": False}
+
+
 def test_mavproxy_sees_the_vehicle_its_telemetry_parameters_and_commands(mavproxy, tmp_path):
     """MAVProxy detects the vehicle, gets the parameter list and every event as STATUSTEXT; a PARAM_SET
     changes the controller's thrust limit from the step it names, an out-of-range one is refused with the reason,
     an abort is acknowledged and holds SAFE (zero thrust) until resume, anything else is UNSUPPORTED."""
     port, gcs = mavproxy
-    s = load_scenario("docking")
+    s = derive(load_scenario("docking"), NO_RETREAT)
     hub, done = free_port(), threading.Event()
     thread, result = fly(s, duration_s=200.0, realtime=True, runs_dir=tmp_path / "runs", hub_port=hub,
                          mavlink=f"udpout:127.0.0.1:{port}", stop=done)
@@ -208,8 +214,9 @@ def test_with_signing_only_signed_commands_are_taken(tmp_path):
     port, hub, done = free_udp_port(), free_port(), threading.Event()
     secret = tmp_path / "passphrase"
     secret.write_text("adpdock-signing-test\n")  # MAVProxy takes a passphrase of one word
-    thread, result = fly(load_scenario("docking"), duration_s=200.0, realtime=True, runs_dir=tmp_path / "runs",
-                         hub_port=hub, mavlink=f"udpout:127.0.0.1:{port}", signing_passphrase_file=str(secret),
+    thread, result = fly(derive(load_scenario("docking"), NO_RETREAT), duration_s=200.0, realtime=True,
+                         runs_dir=tmp_path / "runs", hub_port=hub, mavlink=f"udpout:127.0.0.1:{port}",
+                         signing_passphrase_file=str(secret),
                          stop=done)
     truth: list[Truth] = []
     gcs = None
