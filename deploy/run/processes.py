@@ -108,15 +108,16 @@ class ProcessGroup:
 
     def stop(self, grace_s: float = 10.0, last: tuple[str, ...] = ("recorder", "router")) -> dict[str, int]:
         """End every process: SIGTERM, SIGKILL after ``grace_s``. Those in ``last`` are ended after the others,
-        one by one in that order: the recorder hears everything the others said, through the router.
+        one by one in that order: the recorder hears everything the others said, through the router. Each stage
+        has its own ``grace_s``: a slow stop of the others must not cut short the recorder's last writes.
 
         ``stop_s`` says how long each process that was still running took to end after its SIGTERM, ``killed``
         which ones had to be killed."""
-        deadline = time.monotonic() + grace_s
         stages = [[n for n in self.procs if n not in last], *[[n] for n in last if n in self.procs]]
         for group in stages:
             running = [n for n in group if self.procs[n].poll() is None]
             sent = time.monotonic()
+            deadline = sent + grace_s
             for n in running:
                 self.procs[n].send_signal(signal.SIGCONT)  # a stopped (hung) process cannot act on SIGTERM
                 self.procs[n].send_signal(signal.SIGTERM)

@@ -63,7 +63,9 @@ def run(args) -> int:
                 recording.flush()
         while (sample := subscriber.try_recv()) is not None:  # what arrived before the stop
             on_sample(sample)
-        subscriber.undeclare()
+        # Not undeclared here: the node's teardown closes the session, under its deadline. Under the whole suite's
+        # load a recorder once logged nothing after its flight and was SIGKILLed 10 s into its stop, its counts
+        # unwritten; this undeclare was the one call it made that can block outside that deadline (not confirmed).
         recording.finish()
         node.counters.extra["recorded"] = dict(recording.recorded)
         if recording.drawn:

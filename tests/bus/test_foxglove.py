@@ -79,10 +79,14 @@ def test_the_scene_shows_the_deputy_where_the_estimator_put_it(flown):
     summary, seen, _plain = flown
     est = np.load(Path(summary["run_dir"]) / "estimates.npz")
     at = {int(k): x for k, x in zip(est["k"], est["x"], strict=True)}
-    matched = 0
+    matched, truth_seen = 0, False
     for update in seen["scenes"]:
         entities = {e.id: e for e in update.entities}
-        assert {"chief", "deputy", "deputy_3sigma", "trajectory", "port", "truth"} <= set(entities)
+        assert {"chief", "deputy", "deputy_3sigma", "trajectory", "port"} <= set(entities)
+        # the truth is drawn from its first truth/downlink on (another process's stream: under load a client that
+        # connects early can see the first scenes before it), and from then on in every scene
+        assert "truth" in entities or not truth_seen
+        truth_seen = "truth" in entities
         deputy = entities["deputy"]
         k = int({kv.key: kv.value for kv in deputy.metadata}["k"])
         p = deputy.cubes[0].pose.position
@@ -90,7 +94,7 @@ def test_the_scene_shows_the_deputy_where_the_estimator_put_it(flown):
         sigma = entities["deputy_3sigma"].spheres[0].size
         assert 0 < sigma.x < 1.0  # 2 × 3σ of a filter that has converged on a 1 cm lidar
         matched += 1
-    assert matched == SCENES and seen["estimates"] > 0
+    assert matched == SCENES and seen["estimates"] > 0 and truth_seen
     fx = summary["foxglove"]
     assert fx["scene"]["updates"] >= SCENES
     assert fx["skipped"]["estimate"] > 0  # lockstep outruns 50 a second: Zenoh thinned the estimates

@@ -27,6 +27,7 @@ def test_a_recorded_run_holds_every_message_with_its_schema(tmp_path):
         for stream, n in counts.items():
             published[stream] = published.get(stream, 0) + n
     recorded = r["recorded"]
+    assert recorded is not None, (r["killed_at_stop"], r["stop_s"], r["exit_codes"])  # its counts were written
     path = str(Path(r["run_dir"]) / "recording.mcap")
     assert r["recording"] == {"path": path, "files": [path], "flush_interval_s": 0.2}
     # every key, the best-effort ones too (heartbeats are the liveliness beat, counted by nobody: only recorded)
