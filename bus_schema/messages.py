@@ -415,6 +415,8 @@ STREAMS: dict[str, type[Message]] = {
     "learner/request": RelearnRequest,
     "telemetry": ControllerTelemetry,
     "params": ParamTable,
+    "abort/estimate": StateEstimate,  # the estimate of every abort-monitor period, for the monitor alone
+    "abort/command": ThrustCommand,  # the command of every abort-monitor period, for the monitor alone
     "abort/verdict": AbortVerdict,
 }
 # query key -> (request, reply); params/get takes an empty payload

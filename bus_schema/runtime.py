@@ -55,7 +55,8 @@ HEARTBEAT_PERIOD_S = 0.2
 # measured 0.03–0.12 s here; a process must end within 2 s of its SIGTERM (tests/bus/test_stops.py), its counts
 # written first.
 TEARDOWN_TIMEOUT_S = 1.0
-RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params")  # lossless: BLOCK, not DROP
+# lossless: BLOCK, not DROP (the abort monitor's feed too: a lockstep controller waits for each of its verdicts)
+RELIABLE_STREAMS = ("cmd/thrust", "gains", "learner/request", "params", "abort/estimate", "abort/command")
 TX_QUEUE_BATCHES = 16  # Zenoh's largest transmit queue per link and priority
 DRAIN_CAPACITY = 8192  # samples a drained subscription holds: 2.7 s of a 100 Hz stream at 30× real time
 # The niceness of an onlooker (the MAVLink and Foxglove bridges: never in the control loop, never hosted with a

@@ -246,9 +246,9 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
                 estimates.append(m)
             elif name == "cmd/thrust":
                 command, mode, intervened = np.array(m.u), m.mode, m.intervened
-                if monitor is not None:  # it hears the estimate and the command of the step, as on the bus
-                    take("abort_monitor", monitor.on_message("estimate", est))
-                    take("abort_monitor", monitor.on_message("cmd/thrust", m))
+            elif name in ("abort/estimate", "abort/command"):
+                if monitor is not None:  # as on the bus: the estimate and the command of each period's step
+                    take("abort_monitor", monitor.on_message(name, m))
             elif name == "abort/verdict":
                 take("controller", controller.on_message(name, m, 0.0))
             elif name == "learner/request":

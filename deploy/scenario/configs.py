@@ -100,7 +100,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     eta = exploration_signal(s)
     every = period_steps(s.dt, s.learning.samples_per_command) if s.safety.abort else 0
     monitor = AbortMonitorConfig(every=every, safety=s.safety, mean_motion=s.orbit.mean_motion,
-                                 thrust_limit=s.controller.thrust_limit, lockstep=not realtime) if every else None
+                                 thrust_limit=s.controller.thrust_limit) if every else None
     flight = [*FLIGHT_SERVICES, *(["abort_monitor"] if monitor else [])]
     # An operator's re-learn may ask for any window up to the longest LRN_WIN_S that ends at the current step.
     history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.learning.sample_rate_hz))
@@ -116,7 +116,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     o = s.orbit
     s_j2 = float(j2_s(o.reference_radius_km, math.radians(o.inclination_deg), o.j2, o.earth_radius_km))
     estimator = EstimatorConfig(dt=s.dt, mean_motion=o.mean_motion, sigma=s.sensor.sigma, j2_s=s_j2,
-                                exosystem=s.E.tolist(), history=history, settings=s.estimator)
+                                exosystem=s.E.tolist(), history=history, settings=s.estimator, abort_every=every)
     controller = ControllerConfig(
         dt=s.dt, hold=s.learning.samples_per_command, q=model.E.shape[0], limits=s.controller,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),

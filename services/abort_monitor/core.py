@@ -1,13 +1,14 @@
 """The independent abort monitor: whether the deputy could still be saved if the controller failed now.
 
-It hears what the controller hears and says, the estimate and the thrust command of each step (never the truth),
-and every period (``ABORT_PERIOD_S``) predicts, on the nominal CW model the estimator holds, the worst case it
-guards against: the command just given held for the reaction time, then the retreat (``Retreat``), then the
-thrust-free drift, over the horizon. If that path comes within ``abort_margin`` of the keep-out sphere, a later
-retreat could not save the deputy, and the monitor orders the retreat now. The rule is the last moment, not a
-forecast of the controller: a fast approach the controller will brake in time is no abort while a retreat begun
-a reaction time later would still clear the sphere (measured: the unfiltered docking comes no closer than 0.42 m
-of margin, a release with L halved is caught at 1.85 m from the chief's centre).
+It hears what the controller hears and says, the estimate and the thrust command of each step it judges, one
+every period (``ABORT_PERIOD_S``; abort/estimate and abort/command carry them), never the truth, and predicts, on
+the nominal CW model the estimator holds, the worst case it guards against: the command just given held for the
+reaction time, then the retreat (``Retreat``), then the thrust-free drift, over the horizon. If that path comes
+within ``abort_margin`` of the keep-out sphere, a later retreat could not save the deputy, and the monitor orders
+the retreat now. The rule is the last moment, not a forecast of the controller: a fast approach the controller
+will brake in time is no abort while a retreat begun a reaction time later would still clear the sphere
+(measured: the unfiltered docking comes no closer than 0.42 m of margin, a release with L halved is caught at
+1.85 m from the chief's centre).
 
 Its verdict of step k (``AbortVerdict``) is heeded by the controller at step k + two periods (0.2 s); lockstep
 waits for it there, so a lockstep run is exact, and in real time one that comes later is heeded when it comes. An
@@ -84,13 +85,14 @@ class AbortMonitor:
         return math.sqrt(nearest2) - self.limits.keep_out_radius
 
     def on_message(self, stream: str, msg: Message) -> Outputs:
-        """An estimate or a command; when both of a judged step are in, its verdict."""
+        """An estimate (abort/estimate) or a command (abort/command); when both of a judged step are in, its
+        verdict. A step off the period is not judged (its senders keep to the same period)."""
         out = Outputs()
         if msg.k % self.every or msg.k <= self.judged:
             return out
-        if stream == "estimate":
+        if stream == "abort/estimate":
             self.estimates[msg.k] = msg
-        elif stream == "cmd/thrust":
+        elif stream == "abort/command":
             self.commands[msg.k] = msg
         k = msg.k
         if k in self.estimates and k in self.commands:

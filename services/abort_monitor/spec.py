@@ -1,6 +1,7 @@
 """The abort monitor's face: its configuration and what it hears and says on the bus. It hears the estimate (never
-the truth) and the controller's command; it says only its verdicts and events, and it holds no gains: a corrupt
-release, a wrong filter or a broken controller law does not reach it."""
+the truth) and the controller's command of each step it judges (abort/estimate, abort/command: the estimator and
+the controller send them every period, so that it is not woken by every step); it says only its verdicts and
+events, and it holds no gains: a corrupt release, a wrong filter or a broken controller law does not reach it."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from services.abort_monitor.core import AbortMonitor
 from services.safety.core import ABORT_PERIOD_S, SafetyLimits
 
 SERVICE = "abort_monitor"
-ROLE = Role(publishes=("abort/verdict",), subscribes=("estimate", "cmd/thrust"))
+ROLE = Role(publishes=("abort/verdict",), subscribes=("abort/estimate", "abort/command"))
 
 
 class AbortMonitorConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -19,7 +20,6 @@ class AbortMonitorConfig(msgspec.Struct, forbid_unknown_fields=True):
     safety: SafetyLimits
     mean_motion: float  # the nominal orbit's, as the estimator holds it
     thrust_limit: float  # the controller's configured per-axis limit: what the retreat can count on
-    lockstep: bool = True  # the controller waits for each verdict (real time: it heeds one when it comes)
 
 
 def period_steps(dt: float, hold: int) -> int:

@@ -606,9 +606,12 @@ class Controller:
     def _publish_command(self, k: int, t: float, out: Outputs) -> None:
         self.acted_k = max(self.acted_k, k)
         self.last_k, self.sim_t = k, t
-        out.messages.append(("cmd/thrust", ThrustCommand(k=k, t=t, u=self.command.tolist(),
-                                                         mode=int(self.machine.mode),
-                                                         intervened=self.machine.intervened)))
+        cmd = ThrustCommand(k=k, t=t, u=self.command.tolist(), mode=int(self.machine.mode),
+                            intervened=self.machine.intervened)
+        out.messages.append(("cmd/thrust", cmd))
+        every = self.timing.abort_every
+        if every and k % every == 0:  # the abort monitor's own feed: the one step in ``every`` it judges
+            out.messages.append(("abort/command", cmd))
 
     def _report(self, events: list[EventRecord], k: int, t: float, out: Outputs) -> None:
         out.events.extend(events)

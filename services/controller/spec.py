@@ -13,7 +13,7 @@ from services.controller.core import Controller, ControllerLimits, ModeMachine, 
 from services.safety.core import Retreat, SafetyFilter, SafetyLimits
 
 SERVICE = "controller"
-ROLE = Role(publishes=("cmd/thrust", "controller/mode", "telemetry", "learner/request"),
+ROLE = Role(publishes=("cmd/thrust", "abort/command", "controller/mode", "telemetry", "learner/request"),
             subscribes=("estimate", "exostate", "gains", "learner/status", "abort/verdict", "params"),
             serves=("controller/command",), asks=("params/get",))
 RELEARN_WINDOW_MAX = 2.0  # LRN_WIN_S may reach this multiple of learning.duration_s

@@ -350,11 +350,15 @@ class MeasurementStream:
     It starts at the first position it hears, whatever its step (a restarted estimator joins a running plant),
     and predicts through steps whose messages were lost. A repeated measurement of the step it is at (the
     lockstep plant sends a step again when its command is late) is answered with the same estimate again; an
-    older one is late and dropped. Both are counted (``duplicates``, ``late``), neither is invalid."""
+    older one is late and dropped. Both are counted (``duplicates``, ``late``), neither is invalid.
+
+    Every ``abort_every``-th step's estimate also goes on abort/estimate, the abort monitor's own feed (0: no
+    monitor): it judges one step in that many, and taking in every step's estimate was most of its cost."""
 
     def __init__(self, estimator: RelativeStateEstimator, smoother: RelativeStateEstimator | None = None, *,
-                 mean_motion: float = 0.0, rebuild: Rebuild | None = None) -> None:
+                 mean_motion: float = 0.0, rebuild: Rebuild | None = None, abort_every: int = 0) -> None:
         self.estimator = estimator
+        self.abort_every = abort_every
         # The filter whose history the learner's windows are smoothed from: the navigation filter itself, or a second
         # one fed the same measurements that holds the disturbance's modes constant (see spec.build_stream).
         self.smoother = smoother
@@ -381,7 +385,7 @@ class MeasurementStream:
         if f.started and msg.k <= f.k:
             if msg.k == f.k and self.last is not None:
                 out.notes.append(("duplicates", "sensor"))
-                out.messages.append(("estimate", self.last))
+                self._publish(self.last, out)
             else:
                 out.notes.append(("late", "sensor"))
             return out
@@ -400,8 +404,8 @@ class MeasurementStream:
             # the controller commands this step (zero thrust: SAFE or STANDBY) and the plant moves on to the step
             # that brings a position.
             out.notes.append(("before first position", "sensor"))
-            out.messages.append(("estimate", StateEstimate(k=msg.k, t=msg.t, x=[0.0] * 6, measured=False,
-                                                           P=np.diag([UNKNOWN_VARIANCE] * 6).reshape(-1).tolist())))
+            self._publish(StateEstimate(k=msg.k, t=msg.t, x=[0.0] * 6, measured=False,
+                                        P=np.diag([UNKNOWN_VARIANCE] * 6).reshape(-1).tolist()), out)
             return out
         if not f.started and msg.k > 0:
             out.events.append(EventRecord.warning(f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
@@ -415,8 +419,13 @@ class MeasurementStream:
             out.events.append(EventRecord.warning(f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}"))
         self.last = StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),
                                   measured=est.measured)
-        out.messages.append(("estimate", self.last))
+        self._publish(self.last, out)
         return out
+
+    def _publish(self, est: StateEstimate, out: Outputs) -> None:
+        out.messages.append(("estimate", est))
+        if self.abort_every and est.k % self.abort_every == 0:
+            out.messages.append(("abort/estimate", est))
 
     def smoothed(self, k0: int, k1: int, lock: AbstractContextManager[Any] | None = None) -> SmoothedTrajectory:
         """estimator/smoothed: the RTS-smoothed window [k0, k1]; NotFilteredYetError before k1 is filtered, ValueError

@@ -13,7 +13,7 @@ from bus_schema.messages import Role
 from services.estimator.core import ORBITAL, MeasurementStream, RelativeStateEstimator
 
 SERVICE = "estimator"
-ROLE = Role(publishes=("estimate",), subscribes=("sensor",), serves=("estimator/smoothed",))
+ROLE = Role(publishes=("estimate", "abort/estimate"), subscribes=("sensor",), serves=("estimator/smoothed",))
 
 
 class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -57,6 +57,7 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     exosystem: list[list[float]]  # E as the operator states it: the modes an unknown disturbance D v can have
     history: int  # filtered steps kept for windows the learner may still ask for
     settings: EstimatorSettings
+    abort_every: int = 0  # every this many steps the estimate also goes to the abort monitor (0: no monitor)
     # where each estimator process writes every step's estimate (k, x̂, √diag P), as estimates_file names it
     # ("": nowhere); the ground merges them once the run ends (deploy.run.ground.merge_estimates)
     estimates_path: str = ""
@@ -108,4 +109,4 @@ def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
     orbital = cfg.settings.model in ORBITAL
     refit = cfg.settings.refit_mean_motion and orbital
     return MeasurementStream(*rebuild(cfg.mean_motion, None), mean_motion=cfg.mean_motion if orbital else 0.0,
-                             rebuild=rebuild if refit else None)
+                             rebuild=rebuild if refit else None, abort_every=cfg.abort_every)

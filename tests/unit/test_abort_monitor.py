@@ -8,7 +8,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from bus_schema.messages import AbortVerdict, Exostate, Mode, StateEstimate, ThrustCommand
+from bus_schema.messages import AbortVerdict, Exostate, Measurement, Mode, StateEstimate, ThrustCommand
 from numerics.discretise import zoh
 from services.abort_monitor.core import AbortMonitor
 from services.abort_monitor.spec import period_steps
@@ -66,8 +66,8 @@ def verdicts(monitor, steps):
     """Estimate and command of each (k, x, mode), in the order the bus may bring them; the verdicts and events."""
     out_v, out_e = [], []
     for k, x, mode in steps:
-        for stream, msg in (("cmd/thrust", ThrustCommand(k=k, t=0.01 * k, u=[0.0, 0.0, 0.0], mode=mode)),
-                            ("estimate", StateEstimate(k=k, t=0.01 * k, x=list(x), P=P_OK.ravel().tolist(),
+        for stream, msg in (("abort/command", ThrustCommand(k=k, t=0.01 * k, u=[0.0, 0.0, 0.0], mode=mode)),
+                            ("abort/estimate", StateEstimate(k=k, t=0.01 * k, x=list(x), P=P_OK.ravel().tolist(),
                                                        measured=True))):
             out = monitor.on_message(stream, msg)
             out_v += [m for _name, m in out.messages]
@@ -220,13 +220,31 @@ def test_an_abort_monitor_that_cannot_guard_is_refused_with_a_reason(change, why
     assert msgspec.structs.replace(LIMITS, **change).check().startswith(why)
 
 
-def test_only_a_lockstep_monitor_looks_at_its_inputs_every_millisecond():
-    """Lockstep waits for each verdict; in real time one is heeded two periods (0.2 s) after the step it judges, so
-    a look every 10 ms is in time (measured on docking with assurance at 100 Hz for 30 s: the monitor's CPU 1.48 s with
-    a look every 1 ms, 0.93 s every 10 ms)."""
-    from deploy.scenario import load_scenario
+def test_the_monitor_is_fed_the_estimate_and_the_command_of_the_steps_it_judges_alone():
+    """The estimator and the controller send abort/estimate and abort/command one step a period, the steps the
+    monitor judges (every step's, judged one in ten, was most of its cost); without a monitor, nothing."""
+    from deploy.scenario import derive, load_scenario
     from deploy.scenario.configs import service_configs
+    from services.estimator.spec import build_stream
 
     s = load_scenario("docking")
-    assert service_configs(s, steps=10).abort_monitor.lockstep
-    assert not service_configs(s, steps=10, realtime=True).abort_monitor.lockstep
+    cfg = service_configs(s, steps=10)
+    assert cfg.abort_monitor.every == cfg.estimator.abort_every == cfg.controller.abort_every == 10
+    assert service_configs(derive(s, {"safety.abort": False}), steps=10).estimator.abort_every == 0
+    stream, fed = build_stream(cfg.estimator), []
+    for k in range(25):
+        position = [1.0, -30.0, 0.5] if k % s.sensor_every == 0 else None
+        out = stream.on_measurement(Measurement(k=k, t=0.01 * k, position=position, thrust_prev=[0.0, 0.0, 0.0]))
+        fed += [m.k for name, m in out.messages if name == "abort/estimate"]
+        assert out.messages[0][0] == "estimate"  # the controller's, first: the critical path
+    assert fed == [0, 10, 20]
+    ctl, commands = lockstep_controller(), []
+    for k in range(20):
+        out = ctl.on_message("exostate", Exostate(k=k, t=0.01 * k, v=[1.0, 0.0, 0.0]), 0.0)
+        out2 = ctl.on_message("estimate", StateEstimate(k=k, t=0.01 * k, x=[0.0, -2.0, 0.0, 0.0, 0.0, 0.0],
+                                                        P=P_OK.ravel().tolist(), measured=True), 0.0)
+        sent = dict(out.messages + out2.messages)
+        if "abort/command" in sent:
+            assert sent["abort/command"] == sent["cmd/thrust"]  # the very command the plant is given
+            commands.append(sent["abort/command"].k)
+    assert commands == [0, 10]

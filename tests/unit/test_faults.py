@@ -148,7 +148,7 @@ def test_a_jump_that_persists_re_initialises_the_filter():
      "expect[0].mode must be one of"),
     ('[[expect]]\nkind = "tracking_error_below"\n', "expect[0] (tracking_error_below) needs bound"),
     ('[[faults]]\nkind = "message_loss"\nat = 1.0\nkey = "nowhere"\nfraction = 0.1\n',
-     "faults[0].key must be one of \"abort/verdict\", \"cmd/thrust\""),
+     "faults[0].key must be one of \"abort/command\", \"abort/estimate\", \"abort/verdict\""),
     ('[[faults]]\nkind = "message_garbage"\nat = 1.0\nkey = "sensor"\nfraction = 2\n',
      "faults[0].fraction must be at most 1"),
     ('[[faults]]\nkind = "service_kill"\nat = 1.0\nservice = "plant"\n',

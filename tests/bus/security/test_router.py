@@ -156,8 +156,8 @@ def test_a_secure_run_is_the_local_run_bit_for_bit(keys, tmp_path, tls):
     """Every service a client of the router with its own credentials (and certificate): the same lockstep run.
     With TLS also the ground side: the MAVLink bridge (to a port nobody listens on) and the recorder, whose
     credentials let them read everything they need. docking runs the abort monitor: its role lets it hear
-    the estimates and commands and the controller hear its every verdict (a verdict the router kept back would
-    hold each step 2 s and be said)."""
+    its estimates and commands (abort/estimate, abort/command) and the controller hear its every verdict (a
+    verdict the router kept back would hold each step 2 s and be said)."""
     s = load_scenario("docking")
     ground = {"record": True, "mavlink": f"udpout:127.0.0.1:{free_port()}"} if tls else {}
     r = run_mission(s, duration_s=20.0, runs_dir=tmp_path, secure=keys if tls else Keys(_password_only(keys, tmp_path)),
