@@ -35,6 +35,29 @@ def paper_outcome(paper):
 
 
 @pytest.fixture(scope="session")
+def flown():
+    """A built-in scenario flown whole in one process, once per session (and test worker): ``flown(name)`` is its
+    summary, log included. Several tests judge the same flight; each reads it, none changes it. A shorter flight
+    of the same scenario is this one's first steps, bit for bit (the duration changes no number)."""
+    from deploy.analysis.closed_loop import fly_mission
+
+    cache: dict[str, dict] = {}
+
+    def flight(name: str) -> dict:
+        if name not in cache:
+            cache[name] = fly_mission(load_scenario(name))
+        return cache[name]
+
+    return flight
+
+
+@pytest.fixture(scope="session")
+def docking_flight(flown):
+    """The whole docking mission in one process (see flown)."""
+    return flown("docking")
+
+
+@pytest.fixture(scope="session")
 def docking_run(tmp_path_factory):
     """The whole docking mission over the bus, once per session: (scenario, summary). The MAVLink bridge sends to a
     port where no ground station listens, and the recorder records (tests/bus/test_report.py re-plots the run from

@@ -55,7 +55,7 @@ def bus_run(request, tmp_path_factory):
     return s, run_mission(s, runs_dir=tmp_path_factory.mktemp("runs"))
 
 
-def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
+def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run, request):
     s, r = bus_run
     assert r["faults"] and r["expectations"]
     assert r["passed"], [e for e in r["expectations"] if not e["passed"]]
@@ -65,10 +65,13 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run):
         # lockstep: each lost step was sent again, and the run is the nominal one, bit for bit
         lost = r["bus_faults"]["plant"]["lost"]["sensor"]
         assert lost > 0 and r["resent"]["sensor"] >= lost
-        baseline = fly_mission(load_scenario("docking"), duration_s=s.run.duration_s)
         record = np.load(Path(r["run_dir"]) / "record.npz")
-        np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
-        np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
+        steps = round(s.run.duration_s / s.dt)
+        assert len(record["x"]) == steps
+        # docking flown whole in one process: a shorter flight is its first steps (tests/conftest.py flown)
+        baseline = request.getfixturevalue("docking_flight")["log"]
+        np.testing.assert_array_equal(record["x"], baseline["x"][:steps])
+        np.testing.assert_array_equal(record["u"], baseline["u"][:steps])
     elif fault.kind == "message_delay":
         # 5 s at 100 Hz, every one, and any estimate answered again in those 5 s (a step the plant sent again)
         delayed = r["bus_faults"]["estimator"]["delayed"]["estimate"]

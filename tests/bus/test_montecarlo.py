@@ -26,13 +26,34 @@ from tests.support import ROOT, cli_background, stderr_on_a_terminal, wait_until
 pytestmark = pytest.mark.xdist_group("montecarlo")  # make test: one worker builds the module's fixtures once
 DASK = str(Path(sys.executable).with_name("dask"))
 FLOWN = ("gain_error", "final_error", "delta_v", "docked_at_s", "success", "learned_rel_fro")  # a run's numbers
+# What these tests fly: the campaign's machinery, not docking's figures (README, adpdock bench). A user's scenario
+# file, docking from 12 m with a 60 s learning window: measured in-process 3.2-4.2 s a run, where docking's whole
+# 330 s took 7.4-10 (eleven runs here: CI time); docked at 136-159 s in the campaign of seed 5.
+SHORT = """
+extends = "docking"
+description = "docking from 12 m with a 60 s learning window: a short campaign's flight"
+[plant]
+initial_state = [0.5, -12.0, 0.2, 0.0, 0.0, 0.0]
+[learning]
+duration_s = 60.0
+start_s = 5.0
+[run]
+duration_s = 190.0
+"""
 
 
 @pytest.fixture(scope="module")
-def campaign(tmp_path_factory):
-    """Three docking runs (seed 5) on the embedded local cluster of two workers."""
+def short(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("scenario") / "docking-short.toml"
+    path.write_text(SHORT)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory, short):
+    """Three short docking runs (seed 5) on the embedded local cluster of two workers."""
     runs = tmp_path_factory.mktemp("mc")
-    proc = run_cli("montecarlo", "docking", "--runs", "3", "--seed", "5", "--workers", "2", "--json",
+    proc = run_cli("montecarlo", short, "--runs", "3", "--seed", "5", "--workers", "2", "--json",
                    "--runs-dir", str(runs))
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout), runs
@@ -89,8 +110,8 @@ def test_a_campaign_reports_its_statistics_and_every_run(campaign):
         assert values[1] <= report[name]["p95"] <= values[2]
     x0s = {tuple(r["dispersion"]["plant.initial_state"]) for r in report["runs"]}
     assert len(x0s) == 3 and len({r["dispersion"]["sensor.seed"] for r in report["runs"]}) == 3
-    # measured: every run docks, gain errors 4.3e-5 to 5.4e-5 (max relative over K and L)
-    assert report["success_rate"] == 1.0 and report["gain_error"]["p95"] < 1e-4
+    # measured: every run docks, gain errors 7.4e-5 to 1.03e-4 (max relative over K and L)
+    assert report["success_rate"] == 1.0 and report["gain_error"]["p95"] < 2e-4
     lo, hi = report["success_ci95"]
     assert lo == pytest.approx(0.439, abs=1e-3) and hi == 1.0  # Wilson's 95 % interval of 3 of 3
     assert all(r["fidelity"]["learned"] is not None and r["fidelity"]["identified"] is not None for r in report["runs"])
@@ -114,12 +135,12 @@ def test_the_campaign_folder_keeps_every_run_as_a_table(campaign):
 
 
 def test_a_campaign_on_a_dask_scheduler_flies_the_same_runs_and_a_worker_killed_mid_way_loses_none(campaign, cluster,
-                                                                                                 tmp_path):
+                                                                                                 short, tmp_path):
     """Four runs over a user's scheduler and two workers; once the first is in, both workers are busy: one is
     SIGKILLed. Its nanny starts it again, Dask sends its run elsewhere, every run is reported once, and the runs are
     the embedded cluster's, number for number."""
     address, client = cluster
-    with cli_background("montecarlo", "docking", "--runs", "4", "--seed", "5", "--cluster", address, "--json",
+    with cli_background("montecarlo", short, "--runs", "4", "--seed", "5", "--cluster", address, "--json",
                         "--runs-dir", str(tmp_path)) as cli:
         runs_file = first_run_in(tmp_path)
         pids = client.run(os.getpid)  # worker address -> its process
@@ -138,10 +159,10 @@ def test_a_campaign_on_a_dask_scheduler_flies_the_same_runs_and_a_worker_killed_
     assert len(lost) == 1 and lost[0]["runs"] == report["rescheduled"]
 
 
-def test_a_stopped_campaign_resumes_to_the_same_table(campaign, tmp_path):
+def test_a_stopped_campaign_resumes_to_the_same_table(campaign, short, tmp_path):
     """Stopped (Ctrl-C) after its first run, then --resume: only the missing runs fly, and the final table is
     the uninterrupted campaign's."""
-    with cli_background("montecarlo", "docking", "--runs", "3", "--seed", "5", "--workers", "2", "--json",
+    with cli_background("montecarlo", short, "--runs", "3", "--seed", "5", "--workers", "2", "--json",
                         "--runs-dir", str(tmp_path)) as cli:
         runs_file = first_run_in(tmp_path)
         cli.send_signal(signal.SIGINT)
@@ -211,8 +232,8 @@ def test_a_bus_in_the_loop_campaign_flies_a_bus_fault_scenario(tmp_path):
         assert summary["process_faults"] == [] and not any(r["restarts"].values())
 
 
-def test_one_run_flies_again_alone_to_the_same_numbers_with_a_progress_bar_on_a_terminal(campaign, tmp_path):
-    code, shown = stderr_on_a_terminal("montecarlo", "docking", "--seed", "5", "--run", "1", "--workers", "1",
+def test_one_run_flies_again_alone_to_the_same_numbers_with_a_progress_bar_on_a_terminal(campaign, short, tmp_path):
+    code, shown = stderr_on_a_terminal("montecarlo", short, "--seed", "5", "--run", "1", "--workers", "1",
                                        "--runs-dir", str(tmp_path))
     assert code == 0, shown
     assert "[####################] 1/1 runs, 1 docked, " in shown and " runs/s, ETA 0 s (1 workers)" in shown

@@ -18,7 +18,6 @@ import pytest
 
 from bus_schema.messages import Event, ThrustCommand
 from bus_schema.runtime import BusConfig, Node
-from deploy.analysis.closed_loop import fly_mission
 from deploy.run import launcher
 from deploy.run.launcher import run_mission
 from deploy.run.processes import LaunchError, free_port
@@ -56,12 +55,12 @@ def test_every_process_has_ended(docking_run):
     assert all(code == 0 for code in r["exit_codes"].values())
 
 
-def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run):
+def test_lockstep_run_equals_the_in_process_run_bit_for_bit(docking_run, docking_flight):
     """Same seed, same run: the multi-process lockstep record is the in-process baseline's, exactly — with the
     MAVLink bridge running and no ground station there: the bridge changes nothing on board."""
-    s, r = docking_run
+    _s, r = docking_run
     record = np.load(Path(r["run_dir"]) / "record.npz")
-    baseline = fly_mission(s)
+    baseline = docking_flight
     np.testing.assert_array_equal(record["x"], baseline["log"]["x"])
     np.testing.assert_array_equal(record["u"], baseline["log"]["u"])
     assert r["K"] == baseline["K"] and r["L"] == baseline["L"]

@@ -12,9 +12,9 @@ FAULT_SCENARIOS = [n for n in builtin_names() if n.startswith("fault-") and not 
 
 
 @pytest.mark.parametrize("name", FAULT_SCENARIOS)
-def test_each_fault_scenario_meets_its_expectations(name):
+def test_each_fault_scenario_meets_its_expectations(name, flown):
     """In-process: the same cores as the bus run (which equals it bit for bit), 300× faster."""
-    r = fly_mission(load_scenario(name))
+    r = flown(name)
     assert r["faults"] and r["expectations"]
     assert r["passed"], [e for e in r["expectations"] if not e["passed"]]
 

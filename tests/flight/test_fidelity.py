@@ -11,10 +11,10 @@ from deploy.analysis.closed_loop import fly_mission
 from deploy.scenario import derive, load_scenario
 
 
-def test_on_docking_the_learner_matches_identification_from_the_same_window():
+def test_on_docking_the_learner_matches_identification_from_the_same_window(docking_flight):
     """Measured: learned K 3.0e-7, L 8.5e-5; identified K 3.0e-7, L 8.5e-5; no model K 6.2e-4, L 1.3e-2 (before the
     estimator carried the unknown disturbance: learned K 3.1e-5, L 1.5e-3, identified 7× better)."""
-    r = fly_mission(load_scenario("docking"))
+    r = docking_flight
     f = r["fidelity"]
     learned, identified = f["learned"], f["identified"]
     assert r["estimator"]["within_3sigma"] > 0.99  # measured 99.68 % over the 300 s run
@@ -23,7 +23,7 @@ def test_on_docking_the_learner_matches_identification_from_the_same_window():
     assert learned["L_rel_fro"] < f["no_model"]["L_rel_fro"] / 100
 
 
-def test_where_the_estimators_model_is_wrong_it_refits_the_mean_motion_and_the_learner_beats_the_nominal_model():
+def test_where_the_estimators_model_is_wrong_it_refits_the_mean_motion_and_the_learner_beats_the_nominal_model(flown):
     """fault-mean-motion-error (true mean motion 1.2× the nominal): the learning window fails the refit's χ² test of
     the innovations (1.108 per degree of freedom over 1,201 measurements, beyond its 3σ bound 1.071; 1.18 without
     the safety filter, whose bent exploration shows the error less), the estimator fits the mean motion to it by
@@ -32,7 +32,7 @@ def test_where_the_estimators_model_is_wrong_it_refits_the_mean_motion_and_the_l
     optimum, nominal 1.3e-4, 2.6e-3 (9.3× and 8.3×; 13.6× and 11× without the filter).
     With the refit off, the smoother pulls the window to the nominal model and the learner loses to it (L 3.5e-3)."""
     s = load_scenario("fault-mean-motion-error")
-    r = fly_mission(s)
+    r = flown("fault-mean-motion-error")
     f = r["fidelity"]
     for G in ("K_rel_fro", "L_rel_fro"):
         assert f["learned"][G] < f["nominal"][G] / 8
@@ -81,7 +81,7 @@ def test_on_the_approach_learning_beats_the_design_without_a_model_where_the_orb
     assert ordinary["learned"]["L_rel_fro"] > 6 * identified["L_rel_fro"]
 
 
-def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong():
+def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong(docking_flight):
     """With estimator.model = "kinematic" the smoother imposes a double integrator on the window and the learner
     learns that model's gains (measured: K 6.2e-4 from the optimum, no_model's 6.2e-4). The estimator's innovations
     fail their χ² test (2.4 per degree of freedom over 1,095 measurements against a bound of 1.12; 2.72 without the
@@ -93,8 +93,7 @@ def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong():
     flagged = [e for e in kinematic["events"] if "does not fit the vehicle" in e]
     assert len(flagged) == 1 and "2.4 per degree of freedom" in flagged[0]
     assert not [e for e in kinematic["events"] if "mean motion it fitted" in e]  # no mean motion to fit
-    nominal = fly_mission(load_scenario("docking"))
-    assert not [e for e in nominal["events"] if "does not fit the vehicle" in e or "mean motion it fitted" in e]
+    assert not [e for e in docking_flight["events"] if "does not fit the vehicle" in e or "mean motion it fitted" in e]
 
 
 def test_a_refit_lets_the_navigation_filter_answer_meanwhile_and_then_catches_up():

@@ -14,9 +14,8 @@ pytestmark = pytest.mark.xdist_group("safety")
 
 
 @pytest.fixture(scope="module")
-def flights():
-    s = load_scenario("docking")
-    return fly_mission(s), fly_mission(derive(s, {"safety.enabled": False}))
+def flights(docking_flight):
+    return docking_flight, fly_mission(derive(load_scenario("docking"), {"safety.enabled": False}))
 
 
 def test_with_the_filter_every_enforced_constraint_holds_on_the_truth_and_the_deputy_docks(flights):
