@@ -81,7 +81,10 @@ class AbortMonitor:
         thrusting = Phi_r[: 3 * (burn + 1)] @ x1 + Psi_r[: 3 * (burn + 1)] @ u_r
         x2 = Phi[burn] @ x1 + Psi[burn] @ u_r
         coast = Phi_r[: 3 * (len(Phi) - i1 - burn)] @ x2
-        nearest2 = min(float((p * p).reshape(-1, 3).sum(axis=1).min()) for p in (held, thrusting, coast))
+        # the three legs' positions at once: one square, one sum and one min (measured 107-116 µs a verdict, 119-132
+        # as three)
+        path = np.concatenate((held, thrusting, coast)).reshape(-1, 3)
+        nearest2 = float((path * path).sum(axis=1).min())
         return math.sqrt(nearest2) - self.limits.keep_out_radius
 
     def on_message(self, stream: str, msg: Message) -> Outputs:

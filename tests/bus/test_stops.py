@@ -1,5 +1,5 @@
 """Clean stops: at a stop every process of a vehicle ends by itself, within 2 s, its counts written. Repeated at
-12 random moments (late start-up, flight, around the plant's own end), as a run stopped by an operator is.
+30 random moments (late start-up, flight, around the plant's own end), as a run stopped by an operator is.
 
 A wall-clock deadline, so make test runs it apart (realtime): under the whole suite's load, seven processes ending
 at once on two busy cores took the abort monitor past 2 s in about one suite run of four."""
@@ -16,11 +16,11 @@ from deploy.scenario import load_scenario
 
 pytestmark = pytest.mark.realtime
 
-STOPS = 12
+STOPS = 30
 WITHIN_S = 2.0
 
 
-def test_every_process_ends_by_itself_within_2_s_of_each_of_12_stops(tmp_path):
+def test_every_process_ends_by_itself_within_2_s_of_each_of_30_stops(tmp_path):
     s = load_scenario("docking")
     rng = np.random.default_rng(17)
     slowest = []
