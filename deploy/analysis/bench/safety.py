@@ -1,8 +1,8 @@
 """The safety section: what run-time assurance costs. The filter's time per command and the abort monitor's per
 verdict, timed on every call of a whole assured docking flight (in-process); the lockstep speed on the bus with
-both and with neither (the monitor is one more process and one more subscriber of the estimates and commands),
-the same flight; and the cost of safety in flight: docking time and delta-v with and without it, beside what each
-constraint's margin came to on the truth."""
+both and with neither (the monitor is one more process, fed the estimate and the command of each step it judges:
+abort/estimate, abort/command), the same flight; and the cost of safety in flight: docking time and delta-v with
+and without it, beside what each constraint's margin came to on the truth."""
 
 from __future__ import annotations
 
@@ -126,7 +126,7 @@ def safety_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
              f"{r['lockstep_x_off']:.1f}× real time with neither, {r['lockstep_x_on']:.1f}× with the filter "
              f"({r['lockstep_loss']:+.1%} lost), {fmt(r.get('lockstep_x_monitor'), '.1f')}× with the filter and the "
              f"abort monitor ({fmt(r.get('lockstep_loss_monitor'), '+.1%')} lost: one more process on the two cores, "
-             "and one more subscriber of every estimate and command). The machine's noise is ±10 %.", "",
+             "fed one estimate and one command a period). The machine's noise is ±10 %.", "",
              target(r["target"]), "",
              target(r["target_lockstep"])]
     return ("Run-time assurance on (the filter, and the abort monitor where the scenario runs it) and off (neither), "
