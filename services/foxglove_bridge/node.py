@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import queue
 import sys
+import threading
 import time
 from typing import NoReturn
 
@@ -47,6 +48,7 @@ CAPACITY = 4096  # samples a subscription holds between two drains before it dro
 # CPU the flight's cores lose (from 2 ms to this, with has_sinks below, the idle bridge's CPU in a 60 s lockstep
 # flight fell from 1.1–1.2 s to 0.65–0.71 s, its start-up included)
 DRAIN_S = 0.02
+SERVER_STOP_S = 1.0  # how long the server's stop is waited for, once the node has closed
 LEVELS = {"info": LogLevel.Info, "warning": LogLevel.Warning, "error": LogLevel.Error}  # Severity's names, lower
 
 
@@ -175,7 +177,12 @@ def run(args) -> int:
                 scene_ch.log(scene.update())
                 tf_ch.log(scene.transforms())
                 node.note("scene", "updates")
-        server.stop()
+    # The server stops once the node has closed, its counts written, and is waited for no longer than
+    # SERVER_STOP_S: under the whole suite's load a bridge (niced, on one core) once lost its counts at a stop,
+    # and the SDK's stop was the one call it made before writing them (not confirmed as the slow one).
+    stopping = threading.Thread(target=server.stop, name=f"{SERVICE}-server-stop", daemon=True)
+    stopping.start()
+    stopping.join(SERVER_STOP_S)
     return 0
 
 

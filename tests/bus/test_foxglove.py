@@ -96,7 +96,8 @@ def test_the_scene_shows_the_deputy_where_the_estimator_put_it(flown):
         matched += 1
     assert matched == SCENES and seen["estimates"] > 0 and truth_seen
     fx = summary["foxglove"]
-    assert fx["scene"]["updates"] >= SCENES
+    # its counts written as it stopped (once missing under the whole suite's load: who was killed, how long each took)
+    assert fx["scene"].get("updates", 0) >= SCENES, (summary["killed_at_stop"], summary["stop_s"])
     assert fx["skipped"]["estimate"] > 0  # lockstep outruns 50 a second: Zenoh thinned the estimates
 
 
