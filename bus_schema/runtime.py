@@ -348,8 +348,7 @@ class Node:
     def drain(self) -> int:
         """Handle what the drained subscriptions hold, stream by stream in arrival order; returns how many. A stop
         ends it between two samples: a backlog left at a stop is of no use, and must not hold the stop back (a
-        process ends within 2 s of its SIGTERM). Not what kept the abort monitor past 2 s in tests/bus/test_stops.py
-        under the whole suite's load: that still happens with this."""
+        process ends within 2 s of its SIGTERM)."""
         n = 0
         for stream, kind, handler, sub in self._drained:
             while not self.stop.is_set() and (sample := sub.try_recv()) is not None:
