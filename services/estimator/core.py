@@ -25,6 +25,12 @@ nominal orbit); it never knows D. Without it the process noise has to cover d, a
 the along-track estimate out of its band (and the smoother hands the learner a trajectory pulled toward the
 nominal model).
 
+With ``fading`` the navigation filter watches its innovations for a bias, the mark of a model that is wrong, and
+once they show one it widens each prediction's covariance by what the bias says is missing (see FADING_WINDOW),
+so that its band holds what the model misses. The learner's windows are then smoothed by a copy that does not fade
+(MeasurementStream, advance): smoothing the faded filter handed the learner windows that learned nothing (K 70 %
+off on docking), and the refit's χ² test must see the model as it is.
+
 The smoother is the Rauch–Tung–Striebel backward pass *with the input* in the prediction,
 x_{k+1|k} = F x_{k|k} + G u_k. filterpy 2.0's ``rts_smoother`` predicts with F x alone; on a thrusting
 vehicle that made its output two orders of magnitude worse than the filter's (shared/NOTES.md).
@@ -32,6 +38,7 @@ vehicle that made its output two orders of magnitude worse than the filter's (sh
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -52,6 +59,26 @@ from numerics.relative_motion import cw_state_matrix
 MODELS = ("kinematic", "cw", "cw_j2")
 ORBITAL = ("cw", "cw_j2")  # the models with a mean motion (that a refit can fit)
 DISTURBANCE_SAMPLES = 16  # steps of a window at which the disturbance's uncertainty is handed to the learner
+# The adaptive fading Kalman filter (after Xia, Rao, Ying and Shen, "Adaptive fading Kalman filter with an
+# application", Automatica 30(8), 1994). A filter whose model is wrong (a wrong mean motion, a lost thruster, a
+# changed mass) is too sure of itself: its velocity errors walk out of its band long before its NIS shows anything
+# (on fault-mean-motion-error they were 15σ while the mean NIS over 100 measurements stayed under 1.3). What such
+# an error does show is a bias: innovations that stay on one side. So the filter keeps, over about the last
+# FADING_WINDOW fused measurements (exponentially weighted, b = 1/FADING_WINDOW; the first FADING_SETTLE, its prior
+# settling, left out), its innovations' mean m and second moment C. Against their own spread Σ = C − m mᵀ,
+# (2/b − 1) mᵀΣ⁻¹m is χ²(3) for white innovations of any size, so a noisier sensor is not taken for a model error.
+# Once it exceeds FADING_BIAS (p = 1.6e-5) the model is shown wrong, and from then on each measurement's predicted
+# covariance P is scaled by λ = 1 + β / tr(H P Hᵀ + R), β = |m|² − tr Σ / (2/b − 1) the mean's energy beyond what
+# white innovations leave in it: a step toward what the bias says is missing, repeated while it lasts. Measured
+# in-process, and not kept: Xia's λ = tr(C − R) / tr(H P Hᵀ) took a noisier sensor's R for missing process noise
+# (fault-sensor-noise then did not dock); the full step λ = 1 + β / tr(H P Hᵀ) overshot (thrust-loss's velocity
+# error at the port 2–5× the plain filter's, and the learner's watch asked for a re-learn there), though its
+# bands held more (99.1–99.9 % on the plant changes against 98.2–98.7 %). A filter whose model fits never fades
+# and flies as before, bit for bit: docking's fades 12 s in (its drag not yet learned by the disturbance model),
+# paper's never.
+FADING_WINDOW = 60
+FADING_SETTLE = 60
+FADING_BIAS = 25.0
 UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
 
 
@@ -136,7 +163,7 @@ class RelativeStateEstimator:
                  initial_position_sigma: float, initial_velocity_sigma: float, history: int,
                  gate: float = math.inf, max_rejections: int = 10, efficiency_sigma: float = 0.0,
                  efficiency_noise: float = 0.0, disturbance_sigma: float = 0.0,
-                 disturbance_noise: float = 0.0, exosystem: Array | None = None) -> None:
+                 disturbance_noise: float = 0.0, exosystem: Array | None = None, fading: bool = False) -> None:
         A, B = process_model(model, mean_motion, j2_s)
         self.F, self.G = zoh(A, B, dt)
         self.dt = dt
@@ -186,6 +213,13 @@ class RelativeStateEstimator:
         # One record per step, oldest dropped in O(1): (u_{k−1}, x_k|k−1, P_k|k−1, x_k|k, P_k|k, d²_k), d² the
         # fused measurement's normalized innovation squared (NaN when none was fused).
         self._history: deque[tuple[Array, Array, Array, Array, Array, float]] = deque(maxlen=history)
+        # The adaptive fading (see FADING_WINDOW): the fused innovations' running mean and second moment C, how
+        # many have entered them, and whether their test has failed (then each prediction fades to match C).
+        self.fading = fading
+        self.innovation_cov = np.zeros((3, 3))
+        self.innovation_mean = np.zeros(3)
+        self.innovations = 0
+        self.faded = False
 
     @property
     def started(self) -> bool:
@@ -234,6 +268,8 @@ class RelativeStateEstimator:
             self.kf.predict()
         else:
             self.kf.predict(u=u_prev)
+        if z is not None and self.started and self.faded:
+            self._fade()
         prior = (np.asarray(u_prev, dtype=float).copy(), self.kf.x.copy(), self.kf.P.copy())
         rejected = ""
         d2 = math.nan
@@ -266,6 +302,8 @@ class RelativeStateEstimator:
                 self.rejections = 0
             if z is not None and math.isfinite(d2):  # fused: its innovation enters the model's likelihood
                 self.neg_log_likelihood += d2 + log_det_S
+                if self.fading:
+                    self._track_innovation(y)
         if z is not None:
             self.kf.update(z)
         self.k = k
@@ -273,6 +311,41 @@ class RelativeStateEstimator:
         self._history.append((*prior, x, P, d2 if z is not None else math.nan))  # a gated one was not fused
         return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
                         efficiency=x[6:9] if self.efficiency else None)
+
+    def _track_innovation(self, y: Array) -> None:
+        """Fold a fused innovation into the running mean and C; the first time the mean fails its test, fade."""
+        self.innovations += 1
+        if self.innovations <= FADING_SETTLE:
+            return
+        b = 1.0 / FADING_WINDOW if self.innovations > FADING_SETTLE + 1 else 1.0
+        self.innovation_cov += b * (np.outer(y, y) - self.innovation_cov)
+        self.innovation_mean += b * (y - self.innovation_mean)
+        if not self.faded and self.innovations >= FADING_SETTLE + FADING_WINDOW:
+            # the running mean against the innovations' own spread (not S, which a noisier sensor outgrows): ~ χ²(3)
+            m = self.innovation_mean
+            spread = self.innovation_cov - np.outer(m, m)
+            self.faded = float(m @ np.linalg.solve(spread, m)) * (2.0 * FADING_WINDOW - 1.0) > FADING_BIAS
+
+    def _fade(self) -> None:
+        """Scale the predicted covariance by λ = 1 + β / tr(H P Hᵀ + R) (see FADING_WINDOW), from the innovations
+        before this measurement."""
+        if self.innovations < FADING_SETTLE + FADING_WINDOW:  # one that starts faded (MeasurementStream._refit) waits
+            return
+        m = self.innovation_mean
+        spread = np.trace(self.innovation_cov) - m @ m
+        bias = m @ m - spread / (2.0 * FADING_WINDOW - 1.0)  # the mean's energy beyond what white noise leaves in it
+        if bias > 0.0:
+            self.kf.P = (1.0 + bias / (np.trace(self.kf.P[:3, :3]) + np.trace(self.kf.R))) * self.kf.P
+
+    def fork(self) -> RelativeStateEstimator:
+        """A copy that goes on from here without fading: the smoothing filter, when this one starts to fade.
+        The history's records are shared (never changed in place); the copy keeps it, this filter keeps none."""
+        twin = copy.copy(self)
+        twin.kf = copy.deepcopy(self.kf)
+        twin.fading = twin.faded = False
+        twin.innovation_cov, twin.innovation_mean = self.innovation_cov.copy(), self.innovation_mean.copy()
+        self._history = deque(maxlen=1)
+        return twin
 
     def smooth(self, k0: int, k1: int, *, covariance: bool = False) -> SmoothedWindow:
         """RTS smoothing of steps k0..k1 with the input in the prediction (see the module docstring). The learner
@@ -339,6 +412,20 @@ Rebuild = Callable[[float, "int | None"], Filters]  # the filters at a mean moti
 Step = tuple[int, Array, "Array | None"]  # what a filter step is fed: k, the thrust held before it, the position
 
 
+def advance(filters: Filters, k: int, u: Array, z: Array | None) -> tuple[Filters, Estimate]:
+    """One step of the navigation filter and of the smoothing one (when there is one: the same steps, so that any
+    window the navigation filter has is smoothable). A lone navigation filter that has begun to fade forks first:
+    the learner's windows are smoothed by its copy that does not fade, so they still carry (and their χ² test
+    still shows) what the model is; the navigation filter fades so that its band holds what the model misses."""
+    nav, smoother = filters
+    if smoother is None and nav.faded:
+        smoother = nav.fork()
+    est = nav.step(k, u, z)
+    if smoother is not None:
+        smoother.step(k, u, z)
+    return (nav, smoother), est
+
+
 class NotFilteredYetError(Exception):
     """A smoothing window that ends past the step the filter is at: a normal race with the learner."""
 
@@ -372,9 +459,7 @@ class MeasurementStream:
             maxlen=(smoother or estimator)._history.maxlen if rebuild is not None else 0)
 
     def _step(self, k: int, thrust_prev: Array, z: Array | None) -> Estimate:
-        est = self.estimator.step(k, thrust_prev, z)
-        if self.smoother is not None:  # the same steps, so that any window the navigation filter has is smoothable
-            self.smoother.step(k, thrust_prev, z)
+        (self.estimator, self.smoother), est = advance((self.estimator, self.smoother), k, thrust_prev, z)
         if self.rebuild is not None:
             self.record.append((k, thrust_prev, z))
         return est
@@ -410,11 +495,16 @@ class MeasurementStream:
         if not f.started and msg.k > 0:
             out.events.append(EventRecord.warning(f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
                                                   "initialised from this measurement"))
+        faded = f.faded
         try:
             est = self._step(msg.k, thrust_prev, z)
         except ValueError as exc:
             out.rejects.append(("sensor", str(exc)))
             return out
+        if self.estimator.faded and not faded:
+            out.events.append(EventRecord.warning(
+                f"the innovations stay biased (t = {msg.t:.2f} s): the estimator's model misses something, so its "
+                "covariance now fades to match them; the learner's windows are smoothed without fading"))
         if est.rejected:
             out.events.append(EventRecord.warning(f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}"))
         self.last = StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),
@@ -446,11 +536,11 @@ class MeasurementStream:
             w = (self.smoother or self.estimator).smooth(k0, k1)
             if self.rebuild is None or nis_fits(w.nis, w.fused, REFIT_NIS_SIGMAS):
                 return self._trajectory(w)
-            record, current = list(self.record), self.mean_motion
+            record, current, faded = list(self.record), self.mean_motion, self.estimator.faded
         # The search and the rebuilt filters' catching up run on a copy, so that in real time the navigation filter
         # answers the measurements meanwhile (fault-mean-motion-error: 11 passes over the 120 s window, one over the
         # history; 2.9 s of the 6.1 s flight).
-        refit = self._refit(record, k0, k1, current)
+        refit = self._refit(record, k0, k1, current, faded)
         with guard:
             if refit is not None:
                 self._adopt(*refit)
@@ -464,15 +554,15 @@ class MeasurementStream:
                                   d_factor=[] if w.d_factor is None else w.d_factor.reshape(-1).tolist())
 
     @staticmethod
-    def _feed(filters: Filters, steps: Iterable[Step]) -> None:
-        """Step ``filters`` through ``steps``; a filter not yet started starts at the first measurement."""
-        for f in filters:
-            if f is not None:
-                for k, u, z in steps:
-                    if f.started or z is not None:
-                        f.step(k, u, z)
+    def _feed(filters: Filters, steps: Iterable[Step]) -> Filters:
+        """Step ``filters`` through ``steps`` (see advance); they start at the first measurement."""
+        for k, u, z in steps:
+            if filters[0].started or z is not None:
+                filters = advance(filters, k, u, z)[0]
+        return filters
 
-    def _refit(self, record: list[Step], k0: int, k1: int, current: float) -> tuple[float, Filters, int] | None:
+    def _refit(self, record: list[Step], k0: int, k1: int, current: float,
+               faded: bool) -> tuple[float, Filters, int] | None:
         """The maximum-likelihood mean motion over the window (a bounded Brent search on its logarithm, each value one
         pass of the smoothing filter over the window's measurements, started afresh at its first), with the filters
         rebuilt at it and fed ``record``, and the last step they were fed; None when it does not beat ``current`` by
@@ -486,6 +576,7 @@ class MeasurementStream:
         def nll(mean_motion: float) -> float:
             estimator, smoother = rebuild(mean_motion, 1)
             f = smoother or estimator
+            f.fading = False  # the likelihood of the model as it is, not as a fading filter stretches it
             self._feed((f, None), window)
             return f.neg_log_likelihood
 
@@ -495,11 +586,12 @@ class MeasurementStream:
         if nll(current) - fit.fun <= REFIT_LR:
             return None
         mean_motion = math.exp(fit.x)
-        filters = rebuild(mean_motion, None)
-        self._feed(filters, record)
+        nav, smoother = rebuild(mean_motion, None)
+        nav.faded = faded  # a fitted model is not one shown right: a filter that had faded goes on fading
+        filters = self._feed((nav, smoother), record)
         return mean_motion, filters, record[-1][0]
 
     def _adopt(self, mean_motion: float, filters: Filters, fed: int) -> None:
         """Fly on with the refitted filters: fed first the steps that came while they were being built."""
-        self._feed(filters, [step for step in self.record if step[0] > fed])
+        filters = self._feed(filters, [step for step in self.record if step[0] > fed])
         (self.estimator, self.smoother), self.mean_motion = filters, mean_motion

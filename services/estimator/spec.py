@@ -47,6 +47,10 @@ class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
                                                         "model's mean motion to it by maximum likelihood and fly on "
                                                         "with the fit if it explains the data (\"cw\", "
                                                         "\"cw_j2\")")] = True
+    fading: Annotated[bool, Meta(description="once its innovations fail their χ² test (a model that is wrong), the "
+                                             "navigation filter fades its predictions' covariance to match them, so "
+                                             "that its band holds what the model misses; the learner's windows are "
+                                             "smoothed without it")] = True
 
 
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -74,7 +78,7 @@ def estimates_file(path: str, pid: int) -> Path:
 
 
 def build(cfg: EstimatorConfig, *, history: int | None = None, disturbance_noise: float | None = None,
-          mean_motion: float | None = None) -> RelativeStateEstimator:
+          mean_motion: float | None = None, fading: bool | None = None) -> RelativeStateEstimator:
     e = cfg.settings
     return RelativeStateEstimator(dt=cfg.dt, model=e.model, mean_motion=cfg.mean_motion if mean_motion is None
                                   else mean_motion, j2_s=cfg.j2_s, sigma=cfg.sigma,
@@ -86,7 +90,8 @@ def build(cfg: EstimatorConfig, *, history: int | None = None, disturbance_noise
                                   disturbance_sigma=e.disturbance_sigma,
                                   disturbance_noise=e.disturbance_noise if disturbance_noise is None
                                   else disturbance_noise,
-                                  exosystem=np.array(cfg.exosystem))
+                                  exosystem=np.array(cfg.exosystem),
+                                  fading=e.fading if fading is None else fading)
 
 
 def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
@@ -103,7 +108,7 @@ def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
                                                                     RelativeStateEstimator | None]:
         if two:
             return (build(cfg, history=1, mean_motion=mean_motion),
-                    build(cfg, history=history, disturbance_noise=0.0, mean_motion=mean_motion))
+                    build(cfg, history=history, disturbance_noise=0.0, mean_motion=mean_motion, fading=False))
         return build(cfg, history=history, mean_motion=mean_motion), None
 
     orbital = cfg.settings.model in ORBITAL

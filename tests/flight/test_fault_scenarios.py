@@ -43,9 +43,10 @@ NEGATIVE = {
     # no escape: SAFE, re-initialised on the jumped sensor, handed back, and the approach tracks the port 0.7 m
     # short, inside the sphere
     "fault-sensor-bias-chief": ("[safety]\nescape_range = 0.0\n", "never inside the keep-out sphere"),
-    # 8× the nominal mean motion with the refit off (with it, the fit at the range's 2× docked at 249.8 s)
-    "fault-mean-motion-error": ('[estimator]\nrefit_mean_motion = false\n[[faults]]\nkind = "mean_motion_error"\n'
-                                'at = 0.0\nratio = 8.0\n', "docked by the end"),
+    # 8× the nominal mean motion with the refit and the fading off (with the refit, the fit at the range's 2× docked
+    # at 249.8 s; with the fading alone the deputy docked at 264.4 s, 94.9 % of its errors inside 3σ)
+    "fault-mean-motion-error": ('[estimator]\nrefit_mean_motion = false\nfading = false\n[[faults]]\n'
+                                'kind = "mean_motion_error"\nat = 0.0\nratio = 8.0\n', "docked by the end"),
 }
 
 

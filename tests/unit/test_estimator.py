@@ -20,10 +20,11 @@ def make_estimator(s):
     return build(service_configs(s, steps=1).estimator)
 
 
-def fly(s, steps=6000):
-    """``steps`` of the scenario's exploration, measured by its sensor: (estimator, true states, estimates)."""
-    plant = Plant(s.model(), s.dt, s.x0, s.v0)
-    sensor = PositionSensor(s.sensor.sigma, s.sensor_every, s.sensor.seed)
+def fly(s, steps=6000, *, mean_motion_ratio=1.0, sigma=None):
+    """``steps`` of the scenario's exploration, measured by its sensor: (estimator, true states, estimates). The
+    plant's orbit may differ from the estimator's (``mean_motion_ratio``), its sensor from the σ it declares."""
+    plant = Plant(s.model(mean_motion_ratio), s.dt, s.x0, s.v0)
+    sensor = PositionSensor(s.sensor.sigma if sigma is None else sigma, s.sensor_every, s.sensor.seed)
     est = make_estimator(s)
     eta = exploration_signal(s)
     xs, us, filtered = [], [], []
@@ -61,13 +62,18 @@ def test_filter_tracks_truth_within_its_covariance(flight):
 def test_estimating_the_unknown_acceleration_keeps_the_filter_consistent():
     """Docking's drag (2e-6 m/s² along-track) is absent from the nominal CW model. With the disturbance model (a
     copy of the exosystem per axis) the errors stay in their band; without it the process noise has to be raised to
-    cover the drag (1e-6, what docking used before) and the along-track error still walks out of it."""
+    cover the drag (1e-6, what docking used before) and the along-track error still walks out of it; fading holds
+    more of it, not all (and the learner's windows, smoothed without fading, would still miss the drag)."""
     s = load_scenario("docking")
-    _, x, with_d = fly(s, 20000)
-    _, x_blind, without = fly(derive(s, {"estimator.disturbance_sigma": 0.0, "estimator.accel_noise": 1e-6}), 20000)
+    _, x, with_d = fly(derive(s, {"estimator.fading": False}), 20000)
+    blind_s = derive(s, {"estimator.disturbance_sigma": 0.0, "estimator.accel_noise": 1e-6})
+    _, x_blind, without = fly(derive(blind_s, {"estimator.fading": False}), 20000)
+    _, x_faded, faded = fly(blind_s, 20000)
     consistent, _ = inside_3_sigma(x, with_d)
     blind, _ = inside_3_sigma(x_blind, without)
-    assert consistent > 0.99 and blind < 0.85, (consistent, blind)  # measured 99.5 % and 79.1 % over 10–200 s
+    blind_faded, _ = inside_3_sigma(x_faded, faded)
+    # measured 99.5 %, 79.1 % and 92.1 % over 10–200 s
+    assert consistent > 0.99 and blind < 0.85 and 0.9 < blind_faded < 0.95, (consistent, blind, blind_faded)
 
 
 def test_smoother_with_input_beats_the_filter_and_filterpys_smoother(flight):
@@ -200,3 +206,48 @@ def test_the_smoothed_window_says_how_uncertain_its_disturbance_is(name):
     back = readout @ np.linalg.matrix_power(np.linalg.inv(f.Phi_xi), 399 - steps[0])  # ξ_N back to ξ_first
     cross = back @ Sigma @ readout.T
     np.testing.assert_allclose(factor[0, 3:] @ factor[-1, 3:].T, cross, rtol=0, atol=1e-9 * np.abs(cross).max())
+
+
+def test_a_wrong_model_fades_and_stays_in_its_band_a_noisier_sensor_does_not():
+    """The orbit 20 % faster than the filter's model (fault-mean-motion-error's plant): without fading the velocity
+    errors walk out of their band; with it the innovations' bias is found and the band holds them. A sensor twice
+    as noisy as declared leaves white innovations: no bias, no fading (the test is against their own spread; on
+    paper, whose filter fits its plant: docking's fades on its own 12 s in, its drag not yet learned)."""
+    s = load_scenario("docking")
+    blind, x, without = fly(derive(s, {"estimator.fading": False}), 12000, mean_motion_ratio=1.2)
+    faded, x_f, with_fading = fly(s, 12000, mean_motion_ratio=1.2)
+    assert not blind.faded and faded.faded
+    inside, _ = inside_3_sigma(x, without)
+    inside_faded, _ = inside_3_sigma(x_f, with_fading)
+    assert inside < 0.5 and inside_faded > 0.985, (inside, inside_faded)  # measured 45.6 % and 98.9 % over 10–120 s
+    paper = load_scenario("paper")
+    quiet, _, _ = fly(paper, 12000)
+    noisy, _, _ = fly(paper, 12000, sigma=2 * paper.sensor.sigma)
+    assert not quiet.faded and not noisy.faded
+
+
+def test_a_fading_filter_forks_the_learners_smoother_which_never_fades():
+    """Once the navigation filter fades, the learner's windows come from its copy that does not: the same windows,
+    bit for bit, as a filter that never fades fed the same measurements."""
+    from bus_schema.messages import Measurement
+    from services.estimator.spec import build_stream
+
+    s = load_scenario("docking")
+    cfg = service_configs(s, steps=3000).estimator
+    stream = build_stream(cfg)
+    plain = build_stream(service_configs(derive(s, {"estimator.fading": False}), steps=3000).estimator)
+    plant = Plant(s.model(1.2), s.dt, s.x0, s.v0)
+    sensor = PositionSensor(s.sensor.sigma, s.sensor_every, s.sensor.seed)
+    for k in range(3000):
+        z = sensor.measure(k, plant.x)
+        msg = Measurement(k=k, t=k * s.dt, position=None if z is None else z.tolist(), thrust_prev=[0.0, 0.0, 0.0])
+        out = stream.on_measurement(msg)
+        plain.on_measurement(msg)
+        plant.step(np.zeros(3))
+        if any("innovations stay biased" in e.text for e in out.events):
+            faded_at = k
+    assert stream.estimator.faded and stream.smoother is not None and plain.smoother is None
+    assert 0 < faded_at < 3000
+    np.testing.assert_array_equal(stream.smoothed(1000, 2999).x, plain.smoothed(1000, 2999).x)
+    # the navigation filter's band is wider than the plain filter's, which the wrong model left too sure
+    assert np.trace(np.reshape(stream.last.P, (6, 6))) > np.trace(np.reshape(plain.last.P, (6, 6)))
