@@ -28,8 +28,8 @@ nominal model).
 With ``fading`` the navigation filter watches its innovations for a bias, the mark of a model that is wrong, and
 once they show one it widens each prediction's covariance by what the bias says is missing (see FADING_WINDOW),
 so that its band holds what the model misses. The learner's windows are then smoothed by a copy that does not fade
-(MeasurementStream, advance): smoothing the faded filter handed the learner windows that learned nothing (K 70 %
-off on docking), and the refit's χ² test must see the model as it is.
+(MeasurementStream, advance): smoothing the faded filter handed the learner windows that learned nothing (K 20 %
+and L 8.3× off on docking, not docked), and the refit's χ² test must see the model as it is.
 
 The smoother is the Rauch–Tung–Striebel backward pass *with the input* in the prediction,
 x_{k+1|k} = F x_{k|k} + G u_k. filterpy 2.0's ``rts_smoother`` predicts with F x alone; on a thrusting
@@ -74,8 +74,8 @@ DISTURBANCE_SAMPLES = 16  # steps of a window at which the disturbance's uncerta
 # (fault-sensor-noise then did not dock); the full step λ = 1 + β / tr(H P Hᵀ) overshot (thrust-loss's velocity
 # error at the port 2–5× the plain filter's, and the learner's watch asked for a re-learn there), though its
 # bands held more (99.1–99.9 % on the plant changes against 98.2–98.7 %). A filter whose model fits never fades
-# and flies as before, bit for bit: docking's fades 12 s in (its drag not yet learned by the disturbance model),
-# paper's never.
+# and flies as before, bit for bit: paper's never fades; docking's fades at 12 s, its first test (what its model
+# misses there is not measured).
 FADING_WINDOW = 60
 FADING_SETTLE = 60
 FADING_BIAS = 25.0

@@ -8,7 +8,7 @@ from deploy.scenario import derive, load_scenario
 
 
 def test_held_at_the_port_the_watch_does_not_take_noise_for_a_plant_change():
-    """thrust-loss flown on to 550 s: the loss is seen at 250 s and re-learned once. Docked at 350.0 s, held at
+    """thrust-loss flown on to 550 s: the loss is seen at 250 s and re-learned once. Docked at 350.3 s, held at
     the port for 200 s, it asks for nothing more (at relearn_residual 0.5 % and without the safety filter, flown to
     450 s: the value hardly changed there, 7e-4 to 1.9e-2 against 3.1 while the release flew, and its relative
     residual rose to 0.3–16 %; before the quiet checks were set aside, that asked for two more re-learns, exploring

@@ -212,7 +212,7 @@ def test_a_wrong_model_fades_and_stays_in_its_band_a_noisier_sensor_does_not():
     """The orbit 20 % faster than the filter's model (fault-mean-motion-error's plant): without fading the velocity
     errors walk out of their band; with it the innovations' bias is found and the band holds them. A sensor twice
     as noisy as declared leaves white innovations: no bias, no fading (the test is against their own spread; on
-    paper, whose filter fits its plant: docking's fades on its own 12 s in, its drag not yet learned)."""
+    paper, whose filter fits its plant: docking's fades on its own at 12 s)."""
     s = load_scenario("docking")
     blind, x, without = fly(derive(s, {"estimator.fading": False}), 12000, mean_motion_ratio=1.2)
     faded, x_f, with_fading = fly(s, 12000, mean_motion_ratio=1.2)

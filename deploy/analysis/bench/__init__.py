@@ -26,6 +26,8 @@ Sections (the keys of ``--json``):
   every channel it serves.
 * ``fidelity``: what learning bought on the nominal scenarios flown on the bus; baselines: gains designed with
   no model, with the nominal model, and identified from the learner's own window.
+* ``consistency``: the share of the estimator's errors inside its own 3σ on the nominal scenarios and the plant
+  changes, in-process; baseline: the same flight with the estimator's fading off.
 
 Each section's ``target`` says what the issue asks and whether this run met it. ``render`` writes
 BENCHMARKS.md (tables and plots) from the JSON alone.
@@ -43,6 +45,7 @@ from typing import Any
 from deploy.analysis.bench.bus import LATENCY_MS, LOCKSTEP, SCALE_VEHICLES
 from deploy.analysis.bench.campaign import CAMPAIGN
 from deploy.analysis.bench.common import FULL, QUICK, Section, Sizes, machine
+from deploy.analysis.bench.consistency import CONSISTENCY
 from deploy.analysis.bench.fidelity import FIDELITY
 from deploy.analysis.bench.foxglove import FOXGLOVE
 from deploy.analysis.bench.ground import MAVLINK_FLOOD
@@ -55,7 +58,7 @@ from deploy.analysis.bench.truth import TRUTH_STEP_US
 SECTION: dict[str, Section] = {s.name: s for s in (LEARNING_VS_NOISE, VI, LEARNER_VS_ARE, LATENCY_MS, LOCKSTEP,
                                                    SCALE_VEHICLES, SCALE_LEARNER, TRUTH_STEP_US, SAFETY,
                                                    MAVLINK_FLOOD, CAMPAIGN, FOXGLOVE, SOAK,
-                                                   FIDELITY)}
+                                                   FIDELITY, CONSISTENCY)}
 SECTIONS = tuple(SECTION)
 __all__ = ["FULL", "QUICK", "SECTION", "SECTIONS", "Sizes", "markdown", "plots", "render", "run_bench"]
 

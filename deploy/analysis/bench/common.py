@@ -50,6 +50,8 @@ class Sizes:
     learner_q: tuple[int, ...]  # exosystem dimensions (n = 6)
     learner_nq: tuple[tuple[int, int], ...] = ()  # (n, q) pairs besides those
     fidelity_scenarios: tuple[str, ...] = ("docking",)  # flown on the bus for the fidelity section
+    # flown in-process with and without the estimator's fading for the consistency section
+    consistency_scenarios: tuple[str, ...] = ("docking", "fault-mean-motion-error")
     learning_cap: int | None = None  # learning_vs_noise: VI evaluations allowed (None: the scenario's 100,000)
     soak_s: float = 20_000.0  # simulated seconds of the soak
     soak_rate_hz: float = 10.0  # its sample rate (see deploy/analysis/bench/soak.py)
@@ -59,7 +61,10 @@ class Sizes:
 FULL = Sizes(sigmas=(0.001, 0.003, 0.01, 0.03, 0.1), paper_cap=100_000, repeats=20, rates_hz=(50.0, 100.0, 200.0),
              realtime_s=30.0, lockstep_s=100.0, vehicles=(1, 2, 4, 8), composed_vehicles=(1, 2, 4, 8, 16),
              fleet_s=20.0, learner_n=(6, 12, 18, 24), learner_q=(2, 4, 8, 16), learner_nq=((24, 16),),
-             fidelity_scenarios=("paper", "docking", "docking-nonlinear", "approach"))
+             fidelity_scenarios=("paper", "docking", "docking-nonlinear", "approach"),
+             consistency_scenarios=("paper", "docking", "docking-nonlinear", "approach", "thrust-loss",
+                                    "fault-mass-change", "fault-mean-motion-error", "fault-thruster-dead",
+                                    "fault-thrust-efficiency"))
 QUICK = Sizes(sigmas=(0.003, 0.01, 0.03), paper_cap=10_000, repeats=5, rates_hz=(50.0, 100.0, 200.0),
               realtime_s=6.0, lockstep_s=30.0, vehicles=(1, 2, 4, 8), composed_vehicles=(1, 8), fleet_s=6.0,
               learner_n=(6, 12), learner_q=(2, 4), campaign_runs=4)
