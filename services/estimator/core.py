@@ -214,7 +214,7 @@ class RelativeStateEstimator:
         # fused measurement's normalized innovation squared (NaN when none was fused).
         self._history: deque[tuple[Array, Array, Array, Array, Array, float]] = deque(maxlen=history)
         # The adaptive fading (see FADING_WINDOW): the fused innovations' running mean and second moment C, how
-        # many have entered them, and whether their test has failed (then each prediction fades to match C).
+        # many have entered them, and whether their test has failed (then each measurement's prediction fades).
         self.fading = fading
         self.innovation_cov = np.zeros((3, 3))
         self.innovation_mean = np.zeros(3)

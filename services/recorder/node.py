@@ -61,8 +61,14 @@ def run(args) -> int:
             if time.monotonic() >= next_flush:
                 next_flush += cfg.flush_interval_s
                 recording.flush()
-        while (sample := subscriber.try_recv()) is not None:  # what arrived before the stop
+        # What arrived before the stop. Said before and after: a recorder once lost its counts at a stop under the
+        # whole suite's load (niced, on one core), and its log then says whether this drain was where it was.
+        log(SERVICE, "info", "stop heard: recording what is queued")
+        started, drained = time.monotonic(), 0
+        while (sample := subscriber.try_recv()) is not None:
             on_sample(sample)
+            drained += 1
+        log(SERVICE, "info", "queue recorded", samples=drained, seconds=round(time.monotonic() - started, 3))
         # Not undeclared here: the node's teardown closes the session, under its deadline. Under the whole suite's
         # load a recorder once logged nothing after its flight and was SIGKILLed 10 s into its stop, its counts
         # unwritten; this undeclare was the one call it made that can block outside that deadline (not confirmed).

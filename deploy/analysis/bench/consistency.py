@@ -9,7 +9,7 @@ from typing import Any
 
 from deploy.analysis.bench.common import Say, Section, Sizes, fmt, table, target
 from deploy.analysis.closed_loop import fly_mission
-from deploy.scenario import derive, load_scenario
+from deploy.scenario import Scenario, derive, load_scenario
 
 WITHIN = 0.99  # issue 15: at least 99 % of the estimation errors inside the estimator's 3σ, every built-in
 FADED = "the innovations stay biased"  # the estimator's event when it starts to fade
@@ -20,7 +20,7 @@ def _worst(f: dict[str, Any]) -> float | None:
     return None if not e else max(e["K_rel_fro"], e["L_rel_fro"])
 
 
-def _flight(s: Any) -> dict[str, Any]:
+def _flight(s: Scenario) -> dict[str, Any]:
     r = fly_mission(s)
     faded = next((e for e in r["events"] if FADED in e), None)
     return {"within_3sigma": r["estimator"]["within_3sigma"], "docked": r["docked"], "passed": r["passed"],

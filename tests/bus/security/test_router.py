@@ -178,6 +178,7 @@ def test_a_secure_run_is_the_local_run_bit_for_bit(keys, tmp_path, tls):
         for counts in r["messages"].values():
             for stream, n in counts.items():
                 published[stream] = published.get(stream, 0) + n
+        assert r["recorded"] is not None, why_no_counts(r, "recorder")  # None once in a fresh clone's make test
         assert {k: n for k, n in r["recorded"].items() if k != "heartbeat/<service>"} == published
 
 
