@@ -27,9 +27,10 @@ nominal model).
 
 With ``fading`` the navigation filter watches its innovations for a bias, the mark of a model that is wrong, and
 once they show one it widens each prediction's covariance by what the bias says is missing (see FADING_WINDOW),
-so that its band holds what the model misses. The learner's windows are then smoothed by a copy that does not fade
-(MeasurementStream, advance): smoothing the faded filter handed the learner windows that learned nothing (K 20 %
-and L 8.3× off on docking, not docked), and the refit's χ² test must see the model as it is.
+so that its band holds what the model misses; once their spread outgrows what the declared sensor σ allows, it
+estimates the sensor's noise (R) from them (see NOISE_BOUND). The learner's windows are then smoothed by a copy
+that does neither (MeasurementStream, advance): smoothing the faded filter handed the learner windows that learned
+nothing (K 20 % and L 8.3× off on docking, not docked), and the refit's χ² test must see the model as it is.
 
 The smoother is the Rauch–Tung–Striebel backward pass *with the input* in the prediction,
 x_{k+1|k} = F x_{k|k} + G u_k. filterpy 2.0's ``rts_smoother`` predicts with F x alone; on a thrusting
@@ -79,6 +80,10 @@ DISTURBANCE_SAMPLES = 16  # steps of a window at which the disturbance's uncerta
 FADING_WINDOW = 60
 FADING_SETTLE = 60
 FADING_BIAS = 25.0
+# ... and a sensor noisier than it declares (innovations white but larger than S says): their spread against S,
+# tr(S⁻¹Σ)/3, is a running NIS per degree of freedom (variance (2/3)/(2/b − 1) when consistent); beyond 5σ of it
+# R is estimated as what the spread shows beyond the prediction's part, diag(Σ − H P Hᵀ), never below the declared.
+NOISE_BOUND = 1.0 + 5.0 * math.sqrt(2.0 / 3.0 / (2.0 * FADING_WINDOW - 1.0))
 UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
 
 
@@ -220,6 +225,8 @@ class RelativeStateEstimator:
         self.innovation_mean = np.zeros(3)
         self.innovations = 0
         self.faded = False
+        self.noisy = False  # the NIS has failed its test: R is estimated from the innovations' spread
+        self.R_declared = self.kf.R.copy()
 
     @property
     def started(self) -> bool:
@@ -302,29 +309,41 @@ class RelativeStateEstimator:
                 self.rejections = 0
             if z is not None and math.isfinite(d2):  # fused: its innovation enters the model's likelihood
                 self.neg_log_likelihood += d2 + log_det_S
-                if self.fading:
-                    self._track_innovation(y)
         if z is not None:
             self.kf.update(z)
+            if self.fading and math.isfinite(d2):  # after the update: what it finds acts from the next measurement
+                self._track_innovation(y, S)
         self.k = k
         x, P = self.kf.x.copy(), self.kf.P.copy()
         self._history.append((*prior, x, P, d2 if z is not None else math.nan))  # a gated one was not fused
         return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
                         efficiency=x[6:9] if self.efficiency else None)
 
-    def _track_innovation(self, y: Array) -> None:
-        """Fold a fused innovation into the running mean and C; the first time the mean fails its test, fade."""
+    def _track_innovation(self, y: Array, S: Array) -> None:
+        """Fold a fused innovation into the running mean and C; the first time the mean fails its test, fade; the
+        first time their spread fails its own, estimate the sensor's noise from then on."""
         self.innovations += 1
         if self.innovations <= FADING_SETTLE:
             return
         b = 1.0 / FADING_WINDOW if self.innovations > FADING_SETTLE + 1 else 1.0
         self.innovation_cov += b * (np.outer(y, y) - self.innovation_cov)
         self.innovation_mean += b * (y - self.innovation_mean)
-        if not self.faded and self.innovations >= FADING_SETTLE + FADING_WINDOW:
+        if self.innovations < FADING_SETTLE + FADING_WINDOW:
+            return
+        m = self.innovation_mean
+        spread = self.innovation_cov - np.outer(m, m)
+        if not self.faded:
             # the running mean against the innovations' own spread (not S, which a noisier sensor outgrows): ~ χ²(3)
-            m = self.innovation_mean
-            spread = self.innovation_cov - np.outer(m, m)
             self.faded = float(m @ np.linalg.solve(spread, m)) * (2.0 * FADING_WINDOW - 1.0) > FADING_BIAS
+        # the spread (not C: a bias is the model's) against what S says it should be, per degree of freedom
+        self.noisy = self.noisy or float(np.trace(np.linalg.solve(S, spread))) / 3.0 > NOISE_BOUND
+        if self.noisy:  # R = what the spread shows beyond the prediction's part, never below the declared σ
+            self.kf.R = np.diag(np.maximum(np.diag(self.R_declared), np.diag(spread - (S - self.kf.R))))
+
+    @property
+    def adapting(self) -> bool:
+        """Its prediction fades or its R is estimated: no longer the filter the learner's windows need."""
+        return self.faded or self.noisy
 
     def _fade(self) -> None:
         """Scale the predicted covariance by λ = 1 + β / tr(H P Hᵀ + R) (see FADING_WINDOW), from the innovations
@@ -342,7 +361,8 @@ class RelativeStateEstimator:
         The history's records are shared (never changed in place); the copy keeps it, this filter keeps none."""
         twin = copy.copy(self)
         twin.kf = copy.deepcopy(self.kf)
-        twin.fading = twin.faded = False
+        twin.fading = twin.faded = twin.noisy = False
+        twin.kf.R = self.R_declared.copy()
         twin.innovation_cov, twin.innovation_mean = self.innovation_cov.copy(), self.innovation_mean.copy()
         self._history = deque(maxlen=1)
         return twin
@@ -418,7 +438,7 @@ def advance(filters: Filters, k: int, u: Array, z: Array | None) -> tuple[Filter
     the learner's windows are smoothed by its copy that does not fade, so they still carry (and their χ² test
     still shows) what the model is; the navigation filter fades so that its band holds what the model misses."""
     nav, smoother = filters
-    if smoother is None and nav.faded:
+    if smoother is None and nav.adapting:
         smoother = nav.fork()
     est = nav.step(k, u, z)
     if smoother is not None:
@@ -495,7 +515,7 @@ class MeasurementStream:
         if not f.started and msg.k > 0:
             out.events.append(EventRecord.warning(f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
                                                   "initialised from this measurement"))
-        faded = f.faded
+        faded, noisy = f.faded, f.noisy
         try:
             est = self._step(msg.k, thrust_prev, z)
         except ValueError as exc:
@@ -505,6 +525,12 @@ class MeasurementStream:
             out.events.append(EventRecord.warning(
                 f"the innovations stay biased (t = {msg.t:.2f} s): the estimator's model misses something, so its "
                 "covariance now fades to match them; the learner's windows are smoothed without fading"))
+        if self.estimator.noisy and not noisy:
+            sigma = np.sqrt(np.diag(self.estimator.kf.R))
+            out.events.append(EventRecord.warning(
+                f"the innovations are larger than the sensor's declared σ says (t = {msg.t:.2f} s): the estimator "
+                f"now estimates its noise from them (σ {', '.join(f'{v:.3g}' for v in sigma)}); the learner's "
+                "windows keep the declared σ"))
         if est.rejected:
             out.events.append(EventRecord.warning(f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}"))
         self.last = StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),

@@ -47,10 +47,11 @@ class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
                                                         "model's mean motion to it by maximum likelihood and fly on "
                                                         "with the fit if it explains the data (\"cw\", "
                                                         "\"cw_j2\")")] = True
-    fading: Annotated[bool, Meta(description="once its innovations fail their χ² test (a model that is wrong), the "
+    fading: Annotated[bool, Meta(description="once its innovations stay biased (a model that is wrong), the "
                                              "navigation filter fades its predictions' covariance to match them, so "
-                                             "that its band holds what the model misses; the learner's windows are "
-                                             "smoothed without it")] = True
+                                             "that its band holds what the model misses; once their spread outgrows "
+                                             "the declared σ, it estimates the sensor's noise from them; the "
+                                             "learner's windows are smoothed without either")] = True
 
 
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):

@@ -24,7 +24,9 @@ NEGATIVE = {
     "fault-sensor-dropout": ("[controller]\nstale_s = 10.0\n", "SAFE within 0.6 s of the dropout"),
     "fault-sensor-bias": ("[estimator]\ninnovation_gate = 1e12\n", "SAFE within 1 s of the bias step"),
     "fault-sensor-outliers": ("[estimator]\ninnovation_gate = 1e12\n", "tracking error under 0.5 cm"),
-    "fault-sensor-noise": ('[[faults]]\nkind = "sensor_noise"\nat = 140.0\nfactor = 8.0\n', "docked by the end"),
+    # 8× the noise and the estimator held to the declared σ (with its noise estimate it docked at 271.0 s)
+    "fault-sensor-noise": ('[estimator]\nfading = false\n[[faults]]\nkind = "sensor_noise"\nat = 140.0\n'
+                           'factor = 8.0\n', "docked by the end"),
     "fault-thruster-stuck": ('[[faults]]\nkind = "thruster_stuck"\nat = 160.0\nduration = 150.0\naxis = 1\n'
                              "value = 0.01\n", "docked by the end"),
     "fault-thruster-dead": ('[[faults]]\nkind = "thruster_dead"\nat = 140.0\naxis = 2\n', "docked by the end"),

@@ -210,9 +210,7 @@ def test_the_smoothed_window_says_how_uncertain_its_disturbance_is(name):
 
 def test_a_wrong_model_fades_and_stays_in_its_band_a_noisier_sensor_does_not():
     """The orbit 20 % faster than the filter's model (fault-mean-motion-error's plant): without fading the velocity
-    errors walk out of their band; with it the innovations' bias is found and the band holds them. A sensor twice
-    as noisy as declared leaves white innovations: no bias, no fading (the test is against their own spread; on
-    paper, whose filter fits its plant: docking's fades on its own at 12 s)."""
+    errors walk out of their band; with it the innovations' bias is found and the band holds them."""
     s = load_scenario("docking")
     blind, x, without = fly(derive(s, {"estimator.fading": False}), 12000, mean_motion_ratio=1.2)
     faded, x_f, with_fading = fly(s, 12000, mean_motion_ratio=1.2)
@@ -220,10 +218,23 @@ def test_a_wrong_model_fades_and_stays_in_its_band_a_noisier_sensor_does_not():
     inside, _ = inside_3_sigma(x, without)
     inside_faded, _ = inside_3_sigma(x_f, with_fading)
     assert inside < 0.5 and inside_faded > 0.985, (inside, inside_faded)  # measured 45.6 % and 98.9 % over 10–120 s
+
+
+def test_a_sensor_noisier_than_declared_is_estimated_not_taken_for_a_model_error():
+    """A sensor twice as noisy as declared leaves white innovations, larger than S says: the filter does not fade
+    (the bias test is against the innovations' own spread) but estimates R from that spread, and its band holds
+    the errors again. On paper, whose filter fits its plant (docking's fades on its own at 12 s)."""
     paper = load_scenario("paper")
     quiet, _, _ = fly(paper, 12000)
-    noisy, _, _ = fly(paper, 12000, sigma=2 * paper.sensor.sigma)
-    assert not quiet.faded and not noisy.faded
+    assert not quiet.faded and not quiet.noisy
+    noisy, x, est = fly(paper, 12000, sigma=2 * paper.sensor.sigma)
+    _, x_d, est_d = fly(derive(paper, {"estimator.fading": False}), 12000, sigma=2 * paper.sensor.sigma)
+    assert noisy.noisy and not noisy.faded
+    ratio = np.sqrt(np.diag(noisy.kf.R)) / paper.sensor.sigma
+    assert np.all((ratio > 1.6) & (ratio < 2.2)), ratio  # measured 1.95, 1.74, 2.07 (the truth 2)
+    inside, _ = inside_3_sigma(x, est)
+    inside_declared, _ = inside_3_sigma(x_d, est_d)
+    assert inside > 0.99 and inside_declared < 0.9, (inside, inside_declared)  # measured 99.5 % and 87.5 %
 
 
 def test_a_fading_filter_forks_the_learners_smoother_which_never_fades():

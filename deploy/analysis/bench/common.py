@@ -64,7 +64,7 @@ FULL = Sizes(sigmas=(0.001, 0.003, 0.01, 0.03, 0.1), paper_cap=100_000, repeats=
              fidelity_scenarios=("paper", "docking", "docking-nonlinear", "approach"),
              consistency_scenarios=("paper", "docking", "docking-nonlinear", "approach", "thrust-loss",
                                     "fault-mass-change", "fault-mean-motion-error", "fault-thruster-dead",
-                                    "fault-thrust-efficiency"))
+                                    "fault-thrust-efficiency", "fault-sensor-noise", "fault-sensor-bias"))
 QUICK = Sizes(sigmas=(0.003, 0.01, 0.03), paper_cap=10_000, repeats=5, rates_hz=(50.0, 100.0, 200.0),
               realtime_s=6.0, lockstep_s=30.0, vehicles=(1, 2, 4, 8), composed_vehicles=(1, 8), fleet_s=6.0,
               learner_n=(6, 12), learner_q=(2, 4), campaign_runs=4)

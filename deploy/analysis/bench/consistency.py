@@ -1,6 +1,7 @@
-"""The consistency section: how much of the estimator's error its own 3σ holds, on the built-in nominal scenarios
-and on the plant changes, each flown in-process twice in the same run: with the estimator's fading (the default)
-and without it (the baseline: the filter as it was, its model trusted however wrong)."""
+"""The consistency section: how much of the estimator's error its own 3σ holds, on the built-in nominal scenarios,
+the plant changes and two sensor faults, each flown in-process twice in the same run: with the estimator's fading
+and noise estimate (the default) and without them (the baseline: the filter as it was, its model and its sensor's
+declared σ trusted however wrong)."""
 
 from __future__ import annotations
 
@@ -50,9 +51,10 @@ def _pct(x: float | None) -> str:
 
 def consistency_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
     return ("Each scenario flown in-process twice in this run: the share of the estimation errors (every state, "
-            "every step the estimator knew something) inside its own 3σ, with the estimator's fading (the default) "
-            "and without it; when it began to fade; whether it docked and met its expectations; the learned gains' "
-            "worse relative Frobenius error (K or L) against the plant as flown.",
+            "every step the estimator knew something) inside its own 3σ, with the estimator's fading and its "
+            "estimate of the sensor's noise (estimator.fading, the default) and without them; when it began to fade "
+            "(its events say when it began to estimate the noise); whether it docked and met its expectations; the "
+            "learned gains' worse relative Frobenius error (K or L) against the plant as flown.",
             table(["scenario", "inside 3σ, fading", "without", "faded at", "docked / passed", "learned, fading",
                    "learned, without"],
                   [[row["scenario"], _pct(row["fading"]["within_3sigma"]), _pct(row["no_fading"]["within_3sigma"]),
