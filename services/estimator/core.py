@@ -357,8 +357,9 @@ class RelativeStateEstimator:
             self.kf.P = (1.0 + bias / (np.trace(self.kf.P[:3, :3]) + np.trace(self.kf.R))) * self.kf.P
 
     def fork(self) -> RelativeStateEstimator:
-        """A copy that goes on from here without fading: the smoothing filter, when this one starts to fade.
-        The history's records are shared (never changed in place); the copy keeps it, this filter keeps none."""
+        """A copy that goes on from here without fading and with the declared R: the smoothing filter, when this one
+        starts to adapt. The history's records are shared (never changed in place); the copy keeps it, this filter
+        keeps none."""
         twin = copy.copy(self)
         twin.kf = copy.deepcopy(self.kf)
         twin.fading = twin.faded = twin.noisy = False
@@ -434,9 +435,10 @@ Step = tuple[int, Array, "Array | None"]  # what a filter step is fed: k, the th
 
 def advance(filters: Filters, k: int, u: Array, z: Array | None) -> tuple[Filters, Estimate]:
     """One step of the navigation filter and of the smoothing one (when there is one: the same steps, so that any
-    window the navigation filter has is smoothable). A lone navigation filter that has begun to fade forks first:
-    the learner's windows are smoothed by its copy that does not fade, so they still carry (and their χ² test
-    still shows) what the model is; the navigation filter fades so that its band holds what the model misses."""
+    window the navigation filter has is smoothable). A lone navigation filter that has begun to adapt (to fade, or
+    to estimate R) forks first: the learner's windows are smoothed by its copy that does neither, so they still
+    carry (and their χ² test still shows) what the model is; the navigation filter adapts so that its band holds
+    what the model and the declared σ miss."""
     nav, smoother = filters
     if smoother is None and nav.adapting:
         smoother = nav.fork()
