@@ -80,10 +80,12 @@ DISTURBANCE_SAMPLES = 16  # steps of a window at which the disturbance's uncerta
 FADING_WINDOW = 60
 FADING_SETTLE = 60
 FADING_BIAS = 25.0
+FADING_SAMPLES = 2.0 * FADING_WINDOW - 1.0  # 2/b − 1: the running mean's variance is the innovations' over this
+FADED = "the innovations stay biased"  # how the estimator's event says it began to fade
 # ... and a sensor noisier than it declares (innovations white but larger than S says): their spread against S,
 # tr(S⁻¹Σ)/3, is a running NIS per degree of freedom (variance (2/3)/(2/b − 1) when consistent); beyond 5σ of it
 # R is estimated as what the spread shows beyond the prediction's part, diag(Σ − H P Hᵀ), never below the declared.
-NOISE_BOUND = 1.0 + 5.0 * math.sqrt(2.0 / 3.0 / (2.0 * FADING_WINDOW - 1.0))
+NOISE_BOUND = 1.0 + 5.0 * math.sqrt(2.0 / 3.0 / FADING_SAMPLES)
 UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
 
 
@@ -225,7 +227,7 @@ class RelativeStateEstimator:
         self.innovation_mean = np.zeros(3)
         self.innovations = 0
         self.faded = False
-        self.noisy = False  # the NIS has failed its test: R is estimated from the innovations' spread
+        self.noisy = False  # the spread has failed its test against S: R is estimated from it
         self.R_declared = self.kf.R.copy()
 
     @property
@@ -334,7 +336,7 @@ class RelativeStateEstimator:
         spread = self.innovation_cov - np.outer(m, m)
         if not self.faded:
             # the running mean against the innovations' own spread (not S, which a noisier sensor outgrows): ~ χ²(3)
-            self.faded = float(m @ np.linalg.solve(spread, m)) * (2.0 * FADING_WINDOW - 1.0) > FADING_BIAS
+            self.faded = float(m @ np.linalg.solve(spread, m)) * FADING_SAMPLES > FADING_BIAS
         # the spread (not C: a bias is the model's) against what S says it should be, per degree of freedom
         self.noisy = self.noisy or float(np.trace(np.linalg.solve(S, spread))) / 3.0 > NOISE_BOUND
         if self.noisy:  # R = what the spread shows beyond the prediction's part, never below the declared σ
@@ -352,7 +354,7 @@ class RelativeStateEstimator:
             return
         m = self.innovation_mean
         spread = np.trace(self.innovation_cov) - m @ m
-        bias = m @ m - spread / (2.0 * FADING_WINDOW - 1.0)  # the mean's energy beyond what white noise leaves in it
+        bias = m @ m - spread / FADING_SAMPLES  # the mean's energy beyond what white noise leaves in it
         if bias > 0.0:
             self.kf.P = (1.0 + bias / (np.trace(self.kf.P[:3, :3]) + np.trace(self.kf.R))) * self.kf.P
 
@@ -363,8 +365,7 @@ class RelativeStateEstimator:
         twin = copy.copy(self)
         twin.kf = copy.deepcopy(self.kf)
         twin.fading = twin.faded = twin.noisy = False
-        twin.kf.R = self.R_declared.copy()
-        twin.innovation_cov, twin.innovation_mean = self.innovation_cov.copy(), self.innovation_mean.copy()
+        twin.kf.R = self.R_declared.copy()  # its running statistics, shared, are never read: it does not adapt
         self._history = deque(maxlen=1)
         return twin
 
@@ -525,7 +526,7 @@ class MeasurementStream:
             return out
         if self.estimator.faded and not faded:
             out.events.append(EventRecord.warning(
-                f"the innovations stay biased (t = {msg.t:.2f} s): the estimator's model misses something, so its "
+                f"{FADED} (t = {msg.t:.2f} s): the estimator's model misses something, so its "
                 "covariance now fades to match them; the learner's windows are smoothed without fading"))
         if self.estimator.noisy and not noisy:
             sigma = np.sqrt(np.diag(self.estimator.kf.R))

@@ -208,7 +208,7 @@ def test_the_smoothed_window_says_how_uncertain_its_disturbance_is(name):
     np.testing.assert_allclose(factor[0, 3:] @ factor[-1, 3:].T, cross, rtol=0, atol=1e-9 * np.abs(cross).max())
 
 
-def test_a_wrong_model_fades_and_stays_in_its_band_a_noisier_sensor_does_not():
+def test_a_wrong_model_fades_and_stays_in_its_band():
     """The orbit 20 % faster than the filter's model (fault-mean-motion-error's plant): without fading the velocity
     errors walk out of their band; with it the innovations' bias is found and the band holds them."""
     s = load_scenario("docking")
@@ -241,6 +241,7 @@ def test_a_fading_filter_forks_the_learners_smoother_which_never_fades():
     """Once the navigation filter fades, the learner's windows come from its copy that does not: the same windows,
     bit for bit, as a filter that never fades fed the same measurements."""
     from bus_schema.messages import Measurement
+    from services.estimator.core import FADED
     from services.estimator.spec import build_stream
 
     s = load_scenario("docking")
@@ -249,16 +250,17 @@ def test_a_fading_filter_forks_the_learners_smoother_which_never_fades():
     plain = build_stream(service_configs(derive(s, {"estimator.fading": False}), steps=3000).estimator)
     plant = Plant(s.model(1.2), s.dt, s.x0, s.v0)
     sensor = PositionSensor(s.sensor.sigma, s.sensor_every, s.sensor.seed)
+    faded_at = None
     for k in range(3000):
         z = sensor.measure(k, plant.x)
         msg = Measurement(k=k, t=k * s.dt, position=None if z is None else z.tolist(), thrust_prev=[0.0, 0.0, 0.0])
         out = stream.on_measurement(msg)
         plain.on_measurement(msg)
         plant.step(np.zeros(3))
-        if any("innovations stay biased" in e.text for e in out.events):
+        if any(FADED in e.text for e in out.events):
             faded_at = k
     assert stream.estimator.faded and stream.smoother is not None and plain.smoother is None
-    assert 0 < faded_at < 3000
+    assert faded_at is not None and 0 < faded_at < 3000
     np.testing.assert_array_equal(stream.smoothed(1000, 2999).x, plain.smoothed(1000, 2999).x)
     # the navigation filter's band is wider than the plain filter's, which the wrong model left too sure
     assert np.trace(np.reshape(stream.last.P, (6, 6))) > np.trace(np.reshape(plain.last.P, (6, 6)))

@@ -11,9 +11,9 @@ from typing import Any
 from deploy.analysis.bench.common import Say, Section, Sizes, fmt, table, target
 from deploy.analysis.closed_loop import fly_mission
 from deploy.scenario import Scenario, derive, load_scenario
+from services.estimator.core import FADED
 
 WITHIN = 0.99  # issue 15: at least 99 % of the estimation errors inside the estimator's 3σ, every built-in
-FADED = "the innovations stay biased"  # the estimator's event when it starts to fade
 
 
 def _worst(f: dict[str, Any]) -> float | None:
