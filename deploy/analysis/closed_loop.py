@@ -274,8 +274,9 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         while requests:
             take("learner", learner.on_request(requests.pop(0)))
         take("controller", controller.on_message("exostate", exostate, 0.0))  # lockstep: no wall time
-        est = estimates.pop()
-        take("controller", controller.on_message("estimate", est, 0.0))
+        while estimates:  # a command step's (configs.command_steps); between them the command is held
+            take("controller", controller.on_message("estimate", estimates.pop(0), 0.0))
+        est = estimator.last
         log.t.append(t)
         log.x.append(x)
         log.x_hat.append(np.array(est.x))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import msgspec
 
 from bus_schema.faults import BusFault, BusFaultPlan
+from bus_schema.messages import downlink_every
 from deploy.scenario.load import Scenario, orbit_of, scenario_json
 from services.abort_monitor.spec import AbortMonitorConfig, period_steps
 from services.common.exploration import ExplorationSignal
@@ -90,6 +91,21 @@ def scene_settings(s: Scenario) -> SceneSettings:
                          corridor_half_angle_deg=c.corridor_half_angle_deg, corridor_range=c.corridor_range)
 
 
+def command_steps(s: Scenario, realtime: bool = False) -> int:
+    """Every how many steps a lockstep plant waits for its command and the estimator publishes (1: every step).
+
+    The controller computes a command every ``samples_per_command`` steps and only sends the held one again in
+    between; in lockstep nothing else happens there, so those steps need neither an estimate nor a command on
+    the bus: two of a step's deliveries out of five. Exact only when nothing lost on such a step changes a number:
+    no measurement (the estimator predicts through a step whose message is lost, with the same held thrust), no
+    controller telemetry, and no bus fault on the exostate (each step's is the learner's data). Otherwise, and in
+    real time (a plant's every step has a deadline), every step, as before."""
+    hold = s.learning.samples_per_command
+    exostate_faults = any(isinstance(f, BusFault) and f.key == "exostate" for f in s.faults)
+    exact = s.sensor_every % hold == 0 and downlink_every(s.dt) % hold == 0 and not exostate_faults
+    return hold if exact and not realtime else 1
+
+
 def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_url: str | None = None,
                     signing_passphrase_file: str = "", recording_path: str | None = None,
                     foxglove: tuple[str, int] | None = None) -> ServiceConfigs:
@@ -107,7 +123,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     plant = PlantConfig(
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor=s.sensor,
-        sensor_every=s.sensor_every, steps=steps, realtime=realtime,
+        sensor_every=s.sensor_every, steps=steps, realtime=realtime, await_every=command_steps(s, realtime),
         faults=[f for f in s.faults if isinstance(f, WorldFault)], fault_seed=s.sensor.seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
@@ -116,7 +132,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     o = s.orbit
     s_j2 = float(j2_s(o.reference_radius_km, math.radians(o.inclination_deg), o.j2, o.earth_radius_km))
     estimator = EstimatorConfig(dt=s.dt, mean_motion=o.mean_motion, sigma=s.sensor.sigma, j2_s=s_j2,
-                                exosystem=s.E.tolist(), history=history, settings=s.estimator, abort_every=every)
+                                exosystem=s.E.tolist(), history=history, settings=s.estimator, abort_every=every,
+                                publish_every=command_steps(s, realtime))
     controller = ControllerConfig(
         dt=s.dt, hold=s.learning.samples_per_command, q=model.E.shape[0], limits=s.controller,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),

@@ -585,7 +585,9 @@ class Controller:
         self.first_k = k if self.first_k is None else self.first_k
         if self.verdicts and k % self.timing.hold == 0:
             self._heed_verdicts(k, est.t, out)
-        if k % self.timing.hold == 0:  # a new command; between them the held one is sent again
+        # a new command; between them the held one is sent again (in real time; in lockstep no estimate comes
+        # between command steps, configs.command_steps)
+        if k % self.timing.hold == 0:
             P = np.array(est.P).reshape(6, 6)
             result = self.machine.step(est.t, np.array(est.x), P, self.measured_t, np.array(exo.v))
             self.command = result.u

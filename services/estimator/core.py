@@ -463,12 +463,15 @@ class MeasurementStream:
     older one is late and dropped. Both are counted (``duplicates``, ``late``), neither is invalid.
 
     Every ``abort_every``-th step's estimate also goes on abort/estimate, the abort monitor's own feed (0: no
-    monitor): it judges one step in that many, and taking in every step's estimate was most of its cost."""
+    monitor): it judges one step in that many, and taking in every step's estimate was most of its cost. Only
+    every ``publish_every``-th goes on estimate (configs.command_steps: in lockstep the controller's command
+    steps); ``last`` is every step's."""
 
     def __init__(self, estimator: RelativeStateEstimator, smoother: RelativeStateEstimator | None = None, *,
-                 mean_motion: float = 0.0, rebuild: Rebuild | None = None, abort_every: int = 0) -> None:
+                 mean_motion: float = 0.0, rebuild: Rebuild | None = None, abort_every: int = 0,
+                 publish_every: int = 1) -> None:
         self.estimator = estimator
-        self.abort_every = abort_every
+        self.abort_every, self.publish_every = abort_every, publish_every
         # The filter whose history the learner's windows are smoothed from: the navigation filter itself, or a second
         # one fed the same measurements that holds the disturbance's modes constant (see spec.build_stream).
         self.smoother = smoother
@@ -512,8 +515,9 @@ class MeasurementStream:
             # the controller commands this step (zero thrust: SAFE or STANDBY) and the plant moves on to the step
             # that brings a position.
             out.notes.append(("before first position", "sensor"))
-            self._publish(StateEstimate(k=msg.k, t=msg.t, x=[0.0] * 6, measured=False,
-                                        P=np.diag([UNKNOWN_VARIANCE] * 6).reshape(-1).tolist()), out)
+            self.last = StateEstimate(k=msg.k, t=msg.t, x=[0.0] * 6, measured=False,
+                                      P=np.diag([UNKNOWN_VARIANCE] * 6).reshape(-1).tolist())
+            self._publish(self.last, out)
             return out
         if not f.started and msg.k > 0:
             out.events.append(EventRecord.warning(f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
@@ -542,7 +546,8 @@ class MeasurementStream:
         return out
 
     def _publish(self, est: StateEstimate, out: Outputs) -> None:
-        out.messages.append(("estimate", est))
+        if est.k % self.publish_every == 0:
+            out.messages.append(("estimate", est))
         if self.abort_every and est.k % self.abort_every == 0:
             out.messages.append(("abort/estimate", est))
 

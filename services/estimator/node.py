@@ -45,10 +45,10 @@ def run(args) -> int:
             with lock:
                 out = stream.on_measurement(msg)
                 node.emit(out, clock="estimate")
-                for _stream, est in out.messages:
-                    if est.k > last_k:
-                        last_k = est.k
-                        written.append(k=est.k, x=est.x, sigma=np.sqrt(est.variances()))
+                est = stream.last  # every step's, published or not (see MeasurementStream)
+                if est is not None and est.k > last_k:
+                    last_k = est.k
+                    written.append(k=est.k, x=est.x, sigma=np.sqrt(est.variances()))
 
         node.serve("estimator/smoothed", on_query)
         node.subscribe("sensor", Measurement, on_measurement)

@@ -63,6 +63,7 @@ class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
     history: int  # filtered steps kept for windows the learner may still ask for
     settings: EstimatorSettings
     abort_every: int = 0  # every this many steps the estimate also goes to the abort monitor (0: no monitor)
+    publish_every: int = 1  # lockstep: the estimate is published every this many steps, the controller's command steps
     # where each estimator process writes every step's estimate (k, x̂, √diag P), as estimates_file names it
     # ("": nowhere); the ground merges them once the run ends (deploy.run.ground.merge_estimates)
     estimates_path: str = ""
@@ -115,4 +116,5 @@ def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
     orbital = cfg.settings.model in ORBITAL
     refit = cfg.settings.refit_mean_motion and orbital
     return MeasurementStream(*rebuild(cfg.mean_motion, None), mean_motion=cfg.mean_motion if orbital else 0.0,
-                             rebuild=rebuild if refit else None, abort_every=cfg.abort_every)
+                             rebuild=rebuild if refit else None, abort_every=cfg.abort_every,
+                             publish_every=cfg.publish_every)

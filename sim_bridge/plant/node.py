@@ -7,7 +7,9 @@ command k and holds it over [t_k, t_{k+1}):
 * lockstep: it waits for command k — the same seed gives the same run, bit for bit. A command that has not
   come within ``resend_s`` has its step's messages sent again, identical: a message lost on the way (or a
   service restarted since) is made good, and every service answers a repeated step with what it answered
-  before, so the run stays exact;
+  before, so the run stays exact. Between command steps (``await_every``, the controller's hold, when
+  service_configs finds it exact) it waits for nothing and holds the command, which is all the controller
+  would send there;
 * real time: it waits until the wall clock reaches t_{k+1}; a command that has not arrived by then is a
   deadline miss (counted) and the newest command that did arrive, even a late one, is held. This is the HIL
   mode: a hardware plant would speak the same keys. A clock_stall fault stops the clock for a while; the
@@ -51,7 +53,8 @@ def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faul
         inbox: queue.Queue) -> int:
     # u: commanded; u_applied: what the (possibly faulty) thrusters delivered; mode: the controller's, per step;
     # intervened: the controller's run-time assurance filter changed that command;
-    # latency: wall seconds from publishing step k's measurement to holding its command (NaN: deadline missed)
+    # latency: wall seconds from publishing step k's measurement to holding its command (NaN: deadline missed;
+    # 0: a lockstep step between command steps, whose command is the held one)
     n, m, q = plant.n, plant.m, len(plant.v)
     record = ColumnLog(cfg.record_path or None, {"t": (), "x": (n,), "v": (q,), "u": (m,), "u_applied": (m,),
                                                  "mode": (), "intervened": (), "latency": ()})
@@ -93,7 +96,10 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
             node.publish(stream, msg)
         if k % downlink == 0:
             node.publish("truth/downlink", truth)
-        if cfg.realtime:
+        held = k % cfg.await_every != 0  # lockstep, between command steps: the controller sends nothing new
+        if held:
+            on_time = None
+        elif cfg.realtime:
             on_time, late = await_command(node, inbox, k, start + (k + 1) * cfg.dt)
             misses += on_time is None
             command = on_time or late  # a late command is still the controller's newest word
@@ -108,7 +114,9 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
                     node.note("resent", stream)
                     node.publish(stream, msg)
             command = on_time
-        if command is None:
+        if held:
+            pass  # u, mode and intervened as the last command left them
+        elif command is None:
             if not cfg.realtime:
                 if not node.stop.is_set():
                     log(SERVICE, "error", "no command arrived", k=k, timeout_s=cfg.command_timeout_s)
@@ -120,7 +128,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
             u, mode, intervened = command
         applied = faults.actuate(plant.t, u)
         record.append(t=plant.t, x=x, v=v, u=u, u_applied=applied, mode=mode, intervened=intervened,
-                      latency=time.perf_counter() - sent if on_time is not None else float("nan"))
+                      latency=0.0 if held else time.perf_counter() - sent if on_time is not None else float("nan"))
         if cfg.realtime:
             wait = start + (k + 1) * cfg.dt - time.monotonic()
             if wait > 0:

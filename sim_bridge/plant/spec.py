@@ -59,6 +59,9 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     start_timeout_s: float = 60.0
     command_timeout_s: float = 30.0  # lockstep: a command that never comes ends the run with an error
     resend_s: float = 0.05  # lockstep: wall seconds without command k before step k's messages are sent again
+    # lockstep: the plant waits for a command only every this many steps (the command steps) and holds it in
+    # between, as the controller does (service_configs says when that is exact: see command_steps)
+    await_every: int = 1
     # dynamics faults: from simulated time at_s the plant propagates with this A (row-major n×n)
     dynamics_changes: list[tuple[float, list[list[float]]]] = msgspec.field(default_factory=list)
     # the nonlinear truth (sim_bridge/nonlinear.py): (radius, inclination rad, μ, J2, Earth radius); empty: linear

@@ -19,7 +19,7 @@ from deploy.analysis.closed_loop import fly_mission, needs_bus
 from deploy.run.launcher import run_mission
 from deploy.run.processes import LaunchError
 from deploy.scenario import builtin_names, load_scenario
-from deploy.scenario.configs import service_configs
+from deploy.scenario.configs import command_steps, service_configs
 from tests.conftest import ROOT
 from tests.support import alive
 
@@ -62,9 +62,14 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run, req
     assert not [pid for pid in r["pids"].values() if alive(pid)]
     fault = s.faults[0]
     if fault.kind == "message_loss":
-        # lockstep: each lost step was sent again, and the run is the nominal one, bit for bit
+        # lockstep: each lost command step was sent again, each lost step between them (no position, the held
+        # thrust: configs.command_steps) predicted through, and the run is the nominal one, bit for bit
         lost = r["bus_faults"]["plant"]["lost"]["sensor"]
-        assert lost > 0 and r["resent"]["sensor"] >= lost
+        through = [e for e in r["events"] if e.startswith("[estimator] no sensor message for steps")]
+        gaps = [[int(j) for j in e.split("steps ")[1].split(":")[0].split("..")] for e in through]
+        predicted = sum(b - a + 1 for a, b in gaps)
+        assert all(a % command_steps(s) and b % command_steps(s) for a, b in gaps)  # never a command step
+        assert r["resent"]["sensor"] > 0 and predicted > 0 and r["resent"]["sensor"] + predicted >= lost > 0
         record = np.load(Path(r["run_dir"]) / "record.npz")
         steps = round(s.run.duration_s / s.dt)
         assert len(record["x"]) == steps
@@ -73,9 +78,11 @@ def test_each_bus_and_process_fault_scenario_meets_its_expectations(bus_run, req
         np.testing.assert_array_equal(record["x"], baseline["x"][:steps])
         np.testing.assert_array_equal(record["u"], baseline["u"][:steps])
     elif fault.kind == "message_delay":
-        # 5 s at 100 Hz, every one, and any estimate answered again in those 5 s (a step the plant sent again)
+        # 5 s of command steps (50 Hz), every one, and any estimate answered again in those 5 s (a step the plant
+        # sent again)
         delayed = r["bus_faults"]["estimator"]["delayed"]["estimate"]
-        assert 500 <= delayed <= 500 + r["duplicates"].get("estimator", {}).get("sensor", 0), delayed
+        published = round(5.0 / s.dt) // command_steps(s)
+        assert published <= delayed <= published + r["duplicates"].get("estimator", {}).get("sensor", 0), delayed
     elif fault.kind == "message_garbage":
         garbled = r["bus_faults"]["plant"]["garbled"]["sensor"]
         assert garbled > 0 and r["invalid"]["estimator"]["sensor"] == garbled

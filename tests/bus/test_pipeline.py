@@ -45,7 +45,9 @@ def test_docks_with_gains_within_1_percent_of_the_oracle(docking_run):
     # an estimate repeated after its step was commanded (the original was just late) is answered with the command
     again = r["duplicates"].get("controller", {}).get("estimate", 0)
     assert again <= resent
-    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 33000 + again
+    # a command only on command steps (every 2nd: configs.command_steps), and so an estimate: the rest are held
+    assert r["messages"]["controller"]["cmd/thrust"] == r["received"]["plant"]["cmd/thrust"] == 16500 + again
+    assert r["messages"]["estimator"]["estimate"] == 16500 + resent
     assert all(not sum(v.values()) for v in r["invalid"].values())
 
 

@@ -103,6 +103,6 @@ def test_the_in_process_runner_watches_and_relearns_like_the_bus_bit_for_bit(thr
     assert rl["versions"] == [1, 2] and rl["detected_at_s"] == brl["detected_at_s"]
     assert rl["K"] == brl["K"] and rl["L"] == brl["L"]
     # the same swap: a bus node stamps its events with the step it last commanded, the in-process runner with
-    # the step it flies, one step later
-    assert 0 <= rl["swapped_at_s"] - brl["swapped_at_s"] <= s.dt * (1 + 1e-9)
+    # the step it flies, up to a command's hold later
+    assert 0 <= rl["swapped_at_s"] - brl["swapped_at_s"] <= s.learning.samples_per_command * s.dt * (1 + 1e-9)
     assert rl["relative_errors"]["K"] < 0.01 and rl["relative_errors"]["L"] < 0.01

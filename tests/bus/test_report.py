@@ -32,9 +32,13 @@ def both(docking_run):
 def test_the_recording_gives_the_run_folder_s_data_exactly(both):
     """An old run re-plotted from its recording alone shows what its folder shows: every step, bit for bit."""
     _, a, b = both
-    for name in ("t", "x", "v", "u", "mode", "intervened", "est_k", "est_x", "est_sigma", "K", "L"):
+    for name in ("t", "x", "v", "u", "mode", "intervened", "K", "L"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-    assert len(a.x) == 33000 and len(a.est_k) == 33000  # every step truth and estimate, none lost
+    # the folder has every step's estimate (the estimator writes them), the recording those on the bus: in
+    # lockstep the command steps' (configs.command_steps), every 2nd
+    for name in ("est_k", "est_x", "est_sigma"):
+        np.testing.assert_array_equal(getattr(a, name)[::2], getattr(b, name), err_msg=name)
+    assert len(a.x) == 33000 and len(a.est_k) == 33000 and len(b.est_k) == 16500  # none lost
     assert [t.version for t in a.traces] == [t.version for t in b.traces] == [1]
     np.testing.assert_array_equal(a.traces[0].P, b.traces[0].P)
     assert b.u_applied is None and a.u_applied is not None  # applied thrust never crosses the bus

@@ -94,5 +94,5 @@ def test_the_estimator_joins_late_and_predicts_through_lost_messages(tmp_path):
                                                 thrust_prev=[0.0] * 3))
         wait_until(lambda: estimates and estimates[-1].k == 110, 20, "the estimate of step 110")
         wait_until(lambda: any("no sensor message for steps 101..105" in e.text for e in events), 10, "the gap said")
-    assert [e.k for e in estimates] == [100, 106, 107, 108, 109, 110]
+    assert [e.k for e in estimates] == [100, 106, 108, 110]  # lockstep: the command steps' (configs.command_steps)
     np.testing.assert_allclose(estimates[-1].x[:3], [1.0, -30.0, 0.5], atol=1e-3)

@@ -236,7 +236,10 @@ def test_the_monitor_is_fed_the_estimate_and_the_command_of_the_steps_it_judges_
         position = [1.0, -30.0, 0.5] if k % s.sensor_every == 0 else None
         out = stream.on_measurement(Measurement(k=k, t=0.01 * k, position=position, thrust_prev=[0.0, 0.0, 0.0]))
         fed += [m.k for name, m in out.messages if name == "abort/estimate"]
-        assert out.messages[0][0] == "estimate"  # the controller's, first: the critical path
+        if k % cfg.estimator.publish_every == 0:  # lockstep: a command step (configs.command_steps)
+            assert out.messages[0][0] == "estimate"  # the controller's, first: the critical path
+        else:
+            assert "estimate" not in dict(out.messages)
     assert fed == [0, 10, 20]
     ctl, commands = lockstep_controller(), []
     for k in range(20):

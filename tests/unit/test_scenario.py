@@ -80,3 +80,28 @@ def test_missing_file_and_unknown_name():
         load_scenario("no/such/file.toml")
     with pytest.raises(ScenarioError, match="no built-in scenario named 'papr'"):
         load_scenario("papr")
+
+
+def test_lockstep_waits_on_command_steps_only_where_that_is_exact(tmp_path):
+    """configs.command_steps: every built-in flown in lockstep waits on its command steps alone; a measurement,
+    controller telemetry or an exostate fault between them, or real time, and it waits on every step."""
+    from deploy.scenario import derive
+    from deploy.scenario.configs import command_steps, service_configs
+
+    for name in builtin_names():
+        s = load_scenario(name)
+        if s.run.realtime:
+            continue
+        cfg = service_configs(s, steps=10)
+        assert command_steps(s) == cfg.plant.await_every == cfg.estimator.publish_every == 2, name
+    s = load_scenario("docking")
+    assert command_steps(s, realtime=True) == service_configs(s, steps=10, realtime=True).plant.await_every == 1
+    assert command_steps(derive(s, {"sensor.rate_hz": 100.0 / 3})) == 1  # a measurement every 3rd step
+    # measured every 20th step, telemetry every 10th
+    assert command_steps(derive(s, {"learning.samples_per_command": 4, "sensor.rate_hz": 5.0})) == 1
+    assert command_steps(derive(s, {"learning.samples_per_command": 5})) == 5
+    assert command_steps(load_scenario("fault-message-loss")) == 2  # lost sensor messages: predicted through
+    path = tmp_path / "exostate-loss.toml"
+    path.write_text('extends = "docking"\n[[faults]]\nkind = "message_loss"\nkey = "exostate"\nfraction = 0.1\n'
+                    'at = 150.0\nduration = 10.0\n')
+    assert command_steps(load_scenario(str(path))) == 1  # a lost exostate is a hole in the learner's data
