@@ -41,7 +41,7 @@ def test_where_the_estimators_model_is_wrong_it_refits_the_mean_motion_and_the_l
     fitted = float(refits[0].split("fitted to its data, ")[1].split(" ")[0])
     assert abs(fitted / (1.2 * s.orbit.mean_motion) - 1) < 0.02
     assert not [e for e in r["events"] if "does not fit the vehicle" in e]  # the refitted window passes its test
-    off = fly_mission(derive(s, {"estimator.refit_mean_motion": False}))["fidelity"]
+    off = fly_mission(derive(s, {"estimator.refit_mean_motion": False}), duration_s=135.0)["fidelity"]  # released
     assert off["learned"]["L_rel_fro"] > 1.2 * off["nominal"]["L_rel_fro"]
     assert abs(off["learned"]["L_rel_fro"] / off["identified"]["L_rel_fro"] - 1) < 0.05
 
@@ -87,7 +87,8 @@ def test_learning_through_a_kinematic_estimator_is_flagged_not_silently_wrong(do
     fail their χ² test (2.4 per degree of freedom over 1,095 measurements against a bound of 1.12; 2.72 without the
     safety filter, which bends the exploration off the chief), and the learner says so with the release; the
     nominal estimator's (0.99) passes."""
-    kinematic = fly_mission(derive(load_scenario("docking"), {"estimator.model": "kinematic"}))
+    # to just past the release at 130 s: what is judged here is the release (the whole flight's is the same)
+    kinematic = fly_mission(derive(load_scenario("docking"), {"estimator.model": "kinematic"}), duration_s=135.0)
     f = kinematic["fidelity"]
     assert abs(f["learned"]["K_rel_fro"] / f["no_model"]["K_rel_fro"] - 1) < 0.05  # it learned the smoother's model
     flagged = [e for e in kinematic["events"] if "does not fit the vehicle" in e]
