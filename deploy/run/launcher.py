@@ -51,7 +51,7 @@ from deploy.run.processes import (
     last_error,
 )
 from deploy.scenario import Scenario, scenario_json
-from deploy.scenario.configs import bus_fault_plan, service_configs
+from deploy.scenario.configs import bus_fault_plan, command_steps, service_configs
 from deploy.security.keys import write_private
 from deploy.security.roles import Keys, client_settings, router_settings, zenoh_file
 
@@ -346,7 +346,9 @@ def run_fleet(s: Scenario, n: int, *, vehicle: str = "deputy", runs_dir: Path = 
         first = next(vid for vid in ids if vid in errors and not errors[vid].startswith("stopped:"))
         raise LaunchError(f"vehicle {first}: {errors[first]}")
     runs = [results[vid] for vid in ids]
-    lat = np.concatenate([np.load(Path(r["run_dir"]) / "record.npz")["latency"] for r in runs])
+    # the steps that wait for a command (in lockstep the command steps alone: the others hold, latency 0)
+    every = command_steps(s, s.run.realtime if kwargs.get("realtime") is None else kwargs["realtime"])
+    lat = np.concatenate([np.load(Path(r["run_dir"]) / "record.npz")["latency"][::every] for r in runs])
     cpu = [sum(r["cpu_flight_s"].values()) for r in runs]
     return {"scenario": s.name, "vehicles": n, "ids": ids, **latency_stats(lat, s.dt),
             "cpu_s_per_vehicle": float(np.mean(cpu)),
