@@ -30,7 +30,8 @@ def both(docking_run):
 
 
 def test_the_recording_gives_the_run_folder_s_data_exactly(both):
-    """An old run re-plotted from its recording alone shows what its folder shows: every step, bit for bit."""
+    """An old run re-plotted from its recording alone shows what its folder shows: every step, bit for bit (the
+    estimates: those that crossed the bus)."""
     _, a, b = both
     for name in ("t", "x", "v", "u", "mode", "intervened", "K", "L"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
