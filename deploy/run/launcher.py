@@ -130,6 +130,11 @@ def compose_refusal(s: Scenario, netns: bool) -> str | None:
     return None
 
 
+def flies_realtime(s: Scenario, realtime: bool | None) -> bool:
+    """Whether a run flies in real time: as asked, or (None) as the scenario says (run.realtime)."""
+    return s.run.realtime if realtime is None else realtime
+
+
 def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool | None = None, vehicle: str = "deputy",
                 runs_dir: Path = Path("runs"), on_progress: Callable[[str], None] | None = None,
                 start_timeout_s: float = 60.0, hub_port: int | None = None, mavlink: str | None = None,
@@ -158,7 +163,7 @@ def run_mission(s: Scenario, *, duration_s: float | None = None, realtime: bool 
     refusal = compose_refusal(s, netns) if compose else None
     if refusal:
         raise ValueError(refusal)
-    realtime = s.run.realtime if realtime is None else realtime
+    realtime = flies_realtime(s, realtime)
     duration = duration_s or s.run.duration_s
     steps = round(duration * s.learning.sample_rate_hz)  # shorter than the learning window is allowed: no gains then
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -347,7 +352,7 @@ def run_fleet(s: Scenario, n: int, *, vehicle: str = "deputy", runs_dir: Path = 
         raise LaunchError(f"vehicle {first}: {errors[first]}")
     runs = [results[vid] for vid in ids]
     # the steps that wait for a command (in lockstep the command steps alone: the others hold, latency 0)
-    every = command_steps(s, s.run.realtime if kwargs.get("realtime") is None else kwargs["realtime"])
+    every = command_steps(s, flies_realtime(s, kwargs.get("realtime")))
     lat = np.concatenate([np.load(Path(r["run_dir"]) / "record.npz")["latency"][::every] for r in runs])
     cpu = [sum(r["cpu_flight_s"].values()) for r in runs]
     return {"scenario": s.name, "vehicles": n, "ids": ids, **latency_stats(lat, s.dt),

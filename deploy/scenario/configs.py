@@ -115,6 +115,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     k0, k1 = s.window_steps()
     eta = exploration_signal(s)
     every = period_steps(s.dt, s.learning.samples_per_command) if s.safety.abort else 0
+    awaited = command_steps(s, realtime)  # the plant's and the estimator's cadence
     monitor = AbortMonitorConfig(every=every, safety=s.safety, mean_motion=s.orbit.mean_motion,
                                  thrust_limit=s.controller.thrust_limit) if every else None
     flight = [*FLIGHT_SERVICES, *(["abort_monitor"] if monitor else [])]
@@ -123,7 +124,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     plant = PlantConfig(
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor=s.sensor,
-        sensor_every=s.sensor_every, steps=steps, realtime=realtime, await_every=command_steps(s, realtime),
+        sensor_every=s.sensor_every, steps=steps, realtime=realtime, await_every=awaited,
         faults=[f for f in s.faults if isinstance(f, WorldFault)], fault_seed=s.sensor.seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],
@@ -133,7 +134,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     s_j2 = float(j2_s(o.reference_radius_km, math.radians(o.inclination_deg), o.j2, o.earth_radius_km))
     estimator = EstimatorConfig(dt=s.dt, mean_motion=o.mean_motion, sigma=s.sensor.sigma, j2_s=s_j2,
                                 exosystem=s.E.tolist(), history=history, settings=s.estimator, abort_every=every,
-                                publish_every=command_steps(s, realtime))
+                                publish_every=awaited)
     controller = ControllerConfig(
         dt=s.dt, hold=s.learning.samples_per_command, q=model.E.shape[0], limits=s.controller,
         K0=s.initial_gain.tolist(), exploration_amplitudes=eta.amplitudes.tolist(),

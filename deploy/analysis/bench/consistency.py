@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.analysis.bench.common import Say, Section, Sizes, fmt, table, target
+from deploy.analysis.bench.fidelity import worst
 from deploy.analysis.closed_loop import fly_mission
 from deploy.scenario import Scenario, derive, load_scenario
 from services.estimator.core import FADED
@@ -16,16 +17,11 @@ from services.estimator.core import FADED
 WITHIN = 0.99  # issue 15: at least 99 % of the estimation errors inside the estimator's 3σ, every built-in
 
 
-def _worst(f: dict[str, Any]) -> float | None:
-    e = f.get("learned")
-    return None if not e else max(e["K_rel_fro"], e["L_rel_fro"])
-
-
 def _flight(s: Scenario) -> dict[str, Any]:
     r = fly_mission(s)
     faded = next((e for e in r["events"] if FADED in e), None)
     return {"within_3sigma": r["estimator"]["within_3sigma"], "docked": r["docked"], "passed": r["passed"],
-            "learned": _worst(r["fidelity"]),
+            "learned": worst(r["fidelity"].get("learned")),
             "faded_at_s": None if faded is None else float(faded.split("t = ", 1)[1].split(" s", 1)[0])}
 
 
@@ -39,10 +35,10 @@ def consistency(sz: Sizes, say: Say, _runs_dir: Path) -> dict[str, Any]:
         plain = _flight(derive(s, {"estimator.fading": False}))
         rows.append({"scenario": name, "fading": faded, "no_fading": plain})
     inside = [row["fading"]["within_3sigma"] for row in rows]
-    worst = None if None in inside or not inside else min(inside)
+    lowest = None if None in inside or not inside else min(inside)
     return {"rows": rows,
             "target": {"what": f"at least {100 * WITHIN:g} % of the estimation errors inside 3σ, every scenario",
-                       "value": worst, "limit": WITHIN, "met": worst is not None and worst >= WITHIN}}
+                       "value": lowest, "limit": WITHIN, "met": lowest is not None and lowest >= WITHIN}}
 
 
 def _pct(x: float | None) -> str:
