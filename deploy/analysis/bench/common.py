@@ -56,6 +56,7 @@ class Sizes:
     soak_s: float = 20_000.0  # simulated seconds of the soak
     soak_rate_hz: float = 10.0  # its sample rate (see deploy/analysis/bench/soak.py)
     campaign_runs: int = 10  # in-process docking runs of each campaign of the campaign section
+    flood_rounds: int = 3  # alternated quiet and flooded real-time runs of the mavlink_flood section
 
 
 FULL = Sizes(sigmas=(0.001, 0.003, 0.01, 0.03, 0.1), paper_cap=100_000, repeats=20, rates_hz=(50.0, 100.0, 200.0),
@@ -67,7 +68,7 @@ FULL = Sizes(sigmas=(0.001, 0.003, 0.01, 0.03, 0.1), paper_cap=100_000, repeats=
                                     "fault-thrust-efficiency", "fault-sensor-noise", "fault-sensor-bias"))
 QUICK = Sizes(sigmas=(0.003, 0.01, 0.03), paper_cap=10_000, repeats=5, rates_hz=(50.0, 100.0, 200.0),
               realtime_s=6.0, lockstep_s=30.0, vehicles=(1, 2, 4, 8), composed_vehicles=(1, 8), fleet_s=6.0,
-              learner_n=(6, 12), learner_q=(2, 4), campaign_runs=4)
+              learner_n=(6, 12), learner_q=(2, 4), campaign_runs=4, flood_rounds=1)
 
 
 def machine() -> dict[str, Any]:

@@ -1,8 +1,12 @@
-"""The ground link under attack: docking in real time with the MAVLink bridge, once beside a quiet ground station
-and once beside one that floods the bridge with well-formed hostile messages at 10,000 a second (PARAM_SET with
-NaN, ±inf, huge and negative values and an unknown name, COMMAND_LONG with NaN parameters and unknown ids). The
-same seeds, one after the other, on this machine's two cores: the control loop's latency and deadline misses
-with and without the flood, what the bridge refused and dropped, and whether every parameter stayed its own."""
+"""The ground link under attack: docking in real time with the MAVLink bridge, beside a quiet ground station and
+beside one that floods the bridge with well-formed hostile messages at 10,000 a second (PARAM_SET with NaN, ±inf,
+huge and negative values and an unknown name, COMMAND_LONG with NaN parameters and unknown ids), the two
+alternated over ``Sizes.flood_rounds`` rounds. The same seeds, one after the other, on this machine's two cores:
+the control loop's latency and deadline misses with and without the flood (every round's steps pooled, and each
+round's p99 apart), what the bridge refused and dropped, and whether every parameter stayed its own.
+
+One pair is not a measurement here: the quiet run's own p99 moved 1.4-2.6 ms between runs minutes apart on this
+machine, more than the 20 % the target allows, so the target is judged on the pooled steps of alternated rounds."""
 
 from __future__ import annotations
 
@@ -14,11 +18,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from deploy.analysis.bench.common import Say, Section, Sizes, fmt, table, target
-from deploy.run.ground import latency_figures, latency_ms_text
+from deploy.run.ground import latency_ms_text, latency_stats
 from deploy.run.launcher import run_mission
 from deploy.scenario import load_scenario
 from deploy.scenario.configs import parameter_specs
@@ -62,7 +67,8 @@ class Ground(threading.Thread):
     def run(self) -> None:
         # The flood stands for one from off board: on a vehicle only receiving it costs the flight computer. Here
         # the sender shares the two cores, so it runs idle-class (this thread only) and its own CPU is not what
-        # the flight services must yield to; the rate it reached is reported.
+        # the flight services must yield to; the rate it reached is reported. (Kept to the bridge's core as well,
+        # it reached only 8,300 a second: not the flood asked.)
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         while not self.stop.is_set() and self.link.recv_match(blocking=True, timeout=0.2) is None:
             pass
@@ -84,30 +90,51 @@ def mavlink_flood(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
     s = load_scenario("docking")
     specs = parameter_specs(s)
     ranges, start = {p.name: (p.minimum, p.maximum) for p in specs}, {p.name: p.value for p in specs}
-    rows: dict[str, Any] = {}
-    for name, flood in (("quiet", False), ("flood", True)):
-        say(f"real time with the MAVLink bridge for {sz.realtime_s:g} s, ground {name}")
-        port = _free_udp_port()
-        ground = Ground(port, s.mavlink.system_id, flood)
-        ground.start()
-        try:
-            r = run_mission(s, duration_s=sz.realtime_s, realtime=True, mavlink=f"udpout:127.0.0.1:{port}",
-                            runs_dir=runs_dir)
-        finally:
-            ground.stop.set()
-            ground.join(timeout=10)
-        stats = latency_figures(Path(r["run_dir"]) / "record.npz", s.dt)
-        params = r["params"] or {}
-        rows[name] = {**stats, "sent": ground.sent, "sent_per_s": ground.sent / ground.flood_s if ground.flood_s else 0,
-                      "mavlink": r["mavlink"], "bridge_restarts": len(r["restarts"].get("mavlink_bridge", [])),
-                      "params_in_range": all(ranges[n][0] <= v <= ranges[n][1] for n, v in params.items()),
-                      "params_changed": sorted(n for n, v in params.items() if v != start[n])}
+    runs: dict[str, list[dict[str, Any]]] = {"quiet": [], "flood": []}
+    for i in range(sz.flood_rounds):
+        for name, flood in (("quiet", False), ("flood", True)):
+            say(f"round {i + 1} of {sz.flood_rounds}: real time with the MAVLink bridge for {sz.realtime_s:g} s, "
+                f"ground {name}")
+            port = _free_udp_port()
+            ground = Ground(port, s.mavlink.system_id, flood)
+            ground.start()
+            try:
+                r = run_mission(s, duration_s=sz.realtime_s, realtime=True, mavlink=f"udpout:127.0.0.1:{port}",
+                                runs_dir=runs_dir)
+            finally:
+                ground.stop.set()
+                ground.join(timeout=10)
+            runs[name].append({"latency": np.load(Path(r["run_dir"]) / "record.npz")["latency"],
+                               "sent": ground.sent, "flood_s": ground.flood_s, "mavlink": r["mavlink"] or {},
+                               "restarts": len(r["restarts"].get("mavlink_bridge", [])), "params": r["params"] or {}})
+    rows = {name: _pooled(each, s.dt, ranges, start) for name, each in runs.items()}
     quiet, flooded = rows["quiet"], rows["flood"]
     growth = flooded["latency_ms_p99"] / quiet["latency_ms_p99"] - 1.0
-    return {"rows": rows, "p99_growth": growth,
+    rounds = [{"quiet_p99_ms": q["latency_ms_p99"], "flood_p99_ms": f["latency_ms_p99"],
+               "flood_misses": f["deadline_misses"], "p99_growth": f["latency_ms_p99"] / q["latency_ms_p99"] - 1.0}
+              for q, f in ((latency_stats(q["latency"], s.dt), latency_stats(f["latency"], s.dt))
+                           for q, f in zip(runs["quiet"], runs["flood"], strict=True))]
+    return {"rows": rows, "rounds": rounds, "p99_growth": growth,
             "target": {"what": f"under the flood no deadline missed and p99 within {P99_GROWTH:.0%} of the quiet "
-                               "run's (share grown)", "value": growth, "limit": P99_GROWTH,
+                               f"runs' (share grown; the steps of {sz.flood_rounds} alternated rounds pooled)",
+                       "value": growth, "limit": P99_GROWTH,
                        "met": flooded["deadline_misses"] == 0 and growth <= P99_GROWTH}}
+
+
+def _pooled(runs: list[dict[str, Any]], dt: float, ranges: dict[str, tuple[float, float]],
+            start: dict[str, float]) -> dict[str, Any]:
+    """One ground's runs as one: latency over all their steps, the bridge's counts and the messages sent summed,
+    every parameter judged in every run."""
+    mavlink: dict[str, int] = {}
+    for run in runs:
+        for key, n in run["mavlink"].items():
+            mavlink[key] = mavlink.get(key, 0) + n
+    sent, flood_s = sum(r["sent"] for r in runs), sum(r["flood_s"] for r in runs)
+    return {**latency_stats(np.concatenate([r["latency"] for r in runs]), dt), "runs": len(runs),
+            "sent": sent, "sent_per_s": sent / flood_s if sent else 0.0, "mavlink": mavlink,
+            "bridge_restarts": sum(r["restarts"] for r in runs),
+            "params_in_range": all(ranges[n][0] <= v <= ranges[n][1] for r in runs for n, v in r["params"].items()),
+            "params_changed": sorted({n for r in runs for n, v in r["params"].items() if v != start[n]})}
 
 
 def mavlink_flood_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
@@ -122,13 +149,15 @@ def mavlink_flood_table(r: dict[str, Any]) -> tuple[str, list[str], list[str]]:
                      "yes" if row["params_in_range"] and not row["params_changed"] else
                      f"NO: {', '.join(row['params_changed'])}", str(row["bridge_restarts"])])
     return ("Docking in real time at 100 Hz with the MAVLink bridge, beside a quiet ground station and beside one "
-            f"flooding the bridge with hostile messages ({FLOOD_PER_S:,} a second asked), one after the other on "
-            "this machine's 2 cores. Latency: measurement to command held, every step, a miss counted as the "
-            "deadline.",
+            f"flooding the bridge with hostile messages ({FLOOD_PER_S:,} a second asked), alternated over "
+            f"{len(r.get('rounds', [])) or 1} rounds on this machine's 2 cores, each ground's steps pooled. Latency: "
+            "measurement to command held, every step, a miss counted as the deadline.",
             table(["ground", "hostile messages sent", "steps", "p50", "p99", "max", "deadline misses",
                    "PARAM_SET refused / rate-limited / commands denied", "every parameter as it was",
                    "bridge restarts"], rows),
-            ["", f"p99 flooded against quiet: {r['p99_growth']:+.1%}.", "", target(r["target"])])
+            ["", f"p99 flooded against quiet, every round's steps pooled: {r['p99_growth']:+.1%}; round by round "
+                 + ", ".join(f"{x['p99_growth']:+.0%} ({x['flood_p99_ms']:.2f} against {x['quiet_p99_ms']:.2f} ms)"
+                             for x in r.get("rounds", [])) + ".", "", target(r["target"])])
 
 
 MAVLINK_FLOOD = Section("mavlink_flood", mavlink_flood, mavlink_flood_table)
