@@ -25,6 +25,10 @@ nominal orbit); it never knows D. Without it the process noise has to cover d, a
 the along-track estimate out of its band (and the smoother hands the learner a trajectory pulled toward the
 nominal model).
 
+With ``isolate_sensor_steps`` a run of gated measurements that is one constant offset, out of a track that held
+the vehicle, is taken for a step of the sensor and corrected from then on, instead of re-initialising on it (see
+STEP_SIGMAS).
+
 With ``fading`` the navigation filter watches its innovations for a bias, the mark of a model that is wrong, and
 once they show one it widens each prediction's covariance by what the bias says is missing (see FADING_WINDOW),
 so that its band holds what the model misses; once their spread outgrows what the declared sensor σ allows, it
@@ -82,11 +86,33 @@ FADING_SETTLE = 60
 FADING_BIAS = 25.0
 FADING_SAMPLES = 2.0 * FADING_WINDOW - 1.0  # 2/b − 1: the running mean's variance is the innovations' over this
 FADED = "the innovations stay biased"  # how the estimator's event says it began to fade
+SENSOR_STEPPED = "the sensor stepped"  # ... and that it took a sensor's step for its bias (see STEP_SIGMAS)
 # ... and a sensor noisier than it declares (innovations white but larger than S says): their spread against S,
 # tr(S⁻¹Σ)/3, is a running NIS per degree of freedom (variance (2/3)/(2/b − 1) when consistent); beyond 5σ of it
 # R is estimated as what the spread shows beyond the prediction's part, diag(Σ − H P Hᵀ), never below the declared.
 NOISE_BOUND = 1.0 + 5.0 * math.sqrt(2.0 / 3.0 / FADING_SAMPLES)
 UNKNOWN_VARIANCE = 1e12  # the covariance of an estimate before the first position: nothing known (finite on the bus)
+# A sensor that steps (a calibration jump) against a filter that lost the vehicle. After max_rejections gated
+# measurements in a row the filter used to re-initialise on the sensor, which for a sensor step meant flying on its
+# bias (0.5 m off the port on fault-sensor-bias, every error outside its band from then on). The two differ:
+# * in the gated innovations y_j = z_j − H x̂_j|j−1 against the coasting prediction. A step is one constant offset b
+#   from the first of them (a vehicle cannot jump); a lost filter's grow as its prediction walks away. Each y_j
+#   about b is weighed against C_j = R + H (P_j − P_1) Hᵀ, the sensor's noise and what the coast has added to the
+#   prediction's covariance since the first (the part of P_j common to all of them moves them together, as b);
+#   b is their C⁻¹-weighted mean and their scatter Σ (y_j − b)ᵀ C_j⁻¹ (y_j − b) must be χ²(3(N − 1)) within
+#   STEP_SIGMAS of its mean;
+# * in the STEP_BEFORE measurements fused just before: a held vehicle's, their d² summed within STEP_SIGMAS of
+#   χ²(3 STEP_BEFORE)'s mean. A leak's (fault-thruster-leak) had d² of 7–31 each while its gated ones scattered
+#   like a step's: taken for steps, they took the deputy into the sphere.
+# Then b is the sensor's bias: every later measurement is corrected by it. After that b is a consider parameter
+# (Schmidt): position-only measurements cannot refine it (a constant offset of the position is all but a motion of
+# the CW model), so the filter runs on, conditioned on it, and the covariance it reports carries b's own, the
+# coasting prediction's position covariance plus R / N. A bias that creeps in is beyond this (and beyond any
+# position-only sensor). Only the navigation filter decides; the learner's smoothing filter takes its finding
+# (advance): one sensor, one finding (a variant with neither that nor the look before had the smoothing filter take
+# thrust-loss's gated run for a 6.7 cm step, and its re-learned K came out 7.4e-2 from the optimum, not 4.0e-4).
+STEP_SIGMAS = 5.0
+STEP_BEFORE = 5
 
 
 def process_model(model: str, mean_motion: float, j2_s: float = 0.0) -> tuple[Array, Array]:
@@ -170,7 +196,8 @@ class RelativeStateEstimator:
                  initial_position_sigma: float, initial_velocity_sigma: float, history: int,
                  gate: float = math.inf, max_rejections: int = 10, efficiency_sigma: float = 0.0,
                  efficiency_noise: float = 0.0, disturbance_sigma: float = 0.0,
-                 disturbance_noise: float = 0.0, exosystem: Array | None = None, fading: bool = False) -> None:
+                 disturbance_noise: float = 0.0, exosystem: Array | None = None, fading: bool = False,
+                 isolate_sensor_steps: bool = False) -> None:
         A, B = process_model(model, mean_motion, j2_s)
         self.F, self.G = zoh(A, B, dt)
         self.dt = dt
@@ -214,6 +241,15 @@ class RelativeStateEstimator:
         # sensor, is more likely wrong (a real jump): it re-initialises at the measurement.
         self.gate, self.max_rejections = gate, max_rejections
         self.rejections = 0  # in a row
+        # the gated innovations in a row with their predicted position covariance (y, H P Hᵀ), and the sensor's
+        # bias taken from them (see STEP_SIGMAS): its estimate b, subtracted from every measurement, and b's
+        # covariance, added to the reported position covariance
+        self.isolate_sensor_steps = isolate_sensor_steps
+        self._gated: list[tuple[Array, Array]] = []
+        self._fused_d2: deque[float] = deque(maxlen=STEP_BEFORE)  # the last fused measurements' d²
+        self.sensor_offset = np.zeros(3)
+        self.offset_cov = np.zeros((3, 3))
+        self.sensor_steps = 0  # how many steps have been taken into sensor_offset
         # −2 log p(z | model) up to a constant, summed over the fused measurements: Σ (yᵀS⁻¹y + log det S), what the
         # mean-motion refit minimises (the prediction-error form of the Gaussian likelihood).
         self.neg_log_likelihood = 0.0
@@ -283,12 +319,14 @@ class RelativeStateEstimator:
         rejected = ""
         d2 = math.nan
         if z is not None and self.started:
+            z = z - self.sensor_offset
             y = z - self.kf.H @ self.kf.x
             S = self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R
             d2 = float(y @ np.linalg.solve(S, y))
             log_det_S = float(np.linalg.slogdet(S)[1])
             if d2 > self.gate:
                 self.rejections += 1
+                self._gated.append((y, self.kf.P[:3, :3].copy()))
                 if self.efficiency:
                     # The model, not the sensor, may be what went wrong: a thruster that lost thrust looks like
                     # this. Reopen the efficiencies' uncertainty so the next measurements can move them. (Reopening
@@ -296,21 +334,30 @@ class RelativeStateEstimator:
                     self.kf.P[6:9, :] = self.kf.P[:, 6:9] = 0.0
                     self.kf.P[6:9, 6:9] = self.P_initial[6:9, 6:9]
                 P_eta = self.kf.P[6:9, 6:9].copy()
+                step = self._sensor_step() if self.rejections > self.max_rejections else None
                 if self.rejections <= self.max_rejections:
                     rejected = f"innovation d² = {d2:.3g} beyond the gate {self.gate:g} ({self.rejections} in a row)"
                     z = None
+                elif step is not None:  # the sensor stepped: correct it, and fuse this measurement so corrected
+                    b, cov = step
+                    self.sensor_offset, self.offset_cov = self.sensor_offset + b, self.offset_cov + cov
+                    self.sensor_steps += 1
+                    z, y = z - b, y - b
+                    d2 = float(y @ np.linalg.solve(S, y))
+                    self.rejections, self._gated = 0, []
                 else:  # the filter is lost, not the sensor: start again from the measurement
                     self.kf.x = np.concatenate([z, self.kf.x[3:]])
                     self.kf.P = self.P_initial.copy()
                     if self.efficiency:  # what was learned of the thrusters is not what went wrong
                         self.kf.P[6:9, 6:9] = P_eta
                     rejected = f"re-initialised at the measurement after {self.max_rejections} gated in a row"
-                    self.rejections = 0
+                    self.rejections, self._gated = 0, []
                     d2 = math.nan  # the lost filter's innovation says nothing of the restarted one
             else:
-                self.rejections = 0
+                self.rejections, self._gated = 0, []
             if z is not None and math.isfinite(d2):  # fused: its innovation enters the model's likelihood
                 self.neg_log_likelihood += d2 + log_det_S
+                self._fused_d2.append(d2)
         if z is not None:
             self.kf.update(z)
             if self.fading and math.isfinite(d2):  # after the update: what it finds acts from the next measurement
@@ -318,8 +365,29 @@ class RelativeStateEstimator:
         self.k = k
         x, P = self.kf.x.copy(), self.kf.P.copy()
         self._history.append((*prior, x, P, d2 if z is not None else math.nan))  # a gated one was not fused
-        return Estimate(k=k, x=x[:6], P=P[:6, :6], measured=z is not None, rejected=rejected,
+        P_out = P[:6, :6]
+        if self.sensor_steps:  # conditioned on the sensor's bias: what is not known of it is the position's too
+            P_out = P_out.copy()
+            P_out[:3, :3] += self.offset_cov
+        return Estimate(k=k, x=x[:6], P=P_out, measured=z is not None, rejected=rejected,
                         efficiency=x[6:9] if self.efficiency else None)
+
+    def _sensor_step(self) -> tuple[Array, Array] | None:
+        """The sensor's step (b, its covariance) if the gated innovations in a row are one constant offset (see
+        STEP_SIGMAS), else None."""
+        if not self.isolate_sensor_steps or len(self._fused_d2) < STEP_BEFORE:
+            return None
+        healthy = STEP_BEFORE * 3  # the d² fused just before, χ²(3 STEP_BEFORE) when the filter held the vehicle
+        if sum(self._fused_d2) > healthy + STEP_SIGMAS * math.sqrt(2.0 * healthy):
+            return None
+        P_first = self._gated[0][1]
+        infos = [np.linalg.inv(self.kf.R + P - P_first) for _, P in self._gated]
+        b = np.linalg.solve(sum(infos), sum(W @ y for W, (y, _) in zip(infos, self._gated, strict=True)))
+        scatter = sum(float((y - b) @ W @ (y - b)) for W, (y, _) in zip(infos, self._gated, strict=True))
+        dof = 3 * (len(self._gated) - 1)
+        if scatter > dof + STEP_SIGMAS * math.sqrt(2.0 * dof):
+            return None
+        return b, self.kf.P[:3, :3] + self.kf.R / len(self._gated)
 
     def _track_innovation(self, y: Array, S: Array) -> None:
         """Fold a fused innovation into the running mean and C; the first time the mean fails its test, fade; the
@@ -364,7 +432,9 @@ class RelativeStateEstimator:
         keeps none."""
         twin = copy.copy(self)
         twin.kf = copy.deepcopy(self.kf)
+        twin._gated, twin._fused_d2 = list(self._gated), deque(self._fused_d2, maxlen=STEP_BEFORE)
         twin.fading = twin.faded = twin.noisy = False
+        twin.isolate_sensor_steps = False  # what the sensor did is the navigation filter's to find (advance)
         twin.kf.R = self.R_declared.copy()  # its running statistics, shared, are never read: it does not adapt
         self._history = deque(maxlen=1)
         return twin
@@ -443,8 +513,12 @@ def advance(filters: Filters, k: int, u: Array, z: Array | None) -> tuple[Filter
     nav, smoother = filters
     if smoother is None and nav.adapting:
         smoother = nav.fork()
+    sensor_steps = nav.sensor_steps
     est = nav.step(k, u, z)
     if smoother is not None:
+        if nav.sensor_steps > sensor_steps:  # the same sensor: the navigation filter's finding is the smoother's
+            smoother.sensor_offset, smoother.offset_cov = nav.sensor_offset, nav.offset_cov
+            smoother.sensor_steps = nav.sensor_steps
         smoother.step(k, u, z)
     return (nav, smoother), est
 
@@ -522,7 +596,7 @@ class MeasurementStream:
         if not f.started and msg.k > 0:
             out.events.append(EventRecord.warning(f"estimator started at step {msg.k} (t = {msg.t:.2f} s): "
                                                   "initialised from this measurement"))
-        faded, noisy = f.faded, f.noisy
+        faded, noisy, sensor_steps = f.faded, f.noisy, f.sensor_steps
         try:
             est = self._step(msg.k, thrust_prev, z)
         except ValueError as exc:
@@ -538,6 +612,13 @@ class MeasurementStream:
                 f"the innovations are larger than the sensor's declared σ says (t = {msg.t:.2f} s): the estimator "
                 f"now estimates its noise from them (σ {', '.join(f'{v:.3g}' for v in sigma)}); the learner's "
                 "windows keep the declared σ"))
+        if self.estimator.sensor_steps > sensor_steps:
+            b, sigma = self.estimator.sensor_offset, np.sqrt(np.diag(self.estimator.offset_cov))
+            out.events.append(EventRecord.warning(
+                f"{SENSOR_STEPPED} (t = {msg.t:.2f} s): {self.estimator.max_rejections + 1} gated measurements in a "
+                f"row were one constant offset, which no motion makes; every later measurement is corrected by its "
+                f"bias ({', '.join(f'{v:.3g}' for v in b)}; σ {', '.join(f'{v:.2g}' for v in sigma)}), and the "
+                "estimate's covariance carries that σ"))
         if est.rejected:
             out.events.append(EventRecord.warning(f"measurement of step {msg.k} (t = {msg.t:.2f} s): {est.rejected}"))
         self.last = StateEstimate(k=msg.k, t=msg.t, x=est.x.tolist(), P=est.P.reshape(-1).tolist(),

@@ -31,7 +31,8 @@ class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
     innovation_gate: Annotated[float, Meta(gt=0, description="a measurement with χ² innovation d² (3 dof) beyond "
                                                              "this is an outlier, not fused")]
     max_rejections: Annotated[int, Meta(ge=0, description="outliers in a row after which the filter re-initialises "
-                                                          "at the measurement")]
+                                                          "at the measurement (or takes them for a sensor's step: "
+                                                          "isolate_sensor_steps)")]
     efficiency_sigma: Annotated[float, Meta(ge=0, description="prior σ of each thruster axis's efficiency "
                                                               "(delivered / commanded thrust), estimated by the "
                                                               "filter; 0: assumed 1, not estimated")]
@@ -52,6 +53,11 @@ class EstimatorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
                                              "that its band holds what the model misses; once their spread outgrows "
                                              "the declared σ, it estimates the sensor's noise from them; the "
                                              "learner's windows are smoothed without either")] = True
+    isolate_sensor_steps: Annotated[bool, Meta(description="when the outliers in a row that reach max_rejections "
+                                                           "are one constant offset (a sensor that stepped: a "
+                                                           "vehicle cannot jump), take it for the sensor's bias and "
+                                                           "correct every later measurement by it instead of "
+                                                           "re-initialising on them")] = True
 
 
 class EstimatorConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -80,7 +86,9 @@ def estimates_file(path: str, pid: int) -> Path:
 
 
 def build(cfg: EstimatorConfig, *, history: int | None = None, disturbance_noise: float | None = None,
-          mean_motion: float | None = None, fading: bool | None = None) -> RelativeStateEstimator:
+          mean_motion: float | None = None, smoothing: bool = False) -> RelativeStateEstimator:
+    """The filter the scenario's [estimator] section describes; ``smoothing``: the second filter, whose windows the
+    learner gets, which neither fades nor decides for itself what the sensor did (see core.advance)."""
     e = cfg.settings
     return RelativeStateEstimator(dt=cfg.dt, model=e.model, mean_motion=cfg.mean_motion if mean_motion is None
                                   else mean_motion, j2_s=cfg.j2_s, sigma=cfg.sigma,
@@ -93,7 +101,8 @@ def build(cfg: EstimatorConfig, *, history: int | None = None, disturbance_noise
                                   disturbance_noise=e.disturbance_noise if disturbance_noise is None
                                   else disturbance_noise,
                                   exosystem=np.array(cfg.exosystem),
-                                  fading=e.fading if fading is None else fading)
+                                  fading=e.fading and not smoothing,
+                                  isolate_sensor_steps=e.isolate_sensor_steps and not smoothing)
 
 
 def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
@@ -110,7 +119,7 @@ def build_stream(cfg: EstimatorConfig) -> MeasurementStream:
                                                                     RelativeStateEstimator | None]:
         if two:
             return (build(cfg, history=1, mean_motion=mean_motion),
-                    build(cfg, history=history, disturbance_noise=0.0, mean_motion=mean_motion, fading=False))
+                    build(cfg, history=history, disturbance_noise=0.0, mean_motion=mean_motion, smoothing=True))
         return build(cfg, history=history, mean_motion=mean_motion), None
 
     orbital = cfg.settings.model in ORBITAL

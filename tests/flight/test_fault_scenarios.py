@@ -42,9 +42,11 @@ NEGATIVE = {
     # assurance at all, 0.14 m from the chief's centre (tests/flight/test_safety.py)
     "fault-thruster-leak": ("[safety]\ndisturbance_bound = 0.0\nescape_range = 0.0\nabort = false\n",
                             "never inside the keep-out sphere"),
-    # no escape: SAFE, re-initialised on the jumped sensor, handed back, and the approach tracks the port 0.7 m
-    # short, inside the sphere
-    "fault-sensor-bias-chief": ("[safety]\nescape_range = 0.0\n", "never inside the keep-out sphere"),
+    # no escape and the jump not told from motion: SAFE, re-initialised on the jumped sensor, handed back, and the
+    # approach tracks the port 0.7 m short, inside the sphere. (With no escape alone the estimator takes the jump for
+    # the sensor's bias and the deputy docks on the true port, 0.48 m outside the sphere at the closest.)
+    "fault-sensor-bias-chief": ("[safety]\nescape_range = 0.0\n[estimator]\nisolate_sensor_steps = false\n",
+                                "never inside the keep-out sphere"),
     # 8× the nominal mean motion with the refit and the fading off (with the refit, the fit at the range's 2× docked
     # at 249.8 s; with the fading alone the deputy docked at 264.4 s, 94.9 % of its errors inside 3σ)
     "fault-mean-motion-error": ('[estimator]\nrefit_mean_motion = false\nfading = false\n[[faults]]\n'

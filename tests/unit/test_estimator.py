@@ -264,3 +264,73 @@ def test_a_fading_filter_forks_the_learners_smoother_which_never_fades():
     np.testing.assert_array_equal(stream.smoothed(1000, 2999).x, plain.smoothed(1000, 2999).x)
     # the navigation filter's band is wider than the plain filter's, which the wrong model left too sure
     assert np.trace(np.reshape(stream.last.P, (6, 6))) > np.trace(np.reshape(plain.last.P, (6, 6)))
+
+
+def _stream_flight(s, steps, bias_from, bias):
+    """Docking's exploration through the estimator's stream with the sensor biased by ``bias`` from step
+    ``bias_from`` on: (stream, true states, published estimates, the events' texts)."""
+    from bus_schema.messages import Measurement
+    from services.estimator.spec import build_stream
+
+    stream = build_stream(service_configs(s, steps=steps).estimator)
+    plant = Plant(s.model(), s.dt, s.x0, s.v0)
+    sensor = PositionSensor(s.sensor.sigma, s.sensor_every, s.sensor.seed)
+    eta = exploration_signal(s)
+    u, xs, estimates, events = np.zeros(3), [], [], []
+    for k in range(steps):
+        z = sensor.measure(k, plant.x)
+        if z is not None and k >= bias_from:
+            z = z + bias
+        msg = Measurement(k=k, t=k * s.dt, position=None if z is None else z.tolist(), thrust_prev=u.tolist())
+        events += [e.text for e in stream.on_measurement(msg).events]
+        xs.append(plant.x)
+        estimates.append(stream.last)
+        u = eta(plant.t) if k % s.learning.samples_per_command == 0 else u
+        plant.step(u)
+    return stream, np.array(xs), estimates, events
+
+
+def test_a_sensor_step_is_taken_for_the_sensors_bias_not_flown_on():
+    """The sensor jumps 0.5 m radially at 30 s and stays off (fault-sensor-bias's calibration step). The gated
+    innovations are one constant offset, which no motion makes: the filter takes it for the sensor's bias, corrects
+    every later measurement by it and its band holds the errors against the truth, its smoother (forked at the fade)
+    correcting the same. Without, it re-initialises on the biased sensor and flies 0.5 m off."""
+    from services.estimator.core import SENSOR_STEPPED
+
+    s = load_scenario("docking")
+    bias = np.array([0.5, 0.0, 0.0])
+    stream, x, estimates, events = _stream_flight(s, 6000, 3000, bias)
+    f = stream.estimator
+    assert f.sensor_steps == 1 and sum(SENSOR_STEPPED in e for e in events) == 1, events
+    b_sigma = np.sqrt(np.diag(f.offset_cov))
+    assert np.all(np.abs(f.sensor_offset - bias) < 3 * b_sigma), (f.sensor_offset, b_sigma)
+    assert np.all(b_sigma < 0.005), b_sigma  # measured 3.4 mm: the coast's prediction, and 1 cm σ over 11 measurements
+    np.testing.assert_array_equal(stream.smoother.sensor_offset, f.sensor_offset)
+    err = np.array([e.x for e in estimates]) - x
+    sigma = np.sqrt(np.array([np.diag(np.reshape(e.P, (6, 6))) for e in estimates]))
+    assert within_3sigma(err[3200:], sigma[3200:]) > 0.99  # measured 1.0 after the step
+    assert np.sqrt(np.mean(err[3200:, :3] ** 2)) < 0.005
+
+    blind, x_b, estimates_b, events_b = _stream_flight(derive(s, {"estimator.isolate_sensor_steps": False}),
+                                                       6000, 3000, bias)
+    assert blind.estimator.sensor_steps == 0 and any("re-initialised" in e for e in events_b)
+    err_b = np.array([e.x for e in estimates_b]) - x_b
+    assert np.all(np.abs(err_b[3200:, 0] - 0.5) < 0.02)  # on the biased sensor: 0.5 m off, all the time
+
+
+def test_a_filter_that_lost_the_vehicle_is_restarted_not_taken_for_a_sensor_step():
+    """A push the filter's model does not have (a leak's 2 mm/s² from 20 s on a double integrator): its innovations
+    grow before they are gated (the last fused ones are not a held vehicle's), so after ten gated in a row the filter
+    re-initialises at the measurement, as it did before sensor steps were told apart."""
+    from services.estimator.core import RelativeStateEstimator
+
+    est = RelativeStateEstimator(dt=0.01, model="kinematic", mean_motion=0.0, sigma=0.01, accel_noise=1e-6,
+                                 initial_position_sigma=0.05, initial_velocity_sigma=0.05, history=10,
+                                 gate=30.7, max_rejections=10, isolate_sensor_steps=True)
+    rng = np.random.default_rng(3)
+    x, restarts = np.zeros(6), 0
+    for k in range(6000):
+        z = x[:3] + 0.01 * rng.standard_normal(3) if k % 10 == 0 else None
+        restarts += "re-initialised" in est.step(k, np.zeros(3), z).rejected
+        x = est.F @ x + est.G @ (np.array([2e-3, 0.0, 0.0]) if k >= 2000 else np.zeros(3))
+    assert restarts >= 1 and est.sensor_steps == 0, (restarts, est.sensor_offset)
