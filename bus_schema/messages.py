@@ -110,6 +110,16 @@ class Measurement(Message, frozen=True):
     schema: int = SCHEMA_VERSION
 
 
+class Range(Message, frozen=True):
+    """range: an independent rangefinder's distance to the chief at step k, for the abort monitor alone (no fault of
+    the relative-position sensor reaches it)."""
+
+    k: Step
+    t: Seconds
+    range: Annotated[float, msgspec.Meta(ge=0.0, le=FINITE_LIMIT)]  # length units
+    schema: int = SCHEMA_VERSION
+
+
 class Exostate(Message, frozen=True):
     """exostate: v of the exosystem v̇ = Ev (references and disturbances), measured."""
 
@@ -277,6 +287,7 @@ class AbortVerdict(Message, frozen=True):
     abort: bool  # a retreat begun after the reaction time would come within the margin of the keep-out sphere
     closest: Finite  # how close that retreat would come to the sphere's surface, scenario length
     mode: ModeIndex  # the controller's mode the command was given in
+    reason: Text = ""  # why the retreat is ordered when not for ``closest`` (the rangefinder disagrees), or ""
     schema: int = SCHEMA_VERSION
 
 
@@ -418,6 +429,7 @@ STREAMS: dict[str, type[Message]] = {
     "abort/estimate": StateEstimate,  # the estimate of every abort-monitor period, for the monitor alone
     "abort/command": ThrustCommand,  # the command of every abort-monitor period, for the monitor alone
     "abort/verdict": AbortVerdict,
+    "range": Range,  # the independent rangefinder's, every abort-monitor period, for the monitor alone
 }
 # query key -> (request, reply); params/get takes an empty payload
 QUERIES: dict[str, tuple[type[Message] | None, type[Message]]] = {

@@ -5,6 +5,7 @@ Pure and seeded. A fault is active over [at, at + duration) (no duration: to the
 Sensor faults change the measurement the flight software receives:
     sensor_dropout      no measurement at all
     sensor_bias         z + bias (a 3-vector, length units)
+    sensor_drift        z + rate · (t − at): a bias that creeps in (``rate`` a 3-vector, length units/s)
     sensor_outliers     with probability ``rate`` per measurement, z + ``magnitude`` · (a random unit vector)
     sensor_noise        the noise σ multiplied by ``factor`` (≥ 1)
 Thruster faults change the thrust the plant applies; the flight software still reports what it commanded:
@@ -53,8 +54,8 @@ class WorldFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_onl
     def active(self, t: float) -> bool:
         return self.at <= t and (self.duration is None or t < self.at + self.duration)
 
-    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
-        """The measurement with this fault active (the sensor faults change it)."""
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float, t: float) -> Array | None:
+        """The measurement at t with this fault active (the sensor faults change it)."""
         return z
 
     def actuate(self, u: Array) -> Array:
@@ -63,22 +64,29 @@ class WorldFault(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_onl
 
 
 class SensorDropout(WorldFault, tag="sensor_dropout"):
-    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float, t: float) -> Array | None:
         return None
 
 
 class SensorBias(WorldFault, tag="sensor_bias"):
     bias: tuple[float, float, float]  # length units
 
-    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float, t: float) -> Array | None:
         return z + np.array(self.bias)
+
+
+class SensorDrift(WorldFault, tag="sensor_drift"):
+    rate: tuple[float, float, float]  # length units per second
+
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float, t: float) -> Array | None:
+        return z + np.array(self.rate) * (t - self.at)
 
 
 class SensorOutliers(WorldFault, tag="sensor_outliers"):
     rate: Annotated[float, Meta(ge=0, le=1)]  # probability per measurement
     magnitude: Annotated[float, Meta(ge=0)]
 
-    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float, t: float) -> Array | None:
         if rng.uniform() < self.rate:
             direction = rng.standard_normal(3)
             z = z + self.magnitude * direction / np.linalg.norm(direction)
@@ -88,7 +96,7 @@ class SensorOutliers(WorldFault, tag="sensor_outliers"):
 class SensorNoise(WorldFault, tag="sensor_noise"):
     factor: Annotated[float, Meta(ge=1)]  # σ multiplied by this
 
-    def measure(self, z: Array, rng: np.random.Generator, sigma: float) -> Array | None:
+    def measure(self, z: Array, rng: np.random.Generator, sigma: float, t: float) -> Array | None:
         return z + sigma * math.sqrt(max(self.factor**2 - 1.0, 0.0)) * rng.standard_normal(3)
 
 
@@ -143,10 +151,11 @@ class ClockStall(WorldFault, tag="clock_stall"):
     duration: Annotated[float, Meta(gt=0)]  # wall seconds the clock stops
 
 
-AnyWorldFault = (SensorDropout | SensorBias | SensorOutliers | SensorNoise | ThrusterStuck | ThrusterLeak | ThrusterDead
-             | ThrustEfficiency | MassChange | MeanMotionError | ClockStall)  # what a configuration decodes
+AnyWorldFault = (SensorDropout | SensorBias | SensorDrift | SensorOutliers | SensorNoise | ThrusterStuck
+                 | ThrusterLeak | ThrusterDead | ThrustEfficiency | MassChange | MeanMotionError
+                 | ClockStall)  # what a configuration decodes
 KINDS: dict[str, type[WorldFault]] = {c.__struct_config__.tag: c for c in AnyWorldFault.__args__}
-SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_outliers", "sensor_noise")
+SENSOR_FAULTS = ("sensor_dropout", "sensor_bias", "sensor_drift", "sensor_outliers", "sensor_noise")
 THRUSTER_FAULTS = ("thruster_stuck", "thruster_leak", "thruster_dead", "thrust_efficiency", "mass_change")
 DYNAMICS_FAULTS = ("mean_motion_error",)
 PLANT_CHANGES = ("thrust_efficiency", "mass_change", *DYNAMICS_FAULTS)  # faults that change the plant itself
@@ -177,7 +186,7 @@ class WorldFaults:
         z = z.copy()
         for f in self.faults:
             if f.active(t):
-                z = f.measure(z, self.rng, self.sigma)
+                z = f.measure(z, self.rng, self.sigma, t)
                 if z is None:
                     return None
         return z

@@ -31,6 +31,7 @@ from bus_schema.messages import (
     Mode,
     OperatorCommand,
     Outputs,
+    Range,
     RelearnRequest,
     StateEstimate,
     decode,
@@ -50,7 +51,7 @@ from services.safety.core import judged
 from sim_bridge.faults import WorldFault
 from sim_bridge.oracle import Optimum, gain_cost, optimum
 from sim_bridge.plant.spec import build as build_plant
-from sim_bridge.plant.spec import change_dynamics
+from sim_bridge.plant.spec import change_dynamics, range_sensor
 
 
 @dataclass
@@ -216,6 +217,7 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
     cfg = service_configs(s, steps=steps)
     best = optimum(s.model(), s.Q, s.R, s.Qbar, s.Rbar)
     plant, sensor, faults = build_plant(cfg.plant)
+    ranger = range_sensor(cfg.plant)
     estimator = build_stream(cfg.estimator)
     controller = build_controller(cfg.controller)
     requests: list[RelearnRequest] = []  # the controller's re-learn requests, for the learner after its step
@@ -265,6 +267,9 @@ def fly_mission(s: Scenario, duration_s: float | None = None) -> dict[str, Any]:
         t = k * s.dt
         x, v = plant.x, plant.v
         z = faults.measure(t, sensor.measure(k, x))
+        distance = None if ranger is None else ranger.measure(k, x)
+        if distance is not None and monitor is not None:  # the plant's first word of the step, as on the bus
+            take("abort_monitor", monitor.on_message("range", Range(k=k, t=t, range=distance)))
         take("estimator", estimator.on_measurement(Measurement(k=k, t=t, position=None if z is None else z.tolist(),
                                                                thrust_prev=u_prev.tolist())))
         exostate = Exostate(k=k, t=t, v=v.tolist())

@@ -117,7 +117,8 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
     every = period_steps(s.dt, s.learning.samples_per_command) if s.safety.abort else 0
     awaited = command_steps(s, realtime)  # the plant's and the estimator's cadence
     monitor = AbortMonitorConfig(every=every, safety=s.safety, mean_motion=s.orbit.mean_motion,
-                                 thrust_limit=s.controller.thrust_limit) if every else None
+                                 thrust_limit=s.controller.thrust_limit,
+                                 range_sigma=s.sensor.range_sigma) if every else None
     flight = [*FLIGHT_SERVICES, *(["abort_monitor"] if monitor else [])]
     # An operator's re-learn may ask for any window up to the longest LRN_WIN_S that ends at the current step.
     history = max(k1 + 1, round(RELEARN_WINDOW_MAX * s.steps + HISTORY_SLACK_S * s.learning.sample_rate_hz))
@@ -125,6 +126,7 @@ def service_configs(s: Scenario, *, steps: int, realtime: bool = False, mavlink_
         A=model.A.tolist(), B=model.B.tolist(), C=model.C.tolist(), D=model.D.tolist(), E=model.E.tolist(),
         F=model.F.tolist(), dt=s.dt, x0=s.x0.tolist(), v0=s.v0.tolist(), sensor=s.sensor,
         sensor_every=s.sensor_every, steps=steps, realtime=realtime, await_every=awaited,
+        range_every=every if s.sensor.range_sigma > 0 else 0,
         faults=[f for f in s.faults if isinstance(f, WorldFault)], fault_seed=s.sensor.seed + 1,
         dynamics_changes=[(f.at, s.model(f.ratio).A.tolist()) for f in s.faults if f.kind in DYNAMICS_FAULTS],
         orbit=list(orbit_of(s)) if s.plant.truth == "nonlinear" else [],

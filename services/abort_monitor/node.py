@@ -13,7 +13,7 @@ import sys
 import threading
 from typing import NoReturn
 
-from bus_schema.messages import StateEstimate, ThrustCommand
+from bus_schema.messages import Range, StateEstimate, ThrustCommand
 from bus_schema.runtime import Node, bus_config, load_config, service_main
 from services.abort_monitor.spec import ROLE, SERVICE, AbortMonitorConfig, build
 
@@ -38,6 +38,8 @@ def run(args) -> int:
         # 2.5-2.9 s (the polling); as callbacks, 1.9 s, and the flight's wall time 28 s where it was 30-33 s.
         node.subscribe("abort/estimate", StateEstimate, on("abort/estimate"))
         node.subscribe("abort/command", ThrustCommand, on("abort/command"))
+        if cfg.range_sigma > 0:
+            node.subscribe("range", Range, on("range"))
         node.ready()
         node.stop.wait()
     return 0

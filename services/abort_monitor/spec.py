@@ -12,7 +12,7 @@ from services.abort_monitor.core import AbortMonitor
 from services.safety.core import ABORT_PERIOD_S, SafetyLimits
 
 SERVICE = "abort_monitor"
-ROLE = Role(publishes=("abort/verdict",), subscribes=("abort/estimate", "abort/command"))
+ROLE = Role(publishes=("abort/verdict",), subscribes=("abort/estimate", "abort/command", "range"))
 
 
 class AbortMonitorConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -20,6 +20,7 @@ class AbortMonitorConfig(msgspec.Struct, forbid_unknown_fields=True):
     safety: SafetyLimits
     mean_motion: float  # the nominal orbit's, as the estimator holds it
     thrust_limit: float  # the controller's configured per-axis limit: what the retreat can count on
+    range_sigma: float = 0.0  # the independent rangefinder's σ (sensor.range_sigma; 0: none)
 
 
 def period_steps(dt: float, hold: int) -> int:
@@ -28,4 +29,4 @@ def period_steps(dt: float, hold: int) -> int:
 
 
 def build(cfg: AbortMonitorConfig) -> AbortMonitor:
-    return AbortMonitor(cfg.safety, cfg.mean_motion, cfg.thrust_limit, cfg.every)
+    return AbortMonitor(cfg.safety, cfg.mean_motion, cfg.thrust_limit, cfg.every, cfg.range_sigma)

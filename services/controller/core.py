@@ -547,8 +547,9 @@ class Controller:
         for j in due:
             verdict = self.verdicts.pop(j)
             if verdict.abort:
-                self._report(self.machine.abort(f"abort monitor: a retreat after step {j} would come "
-                                                f"{verdict.closest:.3g} from the keep-out sphere", t), k, t, out)
+                why = verdict.reason or (f"a retreat after step {j} would come {verdict.closest:.3g} from the "
+                                         "keep-out sphere")
+                self._report(self.machine.abort(f"abort monitor: {why}", t), k, t, out)
 
     def _check_stale(self, now: float, out: Outputs) -> None:
         """Real time: with no estimate for the stale limit, fly SAFE. The exostate still stepping (a dead sensor

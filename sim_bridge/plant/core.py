@@ -72,3 +72,20 @@ class PositionSensor:
         if k % self.every:
             return None
         return x[:3] + self.sigma * self.rng.standard_normal(3)
+
+
+class RangeSensor:
+    """An independent rangefinder: the distance to the chief, ‖r‖, with white Gaussian noise σ, every ``every``-th
+    step (the abort monitor's period). Its own seeded noise and hardware: no fault of the position sensor reaches it."""
+
+    def __init__(self, sigma: float, every: int, seed: int) -> None:
+        if sigma <= 0 or every < 1:
+            raise ValueError("a rangefinder needs σ > 0 and a period of ≥ 1 steps")
+        self.sigma, self.every = sigma, every
+        self.rng = np.random.default_rng(seed)
+
+    def measure(self, k: int, x: Array) -> float | None:
+        """The measured range at step k, or None between its samples."""
+        if k % self.every:
+            return None
+        return max(0.0, float(np.linalg.norm(x[:3])) + self.sigma * float(self.rng.standard_normal()))

@@ -1,8 +1,9 @@
 """The plant/sensor emulator process: ``python -m sim_bridge.plant``. It owns simulated time.
 
 Each step k it publishes the measurement (with the thrust the actuators held before it), the exostate and
-the truth (and every downlink period the truth on truth/downlink too, for the ground's watchers), then obtains
-command k and holds it over [t_k, t_{k+1}):
+the truth (and every downlink period the truth on truth/downlink too, for the ground's watchers; with a
+rangefinder, every abort-monitor period its distance to the chief on range), then obtains command k and holds it
+over [t_k, t_{k+1}):
 
 * lockstep: it waits for command k — the same seed gives the same run, bit for bit. A command that has not
   come within ``resend_s`` has its step's messages sent again, identical: a message lost on the way (or a
@@ -26,11 +27,11 @@ from typing import NoReturn
 import numpy as np
 
 from bus_schema.columns import ColumnLog
-from bus_schema.messages import Exostate, Measurement, Severity, ThrustCommand, Truth, downlink_every
+from bus_schema.messages import Exostate, Measurement, Range, Severity, ThrustCommand, Truth, downlink_every
 from bus_schema.runtime import Node, bus_config, load_config, log, service_main
 from sim_bridge.faults import WorldFaults
-from sim_bridge.plant.core import Plant, PositionSensor
-from sim_bridge.plant.spec import ROLE, SERVICE, PlantConfig, build, change_dynamics
+from sim_bridge.plant.core import Plant, PositionSensor, RangeSensor
+from sim_bridge.plant.spec import ROLE, SERVICE, PlantConfig, build, change_dynamics, range_sensor
 
 
 def run(args) -> int:
@@ -59,13 +60,13 @@ def fly(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faul
     record = ColumnLog(cfg.record_path or None, {"t": (), "x": (n,), "v": (q,), "u": (m,), "u_applied": (m,),
                                                  "mode": (), "intervened": (), "latency": ()})
     try:
-        return _steps(node, cfg, plant, sensor, faults, inbox, record)
+        return _steps(node, cfg, plant, sensor, faults, inbox, record, range_sensor(cfg))
     finally:
         record.close()
 
 
 def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, faults: WorldFaults,
-           inbox: queue.Queue, record: ColumnLog) -> int:
+           inbox: queue.Queue, record: ColumnLog, ranger: RangeSensor | None) -> int:
     C, F = plant.model.C, plant.model.F
     u = np.zeros(plant.m)
     mode, intervened = 0, False
@@ -92,6 +93,9 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
                                                 thrust_prev=u.tolist())),
                          ("exostate", Exostate(k=k, t=plant.t, v=v.tolist())),
                          ("truth", truth))
+        distance = None if ranger is None else ranger.measure(k, x)
+        if distance is not None:  # the abort monitor's, on its period: the flight inputs' third, resent with them
+            step_messages = (*step_messages[:2], ("range", Range(k=k, t=plant.t, range=distance)), step_messages[2])
         for stream, msg in step_messages:
             node.publish(stream, msg)
         if k % downlink == 0:
@@ -110,7 +114,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
                 if on_time is not None or node.stop.is_set() or time.monotonic() >= given_up:
                     break
                 resent += 1
-                for stream, msg in step_messages[:2]:  # the flight inputs; truth is for the ground only
+                for stream, msg in step_messages[:-1]:  # the flight inputs; truth is for the ground only
                     node.note("resent", stream)
                     node.publish(stream, msg)
             command = on_time

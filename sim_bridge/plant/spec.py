@@ -12,9 +12,9 @@ from bus_schema.messages import Role
 from sim_bridge.faults import AnyWorldFault, WorldFaults
 from sim_bridge.model import OutputRegulationModel
 from sim_bridge.nonlinear import Orbit, TwoBodyPlant
-from sim_bridge.plant.core import Plant, PositionSensor
+from sim_bridge.plant.core import Plant, PositionSensor, RangeSensor
 
-ROLE = Role(publishes=("sensor", "exostate", "truth", "truth/downlink"), subscribes=("cmd/thrust",))
+ROLE = Role(publishes=("sensor", "exostate", "truth", "truth/downlink", "range"), subscribes=("cmd/thrust",))
 SERVICE = "plant"
 
 
@@ -30,12 +30,17 @@ class PlantSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class SensorSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The scenario's [sensor] section: the relative-position sensor the plant emulates."""
+    """The scenario's [sensor] section: the relative-position sensor the plant emulates, and an independent
+    rangefinder (range_sigma) if it has one."""
 
     sigma: Annotated[float, Meta(ge=0, description="position noise σ per axis, scenario length units")]
     rate_hz: Annotated[float, Meta(gt=0, description="position measurements per second; must divide "
                                                      "learning.sample_rate_hz")]
     seed: Annotated[int, Meta(ge=0, description="seed of the measurement noise")]
+    range_sigma: Annotated[float, Meta(ge=0, description="σ of an independent rangefinder's distance to the "
+                                                         "chief, scenario length units; its ranges go to the abort "
+                                                         "monitor alone, every monitor period, and no fault of the "
+                                                         "position sensor reaches them; 0: none")] = 0.0
 
 
 class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
@@ -62,6 +67,7 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True):
     # lockstep: the plant waits for a command only every this many steps (the command steps) and holds it in
     # between, as the controller does (service_configs says when that is exact: see command_steps)
     await_every: int = 1
+    range_every: int = 0  # the rangefinder's period in steps, the abort monitor's (0: no rangefinder)
     # dynamics faults: from simulated time at_s the plant propagates with this A (row-major n×n)
     dynamics_changes: list[tuple[float, list[list[float]]]] = msgspec.field(default_factory=list)
     # the nonlinear truth (sim_bridge/nonlinear.py): (radius, inclination rad, μ, J2, Earth radius); empty: linear
@@ -82,3 +88,11 @@ def build(cfg: PlantConfig) -> tuple[Plant | TwoBodyPlant, PositionSensor, World
     return (plant,
             PositionSensor(cfg.sensor.sigma, cfg.sensor_every, cfg.sensor.seed),
             WorldFaults(cfg.faults, cfg.sensor.sigma, cfg.fault_seed))
+
+
+def range_sensor(cfg: PlantConfig) -> RangeSensor | None:
+    """The rangefinder, if the scenario has one and a monitor to hear it (its own seed: the sensor's + 2, the faults'
+    being + 1)."""
+    if not cfg.range_every or cfg.sensor.range_sigma <= 0:
+        return None
+    return RangeSensor(cfg.sensor.range_sigma, cfg.range_every, cfg.sensor.seed + 2)

@@ -47,3 +47,17 @@ def test_the_abort_monitor_process_orders_the_retreat_on_the_bus_as_in_process_b
     assert verdicts is not None, why_no_counts(r, "abort_monitor")
     assert verdicts["clear"] + verdicts["abort"] == 1850 and verdicts["abort"] > 0  # one every 0.1 s
     assert "abort_monitor" in r["pids"] and not [pid for pid in r["pids"].values() if alive(pid)]
+
+
+def test_the_rangefinder_reaches_the_abort_monitor_alone_and_its_disagreement_orders_the_retreat_on_the_bus(tmp_path):
+    """fault-sensor-drift-chief for 165 s: the plant sends the rangefinder's distance on range every monitor period,
+    only the monitor takes it in, and the drift toward the chief from 150 s is caught by the two disagreeing: the
+    retreat ordered 6.9 s in (in-process, measured), the record the in-process one bit for bit."""
+    r, baseline = bus_and_in_process("fault-sensor-drift-chief", 165.0, tmp_path)
+    ordered = [e for e in r["events"] if e.startswith("[abort_monitor] abort ordered")]
+    assert ordered == [e for e in baseline["events"] if e.startswith("[abort_monitor] abort ordered")]
+    assert len(ordered) == 1 and "the rangefinder says" in ordered[0], ordered
+    sent = r["messages"]["plant"]["range"]  # one every 0.1 s, and again with its step's resends (measured 1,657)
+    assert 1650 <= sent < 1700 and r["received"]["abort_monitor"]["range"] == sent
+    assert "range" not in r["received"]["estimator"] and "range" not in r["received"]["controller"]
+    assert not [pid for pid in r["pids"].values() if alive(pid)]

@@ -47,6 +47,9 @@ NEGATIVE = {
     # the sensor's bias and the deputy docks on the true port, 0.48 m outside the sphere at the closest.)
     "fault-sensor-bias-chief": ("[safety]\nescape_range = 0.0\n[estimator]\nisolate_sensor_steps = false\n",
                                 "never inside the keep-out sphere"),
+    # no rangefinder: the estimator follows the creeping bias as motion and the deputy ends 1.3 m inside the sphere,
+    # 0.2 m from the chief's centre (measured)
+    "fault-sensor-drift-chief": ("[sensor]\nrange_sigma = 0.0\n", "never inside the keep-out sphere"),
     # 8× the nominal mean motion with the refit and the fading off (with the refit, the fit at the range's 2× docked
     # at 249.8 s; with the fading alone the deputy docked at 264.4 s, 94.9 % of its errors inside 3σ)
     "fault-mean-motion-error": ('[estimator]\nrefit_mean_motion = false\nfading = false\n[[faults]]\n'

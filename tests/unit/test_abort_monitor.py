@@ -251,3 +251,31 @@ def test_the_monitor_is_fed_the_estimate_and_the_command_of_the_steps_it_judges_
             assert sent["abort/command"] == sent["cmd/thrust"]  # the very command the plant is given
             commands.append(sent["abort/command"].k)
     assert commands == [0, 10]
+
+
+def test_a_rangefinder_that_disagrees_with_the_estimate_three_periods_in_a_row_orders_the_retreat_once():
+    """With a rangefinder (σ 1 cm) a step is judged once its range is in too. The estimate 20 m out, σ 1 cm per
+    axis: ranges 1 cm off agree (1σ); 10 cm off (7σ of the combined 1.4 cm) disagree, and the third such period in a
+    row orders the retreat, once, saying why; one that agrees starts the count again. Without one, the monitor
+    waits for no range and never speaks of it."""
+    from bus_schema.messages import Range
+
+    far = [0.0, -20.0, 0.0, 0.0, 0.05, 0.0]
+    monitor = AbortMonitor(LIMITS, N, THRUST, every=10, range_sigma=0.01)
+    P = (1e-4 * np.eye(6)).reshape(-1).tolist()
+    offsets = {10: 0.01, 20: 0.1, 30: 0.1, 40: -0.01, 50: 0.1, 60: 0.1, 70: 0.1, 80: 0.1}
+    got, events = [], []
+    for k, off in offsets.items():
+        est = StateEstimate(k=k, t=k * 0.01, x=far, P=P, measured=True)
+        cmd = ThrustCommand(k=k, t=k * 0.01, u=[0.0, 0.0, 0.0], mode=int(Mode.TRACK))
+        assert not monitor.on_message("abort/estimate", est).messages
+        assert not monitor.on_message("abort/command", cmd).messages  # the range of the step is not in yet
+        out = monitor.on_message("range", Range(k=k, t=k * 0.01, range=20.0 + off))
+        got += [m for _, m in out.messages]
+        events += [e.text for e in out.events]
+    assert [v.k for v in got if v.abort] == [70] and got[-1].reason == ""
+    assert len(events) == 1 and "the rangefinder says 20.1 from the chief, the estimate 20: 0.1 apart" in events[0]
+    assert "periods in a row" in got[6].reason
+    plain = AbortMonitor(LIMITS, N, THRUST, every=10)
+    seen, _ = verdicts(plain, [(10, far, Mode.TRACK)])
+    assert len(seen) == 1 and seen[0].reason == ""

@@ -17,6 +17,7 @@ from sim_bridge.faults import (
     MassChange,
     MeanMotionError,
     SensorBias,
+    SensorDrift,
     SensorDropout,
     SensorNoise,
     SensorOutliers,
@@ -36,6 +37,15 @@ def test_sensor_faults_act_only_while_active():
     np.testing.assert_array_equal(w.measure(3.0, z), z)
     np.testing.assert_allclose(w.measure(1e6, z), [1.5, 2.0, 2.5])  # no duration: to the end
     assert w.measure(1.5, None) is None  # between sensor samples nothing is invented
+
+
+def test_a_drift_creeps_in_from_its_start_at_its_rate():
+    z = np.array([1.0, 2.0, 3.0])
+    w = WorldFaults([SensorDrift(at=10.0, duration=5.0, rate=(0.0, -0.01, 0.02))], sigma=0.01, seed=1)
+    np.testing.assert_array_equal(w.measure(9.99, z), z)
+    np.testing.assert_allclose(w.measure(10.0, z), z)
+    np.testing.assert_allclose(w.measure(14.0, z), [1.0, 1.96, 3.08])
+    np.testing.assert_array_equal(w.measure(15.0, z), z)  # over: the sensor is its own again
 
 
 def test_a_fault_to_the_end_of_the_run_survives_the_configuration_file():
