@@ -306,6 +306,9 @@ def _check_across_sections(s: Scenario) -> None:
     lrn = s.learning
     if (why := s.safety.check()) is not None:
         raise ScenarioError(why)
+    if s.sensor.range_sigma > 0 and not s.safety.abort:
+        raise ScenarioError(f"sensor.range_sigma = {s.sensor.range_sigma:g} needs safety.abort = true: the "
+                            "rangefinder's distances go to the abort monitor alone")
     low, high = s.exploration.band_rad_s
     if not 0.0 < low < high:
         raise ScenarioError(f"exploration.band_rad_s = {[low, high]} must be [low, high] with 0 < low < high")

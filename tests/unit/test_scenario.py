@@ -62,6 +62,7 @@ def test_exosystem_given_whole_needs_its_own_d(tmp_path):
     (X + '[learning]\nP0 = 100.0\n', "learning.P0 lies outside B_0"),
     (X + '[exploration]\nband_rad_s = [2.0, 1.0]\n', "must be [low, high] with 0 < low < high"),
     (X + '[sensor]\nrate_hz = 1.0\n', "controller.stale_s = 0.5 s is no longer than the sensor's period, 1 s"),
+    (X + '[sensor]\nrange_sigma = 0.01\n', "sensor.range_sigma = 0.01 needs safety.abort = true: the rangefinder"),
     (X + '[exploration]\ninitial_gain = [[1, 2]]\n', "exploration.initial_gain must be a 3×6 matrix"),
     ('extends = "nosuch"\n', "no built-in scenario named 'nosuch'"),
     ('extends = 3\n', "extends must be the name of a built-in scenario"),
