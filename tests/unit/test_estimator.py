@@ -333,4 +333,6 @@ def test_a_filter_that_lost_the_vehicle_is_restarted_not_taken_for_a_sensor_step
         z = x[:3] + 0.01 * rng.standard_normal(3) if k % 10 == 0 else None
         restarts += "re-initialised" in est.step(k, np.zeros(3), z).rejected
         x = est.F @ x + est.G @ (np.array([2e-3, 0.0, 0.0]) if k >= 2000 else np.zeros(3))
-    assert restarts >= 1 and est.sensor_steps == 0, (restarts, est.sensor_offset)
+    # measured: twice, and never a step (with the look at the measurements before the gated ones removed, the
+    # first of those was taken for a 0.68 m step)
+    assert restarts == 2 and est.sensor_steps == 0, (restarts, est.sensor_offset)
