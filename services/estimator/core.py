@@ -334,11 +334,10 @@ class RelativeStateEstimator:
                     self.kf.P[6:9, :] = self.kf.P[:, 6:9] = 0.0
                     self.kf.P[6:9, 6:9] = self.P_initial[6:9, 6:9]
                 P_eta = self.kf.P[6:9, 6:9].copy()
-                step = self._sensor_step() if self.rejections > self.max_rejections else None
                 if self.rejections <= self.max_rejections:
                     rejected = f"innovation d² = {d2:.3g} beyond the gate {self.gate:g} ({self.rejections} in a row)"
                     z = None
-                elif step is not None:  # the sensor stepped: correct it, and fuse this measurement so corrected
+                elif (step := self._sensor_step()) is not None:  # the sensor stepped: fuse this one corrected
                     b, cov = step
                     self.sensor_offset, self.offset_cov = self.sensor_offset + b, self.offset_cov + cov
                     self.sensor_steps += 1

@@ -89,14 +89,14 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
         # waits for whichever of estimate k and exostate k comes last, so the order changes no number.
         sent = time.perf_counter()
         truth = Truth(k=k, t=plant.t, x=x.tolist(), e=(C @ x + F @ v).tolist())
-        step_messages = (("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
-                                                thrust_prev=u.tolist())),
-                         ("exostate", Exostate(k=k, t=plant.t, v=v.tolist())),
-                         ("truth", truth))
+        # the flight inputs, sent again with a late command (truth is for the ground only)
+        inputs = [("sensor", Measurement(k=k, t=plant.t, position=None if z is None else z.tolist(),
+                                         thrust_prev=u.tolist())),
+                  ("exostate", Exostate(k=k, t=plant.t, v=v.tolist()))]
         distance = None if ranger is None else ranger.measure(k, x)
-        if distance is not None:  # the abort monitor's, on its period: the flight inputs' third, resent with them
-            step_messages = (*step_messages[:2], ("range", Range(k=k, t=plant.t, range=distance)), step_messages[2])
-        for stream, msg in step_messages:
+        if distance is not None:  # the abort monitor's, on its period
+            inputs.append(("range", Range(k=k, t=plant.t, range=distance)))
+        for stream, msg in (*inputs, ("truth", truth)):
             node.publish(stream, msg)
         if k % downlink == 0:
             node.publish("truth/downlink", truth)
@@ -114,7 +114,7 @@ def _steps(node: Node, cfg: PlantConfig, plant: Plant, sensor: PositionSensor, f
                 if on_time is not None or node.stop.is_set() or time.monotonic() >= given_up:
                     break
                 resent += 1
-                for stream, msg in step_messages[:-1]:  # the flight inputs; truth is for the ground only
+                for stream, msg in inputs:
                     node.note("resent", stream)
                     node.publish(stream, msg)
             command = on_time

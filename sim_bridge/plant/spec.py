@@ -91,8 +91,8 @@ def build(cfg: PlantConfig) -> tuple[Plant | TwoBodyPlant, PositionSensor, World
 
 
 def range_sensor(cfg: PlantConfig) -> RangeSensor | None:
-    """The rangefinder, if the scenario has one and a monitor to hear it (its own seed: the sensor's + 2, the faults'
-    being + 1)."""
-    if not cfg.range_every or cfg.sensor.range_sigma <= 0:
+    """The rangefinder, if the scenario has one and a monitor to hear it (configs: range_every; its own seed: the
+    sensor's + 2, the faults' being + 1)."""
+    if not cfg.range_every:
         return None
     return RangeSensor(cfg.sensor.range_sigma, cfg.range_every, cfg.sensor.seed + 2)

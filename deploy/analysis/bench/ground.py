@@ -15,6 +15,7 @@ import os
 import socket
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -109,11 +110,12 @@ def mavlink_flood(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
                                "restarts": len(r["restarts"].get("mavlink_bridge", [])), "params": r["params"] or {}})
     rows = {name: _pooled(each, s.dt, ranges, start) for name, each in runs.items()}
     quiet, flooded = rows["quiet"], rows["flood"]
-    growth = flooded["latency_ms_p99"] / quiet["latency_ms_p99"] - 1.0
-    rounds = [{"quiet_p99_ms": q["latency_ms_p99"], "flood_p99_ms": f["latency_ms_p99"],
-               "flood_misses": f["deadline_misses"], "p99_growth": f["latency_ms_p99"] / q["latency_ms_p99"] - 1.0}
-              for q, f in ((latency_stats(q["latency"], s.dt), latency_stats(f["latency"], s.dt))
-                           for q, f in zip(runs["quiet"], runs["flood"], strict=True))]
+    growth = _growth(quiet, flooded)
+    rounds = []
+    for quiet_run, flood_run in zip(runs["quiet"], runs["flood"], strict=True):
+        q, f = latency_stats(quiet_run["latency"], s.dt), latency_stats(flood_run["latency"], s.dt)
+        rounds.append({"quiet_p99_ms": q["latency_ms_p99"], "flood_p99_ms": f["latency_ms_p99"],
+                       "flood_misses": f["deadline_misses"], "p99_growth": _growth(q, f)})
     return {"rows": rows, "rounds": rounds, "p99_growth": growth,
             "target": {"what": f"under the flood no deadline missed and p99 within {P99_GROWTH:.0%} of the quiet "
                                f"runs' (share grown; the steps of {sz.flood_rounds} alternated rounds pooled)",
@@ -121,17 +123,21 @@ def mavlink_flood(sz: Sizes, say: Say, runs_dir: Path) -> dict[str, Any]:
                        "met": flooded["deadline_misses"] == 0 and growth <= P99_GROWTH}}
 
 
+def _growth(quiet: dict[str, Any], flooded: dict[str, Any]) -> float:
+    """The flooded p99's share grown over the quiet one's."""
+    return flooded["latency_ms_p99"] / quiet["latency_ms_p99"] - 1.0
+
+
 def _pooled(runs: list[dict[str, Any]], dt: float, ranges: dict[str, tuple[float, float]],
             start: dict[str, float]) -> dict[str, Any]:
     """One ground's runs as one: latency over all their steps, the bridge's counts and the messages sent summed,
     every parameter judged in every run."""
-    mavlink: dict[str, int] = {}
+    mavlink: Counter[str] = Counter()
     for run in runs:
-        for key, n in run["mavlink"].items():
-            mavlink[key] = mavlink.get(key, 0) + n
+        mavlink.update(run["mavlink"])  # adds, and keeps the counts that are 0
     sent, flood_s = sum(r["sent"] for r in runs), sum(r["flood_s"] for r in runs)
     return {**latency_stats(np.concatenate([r["latency"] for r in runs]), dt), "runs": len(runs),
-            "sent": sent, "sent_per_s": sent / flood_s if sent else 0.0, "mavlink": mavlink,
+            "sent": sent, "sent_per_s": sent / flood_s if sent else 0.0, "mavlink": dict(mavlink),
             "bridge_restarts": sum(r["restarts"] for r in runs),
             "params_in_range": all(ranges[n][0] <= v <= ranges[n][1] for r in runs for n, v in r["params"].items()),
             "params_changed": sorted({n for r in runs for n, v in r["params"].items() if v != start[n]})}
